@@ -184,10 +184,30 @@ def default_database_path() -> Path:
     return cache_dir() / "databases" / DEFAULT_DATABASE
 
 
+def _matches_default_template(folder: Path) -> bool:
+    """Whether the database in `folder` is on the shipped default template (same vertices and triangles)."""
+    try:
+        cached = FaceDatabase.load(folder).template
+    except (OmoteError, OSError, ValueError):
+        return False
+    current = default_generic_mesh().template
+    return (cached.n_vertices == current.n_vertices and np.array_equal(cached.faces, current.faces)
+            and np.allclose(cached.vertices, current.vertices, atol=1e-3))
+
+
 def ensure_default_database(progress: Callable[[Progress], object] | None = None) -> Path:
-    """Generate the demo database (187 subjects, seed 0) on first use, atomically; return its folder."""
+    """Generate the demo database (187 subjects, seed 0) on first use, atomically; return its folder.
+
+    A cached database made on another generic mesh (an older Omote's template) is replaced: every shape prior,
+    estimate and fit of the demo must be in the shipped template's topology."""
     target = default_database_path()
-    if (target / "database.json").is_file() or (target.is_dir() and any(target.iterdir())):
+    if (target / "database.json").is_file():
+        if _matches_default_template(target):
+            return target
+        stale = Path(tempfile.mkdtemp(prefix=".stale-default-", dir=target.parent))
+        os.replace(target, stale / target.name)
+        shutil.rmtree(stale, ignore_errors=True)
+    elif target.is_dir() and any(target.iterdir()):
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
     database = generate_database(DEFAULT_SUBJECTS, DEFAULT_SEED, progress=progress)

@@ -10,6 +10,7 @@ from core.errors import OmoteError
 from core.synth import face, generate
 from core.synth.generic_mesh import default_generic_mesh
 from core.synth.postures import MIN_LIP_GAP, PostureStyle, deform
+from core.template import Template
 
 
 @pytest.fixture(scope="module")
@@ -210,6 +211,21 @@ def test_default_database_cache(tmp_path, monkeypatch):
     assert generate.ensure_default_database() == path
     assert (path / "database.json").stat().st_mtime_ns == stamp
     assert not [p for p in path.parent.iterdir() if p.name.startswith(".default-v1-")]
+
+
+def test_default_database_cache_on_an_older_template_is_replaced(tmp_path, monkeypatch):
+    """A cache left by an Omote whose generic mesh had other vertices is regenerated on the shipped template."""
+    monkeypatch.setenv("OMOTE_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(generate, "DEFAULT_SUBJECTS", 2)
+    template = default_generic_mesh().template
+    keep = np.arange(template.n_vertices - 10)
+    older = Template("default", template.vertices[keep], template.faces[np.all(template.faces < len(keep), axis=1)])
+    stale = FaceDatabase(older, np.zeros((1, len(keep), 3), np.float32), ("old",), ("neutral",))
+    stale.save(generate.default_database_path())
+    path = generate.ensure_default_database()
+    database = FaceDatabase.load(path)
+    assert database.n_vertices == template.n_vertices and len(database.subject_ids) == 2
+    assert not [p for p in path.parent.iterdir() if p.name.startswith(".")]
 
 
 def test_cli_synth(tmp_path):
