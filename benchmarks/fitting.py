@@ -13,13 +13,17 @@ on the same template and scan, in the same frame (the scan mapped into the templ
 alignment), with the same 14 landmarks, its closest points on the scan's triangles (use_faces=True, needs rtree).
 
 ``--ict N`` also fits N simulated scans of faces sampled from ICT-FaceKit (core.synth.ict -> a database ->
-template ``ict`` -> core.synth.scan), read from ../shared/data/ict-facekit or OMOTE_ICT_DIR (never copied).
+template ``ict`` -> core.synth.scan), read from ../shared/data/ict-facekit or OMOTE_ICT_DIR (never copied); each
+scan is of its own ICT subject, and their shape prior (with ``--model both|auto``) is built from
+``--ict-prior-subjects`` (60) other ICT subjects: held out as well.
 
 Shape prior (``--model``): ``both`` (default) fits every scan without and with a prior; ``auto`` / ``none`` only one
 way; a database folder uses that database's prior. The prior is the demo database's (seed 0, 187 subjects drawn with
 ``default_rng([0, k])``); the scanned subjects are drawn with ``default_rng(seed)`` (seed 1..N) and their faces made
-with the default posture style, so none of them is in the prior's training set: held out. ICT scans get no prior
-(another topology).
+with the default posture style, so none of them is in the prior's training set: held out. The fit uses the prior's
+leading ``FitOptions.prior_components`` components (chosen on scans of seeds 21-40, not on the reported 1-20).
+
+p95: the mean of the scans' own 95th percentiles, and the 95th percentile of all their vertex errors pooled.
 
     python benchmarks/fitting.py --scans 20 --trimesh 3 --ict 9
 """
@@ -93,7 +97,16 @@ def run_trimesh(template, scan, result, landmarks):
 
 def header():
     print(f"{'seed':>4} {'posture':12} {'unit':4} {'scan_v':>7} {'mean':>5} {'p95':>5} {'norm':>5} {'tang':>5} "
-          f"{'near':>5} {'far':>5} {'surf':>5} {'time':>5} | trimesh {'mean':>5} {'p95':>5} {'time':>6}")
+          f"{'near':>5} {'far':>5} {'surf':>5} {'time':>5} {'prior':>5} | trimesh {'mean':>5} {'p95':>5} {'time':>6}")
+
+
+def prior_column(report):
+    """The model fit's RMS distance to the annotation (mm), '-' without a prior, 'x' appended when the fit
+    rejected the prior (FitOptions.prior_max_residual_mm)."""
+    residual = report.get("shape_prior_residual_mm")
+    if residual is None:
+        return f"{'-':>5}"
+    return f"{residual:4.1f}{'x' if report.get('shape_prior_note') else ' '}"
 
 
 def fit_scans(template, scans, trimesh_count, model=None):
@@ -108,10 +121,11 @@ def fit_scans(template, scans, trimesh_count, model=None):
         transform = result.scan_to_template
         truth_mm = scan.truth_vertices @ transform[:3, :3].T + transform[:3, 3]
         row = dict(seed=seed, posture=posture, surf=result.report["surface_distance_mean_mm"], time=elapsed,
+                   errors=np.linalg.norm((result.vertices - truth_mm)[template.region("face")], axis=1),
                    **score(template, result.vertices, truth_mm, near))
         line = (f"{seed:4d} {posture:12} {scan.unit:4} {scan.mesh.n_vertices:7d} {row['mean']:5.2f} {row['p95']:5.2f}"
                 f" {row['normal']:5.2f} {row['tangential']:5.2f} {row['near']:5.2f} {row['far']:5.2f}"
-                f" {row['surf']:5.3f} {elapsed:5.2f}")
+                f" {row['surf']:5.3f} {elapsed:5.2f} {prior_column(result.report)}")
         if k < trimesh_count:
             deformed, trimesh_time = run_trimesh(template, scan, result, landmarks)
             theirs = score(template, deformed, truth_mm, near)
@@ -131,8 +145,10 @@ def summarise(rows):
         print(f"  {posture:32} {len(group):2d} " + " ".join(f"{np.mean([r[key] for r in group]):5.2f}"
                                                             for key in ("mean", "p95", "tangential", "near", "far"))
               + f" {np.mean([r['surf'] for r in group]):5.3f}")
+    pooled = np.concatenate([r["errors"] for r in rows])
     print(f"over {len(rows)} scans: correspondence mean {np.mean([r['mean'] for r in rows]):.2f} mm (target <= 1.0), "
-          f"p95 {np.mean([r['p95'] for r in rows]):.2f} mm (target <= 2.5), within {NEAR_MM:g} mm of an annotated "
+          f"p95 {np.mean([r['p95'] for r in rows]):.2f} mm (mean of the scans' p95; target <= 2.5), p95 of all "
+          f"{len(pooled)} vertex errors pooled {np.percentile(pooled, 95):.2f} mm, within {NEAR_MM:g} mm of an annotated "
           f"vertex {np.mean([r['near'] for r in rows]):.2f} mm, farther {np.nanmean([r['far'] for r in rows]):.2f} mm; "
           f"surface distance mean {np.mean([r['surf'] for r in rows]):.3f} mm (target <= 0.3); time per fit "
           f"{np.mean([r['time'] for r in rows]):.2f} s (median {np.median([r['time'] for r in rows]):.2f}, "
@@ -147,23 +163,31 @@ def summarise(rows):
               f"(p95 {np.mean([r['t_p95'] for r in compared]):.2f}); speed ratio {theirs / ours:.1f}x")
 
 
-def ict_scans(count):
+def ict_scans(count, prior_subjects):
+    """(template, scans, prior): `count` simulated scans of ICT-FaceKit faces, each of its own subject (posture
+    cycling), and a shape prior from `prior_subjects` other ICT subjects (None when 0): held out."""
+    from core.assist import shape_prior_from_database
     from core.synth.ict import import_ict_database
 
     folder = Path(os.environ.get("OMOTE_ICT_DIR", Path(__file__).resolve().parents[2] / "shared" / "data"
                                  / "ict-facekit"))
     if not folder.is_dir():
         print(f"\nICT: {folder} is absent, skipped")
-        return None, []
-    database = import_ict_database(folder, subjects=max(1, -(-count // len(generate.POSTURES))), seed=0)
+        return None, [], None
+    database = import_ict_database(folder, subjects=prior_subjects + count, seed=0)
     template = database.template
+    subjects = list(dict.fromkeys(database.subjects))
+    scanned = subjects[prior_subjects:]
     scans = []
-    for seed in range(1, count + 1):
-        index = (seed - 1) % len(database.shapes)
-        posture = database.postures[index]
-        vertices = np.asarray(database.shapes[index], dtype=np.float64)
+    for seed, subject in enumerate(scanned, start=1):
+        posture = generate.POSTURES[seed % len(generate.POSTURES)]
+        vertices = np.asarray(database.shape(subject, posture), dtype=np.float64)
         scans.append((seed, posture, synthesize_scan(vertices, template, seed=seed, unit=("mm", "cm", "m")[seed % 3])))
-    return template, scans
+    prior = shape_prior_from_database(database, exclude_subjects=scanned) if prior_subjects else None
+    if prior is not None:
+        print(f"ICT shape prior: {prior_subjects} ICT subjects x 9 postures, {prior.model.n_components} components; "
+              f"HELD OUT: the {count} scanned subjects are not in it")
+    return template, scans, prior
 
 
 def main() -> None:
@@ -172,7 +196,10 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--scans", type=int, default=20)
     parser.add_argument("--trimesh", type=int, default=2, help="how many of the scans also go through trimesh")
-    parser.add_argument("--ict", type=int, default=0, help="how many ICT-FaceKit scans to fit as well")
+    parser.add_argument("--ict", type=int, default=0, help="how many ICT-FaceKit scans to fit as well (each of "
+                                                           "its own subject)")
+    parser.add_argument("--ict-prior-subjects", type=int, default=60, help="ICT subjects in the ICT shape prior "
+                                                                           "(other than the scanned ones)")
     parser.add_argument("--model", default="both", help="shape prior: both (default), auto, none, or a database "
                                                         "folder (it must not hold the scanned subjects)")
     args = parser.parse_args()
@@ -207,10 +234,13 @@ def main() -> None:
         print(f"\n== {'without a shape prior' if model is None else 'with the shape prior'} ==")
         fit_scans(template, scans, args.trimesh if model is runs[-1] else 0, model)
     if args.ict:
-        ict_template, ict = ict_scans(args.ict)
+        ict_template, ict, ict_prior = ict_scans(args.ict, 0 if args.model == "none" else args.ict_prior_subjects)
         if ict:
             print(f"\nICT-FaceKit faces, template {ict_template.name!r}: {ict_template.n_vertices} vertices")
-            fit_scans(ict_template, ict, 0)
+            ict_runs = [None] if ict_prior is None else [None, ict_prior] if args.model == "both" else [ict_prior]
+            for model in ict_runs:
+                print(f"\n== ICT, {'without a shape prior' if model is None else 'with the ICT shape prior'} ==")
+                fit_scans(ict_template, ict, 0, model)
 
 
 if __name__ == "__main__":

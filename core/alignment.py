@@ -321,7 +321,8 @@ def fit_shape_model_job(
     Parameters
     ----------
     model : a :class:`core.pca.ShapeModel` in `template`'s topology (its shapes in the template frame, mm).
-    surface_index : a :class:`SurfaceIndex` of the scan (any unit and pose).
+    surface_index : a :class:`SurfaceIndex` of the scan (any unit and pose), or another closest-point search
+        with its ``query(points)`` result and ``vertices`` / ``faces`` (core.fitting passes its vectorised one).
     landmark_targets : template landmark name -> (3,) float position on the scan; at least 3, not collinear.
     template : the :class:`core.template.Template` (landmark vertex ids, faces, the ``face`` region).
     samples : (m,) int template vertex ids matched to the surface; default about 1500 vertices of the ``face``

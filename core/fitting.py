@@ -114,10 +114,16 @@ class FitOptions:
     refine_iterations: int = 2
     refine_membrane: float = 2.0
     project_distance_mm: float = 2.0
-    # with a shape model (fit_job's `model`): its prior weight, the weight of the feature lines in the model fit (per
-    # chain vertex, landmarks weigh 25), and the NICP stiffness schedule that follows it (stiffer: the model's
-    # tangential layout is kept where the scan and the annotation say nothing)
+    # with a shape model (fit_job's `model`): its prior weight, how many of its leading components the model fit
+    # uses (more components fit the surface's normal residual with tangential motion the surface cannot check:
+    # held-out simulated scans of seeds 21-40, mean / p95 mm: 15: 0.80 / 2.14, 20: 0.77 / 2.21, 25: 0.76 / 2.17,
+    # 30: 0.76 / 2.16, 60: 0.84 / 2.55; benchmarks/fitting.py reports on other scans, seeds 1-20),
+    # the weight of the feature lines in the model fit (per chain vertex, landmarks weigh 25), and the NICP
+    # stiffness schedule that follows it (the model's tangential layout is kept where the scan and the annotation
+    # say nothing)
     prior_weight: float = 1.0
+    prior_components: int = 30
+    prior_max_residual_mm: float = 3.0
     prior_line_weight: float = 2.0
     prior_stiffness: tuple[float, ...] = (50.0, 20.0, 5.0, 2.0, 0.8)
 
@@ -131,6 +137,8 @@ class FitOptions:
         if not (np.isfinite(self.prior_weight) and self.prior_weight > 0 and np.isfinite(self.prior_line_weight)
                 and self.prior_line_weight >= 0):
             raise FittingError("prior_weight must be > 0 and prior_line_weight >= 0")
+        if self.prior_components < 1:
+            raise FittingError(f"prior_components must be >= 1, got {self.prior_components}")
         if self.iterations < 1 or self.node_spacing_mm <= 0:
             raise FittingError("iterations must be >= 1 and node_spacing_mm > 0")
 
@@ -433,6 +441,11 @@ class _ScanSurface:
         if near.any() and np.median(np.einsum("ij,ij->i", normals[near], scan_normals[near])) < 0:
             self.vertex_normals = -self.vertex_normals
 
+    def query(self, points: np.ndarray, k: int = 3):
+        """(positions, face ids, barycentric, distances): the :meth:`core.alignment.SurfaceIndex.query` interface,
+        so :func:`core.alignment.fit_shape_model_job` can use this vectorised search."""
+        return self.closest(points, k)[:4]
+
     def closest(self, points: np.ndarray, k: int = 3):
         """(positions, face ids, barycentric, distances, normals, on_boundary) for (n, 3) points."""
         _, nearest = self.tree.query(points, k=k)
@@ -481,11 +494,65 @@ def _annotated_pieces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarra
     return np.isin(label[faces[:, 0]], touched)
 
 
-def _solve(matrix: sparse.spmatrix, rhs: np.ndarray) -> np.ndarray:
-    """Solve a symmetric positive (semi-)definite sparse system (a tiny ridge keeps it definite)."""
+def _factor(matrix: sparse.spmatrix):
+    """SuperLU factorisation of a symmetric positive (semi-)definite sparse matrix (a tiny ridge keeps it
+    definite), in symmetric mode with a minimum-degree ordering of A + A^T."""
     matrix = (matrix + 1e-8 * sparse.identity(matrix.shape[0])).tocsc()
     return sparse_linalg.splu(matrix, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                              options=dict(SymmetricMode=True)).solve(rhs)
+                              options=dict(SymmetricMode=True))
+
+
+def _solve(matrix: sparse.spmatrix, rhs: np.ndarray) -> np.ndarray:
+    """Solve a symmetric positive (semi-)definite sparse system."""
+    return _factor(matrix).solve(rhs)
+
+
+class _ReusingSolver:
+    """Solves a sequence of SPD systems whose matrices change a little between calls (the ICP's weights and
+    closest points change, the structure and the stiffness do not): a call with ``reuse=True`` runs conjugate
+    gradients on every right-hand side column, preconditioned by the last factorisation, from the last solution;
+    only when that does not reach ``rtol`` in ``max_iterations`` is the matrix factorised anew. SuperLU has no
+    separate symbolic step to keep, so this is how the factorisation is reused across iterations.
+    """
+
+    def __init__(self, rtol: float = 1e-8, max_iterations: int = 25) -> None:
+        self.rtol, self.max_iterations = rtol, max_iterations
+        self.factor, self.last = None, None
+        self.factorisations = self.iterations = 0
+
+    def solve(self, matrix: sparse.spmatrix, rhs: np.ndarray, reuse: bool = False) -> np.ndarray:
+        if reuse and self.factor is not None and self.last is not None and self.last.shape == rhs.shape:
+            solution = self._conjugate_gradients(matrix.tocsr(), rhs)
+            if solution is not None:
+                self.last = solution
+                return solution
+        self.factor = _factor(matrix)
+        self.factorisations += 1
+        self.last = self.factor.solve(rhs)
+        return self.last
+
+    def _conjugate_gradients(self, matrix: sparse.csr_matrix, rhs: np.ndarray) -> np.ndarray | None:
+        x = self.last.copy()
+        residual = rhs - matrix @ x
+        if np.linalg.norm(residual) > np.linalg.norm(rhs):  # the last solution is a worse start than zero
+            x, residual = np.zeros_like(rhs), rhs.copy()
+        target = self.rtol * np.maximum(np.linalg.norm(rhs, axis=0), 1e-300)
+        z = self.factor.solve(residual)
+        direction = z.copy()
+        rz = np.einsum("ij,ij->j", residual, z)
+        for _ in range(self.max_iterations):
+            if (np.linalg.norm(residual, axis=0) <= target).all():
+                return x
+            self.iterations += 1
+            product = matrix @ direction
+            step = rz / np.maximum(np.einsum("ij,ij->j", direction, product), 1e-300)
+            x += step * direction
+            residual -= step * product
+            z = self.factor.solve(residual)
+            rz_next = np.einsum("ij,ij->j", residual, z)
+            direction = z + (rz_next / np.maximum(rz, 1e-300)) * direction
+            rz = rz_next
+        return x if (np.linalg.norm(residual, axis=0) <= target).all() else None
 
 
 def _line_targets(template: Template, current: np.ndarray, lines: dict, landmarks: dict):
@@ -584,6 +651,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     current = apply_similarity(template.vertices, s0, r0, t0)
     timings["align"] = time.perf_counter() - clock
     prior = yield from resolve_model_job(model, template)
+    prior_residual, prior_note = None, None
     if prior is not None:
         clock = time.perf_counter()
         yield Progress(0.03, "fitting the shape model", preview(current))
@@ -592,10 +660,23 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
             ids, targets = _line_targets(template, current, work_lines, work_landmarks)
             extra = ((ids, targets, options.prior_line_weight),)
         shape_fit = yield from _scaled(fit_shape_model_job(
-            prior.model, index, work_landmarks, template, prior_weight=options.prior_weight, extra_targets=extra,
+            prior.model, surface, work_landmarks, template, prior_weight=options.prior_weight,
+            n_components=options.prior_components, extra_targets=extra,
             rim=surface.boundary[scan_faces].any(axis=1),
             starts=prior.starts if len(prior.starts) else None), 0.03, 0.05, preview(current))
-        current = shape_fit.vertices
+        ids, targets = _line_targets(template, shape_fit.vertices, work_lines, work_landmarks)
+        landmark_ids = np.array([template.landmarks[name] for name in names])
+        gaps = np.concatenate([np.linalg.norm(shape_fit.vertices[ids] - targets, axis=1),
+                               np.linalg.norm(shape_fit.vertices[landmark_ids]
+                                              - np.stack([work_landmarks[n] for n in names]), axis=1)])
+        prior_residual = float(np.sqrt(np.mean(gaps ** 2)))
+        if prior_residual <= options.prior_max_residual_mm:
+            current = shape_fit.vertices
+        else:  # the model cannot reach this face's annotation (a statue, a doll, a face unlike its training set)
+            prior_note = (f"not used: the model fit lies {prior_residual:.1f} mm (RMS) from the annotated landmarks "
+                          f"and lines, more than {options.prior_max_residual_mm:g} mm")
+            yield Progress(0.05, f"shape prior {prior_note}", preview(current))
+            prior = None
         timings["model"] = time.perf_counter() - clock
     yield Progress(0.05, "warping along the feature lines", preview(current))
 
@@ -655,6 +736,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
                 for _ in range(options.iterations)]
     far, near = options.max_distance_mm
     steps = len(schedule)
+    solver = _ReusingSolver()
     for step, alpha in enumerate(schedule):
         threshold = far + (near - far) * step / max(steps - 1, 1)
         normals = _vertex_normals(current, template.faces)
@@ -663,8 +745,9 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
                    & (np.einsum("ij,ij->i", normals, scan_normals) > cos_limit)).astype(np.float64)
         yield Progress(0.1 + 0.6 * (step + 0.5) / steps, f"non-rigid ICP: stiffness {alpha:g}", preview(current))
         weighted = sparse.diags(weights) @ d_matrix
-        x = _solve(alpha ** 2 * stiffness_normal + d_matrix.T @ weighted + constraint_normal,
-                   weighted.T @ ((positions - centre) / extent) + constraint_rhs)
+        x = solver.solve(alpha ** 2 * stiffness_normal + d_matrix.T @ weighted + constraint_normal,
+                         weighted.T @ ((positions - centre) / extent) + constraint_rhs,
+                         reuse=step > 0 and schedule[step - 1] == alpha)
         current = (d_matrix @ x) * extent + centre
         yield Progress(0.1 + 0.6 * (step + 1) / steps,
                        f"non-rigid ICP: stiffness {alpha:g}, {int(weights.sum())} of {n} vertices on the scan",
@@ -685,6 +768,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     select = sparse.csr_matrix((np.ones(len(constrained)), (np.arange(len(constrained)), constrained)),
                                shape=(len(constrained), n))
     constraint_normal = select.T @ sparse.diags(constraint_weights) @ select
+    refine_solver = _ReusingSolver()
     for step in range(options.refine_iterations):
         normals = _vertex_normals(current, template.faces)
         positions, _, _, distances, scan_normals, on_boundary = surface.closest(current, options.neighbours)
@@ -692,9 +776,11 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
                    & (np.einsum("ij,ij->i", normals, scan_normals) > cos_limit)).astype(np.float64)
         yield Progress(0.7 + 0.15 * (step + 0.5) / max(options.refine_iterations, 1), "refining detail",
                        preview(current))
-        displacement = _solve(options.refine_membrane * membrane + sparse.diags(weights) + constraint_normal,
-                              weights[:, None] * (positions - current)
-                              + select.T @ (constraint_weights[:, None] * (constraint_positions - current[constrained])))
+        displacement = refine_solver.solve(
+            options.refine_membrane * membrane + sparse.diags(weights) + constraint_normal,
+            weights[:, None] * (positions - current)
+            + select.T @ (constraint_weights[:, None] * (constraint_positions - current[constrained])),
+            reuse=step > 0)
         current = current + displacement
         yield Progress(0.7 + 0.15 * (step + 1) / max(options.refine_iterations, 1), "refining detail",
                        preview(current))
@@ -727,6 +813,9 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     report["relative_size"] = relative_size
     report["vertices_on_scan"] = int(on_scan.sum())
     report["shape_prior"] = None if prior is None else (prior.source or "a shape model")
+    report["shape_prior_residual_mm"] = prior_residual
+    if prior_note:
+        report["shape_prior_note"] = prior_note
     report["timings_s"] = dict(timings)
     yield Progress(1.0, "fitted", preview(current))
     return FitResult(template, current, scan_to_template, unit, relative_size, on_scan, uv,

@@ -88,17 +88,6 @@ def test_noisy_raw_scans_regression_bounds(template, seed, unit):
         assert line["mean_mm"] < 1.5, name
 
 
-@pytest.mark.xfail(reason="known gap: with a perfect annotation the remaining error is tangential, far from the "
-                          "annotated lines (benchmarks/fitting.py: ~1 mm within 10 mm of an annotated vertex, ~2-5 mm "
-                          "farther; wide_open worst). A shape prior helps (see the next test) but on this wide_open "
-                          "scan a 16-subject prior gave 1.8 mm mean, p95 5.0", strict=False)
-def test_noisy_raw_scan_meets_the_issue_targets(template):
-    scan = subject_scan(template, 4, "m")
-    landmarks, lines = annotation(scan, template)
-    error = errors_mm(fit(scan.mesh, template, landmarks, lines), scan, template)
-    assert error.mean() <= 1.0 and np.percentile(error, 95) <= 2.5
-
-
 @pytest.fixture(scope="module")
 def small_prior():
     """A shape prior from a small generated database (16 subjects x 9 postures, seed 11). The scanned subjects of
@@ -108,9 +97,34 @@ def small_prior():
     return shape_prior_from_database(generate.generate_database(16, seed=11))
 
 
+@pytest.fixture(scope="module")
+def demo_prior():
+    """The demo database's shape prior (187 subjects x 9 postures, seed 0: identities from default_rng([0, k])), as
+    benchmarks/fitting.py uses it. The scanned subjects (subject_scan: default_rng(seed)) are not in it: held out."""
+    from core.assist import shape_prior_from_database
+
+    return shape_prior_from_database(generate.generate_database(generate.DEFAULT_SUBJECTS, seed=generate.DEFAULT_SEED))
+
+
+def test_noisy_raw_scans_meet_the_issue_targets_with_a_held_out_prior(template, demo_prior):
+    """The issue's targets on a reduced count (benchmarks/fitting.py runs 20 scans): one raw scan of each of the
+    nine postures (noise, spikes, holes, neck, hair, islands, random pose, units cycling m/cm/mm), errors pooled
+    over their face vertices. Single postures do not all meet them (wide_open and closed_smile: ~1.3 mm mean)."""
+    errors = []
+    for seed in range(1, 10):
+        scan = subject_scan(template, seed, ("m", "cm", "mm")[(seed - 1) % 3])
+        landmarks, lines = annotation(scan, template)
+        result = fit(scan.mesh, template, landmarks, lines, model=demo_prior)
+        assert result.report["shape_prior"] and "shape_prior_note" not in result.report
+        assert result.report["surface_distance_mean_mm"] <= 0.3
+        errors.append(errors_mm(result, scan, template))
+    pooled = np.concatenate(errors)
+    print(f"pooled over 9 scans: mean {pooled.mean():.2f}, p95 {np.percentile(pooled, 95):.2f} mm")
+    assert pooled.mean() <= 1.0 and np.percentile(pooled, 95) <= 2.5  # measured 0.79, 2.41
+
+
 def test_shape_prior_cuts_the_tangential_error_of_a_held_out_subject(template, small_prior):
-    """Posture i, raw scan in metres: the prior's layout fixes what the surface cannot see (the issue's targets
-    hold on this scan with the prior; not yet on every posture, see the xfail test above)."""
+    """Posture i, raw scan in metres: the prior's layout fixes what the surface cannot see."""
     scan = subject_scan(template, 1, "m")
     landmarks, lines = annotation(scan, template)
     plain = errors_mm(fit(scan.mesh, template, landmarks, lines), scan, template)
@@ -288,3 +302,47 @@ def test_real_textured_scan_fran_cut(template):
     assert result.uv is not None and np.isfinite(result.uv[result.on_scan]).all()
     assert result.mesh().texture is not None
     assert max(result.report["landmark_errors_mm"][n] for n in PRIMARY_LANDMARKS) < 1.0
+
+
+@pytest.mark.skipif(not FRAN_CUT.is_file(), reason=f"{FRAN_CUT} (VTK example data, ../shared) is absent")
+def test_a_prior_that_cannot_reach_the_face_is_set_aside(template, small_prior):
+    """A real face unlike the synthetic prior's subjects: its model fit lies far from the annotation, so the fit
+    says so and goes on without the prior (which would otherwise fold the template at the mouth corners)."""
+    from core.annotation import curves
+    from core.assist import propose
+
+    scan = read_mesh(FRAN_CUT)
+    spec = json.loads((Path(__file__).resolve().parents[1] / "data" / "fran_cut_landmarks.json").read_text())
+    proposal = propose(scan, template, {name: np.array(p) for name, p in spec["landmarks"].items()})
+    landmarks, lines = {name: point.position for name, point in proposal.landmarks.items()}, \
+        curves(scan, proposal, template)
+    result = fit(scan, template, landmarks, lines, model=small_prior)
+    assert result.report["shape_prior_residual_mm"] > FitOptions().prior_max_residual_mm
+    assert result.report["shape_prior"] is None and "not used" in result.report["shape_prior_note"]
+    assert result.report["surface_distance_mean_mm"] < 0.4
+    forced = fit(scan, template, landmarks, lines, FitOptions(prior_max_residual_mm=1e9), model=small_prior)
+    assert forced.report["shape_prior"] and forced.report["surface_distance_p95_mm"] > \
+        result.report["surface_distance_p95_mm"]
+
+
+def test_reusing_solver_matches_a_direct_solve_and_reuses_its_factorisation():
+    """The ICP's second solve at one stiffness: conjugate gradients preconditioned by the first factorisation give
+    the direct solution; a matrix too far from the factorised one is factorised anew."""
+    from core.fitting import _ReusingSolver, _solve
+    import scipy.sparse as sparse
+
+    rng = np.random.default_rng(0)
+    n = 400
+    laplacian = sparse.diags([-np.ones(n - 1), 2.0 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1])
+    first = (laplacian + sparse.diags(rng.uniform(0.5, 1.0, n))).tocsr()
+    second = (laplacian + sparse.diags(rng.uniform(0.5, 1.0, n))).tocsr()  # other data weights, same structure
+    rhs = rng.normal(size=(n, 3))
+    solver = _ReusingSolver(rtol=1e-10)
+    assert np.allclose(solver.solve(first, rhs), _solve(first, rhs))
+    reused = solver.solve(second, rhs + 0.1, reuse=True)
+    assert solver.factorisations == 1 and solver.iterations > 0
+    assert np.allclose(reused, _solve(second, rhs + 0.1), atol=1e-6)  # _solve adds a 1e-8 ridge
+    far = (1e4 * laplacian + sparse.identity(n)).tocsr()  # the old factor is no preconditioner for this one
+    assert np.allclose(_ReusingSolver(rtol=1e-10, max_iterations=3).solve(far, rhs), _solve(far, rhs))
+    solver.max_iterations = 2
+    assert np.allclose(solver.solve(far, rhs, reuse=True), _solve(far, rhs)) and solver.factorisations == 2
