@@ -49,6 +49,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import threading
 import weakref
 import xml.etree.ElementTree as ElementTree
 from dataclasses import dataclass, field, replace
@@ -392,12 +393,27 @@ class Annotation:
             raise AnnotationError(f"{where}: malformed annotation ({error})") from None
 
 
+_HASHES: "weakref.WeakKeyDictionary[Mesh, str]" = weakref.WeakKeyDictionary()
+
+
 def scan_hash(mesh: Mesh) -> str:
-    """sha256 of a mesh's vertex and face arrays (identifies the scan an annotation belongs to)."""
+    """sha256 of a mesh's vertex and face arrays (identifies the scan an annotation belongs to).
+
+    Remembered per Mesh object (a Mesh and its arrays are immutable): ~40 ms for 1M faces the first time, free after
+    (the desktop app hashes a new scan in a worker and asks again on the UI thread)."""
+    try:
+        return _HASHES[mesh]
+    except (KeyError, TypeError):  # TypeError: not weak-referenceable (not a Mesh); hashed every time
+        pass
     digest = hashlib.sha256()
     digest.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
     digest.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
-    return digest.hexdigest()
+    value = digest.hexdigest()
+    try:
+        _HASHES[mesh] = value
+    except TypeError:
+        pass
+    return value
 
 
 def save_annotation(path: str | Path, annotation: Annotation) -> Path:
@@ -432,10 +448,14 @@ class ScanSurface:
         self.index = SurfaceIndex(mesh)
         faces = mesh.faces
         edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-        _, inverse, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
-        boundary_edge = (counts == 1)[inverse.ravel()].reshape(3, -1)
+        # one int64 key per edge: a 1-D unique is ~10x faster than unique(axis=0), which also holds the GIL
+        # throughout (2 s for 1M faces: a worker building this froze the desktop app's UI thread)
+        keys = edges[:, 0] * np.int64(max(mesh.n_vertices, 1)) + edges[:, 1]
+        _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+        on_boundary = (counts == 1)[inverse.ravel()]
+        boundary_edge = on_boundary.reshape(3, -1)
         boundary_vertex = np.zeros(mesh.n_vertices, dtype=bool)
-        boundary_vertex[edges[(counts == 1)[inverse.ravel()]].ravel()] = True
+        boundary_vertex[edges[on_boundary].ravel()] = True
         self.rim = boundary_vertex[faces].any(axis=1) | boundary_edge.any(axis=0)
         self.face_normals = mesh.face_normals()
         lengths = np.linalg.norm(mesh.vertices[faces[:, 1]] - mesh.vertices[faces[:, 0]], axis=1)
@@ -445,6 +465,57 @@ class ScanSurface:
         """Closest surface points: (positions, faces, barycentric, distances, on_rim)."""
         positions, faces, bary, distances = closest_points_on_mesh(self.index, points)
         return positions, faces, bary, distances, self.rim[faces]
+
+    def along_ray(self, origin, direction, near) -> SurfacePoint:
+        """Where the ray from `origin` along `direction` first crosses this surface around the point `near` (a point
+        on or close to the ray: a pick on a decimated display copy of this scan), as a point of this surface.
+
+        Candidate triangles: those closest to points along the ray within 6 median edge lengths of `near`, and those
+        of a few Newton-like steps (the plane of the triangle closest to the estimate, the ray's crossing of it,
+        again). The ray is intersected with each exactly; the crossing nearest the ray's origin wins. It is the
+        first crossing near `near`, not necessarily the ray's first (a spike the display copy smoothed away is not
+        what the user clicked on). When the ray crosses none of them (a silhouette, a hole): the closest surface
+        point to `near`."""
+        origin = np.asarray(origin, dtype=np.float64).reshape(3)
+        direction = np.asarray(direction, dtype=np.float64).reshape(3)
+        direction = direction / np.linalg.norm(direction)
+        near = np.asarray(near, dtype=np.float64).reshape(3)
+        along = float((near - origin) @ direction)
+        steps = np.linspace(-6.0, 6.0, 25) * self.edge_length
+        _, candidates, _, _, _ = self.project(origin + (along + steps)[:, None] * direction)
+        candidates = list(candidates)
+        estimate = near
+        for _ in range(3):
+            _, faces, _, _, _ = self.project(estimate[None])
+            candidates.append(int(faces[0]))
+            hit = self._ray_hits(origin, direction, faces[:1])
+            if hit is None or len(hit[0]) == 0 or np.linalg.norm(hit[1][0] - near) > 6.0 * self.edge_length:
+                break
+            estimate = hit[1][0]
+        faces, positions, bary = self._ray_hits(origin, direction, np.unique(candidates))
+        inside = (bary.min(axis=1) >= -1e-9) & (np.abs((positions - origin) @ direction - along)
+                                                <= 6.0 * self.edge_length)
+        if not inside.any():
+            return self.snap(near)
+        k = np.flatnonzero(inside)[np.argmin((positions[inside] - origin) @ direction)]
+        return SurfacePoint.on(self.mesh, int(faces[k]), _clean_barycentric(bary[k]))
+
+    def _ray_hits(self, origin, direction, faces):
+        """Where the ray meets the planes of `faces` ((k,) int): (faces (j,), positions (j, 3), barycentric (j, 3))
+        for the j of them it does not graze; barycentric coordinates are all >= 0 when the crossing is inside."""
+        faces = np.asarray(faces, dtype=np.int64)
+        a, b, c = (self.mesh.vertices[self.mesh.faces[faces, j]] for j in range(3))
+        normal = np.cross(b - a, c - a)
+        denominator = normal @ direction
+        squared = np.einsum("ij,ij->i", normal, normal)
+        keep = np.abs(denominator) > 1e-12 * np.sqrt(squared)
+        faces, a, b, c, normal, denominator, squared = (x[keep] for x in (faces, a, b, c, normal, denominator,
+                                                                          squared))
+        hit = origin + (np.einsum("ij,ij->i", normal, a - origin) / denominator)[:, None] * direction
+        bary = np.stack([np.einsum("ij,ij->i", np.cross(c - b, hit - b), normal),
+                         np.einsum("ij,ij->i", np.cross(a - c, hit - c), normal),
+                         np.einsum("ij,ij->i", np.cross(b - a, hit - a), normal)], axis=1) / squared[:, None]
+        return faces, hit, bary
 
     def snap(self, position) -> SurfacePoint:
         return self.snap_many(np.asarray(position, dtype=np.float64).reshape(1, 3))[0]
@@ -458,13 +529,32 @@ class ScanSurface:
 _SURFACES: "weakref.WeakKeyDictionary[Mesh, ScanSurface]" = weakref.WeakKeyDictionary()
 
 
+def cached_surface(mesh: Mesh) -> ScanSurface | None:
+    """The ScanSurface :func:`surface_of` built for `mesh` already, or None (never builds one)."""
+    return _SURFACES.get(mesh)
+
+
+_BUILDING: "weakref.WeakKeyDictionary[Mesh, threading.Lock]" = weakref.WeakKeyDictionary()
+_BUILDING_LOCK = threading.Lock()
+
+
 def surface_of(mesh: Mesh | ScanSurface) -> ScanSurface:
+    """The ScanSurface of `mesh`, built once per Mesh object (~1 s for 1M faces) and kept while the mesh lives; a
+    second thread asking while one builds it waits for that one."""
     if isinstance(mesh, ScanSurface):
         return mesh
     surface = _SURFACES.get(mesh)
-    if surface is None:
-        surface = ScanSurface(mesh)
-        _SURFACES[mesh] = surface
+    if surface is not None:
+        return surface
+    with _BUILDING_LOCK:
+        building = _BUILDING.setdefault(mesh, threading.Lock())
+    with building:
+        surface = _SURFACES.get(mesh)
+        if surface is None:
+            surface = ScanSurface(mesh)
+            _SURFACES[mesh] = surface
+            with _BUILDING_LOCK:
+                _BUILDING.pop(mesh, None)
     return surface
 
 

@@ -43,13 +43,14 @@ from PySide6.QtWidgets import (
 
 from core.alignment import closest_points_on_triangles
 from core.annotation import (
-    Annotation, FeatureLineAnnotation, SurfacePoint, curve, export_pp, export_slicer, import_pp, import_slicer,
-    load_annotation, mirror_line, mirror_name, save_annotation, scan_hash, surface_of,
+    Annotation, FeatureLineAnnotation, SurfacePoint, cached_surface, curve, export_pp, export_slicer, import_pp,
+    import_slicer, load_annotation, mirror_line, mirror_name, save_annotation, scan_hash, surface_of,
 )
 from core.errors import OmoteError
 from core.template import PRIMARY_LANDMARKS, load_template
 from gui.panels import Panel, register_panel
-from gui.views.mesh_view import FACE_COLOUR, MeshView, _faces_for_vtk
+from gui.views.mesh_view import FACE_COLOUR, MeshView
+from gui.views.scan_display import display_of, scan_polydata
 from gui.workers import report_error, run_job
 
 log = logging.getLogger("omote.gui")
@@ -128,6 +129,10 @@ class AnnotatePanel(Panel):
         self.scan = None  # core.mesh.Mesh
         self.scan_path: str | None = None
         self._workspace_scan_id: int | None = None
+        self._display = None  # what the view draws of the scan (gui.views.scan_display.display_of)
+        self._scene_scan = None  # the scan the 3D scene was built for (drawn lazily, when the view is visible)
+        self._index_job = None  # building the closest-point index of `_index_for` (see _build_index)
+        self._index_for = None
         self._polydata = None
         self._scan_actor = None
         self._picker = None
@@ -215,6 +220,7 @@ class AnnotatePanel(Panel):
         self._view.setSizes([900, 300])
         self.guide_view.show_mesh(self.template.vertices, self.template.faces)
         self.scan_view.plotter.interactor.installEventFilter(self)
+        self._view.installEventFilter(self)  # its Show event: draw a scan that came while the view was hidden
         for widget in (self._view, self):
             for keys, slot in (("N", self.next_item), ("P", self.previous_item), ("Delete", self.delete_point),
                                ("Backspace", self.delete_point), ("M", self.mirror_current)):
@@ -239,18 +245,26 @@ class AnnotatePanel(Panel):
             self.open_scan_in_background(mesh, None if path is None else str(path))
 
     def open_scan_in_background(self, mesh, path: str | None = None) -> None:
-        """Like `open_scan`, with the closest-point index and the scan's hash built in a worker first, so a
-        1M-face scan does not stall the window."""
+        """Like `open_scan`, with the scan's hash and its display mesh (shared with the other panels: the Scan
+        panel's worker has usually made it already) made in a worker first, so a 1M-face scan does not stall the
+        window. The closest-point index (picking, curves) is built there too when the view is on screen, else in a
+        worker when the view is first shown (:meth:`_ensure_scene`): a scan that is only cleaned, not annotated,
+        never needs one (~1 s and ~100 MB per 1M faces, and VTK holds the GIL for ~0.12 s of it)."""
+        with_index = self._view.isVisible()
 
         def prepare() -> str:
-            surface_of(mesh)
-            return scan_hash(mesh)
+            digest = scan_hash(mesh)
+            display_of(mesh)
+            if with_index:
+                surface_of(mesh)
+            return digest
 
         def done(digest: str) -> None:
             if getattr(self.document, "scan", None) is mesh:  # still the current scan
-                self.open_scan(mesh, path, digest)
+                self.open_scan(mesh, path, digest, build_index=False)
 
-        run_job(self, prepare, done, description="preparing the scan for annotation")
+        run_job(self, prepare, done, description="preparing the scan for annotation",
+                show_progress=with_index)  # without the index it is a hash and a cache look-up: no progress bar
 
     def _open_scan_dialog(self) -> None:
         path, _ = QFileDialog.getOpenFileName(self, "Open scan", "", "Meshes (*.ply *.obj *.stl *.off *.vtk *.vtp)")
@@ -262,11 +276,13 @@ class AnnotatePanel(Panel):
             except OmoteError as error:
                 report_error(self, "opening a scan", error)
 
-    def open_scan(self, mesh, path: str | None = None, digest: str | None = None) -> None:
-        """Annotate `mesh`; its annotation is restored from the workspace when it has one."""
+    def open_scan(self, mesh, path: str | None = None, digest: str | None = None, build_index: bool = True) -> None:
+        """Annotate `mesh`; its annotation is restored from the workspace when it has one. With `build_index`, the
+        closest-point index is built now (else when the view needs it, in a worker)."""
         self.scan = mesh
         self.scan_path = path
-        surface_of(mesh)  # build the closest-point index now (cached: free after open_scan_in_background)
+        if build_index:
+            surface_of(mesh)
         self._workspace_scan_id = None
         annotation = None
         workspace = self._workspace()
@@ -285,28 +301,59 @@ class AnnotatePanel(Panel):
         if annotation is None:
             annotation = Annotation.for_scan(mesh, self.template, scan_path=path)
         self._curve_cache.clear()
-        self._show_scan()
+        self._display = display_of(mesh)  # made in the worker by open_scan_in_background (cached)
         self.state.selected_point = None
-        self.state.set_annotation(annotation)
+        self.state.set_annotation(annotation)  # draws nothing yet: the scene still shows the previous scan
+        if self._view.isVisible():
+            self._ensure_scene()
         name = Path(path).name if path else "scan"
         self.scan_label.setText(f"{name}: {mesh.n_vertices:,} vertices, {mesh.n_faces:,} faces")
+
+    def _ensure_scene(self) -> bool:
+        """Build the 3D scene of the current scan if it shows another (or none): the scan's display mesh (its
+        decimated copy above DISPLAY_FACES faces), the picker on it, the annotation. False when there is no scan."""
+        if self.scan is None or self.scan_view.closed:
+            return False
+        if self._scene_scan is not self.scan:
+            self._show_scan()
+            if cached_surface(self.scan) is None:  # the lines follow when the index is ready
+                self._build_index()
+                self.scan_view.plotter.render()
+            elif self.state.annotation is not None:
+                self._redraw_all()  # renders
+            else:
+                self.scan_view.plotter.render()
+        return True
+
+    def _build_index(self) -> None:
+        """Build the current scan's closest-point index in a worker, then draw the annotation."""
+        mesh = self.scan
+        if self._index_job is not None and self._index_job.running and self._index_for is mesh:
+            return
+
+        def done(_surface) -> None:
+            if self.scan is mesh:
+                self._redraw_all()
+
+        self._index_for = mesh
+        self._index_job = run_job(self, lambda: surface_of(mesh), done, description="preparing the scan for picking")
 
     def _show_scan(self) -> None:
         import vtk
 
         plotter = self.scan_view.plotter
         plotter.clear_actors()
-        self._polydata = pv.PolyData(np.asarray(self.scan.vertices, dtype=np.float64).copy(),
-                                     _faces_for_vtk(self.scan.faces))
-        self._scan_actor = plotter.add_mesh(self._polydata, color=FACE_COLOUR, smooth_shading=True, specular=0.2,
-                                            name="scan", reset_camera=False, pickable=True)
+        self._polydata = scan_polydata(self._display)
+        self._scan_actor = plotter.add_mesh(self._polydata, color=FACE_COLOUR, specular=0.2, name="scan",
+                                            reset_camera=False, pickable=True, render=False)
+        self._scan_actor.prop.interpolation = "phong"  # smooth, with the worker's normals
         self._picker = vtk.vtkCellPicker()
         self._picker.SetTolerance(0.0005)
         self._picker.PickFromListOn()
         self._picker.AddPickList(self._scan_actor)
-        plotter.view_xy()
-        plotter.reset_camera()
-        plotter.render()
+        self._scene_scan = self.scan
+        plotter.view_xy(render=False)
+        plotter.reset_camera(render=False)
 
     # -- workspace autosave --------------------------------------------------------------------------------------
 
@@ -489,20 +536,40 @@ class AnnotatePanel(Panel):
     # -- picking and the mouse -------------------------------------------------------------------------------------
 
     def pick_at_display(self, x: float, y: float) -> SurfacePoint | None:
-        """The scan surface point under VTK display position (x, y) (pixels, origin bottom-left), or None."""
-        if self._picker is None or self.scan is None:
+        """The scan surface point under VTK display position (x, y) (pixels, origin bottom-left), or None.
+
+        The VTK cell picker hits what is drawn. When that is a decimated display copy, the view ray through (x, y)
+        is intersected with the full-resolution scan around the hit (ScanSurface.along_ray): the point is always on
+        the scan itself, where the ray meets it."""
+        if not self._ensure_scene() or self._picker is None:
             return None
         renderer = self.scan_view.plotter.renderer
         if not self._picker.Pick(float(x), float(y), 0.0, renderer):
             return None
         face = int(self._picker.GetCellId())
-        if face < 0 or face >= self.scan.n_faces:
+        if face < 0 or face >= self._display.n_faces:
             return None
         position = np.array(self._picker.GetPickPosition(), dtype=np.float64)
+        if self._display.decimated:
+            near, far = (self._display_to_world(x, y, depth) for depth in (0.0, 1.0))
+            return surface_of(self.scan).along_ray(near, far - near, position)
         corners = self.scan.vertices[self.scan.faces[face]]
         _, bary = closest_points_on_triangles(position[None], corners[None, 0], corners[None, 1], corners[None, 2])
         bary = np.clip(bary[0], 0.0, None)
         return SurfacePoint.on(self.scan, face, bary / bary.sum())
+
+    def _display_to_world(self, x: float, y: float, depth: float) -> np.ndarray:
+        """The world point at display (x, y) and depth (0: the near clipping plane, 1: the far one)."""
+        renderer = self.scan_view.plotter.renderer
+        renderer.SetDisplayPoint(float(x), float(y), float(depth))
+        renderer.DisplayToWorld()
+        point = np.array(renderer.GetWorldPoint(), dtype=np.float64)
+        return point[:3] / point[3]
+
+    @property
+    def shown_face_count(self) -> int:
+        """How many faces the 3D view draws of the scan (fewer than the scan has when a display copy is drawn)."""
+        return 0 if self._scene_scan is None or self._display is None else self._display.n_faces
 
     def display_position(self, world) -> tuple[float, float]:
         """VTK display coordinates (origin bottom-left) of a world point."""
@@ -569,6 +636,10 @@ class AnnotatePanel(Panel):
 
     def eventFilter(self, watched, event) -> bool:  # noqa: N802 - Qt API
         kind = event.type()
+        if watched is self._view:
+            if kind == QEvent.Type.Show:
+                self._ensure_scene()
+            return False
         if kind not in (QEvent.Type.MouseButtonPress, QEvent.Type.MouseMove, QEvent.Type.MouseButtonRelease):
             return False
         widget = self.scan_view.plotter.interactor
@@ -636,8 +707,14 @@ class AnnotatePanel(Panel):
         self._curve_cache[name] = (line, points)
         return points
 
+    def _scene_current(self) -> bool:
+        """Whether the 3D scene shows the current scan and its curves can be drawn (else the annotation is drawn
+        when the view is shown and the closest-point index is ready)."""
+        return self.scan is not None and self._scene_scan is self.scan and not self.scan_view.closed \
+            and cached_surface(self.scan) is not None
+
     def _redraw_all(self) -> None:
-        if self.scan is None or self.state.annotation is None:
+        if not self._scene_current() or self.state.annotation is None:
             return
         for name in self.template.feature_lines:
             self._redraw(name, render=False)
@@ -645,7 +722,7 @@ class AnnotatePanel(Panel):
         self.scan_view.plotter.render()
 
     def _redraw(self, name: str, render: bool = True) -> None:
-        if self.scan is None or self.state.annotation is None or name not in self.template.feature_lines:
+        if not self._scene_current() or self.state.annotation is None or name not in self.template.feature_lines:
             return
         plotter = self.scan_view.plotter
         current = name == self.state.current
@@ -659,14 +736,17 @@ class AnnotatePanel(Panel):
             if line.closed and len(line) >= 3:
                 points = np.concatenate([points, points[:1]])
             plotter.add_mesh(pv.lines_from_points(points), color=colour, line_width=5 if current else 2.5,
-                             name=f"line:{name}", pickable=False, reset_camera=False, render_lines_as_tubes=current)
+                             name=f"line:{name}", pickable=False, reset_camera=False, render_lines_as_tubes=current,
+                             render=False)
         if len(line):
             plotter.add_mesh(pv.PolyData(line.positions), color=colour, point_size=13 if current else 7,
-                             render_points_as_spheres=True, name=f"points:{name}", pickable=False, reset_camera=False)
+                             render_points_as_spheres=True, name=f"points:{name}", pickable=False, reset_camera=False,
+                             render=False)
             selected = self.state.selected_point
             if current and selected is not None and selected < len(line):
                 plotter.add_mesh(pv.PolyData(line.positions[selected:selected + 1]), color="yellow", point_size=19,
-                                 render_points_as_spheres=True, name="selected", pickable=False, reset_camera=False)
+                                 render_points_as_spheres=True, name="selected", pickable=False, reset_camera=False,
+                                 render=False)
         if render:
             plotter.render()
 
@@ -678,12 +758,12 @@ class AnnotatePanel(Panel):
         if landmarks:
             plotter.add_mesh(pv.PolyData(np.array([p.position for p in landmarks.values()])), color=LANDMARK_COLOUR,
                              point_size=11, render_points_as_spheres=True, name="landmarks", pickable=False,
-                             reset_camera=False)
+                             reset_camera=False, render=False)
         current = landmarks.get(self.state.current)
         if current is not None:
             plotter.add_mesh(pv.PolyData(current.position[None]), color="yellow", point_size=18,
                              render_points_as_spheres=True, name="landmark:current", pickable=False,
-                             reset_camera=False)
+                             reset_camera=False, render=False)
 
     def _draw_guide(self) -> None:
         plotter = self.guide_view.plotter
@@ -696,13 +776,13 @@ class AnnotatePanel(Panel):
             if line.closed:
                 points = np.concatenate([points, points[:1]])
             plotter.add_mesh(pv.lines_from_points(points), color=self._colours[name], line_width=5,
-                             name="guide:line", render_lines_as_tubes=True, reset_camera=False)
+                             name="guide:line", render_lines_as_tubes=True, reset_camera=False, render=False)
             start = points[:1]
         else:
             start = self.template.vertices[[self.template.landmarks[name]]]
         plotter.add_mesh(pv.PolyData(start), color="yellow", point_size=14, render_points_as_spheres=True,
-                         name="guide:start", reset_camera=False)
+                         name="guide:start", reset_camera=False, render=False)
         self.guide_view.set_caption(f"template: {name.replace('_', ' ')}")
-        plotter.view_xy()
-        plotter.reset_camera()
+        plotter.view_xy(render=False)
+        plotter.reset_camera(render=False)
         plotter.render()

@@ -17,7 +17,10 @@ Result
     scan coloured by its residual: each scan vertex's distance to the fitted surface in mm, measured where the fit
     covers the scan the way core.fitting.fit_report measures (inside the template's face region, off its boundary,
     nearer than :data:`RESIDUAL_LIMIT_MM`); elsewhere it is grey. A colour bar in mm; below, the histogram of those
-    residuals (pyqtgraph). The dock lists the report's per-feature-line and per-landmark errors.
+    residuals (pyqtgraph). The dock lists the report's per-feature-line and per-landmark errors. The scan is drawn as
+    its shared display mesh (gui.views.scan_display: a decimated copy above DISPLAY_FACES faces, each of its vertices
+    coloured by the mean residual of the scan vertices clustered into it); residuals, the histogram and the report
+    use the full scan.
 
 Review
     Approve / Reject with a note store the fit in the workspace (``Workspace.add_fit``: the fitted mesh in the
@@ -57,6 +60,7 @@ from core.progress import Progress
 from core.template import load_template
 from gui.panels import Panel, register_panel
 from gui.views.mesh_view import FACE_COLOUR, MeshView, _faces_for_vtk
+from gui.views.scan_display import display_of, scan_polydata
 from gui.workers import report_error, run_job
 
 log = logging.getLogger("omote.gui")
@@ -80,6 +84,8 @@ class FitReview:
     scan : the scan that was fitted (its own frame and unit).  result : the core FitResult.
     residual_mm : (n_scan_vertices,) float, each scan vertex's distance to the fitted surface in mm; NaN where it is
         not measured (see :func:`scan_residuals`).
+    shown_residual_mm : the same on the vertices of the scan's display mesh (gui.views.scan_display: the mean over
+        the vertices clustered into each vertex of a decimated copy; ``residual_mm`` itself for a small scan).
     """
 
     scan: Mesh
@@ -87,6 +93,7 @@ class FitReview:
     options: FitOptions
     residual_mm: np.ndarray
     seconds: float
+    shown_residual_mm: np.ndarray | None = None
 
     @property
     def measured(self) -> np.ndarray:
@@ -119,7 +126,8 @@ def fit_review_job(scan: Mesh, template, landmarks: dict, lines: dict, options: 
     result = yield from fit_job(scan, template, landmarks, lines, options)
     yield Progress(0.98, "measuring residuals")
     residual = scan_residuals(scan, result)
-    return FitReview(scan, result, options, residual, time.perf_counter() - started)
+    shown = display_of(scan).vertex_values(residual)  # the heat map is drawn on the scan's display mesh
+    return FitReview(scan, result, options, residual, time.perf_counter() - started, shown)
 
 
 def guess_subject_posture(name: str) -> tuple[str, str]:
@@ -352,10 +360,16 @@ class FitPanel(Panel):
         return workspace
 
     def current_input(self):
-        """(scan, annotation, name) to fit: the Annotate panel's, else the Document's scan and its workspace
-        annotation; None when there is no scan or no annotation."""
+        """(scan, annotation, name) to fit: the Annotate panel's, else (no Annotate panel) the Document's scan and its
+        workspace annotation; None when there is no scan or no annotation.
+
+        With an Annotate panel, only its scan: it follows the Document's scan and restores the workspace annotation
+        itself, after preparing a new scan in a worker (then annotation_changed brings the new input here). Looking
+        the new scan up meanwhile would hash it on the UI thread (~40 ms per 1M faces)."""
         annotate = self._annotate_panel()
-        if annotate is not None and annotate.scan is not None and annotate.annotation is not None:
+        if annotate is not None:
+            if annotate.scan is None or annotate.annotation is None:
+                return None
             return annotate.scan, annotate.annotation, Path(annotate.scan_path).name if annotate.scan_path else "scan"
         scan = getattr(self.document, "scan", None)
         workspace = self._workspace()
@@ -431,15 +445,15 @@ class FitPanel(Panel):
         self.reject_button.setEnabled(has_result)
 
     def fit_inputs(self):
-        """(scan, landmarks, lines, name) from the current annotation (positions in the scan's frame)."""
-        from core.annotation import curves
-
+        """(scan, landmarks, annotation, name) from the current annotation (landmark positions in the scan's frame;
+        the lines are the annotation's curves, core.annotation.curves, computed in the fit's worker: they need the
+        scan's closest-point index, which the Annotate panel builds only once its view is shown)."""
         current = self.current_input()
         if current is None:
             raise OmoteError("nothing to fit: open a scan and annotate it first")
         scan, annotation, name = current
         landmarks = {n: p.position for n, p in annotation.landmarks.items()}
-        return scan, landmarks, curves(scan, annotation, self.template), name
+        return scan, landmarks, annotation, name
 
     def options(self) -> FitOptions:
         unit = self.unit_combo.currentData()
@@ -454,7 +468,7 @@ class FitPanel(Panel):
         if self._job is not None and self._job.running:
             return
         try:
-            scan, landmarks, lines, name = self.fit_inputs()
+            scan, landmarks, annotation, name = self.fit_inputs()
             options = self.options()
         except OmoteError as error:
             self.last_error = str(error)
@@ -490,8 +504,12 @@ class FitPanel(Panel):
             self._update_buttons()
             self.fit_finished.emit(outcome or "cancelled")
 
-        self._job = run_job(self, lambda: fit_review_job(scan, template, landmarks, lines, options), done,
-                            on_error=failed, preview=self._on_preview, description=f"fitting {name}")
+        def job():  # called in the worker
+            from core.annotation import curves
+
+            return fit_review_job(scan, template, landmarks, curves(scan, annotation, template), options)
+
+        self._job = run_job(self, job, done, on_error=failed, preview=self._on_preview, description=f"fitting {name}")
         self._job.finished.connect(finished)
         self._update_buttons()
 
@@ -521,13 +539,13 @@ class FitPanel(Panel):
         if self.mesh_view.closed:
             return
         new = scan is not self._scan_shown
-        if new:
-            self._scan_poly = pv.PolyData(np.array(scan.vertices, dtype=np.float64), _faces_for_vtk(scan.faces))
+        if new:  # the shared display mesh (a decimated copy of a big scan; made by the Annotate panel's worker)
+            self._scan_poly = scan_polydata(display_of(scan))
             self._scan_shown = scan
         self._draw_scan(render=False)
         if new:
-            self.plotter.view_xy()
-            self.plotter.reset_camera()
+            self.plotter.view_xy(render=False)
+            self.plotter.reset_camera(render=False)
         self.plotter.render()
 
     def _draw_scan(self, *_args, render: bool = True) -> None:
@@ -545,16 +563,21 @@ class FitPanel(Panel):
         heat = self.colour_combo.currentData() == "residual" and self.review is not None \
             and self.review.scan is self._scan_shown
         if heat:
-            self._scan_poly.point_data["residual_mm"] = self.review.residual_mm
-            plotter.add_mesh(self._scan_poly, scalars="residual_mm", cmap="inferno", clim=(0.0, self.limit_spin.value()),
-                             nan_color=NO_DATA_COLOUR, smooth_shading=True, name="scan", reset_camera=False,
-                             scalar_bar_args={"title": "scan to fit (mm)", "vertical": True, "position_x": 0.86,
-                                              "position_y": 0.15, "height": 0.7, "width": 0.06, "n_labels": 5,
-                                              "fmt": "%.2f", "color": "white"})
+            shown = self.review.shown_residual_mm
+            if shown is None:  # a FitReview made elsewhere
+                shown = display_of(self.review.scan).vertex_values(self.review.residual_mm)
+            self._scan_poly.point_data["residual_mm"] = shown
+            actor = plotter.add_mesh(self._scan_poly, scalars="residual_mm", cmap="inferno",
+                                     clim=(0.0, self.limit_spin.value()), nan_color=NO_DATA_COLOUR, name="scan",
+                                     reset_camera=False, render=False,
+                                     scalar_bar_args={"title": "scan to fit (mm)", "vertical": True, "position_x": 0.86,
+                                                      "position_y": 0.15, "height": 0.7, "width": 0.06, "n_labels": 5,
+                                                      "fmt": "%.2f", "color": "white"})
             self._scalar_bar = True
         else:
-            plotter.add_mesh(self._scan_poly, color=FACE_COLOUR, smooth_shading=True, specular=0.2, name="scan",
-                             reset_camera=False, scalars=None)
+            actor = plotter.add_mesh(self._scan_poly, color=FACE_COLOUR, specular=0.2, name="scan",
+                                     reset_camera=False, scalars=None, render=False)
+        actor.prop.interpolation = "phong"  # smooth, with the display mesh's normals (no VTK normals filter)
         self._update_visibility(render=render)
 
     def _set_fit_points(self, vertices: np.ndarray) -> None:
@@ -562,7 +585,7 @@ class FitPanel(Panel):
         if self._fit_poly is None or self._fit_poly.n_points != len(vertices):
             self._fit_poly = pv.PolyData(vertices.copy(), _faces_for_vtk(self.template.faces))
             self.plotter.add_mesh(self._fit_poly, color=FIT_COLOUR, smooth_shading=True, specular=0.3, name="fit",
-                                  reset_camera=False, opacity=self.opacity_slider.value() / 100)
+                                  reset_camera=False, opacity=self.opacity_slider.value() / 100, render=False)
             self._update_visibility(render=False)
         else:
             self._fit_poly.points = vertices  # in place: same topology
@@ -630,7 +653,7 @@ class FitPanel(Panel):
         camera.up = tuple(up)
         camera.azimuth = -20
         camera.elevation = 8
-        self.plotter.reset_camera()
+        self.plotter.reset_camera(render=False)
         self.plotter.render()
         self._framed = True
 

@@ -20,16 +20,13 @@ Workers
     process corrupted the heap. Cancel kills the child; the next run starts another.
 
 Display
-    Statistics (core.meshstats) and float32 vertex normals are computed in workers for every mesh shown and cached
-    per mesh object, so the UI thread only copies arrays into a VTK PolyData and renders; a texture
-    (``Mesh.uv`` + ``Mesh.texture``) or vertex colours are shown when present.
-
-    Level of detail: software OpenGL (llvmpipe) takes ~1.5 s to draw one frame of a 1M-face mesh, so a mesh of
-    more than DISPLAY_FACES faces without a texture is shown as a decimated copy (vertex clustering to about
-    5/6 of DISPLAY_FACES faces, vertex colours averaged, its own normals), computed in the same worker as the
-    statistics; the caption says "shown with N of M faces". The copy is for display only: statistics, steps,
-    the crop box and saving all use the full mesh. Textured meshes are always shown in full (clustering would
-    break their texture coordinates).
+    Statistics (core.meshstats) and what to draw (gui.views.scan_display.display_of: float32 vertex normals, and
+    above DISPLAY_FACES faces an untextured mesh's decimated display copy) are computed in workers for every mesh
+    shown; statistics are cached per mesh object here, the display mesh in display_of's cache, which the Annotate
+    and Fit panels share (the copy is made once per mesh). The UI thread only copies arrays into a VTK PolyData and
+    renders; a texture (``Mesh.uv`` + ``Mesh.texture``) or vertex colours are shown when present. A decimated copy
+    is for display only (the caption says "shown with N of M faces"): statistics, steps, the crop box and saving
+    all use the full mesh.
 
 Saving
     *Save to workspace* stores the imported scan (in mm) in the workspace's ``scans`` table and, when steps were
@@ -63,6 +60,7 @@ from gui.commands import SetScanState
 from gui.document import ScanState
 from gui.panels import Panel, register_panel
 from gui.views.mesh_view import BACKGROUND, FACE_COLOUR, MeshView
+from gui.views.scan_display import DisplayMesh, display_of, scan_polydata
 from gui.workers import run_job
 
 log = logging.getLogger("omote.gui")
@@ -84,107 +82,23 @@ STAT_ROWS = (
 )
 STAT_COLUMNS = ("imported", "current", "preview")
 INFO_CACHE_SIZE = 8
-DISPLAY_FACES = 300_000  # untextured meshes with more faces are shown decimated (see Display in the docstring)
 
 
 # -- worker jobs (numpy and core only: no VTK, no widgets) ---------------------------------------------------------
 
 
 @dataclass(frozen=True, eq=False)
-class DisplayMesh:
-    """A decimated copy of a mesh, for display only: vertices, faces, float32 unit normals, colours or None."""
-
-    vertices: np.ndarray
-    faces: np.ndarray
-    normals: np.ndarray
-    colors: np.ndarray | None = None
-
-    @property
-    def n_faces(self) -> int:
-        return len(self.faces)
-
-
-@dataclass(frozen=True, eq=False)
 class ScanInfo:
-    """What the UI needs to show one mesh: its statistics, (n, 3) float32 unit vertex normals (None: points), and
-    the decimated copy to show instead of the mesh (None: show the mesh itself)."""
+    """What the UI needs to show one mesh: its statistics and what to draw (gui.views.scan_display.display_of: the
+    mesh with its normals, or its decimated copy; None for a point cloud)."""
 
     stats: MeshStats
-    normals: np.ndarray | None
-    display: DisplayMesh | None = None
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) float32 area-weighted unit vertex normals (bincount: ~0.1 s for 1M faces)."""
-    tri = vertices[faces]
-    weighted = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normals = np.zeros((len(vertices), 3))
-    for corner in range(3):
-        for axis in range(3):
-            normals[:, axis] += np.bincount(faces[:, corner], weights=weighted[:, axis], minlength=len(vertices))
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0).astype(np.float32)
-
-
-def cluster_vertices(vertices: np.ndarray, faces: np.ndarray, cell: float, colors: np.ndarray | None = None):
-    """Vertex clustering on a grid of `cell` mm: each occupied cell becomes one vertex (the mean of its vertices,
-    colours averaged); collapsed and duplicate faces are dropped. Returns (vertices, faces, colors or None)."""
-    cells = np.floor((vertices - vertices.min(axis=0)) / cell).astype(np.int64)
-    size = cells.max(axis=0) + 1
-    keys = (cells[:, 0] * size[1] + cells[:, 1]) * size[2] + cells[:, 2]  # one int64 per cell (1-D unique: fast)
-    _, cluster, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    cluster = cluster.reshape(-1)
-    n = len(counts)
-    new_vertices = np.stack([np.bincount(cluster, weights=vertices[:, a], minlength=n) for a in range(3)], axis=1)
-    new_vertices /= counts[:, None]
-    new_colors = None
-    if colors is not None:
-        new_colors = np.stack([np.bincount(cluster, weights=colors[:, c], minlength=n) for c in range(colors.shape[1])],
-                              axis=1) / counts[:, None]
-        new_colors = np.clip(np.rint(new_colors), 0, 255).astype(np.uint8)
-    tri = cluster[faces]
-    tri = tri[(tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])]
-    ordered = np.sort(tri, axis=1)
-    if n < 2**21:  # three 21-bit indices in one int64
-        _, first = np.unique((ordered[:, 0] << 42) | (ordered[:, 1] << 21) | ordered[:, 2], return_index=True)
-    else:
-        _, first = np.unique(ordered, axis=0, return_index=True)
-    tri = tri[np.sort(first)]
-    used = np.zeros(n, dtype=bool)
-    used[tri.ravel()] = True
-    remap = np.cumsum(used) - 1
-    return new_vertices[used], remap[tri].astype(np.int64), None if new_colors is None else new_colors[used]
-
-
-def display_mesh(mesh, target: int) -> DisplayMesh:
-    """A copy of `mesh` decimated by vertex clustering to at most about `target` faces, with its own normals."""
-    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    colors = None if mesh.colors is None else np.asarray(mesh.colors)
-    tri = vertices[faces]
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
-    cell = np.sqrt(2.0 * max(area, 1e-12) / target)  # a regular grid of h x h squares has 2 A / h² triangles
-    result = None
-    for _ in range(6):
-        result = cluster_vertices(vertices, faces, cell, colors)
-        ratio = len(result[1]) / target
-        if ratio <= 1.1:
-            break
-        cell *= np.sqrt(ratio) * 1.02
-    new_vertices, new_faces, new_colors = result
-    return DisplayMesh(new_vertices, new_faces, vertex_normals(new_vertices, new_faces), new_colors)
+    display: DisplayMesh | None
 
 
 def describe(mesh) -> ScanInfo:
-    if mesh.is_point_cloud:
-        return ScanInfo(mesh_stats(mesh), None)
-    normals = vertex_normals(mesh.vertices, mesh.faces)
-    display = None
-    textured = mesh.uv is not None and mesh.texture is not None
-    if mesh.n_faces > DISPLAY_FACES and not textured:
-        display = display_mesh(mesh, DISPLAY_FACES * 5 // 6)
-        if not 0 < display.n_faces < mesh.n_faces:
-            display = None
-    return ScanInfo(mesh_stats(mesh), normals, display)
+    """Statistics and the display mesh (shared with the other panels through display_of's cache)."""
+    return ScanInfo(mesh_stats(mesh), display_of(mesh))
 
 
 @dataclass(frozen=True, eq=False)
@@ -219,6 +133,10 @@ def view_axes(mesh, n_pieces: int = 1) -> tuple | None:
 
 
 def import_job(path: Path):
+    # cleanup is likely next: the cleanup process starts now and imports while the file is read -- not on the UI
+    # thread (forking holds the GIL for ~50 ms) and not beside the first frame of the scan (its import takes a core
+    # for a second or two, and software OpenGL wants both)
+    start_child()
     yield Progress(0.05, f"reading {path.name}")
     raw = read_mesh(path, allow_point_cloud=True)
     yield Progress(0.45, f"{path.name}: guessing the unit")
@@ -379,6 +297,7 @@ class ScanPanel(Panel):
         self._editors: list = []
         self._updating = False
         self._shown_mesh = None
+        self._shown_bounds = None  # (2, 3) corners of the shown mesh (computed in the worker with its display)
         self._shown_faces = 0
         self._build_view()
         self._build_controls()
@@ -596,7 +515,6 @@ class ScanPanel(Panel):
         self._run(lambda: import_job(path), self._on_imported, f"importing {path.name}")
 
     def _on_imported(self, result: ImportResult) -> None:
-        start_child()  # cleanup is likely next: let the cleanup process import meanwhile
         self._remember(result.source, result.info)
         self._set_unit_combo(result.guess.unit)
         self.unit_label.setText(f"guessed {result.guess.unit}: {result.guess.reason}")
@@ -995,7 +913,7 @@ class ScanPanel(Panel):
         if state is None:
             self.file_label.setText("no scan")
             self.mesh_view.clear("No scan")
-            self._shown_mesh = None
+            self._shown_mesh = self._shown_bounds = None
             self._shown_faces = 0
         else:
             self._set_unit_combo(state.unit)
@@ -1052,37 +970,30 @@ class ScanPanel(Panel):
             del self._info[oldest]
 
     def _show(self, mesh, caption: str) -> None:
-        """Render `mesh` (its normals come from the cache: computed in a worker), or the decimated display copy the
-        worker made of it (more than DISPLAY_FACES faces, no texture); the caption then says so."""
+        """Render what the worker prepared for `mesh` (gui.views.scan_display): the mesh with its normals, or its
+        decimated display copy (more than DISPLAY_FACES faces, no texture); the caption then says so."""
         if self.mesh_view.closed:
             return
         info = self._cached(mesh)
+        display = info.display if info is not None else display_of(mesh)
         first = self._shown_mesh is None
         plotter = self.plotter
         plotter.remove_actor("scan", render=False)
-        display = None if info is None else info.display
-        vertices, faces = (mesh.vertices, mesh.faces) if display is None else (display.vertices, display.faces)
-        normals = (None if info is None else info.normals) if display is None else display.normals
-        colors = mesh.colors if display is None else display.colors
-        if display is not None:
+        if display.decimated:
             caption += f" — shown with {display.n_faces:,} of {mesh.n_faces:,} faces"
-        # VTK gets its own copies (~40 ms for 1M faces): what it renders never depends on the life of a Mesh
-        poly = pv.PolyData.from_regular_faces(np.array(vertices), faces, deep=True)
-        if normals is not None:
-            poly.point_data["Normals"] = np.array(normals)
-            poly.point_data.active_normals_name = "Normals"
+        poly = scan_polydata(display)
         options = dict(name="scan", reset_camera=False, smooth_shading=False, specular=0.15, render=False)
-        if display is None and mesh.uv is not None and mesh.texture is not None:
-            poly.active_texture_coordinates = np.asarray(mesh.uv, dtype=np.float32)
-            actor = plotter.add_mesh(poly, texture=pv.Texture(np.ascontiguousarray(np.flipud(mesh.texture))),
+        if display.texture is not None:
+            actor = plotter.add_mesh(poly, texture=pv.Texture(np.ascontiguousarray(np.flipud(display.texture))),
                                      color="white", **options)
-        elif colors is not None:
-            actor = plotter.add_mesh(poly, scalars=np.asarray(colors)[:, :3], rgb=True, **options)
+        elif display.colors is not None:
+            actor = plotter.add_mesh(poly, scalars=np.asarray(display.colors)[:, :3], rgb=True, **options)
         else:
             actor = plotter.add_mesh(poly, color=FACE_COLOUR, **options)
         actor.prop.interpolation = "phong"  # smooth shading with the worker's normals (no VTK normals filter)
         self._shown_mesh = mesh
-        self._shown_faces = len(faces)
+        self._shown_bounds = display.bounds
+        self._shown_faces = display.n_faces
         self.mesh_view.set_caption(caption)
         if first or self._next_view is not None:
             self._reset_camera(None if self._next_view is None else self._next_view[1])
@@ -1097,6 +1008,7 @@ class ScanPanel(Panel):
         self.plotter.add_points(np.array(cloud.vertices), color=FACE_COLOUR, point_size=2.0, name="scan",
                                 reset_camera=False, render_points_as_spheres=False, render=False)
         self._shown_mesh = cloud
+        self._shown_bounds = cloud.bounds()
         self._shown_faces = 0
         self._camera_for = None
         self.mesh_view.set_caption(caption)
@@ -1110,8 +1022,8 @@ class ScanPanel(Panel):
         Plain VTK camera calls: pyvista's camera helpers render on every call, and one frame of a 1M-face scan takes
         a second in software OpenGL (the caller renders once)."""
         toward, up = view if view is not None else (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]))
-        mesh = self._shown_mesh
-        centre = np.zeros(3) if mesh is None else 0.5 * np.add(*mesh.bounds())
+        bounds = self._shown_bounds
+        centre = np.zeros(3) if bounds is None else 0.5 * np.add(*bounds)
         renderer = self.plotter.renderer
         camera = renderer.GetActiveCamera()
         camera.SetFocalPoint(*centre)

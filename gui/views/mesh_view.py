@@ -61,7 +61,11 @@ class MeshView(QWidget):
                 raise RuntimeError("MeshView is closed")
             from pyvistaqt import QtInteractor
 
-            self._plotter = QtInteractor(self, auto_update=False)
+            # No multisampling (as the expression grid): on software OpenGL 4x MSAA costs ~3x the frame time (~350
+            # instead of ~140 ms for a 250k-face display copy, what a scan panel draws); FXAA smooths edges for less.
+            self._plotter = QtInteractor(self, auto_update=False, multi_samples=0)
+            self._plotter.ren_win.SetMultiSamples(0)
+            self._plotter.enable_anti_aliasing("fxaa")
             self._plotter.set_background(BACKGROUND)
             self.layout().replaceWidget(self._placeholder, self._plotter.interactor)
             self._placeholder.hide()

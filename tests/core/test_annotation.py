@@ -275,3 +275,59 @@ def test_shape_model_fit_errors(scan, template):
     model = ShapeModel(template.vertices.reshape(-1), component, np.ones(1), 1.0, 2)
     with pytest.raises(OmoteError, match="at least 3 landmarks"):
         fit_shape_model(model, index, {"nose_tip": scan.landmarks["nose_tip"]}, template)
+
+
+def _bumpy_sheet():
+    """A 60 x 60 mm height field z = 4 sin(x / 7) cos(y / 9) on a 0.5 mm grid (~29k faces), faces up (+z)."""
+    from core.mesh import Mesh
+
+    x, y = np.meshgrid(np.arange(-30.0, 30.01, 0.5), np.arange(-30.0, 30.01, 0.5), indexing="ij")
+    vertices = np.column_stack([x.ravel(), y.ravel(), (4 * np.sin(x / 7) * np.cos(y / 9)).ravel()])
+    n = x.shape[0]
+    index = np.arange(n * n).reshape(n, n)
+    quads = np.stack([index[:-1, :-1], index[1:, :-1], index[1:, 1:], index[:-1, 1:]], -1).reshape(-1, 4)
+    return Mesh(vertices, np.concatenate([quads[:, [0, 1, 2]], quads[:, [0, 2, 3]]]))
+
+
+def test_along_ray_lands_where_the_ray_crosses_the_surface():
+    """A pick on a decimated display copy lies on the view ray up to a few tenths of a mm from the true surface:
+    along_ray returns the exact crossing of that ray with the full surface (as a surface point of it)."""
+    sheet = _bumpy_sheet()
+    surface = surface_of(sheet)
+    rng = np.random.default_rng(0)
+    origin = np.array([10.0, -20.0, 250.0])
+    faces = rng.choice(sheet.n_faces, 40, replace=False)
+    weights = rng.dirichlet([2.0, 2.0, 2.0], 40)
+    for face, bary in zip(faces, weights):
+        target = bary @ sheet.vertices[sheet.faces[face]]
+        direction = target - origin
+        direction /= np.linalg.norm(direction)
+        near = target + rng.uniform(-0.4, 0.4) * direction  # where the copy's surface met the ray
+        near_before, direction_before = near.copy(), direction.copy()
+        point = surface.along_ray(origin, direction, near)
+        np.testing.assert_allclose(point.position, target, atol=1e-9)
+        assert point.face == face or np.allclose(point.barycentric.min(), 0.0, atol=1e-9)  # or on a shared edge
+        np.testing.assert_allclose(point.barycentric @ sheet.vertices[sheet.faces[point.face]], point.position,
+                                   atol=1e-12)
+        np.testing.assert_array_equal(near, near_before)
+        np.testing.assert_array_equal(direction, direction_before)
+    # the closest point would be off the ray (what snapping the copy's hit would give)
+    target = sheet.vertices[sheet.faces[faces[0]]].mean(axis=0)
+    direction = (target - origin) / np.linalg.norm(target - origin)
+    near = target + 0.4 * direction
+    assert np.linalg.norm(surface.snap(near).position - target) > 1e-3
+    # a ray past the sheet's edge: the closest surface point to `near`
+    point = surface.along_ray(np.array([40.0, 0.0, 250.0]), np.array([0.0, 0.0, -1.0]), np.array([40.0, 0.0, 0.0]))
+    np.testing.assert_allclose(point.position, surface.snap([40.0, 0.0, 0.0]).position)
+
+
+def test_scan_hash_is_remembered_per_mesh(scan):
+    from core.annotation import scan_hash
+    from core.mesh import Mesh
+
+    first = scan_hash(scan.mesh)
+    assert scan_hash(scan.mesh) == first
+    twin = Mesh(scan.mesh.vertices, scan.mesh.faces)  # another object, the same arrays' values: the same hash
+    assert scan_hash(twin) == first
+    moved = scan.mesh.with_vertices(scan.mesh.vertices + [0.0, 0.0, 1e-3])
+    assert scan_hash(moved) != first

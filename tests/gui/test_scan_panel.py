@@ -234,9 +234,9 @@ def test_save_to_workspace_and_read_back(qtbot, main_window, simulated, tmp_path
 
 
 def test_a_big_scan_is_shown_decimated_but_kept_whole(qtbot, main_window, simulated, monkeypatch):
-    import gui.panels.scan as scan_module
+    import gui.views.scan_display as scan_display
 
-    monkeypatch.setattr(scan_module, "DISPLAY_FACES", 20_000)
+    monkeypatch.setattr(scan_display, "DISPLAY_FACES", 20_000)
     path, _ = simulated
     panel = _import(qtbot, main_window, path)
     doc = main_window.document
