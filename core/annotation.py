@@ -59,6 +59,7 @@ import numpy as np
 
 from core.alignment import SurfaceIndex, closest_points_on_mesh
 from core.errors import AnnotationError, OmoteError
+from core.jsonfile import read_json
 from core.mesh import Mesh
 from core.template import CLOSED_FEATURE_LINES, FEATURE_LINE_NAMES, LANDMARK_NAMES, Template
 
@@ -424,13 +425,7 @@ def save_annotation(path: str | Path, annotation: Annotation) -> Path:
 
 
 def load_annotation(path: str | Path, template: Template | None = None, mesh: Mesh | None = None) -> Annotation:
-    path = Path(path)
-    try:
-        spec = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise AnnotationError(f"{path}: no such annotation file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise AnnotationError(f"{path}: not a readable annotation file ({error})") from None
+    spec = read_json(path, "annotation file", AnnotationError)
     return Annotation.from_json(spec, template, mesh, where=str(path))
 
 
@@ -794,12 +789,7 @@ def _split_names(named: list[tuple[str, np.ndarray]], template: Template, where:
 def read_landmarks_json(path: str | Path) -> dict[str, np.ndarray]:
     """``{"landmarks": {name: [x, y, z], ...}}`` (a simulated scan's truth file is one) -> name -> (3,)."""
     path = Path(path)
-    try:
-        spec = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise AnnotationError(f"{path}: no such landmarks file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise AnnotationError(f"{path}: not a readable landmarks file ({error})") from None
+    spec = read_json(path, "landmarks file", AnnotationError)
     if not isinstance(spec, dict) or not isinstance(spec.get("landmarks"), dict):
         raise AnnotationError(f'{path}: a landmarks file must hold {{"landmarks": {{name: [x, y, z], ...}}}}')
     return {str(name): _position(value, str(path), name) for name, value in spec["landmarks"].items()}
@@ -890,12 +880,7 @@ def import_slicer(path: str | Path, scan: Mesh, template: Template, base: Annota
     converted to LPS (x, y negated); positions snap to the scan."""
     path = Path(path)
     where = str(path)
-    try:
-        spec = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise AnnotationError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise AnnotationError(f"{path}: not a readable Slicer markups file ({error})") from None
+    spec = read_json(path, "Slicer markups file", AnnotationError)
     if not isinstance(spec, dict) or not isinstance(spec.get("markups"), list):
         raise AnnotationError(f"{path}: not a Slicer markups file (no \"markups\" list)")
     named: list[tuple[str, np.ndarray]] = []

@@ -25,6 +25,7 @@ from typing import ClassVar
 import numpy as np
 
 from core.errors import MeshError, OmoteError
+from core.jsonfile import read_json
 from core.mesh import Mesh
 from core.meshstats import edge_face_counts, face_components
 from core.progress import Job, Progress, run
@@ -573,13 +574,7 @@ class Pipeline:
     @classmethod
     def load(cls, path: str | Path) -> "Pipeline":
         path = Path(path)
-        try:
-            spec = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise PipelineError(f"{path}: no such pipeline file") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-            raise PipelineError(f"{path}: not a readable pipeline file ({error})") from None
-        return cls.from_json(spec, source=str(path))
+        return cls.from_json(read_json(path, "pipeline file", PipelineError), source=str(path))
 
 
 def default_pipeline() -> Pipeline:

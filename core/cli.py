@@ -551,12 +551,9 @@ def _add_fit(subparsers) -> None:
 
 def _read_fit_annotations(path: Path, scan, template):
     """(landmarks, lines) in scan coordinates from an Omote annotation file or the simple JSON form."""
-    try:
-        spec = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise UsageError(f"{path}: no such annotation file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise UsageError(f"{path}: not a readable annotation file ({error})") from None
+    from core.jsonfile import read_json
+
+    spec = read_json(path, "annotation file", UsageError)
     if isinstance(spec, dict) and spec.get("format") == "omote-annotation":
         from core.annotation import curves, load_annotation
 

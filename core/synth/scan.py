@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import OmoteError
+from core.jsonfile import read_json
 from core.mesh import Mesh
 from core.template import Template
 
@@ -497,12 +498,7 @@ class ScanTruth:
 def read_scan_truth(path: str | Path) -> ScanTruth:
     """Read a truth JSON written by :func:`write_scan_truth`, with clear errors on bad files."""
     path = Path(path)
-    try:
-        spec = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise OmoteError(f"{path}: no such truth file") from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise OmoteError(f"{path}: unreadable truth file ({error})") from None
+    spec = read_json(path, "truth file")
     if not isinstance(spec, dict) or spec.get("format") != TRUTH_FORMAT:
         raise OmoteError(f"{path}: not an Omote scan truth file (format must be {TRUTH_FORMAT!r})")
     try:

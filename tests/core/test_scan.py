@@ -201,7 +201,7 @@ def test_truth_file_round_trips(tmp_path, raw):
     with pytest.raises(OmoteError, match="not an Omote scan truth file"):
         read_scan_truth(tmp_path / "bad.json")
     (tmp_path / "broken.json").write_text("{")
-    with pytest.raises(OmoteError, match="unreadable truth file"):
+    with pytest.raises(OmoteError, match="not a readable truth file"):
         read_scan_truth(tmp_path / "broken.json")
 
 
