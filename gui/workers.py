@@ -21,6 +21,7 @@ failing that, the one registered with :func:`set_default_progress`.
 
 from __future__ import annotations
 
+import gc
 import inspect
 import logging
 import threading
@@ -46,9 +47,53 @@ PROGRESS_INTERVAL = 0.05  # seconds between progress signals (previews are sent 
 def thread_pool() -> QThreadPool:
     global _POOL
     if _POOL is None:
+        collect_garbage_on_the_ui_thread()
         _POOL = QThreadPool()
         _POOL.setMaxThreadCount(2)
     return _POOL
+
+
+class UiThreadGarbageCollector(QObject):
+    """Python's cyclic garbage collector, run on the UI thread only.
+
+    With automatic collection a collection starts in whatever thread happens to allocate. When it frees a Qt object
+    caught in a reference cycle (a closed window's menus and actions, say) on a worker thread, PySide hands the
+    deletion to the UI thread while the worker holds a Qt lock of that object and waits for the GIL, which the UI
+    thread holds while it waits for that lock: a deadlock (seen in the GUI tests with PySide6 6.11: the worker in
+    ``gc_collect_main`` -> ``QObject::~QObject`` -> ``GilState::acquire``, the UI thread in
+    ``runDeletionInMainThread`` -> ``QBasicMutex::lockInternal``). So automatic collection is switched off and a
+    timer on the UI thread runs the same generational collection, at the same thresholds.
+    """
+
+    def __init__(self, parent: QObject, interval_ms: int = 300) -> None:
+        super().__init__(parent)
+        self.thresholds = gc.get_threshold()
+        self.collections = 0
+        gc.disable()
+        self.timer = QTimer(self, interval=interval_ms)
+        self.timer.timeout.connect(self.check)
+        self.timer.start()
+
+    def check(self) -> None:
+        counts = gc.get_count()
+        if counts[0] <= self.thresholds[0]:
+            return
+        generation = 2 if counts[2] > self.thresholds[2] else 1 if counts[1] > self.thresholds[1] else 0
+        gc.collect(generation)
+        self.collections += 1
+
+
+_COLLECTOR: UiThreadGarbageCollector | None = None
+
+
+def collect_garbage_on_the_ui_thread() -> UiThreadGarbageCollector | None:
+    """Install the :class:`UiThreadGarbageCollector` once (call on the UI thread, with a QApplication); the thread
+    pool does before its first worker starts. Returns it (None without a QApplication)."""
+    global _COLLECTOR
+    app = QApplication.instance()
+    if _COLLECTOR is None and app is not None:
+        _COLLECTOR = UiThreadGarbageCollector(app)
+    return _COLLECTOR
 
 
 def active_jobs() -> tuple["Job", ...]:

@@ -1,0 +1,46 @@
+"""Worker threads and garbage collection: reference cycles are collected on the UI thread, never in a worker."""
+
+from __future__ import annotations
+
+import gc
+import threading
+import time
+
+from gui.workers import active_jobs, collect_garbage_on_the_ui_thread, run_job
+
+
+class _Cycle:
+    """Garbage that only the cyclic collector frees; records the thread that freed it."""
+
+    freed_in: list[str] = []
+
+    def __init__(self) -> None:
+        self.me = self
+
+    def __del__(self) -> None:
+        _Cycle.freed_in.append(threading.current_thread().name)
+
+
+def test_cycles_are_collected_on_the_ui_thread_not_in_workers(qtbot):
+    """A worker that allocates a lot would trigger an automatic collection in its own thread; freeing a Qt object
+    there deadlocks PySide (see gui.workers.UiThreadGarbageCollector). With the collector installed the worker's
+    allocations leave the cycles for the UI thread's timer."""
+    collector = collect_garbage_on_the_ui_thread()
+    assert collector is not None and not gc.isenabled()
+    _Cycle.freed_in.clear()
+    for _ in range(50):
+        _Cycle()
+
+    def allocate():
+        junk = [[i] for i in range(200_000)]  # far beyond gen-0's threshold: an automatic collection, if enabled
+        time.sleep(0.05)
+        return len(junk)
+
+    job = run_job(None, allocate, show_progress=False)
+    qtbot.waitUntil(lambda: not active_jobs(), timeout=30_000)
+    assert job is not None
+    ballast = [[] for _ in range(2 * gc.get_threshold()[0])]  # live allocations: the timer's collection is due
+    qtbot.waitUntil(lambda: len(_Cycle.freed_in) == 50, timeout=10_000)
+    del ballast
+    assert set(_Cycle.freed_in) == {threading.main_thread().name}
+    assert collector.collections > 0
