@@ -6,6 +6,20 @@ Input
     stored for it in the workspace (matched by the scan's sha256). Landmarks are the annotated points, lines the
     annotated curves (core.annotation.curves), as ``omote fit`` reads them.
 
+Shape prior (Input group; ``fit_job(..., model=...)``, as ``omote fit --model none|auto|DB``)
+    "none"; "demo database" (``model="auto"``: the cached demo database's prior; disabled, with a tooltip saying why,
+    when the fit template is not the default one or the demo database is not in the cache); "the open database"
+    (the Document's database, as the Database panel shows it; disabled unless it is in the fit template's topology:
+    same vertex count and triangles). Default: "demo database" when it is available, else "none" -- never the open
+    database by itself, which may hold the subject being fitted. The user's choice is kept while it is available
+    (the items follow ``database_changed`` and are checked again when the panel is shown and before each fit) and
+    falls back to that default when it is not. Like the other Input options (unit, required items) it is a plain
+    widget value: not on the undo stack, not saved in the settings; each stored fit records it. The prior is
+    resolved in the fit's worker (:func:`resolve_prior_job`: loading the demo prior, or building a PCA prior from
+    the open database, takes seconds; the prior of the open database is kept while that database stays open). The
+    fit itself sets the prior aside when its model fit lies too far from the annotation (``shape_prior_note``); the
+    summary says which prior was used, or that note.
+
 Running
     :func:`fit_review_job` (core.fitting.fit_job, then the residuals) runs in a worker (gui.workers.run_job): progress
     and Cancel in the status bar (and the panel's Cancel button). The generator's previews (the current template
@@ -24,8 +38,10 @@ Result
 
 Review
     Approve / Reject with a note store the fit in the workspace (``Workspace.add_fit``: the fitted mesh in the
-    template's frame and topology, the parameters -- subject, posture, the FitOptions, the scan's name -- and the
-    report as QA metrics) and its verdict (``set_fit_verdict``: "accepted" / "rejected"); then
+    template's frame and topology, the parameters -- subject, posture, the FitOptions, the scan's name, the shape
+    prior (``{"choice": "none"|"demo"|"database", "database": its folder name, "source": the prior's source}``) --
+    and the report as QA metrics, which hold ``shape_prior``, ``shape_prior_residual_mm`` and any
+    ``shape_prior_note``) and its verdict (``set_fit_verdict``: "accepted" / "rejected"); then
     ``document.fits_changed`` is emitted. The workspace's fits are listed with their verdicts and notes. The subject
     and posture of a fit are entered here (defaults: the workspace's scan record, else the scan's file name, e.g.
     ``S012_open_smile.ply``). An approved neutral fit is an input of the Estimate panel. "Add subject to database…"
@@ -70,6 +86,7 @@ NO_DATA_COLOUR = "#6a6a6a"
 RESIDUAL_LIMIT_MM = 10.0
 PREVIEW_INTERVAL_MS = 100
 HISTOGRAM_BINS = 40
+PRIOR_LABELS = {"none": "none", "demo": "demo database", "database": "the open database"}
 VERDICT_LABELS = {"accepted": "approved", "rejected": "rejected", "unreviewed": "unreviewed",
                   "needs_work": "needs work"}
 
@@ -86,6 +103,9 @@ class FitReview:
         not measured (see :func:`scan_residuals`).
     shown_residual_mm : the same on the vertices of the scan's display mesh (gui.views.scan_display: the mean over
         the vertices clustered into each vertex of a decimated copy; ``residual_mm`` itself for a small scan).
+    prior_request : the :class:`PriorRequest` it was fitted with.  prior : the core.assist.ShapePrior that request
+        resolved to in the worker and was offered to the fit (None: none chosen, or none available); the fit may
+        still have set it aside (``result.report["shape_prior_note"]``).
     """
 
     scan: Mesh
@@ -94,10 +114,35 @@ class FitReview:
     residual_mm: np.ndarray
     seconds: float
     shown_residual_mm: np.ndarray | None = None
+    prior_request: "PriorRequest | None" = None
+    prior: object | None = None  # the core.assist.ShapePrior offered to the fit (None: none asked for or available)
 
     @property
     def measured(self) -> np.ndarray:
         return self.residual_mm[np.isfinite(self.residual_mm)]
+
+    def prior_parameters(self) -> dict:
+        """The shape prior part of the stored parameters: what was chosen and which prior that meant."""
+        request = self.prior_request or PriorRequest()
+        return {"choice": request.choice, "database": request.database_name or None,
+                "source": None if self.prior is None else self.prior.source}
+
+    def prior_summary(self) -> str:
+        """One sentence for the summary label: the prior the fit used, or why it used none (the fit's note)."""
+        request = self.prior_request or PriorRequest()
+        report = self.result.report
+        if request.choice == "none":
+            return "No shape prior."
+        label = PRIOR_LABELS[request.choice] + (f" {request.database_name}" if request.database_name else "")
+        if self.prior is None:
+            return f"No shape prior: {label} has none in the topology of template {self.result.template.name!r}."
+        label += f" ({self.prior.model.n_samples:,} shapes, {self.prior.model.n_components} components)"
+        if report.get("shape_prior_note"):
+            return f"Shape prior {label} set aside — {report['shape_prior_note']}."
+        residual = report.get("shape_prior_residual_mm")
+        if report.get("shape_prior") is None or residual is None:
+            return f"Shape prior {label} not used by the fit."
+        return f"Shape prior: {label}; its model fit lies {residual:.2f} mm (RMS) from the annotation."
 
 
 def scan_residuals(scan: Mesh, result: FitResult, limit_mm: float = RESIDUAL_LIMIT_MM) -> np.ndarray:
@@ -120,14 +165,87 @@ def scan_residuals(scan: Mesh, result: FitResult, limit_mm: float = RESIDUAL_LIM
     return np.where(inside, distances, np.nan)
 
 
-def fit_review_job(scan: Mesh, template, landmarks: dict, lines: dict, options: FitOptions):
-    """Worker job: the fit (yielding its progress and previews), then the residuals; returns a FitReview."""
+@dataclass(frozen=True, eq=False)
+class PriorRequest:
+    """The shape prior a fit is asked to use (made on the UI thread: references only, nothing computed).
+
+    choice : "none", "demo" (the demo database's prior: fit_job's ``model="auto"``) or "database" (the open one).
+    database : the open FaceDatabase, for "database".  database_name : its folder, or "(in memory)".
+    demo_folder : True when the open database is the cached demo database itself (its prior is cached on disk).
+    prior : a ShapePrior already built from `database` (the panel keeps the last one), or None.
+    """
+
+    choice: str = "none"
+    database: object | None = None
+    database_name: str = ""
+    demo_folder: bool = False
+    prior: object | None = None
+
+
+def _progress_between(job, start: float, stop: float):
+    """Run a sub-generator, mapping its progress fractions into [start, stop] (previews kept)."""
+    try:
+        report = next(job)
+        while True:
+            yield Progress(start + (stop - start) * report.fraction, report.message, report.preview)
+            report = next(job)
+    except StopIteration as finished:
+        return finished.value
+
+
+def resolve_prior_job(request: PriorRequest, template):
+    """Worker job: the ShapePrior `request` means, or None (building one from a database takes seconds)."""
+    from core.assist import resolve_shape_prior_job
+    from core.fitting import FittingError
+
+    if request.choice == "none":
+        return None
+    if request.choice == "demo" or request.demo_folder:
+        return (yield from resolve_shape_prior_job("auto", template, FittingError))
+    if request.choice != "database" or request.database is None:
+        raise FittingError(f"unknown shape prior choice {request.choice!r}")
+    if request.prior is not None:
+        return request.prior
+    prior = yield from resolve_shape_prior_job(request.database, template, FittingError)
+    return type(prior)(prior.model, prior.starts, f"database {request.database_name}: {prior.source}")
+
+
+def fit_review_job(scan: Mesh, template, landmarks: dict, lines: dict, options: FitOptions,
+                   prior_request: PriorRequest | None = None):
+    """Worker job: the shape prior (resolved here, never on the UI thread), the fit (yielding its progress and
+    previews), then the residuals; returns a FitReview."""
     started = time.perf_counter()
-    result = yield from fit_job(scan, template, landmarks, lines, options)
+    prior_request = prior_request or PriorRequest()
+    building = []  # the prior's stage yields only when it builds one: then it takes the first quarter of the bar
+
+    def prior_stage():
+        stage = resolve_prior_job(prior_request, template)
+        try:
+            report = next(stage)
+            while True:
+                building.append(True)
+                yield Progress(0.25 * report.fraction, report.message or "building the shape prior")
+                report = next(stage)
+        except StopIteration as finished:
+            return finished.value
+
+    prior = yield from prior_stage()
+    start = 0.25 if building else 0.0
+    result = yield from _progress_between(fit_job(scan, template, landmarks, lines, options, prior), start, 0.97)
     yield Progress(0.98, "measuring residuals")
     residual = scan_residuals(scan, result)
     shown = display_of(scan).vertex_values(residual)  # the heat map is drawn on the scan's display mesh
-    return FitReview(scan, result, options, residual, time.perf_counter() - started, shown)
+    return FitReview(scan, result, options, residual, time.perf_counter() - started, shown, prior_request, prior)
+
+
+def _demo_database_folder() -> Path | None:
+    """Where the demo database is cached (core.synth.generate.default_database_path); None when this build has no
+    demo generator."""
+    try:
+        from core.synth.generate import default_database_path
+    except ImportError:
+        return None
+    return default_database_path()
 
 
 def guess_subject_posture(name: str) -> tuple[str, str]:
@@ -194,6 +312,8 @@ class FitPanel(Panel):
         self._connected_annotate = None
         self._framed = False  # the camera looks at the face of the shown scan (set after its first fit)
         self.histogram_counts = np.zeros(0, dtype=int)
+        self._prior_wanted: str | None = None  # the user's shape prior choice; None: the default
+        self._database_prior: tuple | None = None  # (database, ShapePrior): the last prior built from the open one
         self._preview_timer = QTimer(self, singleShot=True, interval=PREVIEW_INTERVAL_MS)
         self._preview_timer.timeout.connect(self._show_pending_preview)
         self._build_controls()
@@ -201,6 +321,8 @@ class FitPanel(Panel):
         document.scan_changed.connect(self._on_input_changed)
         document.workspace_changed.connect(self.refresh_fits)
         document.fits_changed.connect(self.refresh_fits)
+        document.database_changed.connect(self._update_prior_choices)
+        self._update_prior_choices()
         self._on_input_changed()
         self._update_buttons()
 
@@ -220,12 +342,16 @@ class FitPanel(Panel):
         for unit in ("auto", *UNIT_TO_MM):
             self.unit_combo.addItem(unit, None if unit == "auto" else unit)
         self.unit_combo.setToolTip("The scan's unit; auto takes the one nearest the landmarks' scale")
+        self.prior_combo = QComboBox(objectName="fit_prior")
+        for choice in PRIOR_LABELS:
+            self.prior_combo.addItem(PRIOR_LABELS[choice], choice)
         self.require_check = QCheckBox("require the primary landmarks and closed lines", objectName="fit_require")
         self.require_check.setChecked(True)
         self.require_check.setToolTip("Off: fit with whatever is annotated (statues, dolls, partial scans)")
         form.addRow("Subject", self.subject_edit)
         form.addRow("Posture", self.posture_combo)
         form.addRow("Scan unit", self.unit_combo)
+        form.addRow("Shape prior", self.prior_combo)
         form.addRow(self.require_check)
         buttons = QHBoxLayout()
         self.fit_button = QPushButton("Fit", objectName="run_fit")
@@ -291,6 +417,7 @@ class FitPanel(Panel):
 
         self.fit_button.clicked.connect(self.run_fit)
         self.cancel_button.clicked.connect(self.cancel_fit)
+        self.prior_combo.currentIndexChanged.connect(self._on_prior_chosen)
         self.show_scan_check.toggled.connect(self._update_visibility)
         self.show_fit_check.toggled.connect(self._update_visibility)
         self.opacity_slider.valueChanged.connect(self._update_visibility)
@@ -348,7 +475,102 @@ class FitPanel(Panel):
 
     def showEvent(self, event) -> None:  # noqa: N802 - Qt API
         self._annotate_panel()
+        self._update_prior_choices()  # the demo database may have been cached meanwhile
         super().showEvent(event)
+
+    # -- the shape prior -------------------------------------------------------------------------------------------
+
+    def _open_database(self):
+        """(database, name, is the cached demo database) of the Document's open database; (None, "", False)."""
+        database = getattr(self.document, "database", None)
+        if database is None:
+            return None, "", False
+        path = getattr(self.document, "database_path", None)
+        if path is None:
+            return database, "(in memory)", False
+        demo_folder = _demo_database_folder()
+        try:
+            demo = demo_folder is not None and Path(path).resolve() == demo_folder.resolve()
+        except OSError:
+            demo = False
+        return database, Path(path).name, demo
+
+    def prior_choices(self) -> dict[str, tuple[bool, str]]:
+        """choice -> (available, why / what it is): the tooltips of the Shape prior items."""
+        template = self.template
+        demo_folder = _demo_database_folder()
+        choices = {"none": (True, "Fit without a statistical shape prior (stage 1: the similarity-placed template)")}
+        if template.name != "default":
+            choices["demo"] = (False, f"The demo database's prior is in the default template's topology; this fit "
+                                      f"uses template {template.name!r}")
+        elif demo_folder is None:
+            choices["demo"] = (False, "The demo database generator is not in this build")
+        elif not (demo_folder / "database.json").is_file():
+            choices["demo"] = (False, "The demo database is not in the cache yet: File > Open Demo Database "
+                                      "generates it once")
+        else:
+            choices["demo"] = (True, "The demo database's PCA prior (built once, about 20 s, then cached): the fit "
+                                     "starts from the model fit to the annotation, and sets it aside with a note "
+                                     "when it cannot reach the face")
+        database, name, _ = self._open_database()
+        if database is None:
+            choices["database"] = (False, "No database is open (File > Open Database…, the Database panel)")
+        elif database.n_vertices != template.n_vertices or not np.array_equal(database.faces, template.faces):
+            choices["database"] = (False, f"The open database {name} ({database.n_vertices:,} vertices) is not in "
+                                          f"the topology of the fit template {template.name!r} "
+                                          f"({template.n_vertices:,} vertices)")
+        else:
+            choices["database"] = (True, f"A PCA prior of the open database {name} ({database.n_shapes:,} shapes of "
+                                         f"{len(database.subject_ids):,} subjects), built in the worker at the first "
+                                         f"fit (seconds), then kept while the database is open")
+        return choices
+
+    def default_prior_choice(self, choices: dict | None = None) -> str:
+        """The demo database when it is available, else none (never the open database: it may hold the subject
+        being fitted, and is the user's to choose)."""
+        choices = choices or self.prior_choices()
+        return "demo" if choices["demo"][0] else "none"
+
+    def prior_choice(self) -> str:
+        return self.prior_combo.currentData()
+
+    def _update_prior_choices(self, *_args) -> None:
+        """Enable the available Shape prior items (with their tooltips); keep the user's choice while it is
+        available, else show the default."""
+        choices = self.prior_choices()
+        database = getattr(self.document, "database", None)
+        if self._database_prior is not None and self._database_prior[0] is not database:
+            self._database_prior = None  # another database: its prior is built anew at the next fit
+        items = self.prior_combo.model()
+        for k in range(self.prior_combo.count()):
+            available, tip = choices[self.prior_combo.itemData(k)]
+            items.item(k).setEnabled(available)
+            self.prior_combo.setItemData(k, tip, Qt.ItemDataRole.ToolTipRole)
+        wanted = self._prior_wanted
+        if wanted is None or not choices[wanted][0]:
+            wanted = self.default_prior_choice(choices)
+        self.prior_combo.blockSignals(True)
+        self.prior_combo.setCurrentIndex(self.prior_combo.findData(wanted))
+        self.prior_combo.blockSignals(False)
+        self.prior_combo.setToolTip(choices[wanted][1])
+
+    def _on_prior_chosen(self, index: int) -> None:
+        choice = self.prior_combo.itemData(index)
+        if not self.prior_combo.model().item(index).isEnabled():  # set programmatically to an unavailable item
+            self._update_prior_choices()
+            return
+        self._prior_wanted = choice
+        self.prior_combo.setToolTip(self.prior_combo.itemData(index, Qt.ItemDataRole.ToolTipRole) or "")
+
+    def prior_request(self) -> PriorRequest:
+        """What the chosen Shape prior means now (references only: the prior is resolved in the fit's worker)."""
+        self._update_prior_choices()
+        choice = self.prior_choice()
+        if choice != "database":
+            return PriorRequest(choice)
+        database, name, demo = self._open_database()
+        cached = self._database_prior[1] if self._database_prior is not None else None
+        return PriorRequest("database", database, name, demo, cached)
 
     def _workspace(self):
         workspace = getattr(self.document, "workspace", None) or getattr(self.main_window, "workspace", None)
@@ -470,6 +692,7 @@ class FitPanel(Panel):
         try:
             scan, landmarks, annotation, name = self.fit_inputs()
             options = self.options()
+            prior_request = self.prior_request()
         except OmoteError as error:
             self.last_error = str(error)
             report_error(self, "fitting", error)
@@ -487,6 +710,10 @@ class FitPanel(Panel):
 
         def done(review: FitReview) -> None:
             self.review = review
+            request = review.prior_request
+            if request.choice == "database" and not request.demo_folder and review.prior is not None \
+                    and request.database is getattr(self.document, "database", None):
+                self._database_prior = (request.database, review.prior)  # the next fit need not build it again
             self._preview_timer.stop()
             self._pending_preview = None
             self._show_review()
@@ -507,7 +734,8 @@ class FitPanel(Panel):
         def job():  # called in the worker
             from core.annotation import curves
 
-            return fit_review_job(scan, template, landmarks, curves(scan, annotation, template), options)
+            return fit_review_job(scan, template, landmarks, curves(scan, annotation, template), options,
+                                  prior_request)
 
         self._job = run_job(self, job, done, on_error=failed, preview=self._on_preview, description=f"fitting {name}")
         self._job.finished.connect(finished)
@@ -625,7 +853,9 @@ class FitPanel(Panel):
             f"scan to fit: mean {report['surface_distance_mean_mm']:.3f} mm, p95 "
             f"{report['surface_distance_p95_mm']:.3f} mm over {report['surface_points_measured']:,} scan points; "
             f"{report['vertices_on_scan']:,} of {self.template.n_vertices:,} template vertices on the scan; "
-            f"unit {result.unit}, size ×{result.relative_size:.3f}; {review.seconds:.1f} s")
+            f"unit {result.unit}, size ×{result.relative_size:.3f}; {review.seconds:.1f} s. "
+            + review.prior_summary())
+        self.summary_label.setToolTip(f"shape prior: {review.prior.source}" if review.prior is not None else "")
         rows = [(name.replace("_", " "), e["mean_mm"], e["max_mm"]) for name, e in report["line_errors_mm"].items()]
         rows += [("• " + name.replace("_", " "), e, e) for name, e in report["landmark_errors_mm"].items()]
         self.line_table.setRowCount(len(rows))
@@ -679,7 +909,7 @@ class FitPanel(Panel):
         review = self.review
         return {"subject": self.subject_edit.text().strip(), "posture": self.posture_combo.currentData(),
                 "scan_name": self._scan_name, "options": asdict(review.options), "unit": review.result.unit,
-                "relative_size": review.result.relative_size}
+                "relative_size": review.result.relative_size, "shape_prior": review.prior_parameters()}
 
     def store_fit(self) -> int:
         """Store the shown fit in the workspace (once); returns its fit id."""

@@ -1,6 +1,8 @@
 """Fit panel: fit an annotated simulated scan with live preview and cancel, show the result and the residuals,
 approve with a note (stored in the workspace, still there after reopening), use the approved neutral fit as an
-Estimate input, and add a subject's approved fits to a database."""
+Estimate input, and add a subject's approved fits to a database. The shape prior choice: which items are available
+and the default, the chosen prior reaching the fit (the open database's, the demo database's), the note when the fit
+sets it aside, and the choice stored with the verdict."""
 
 from __future__ import annotations
 
@@ -9,11 +11,15 @@ import time
 
 import numpy as np
 import pytest
+from PySide6.QtCore import Qt
 
 from core.annotation import annotation_from_positions
 from core.database import FaceDatabase
+from core.synth.generate import default_database_path, generate_database
 from core.synth.scan import ScanOptions, synthesize_scan
 from core.template import load_template
+from tests.gui.conftest import wait_idle
+from tests.gui.synthetic_faces import face_database
 
 
 @pytest.fixture(scope="module")
@@ -111,6 +117,9 @@ def test_fit_preview_cancel_result_approve_reopen_estimate_database(qtbot, main_
     assert record.qa_verdict == "accepted" and record.qa_notes == "clean simulated scan, lines on the truth"
     assert record.parameters["subject"] == "F101" and record.parameters["posture"] == "neutral"
     assert record.parameters["options"]["stiffness"] == list(review.options.stiffness)
+    # no demo database in this test's cache and no database open: fitted without a prior, and that is stored
+    assert record.parameters["shape_prior"] == {"choice": "none", "database": None, "source": None}
+    assert review.result.report["shape_prior"] is None and "No shape prior." in panel.summary_label.text()
     assert record.qa_metrics["surface_distance_mean_mm"] == pytest.approx(
         review.result.report["surface_distance_mean_mm"])
 
@@ -158,3 +167,141 @@ def test_fit_without_annotation_is_a_clear_error(qtbot, main_window):
     assert panel.last_error and "annotate it first" in panel.last_error
     assert panel._job is None
     assert panel.set_verdict("accepted") is None and "run a fit first" in panel.last_error
+
+
+def _choose_prior(panel, choice: str) -> None:
+    combo = panel.prior_combo
+    combo.setCurrentIndex(combo.findData(choice))
+    assert panel.prior_choice() == choice
+
+
+def _item(panel, choice: str):
+    """(enabled, tooltip) of a Shape prior item."""
+    combo = panel.prior_combo
+    index = combo.findData(choice)
+    return combo.model().item(index).isEnabled(), combo.itemData(index, Qt.ItemDataRole.ToolTipRole)
+
+
+def _fit(qtbot, panel) -> dict:
+    with qtbot.waitSignal(panel.fit_finished, timeout=120_000) as blocker:
+        panel.run_fit()
+    assert blocker.args == ["result"], panel.last_error
+    return panel.review.result.report
+
+
+def test_shape_prior_choices_follow_the_open_database_and_the_demo_cache(qtbot, main_window):
+    window = main_window
+    panel = window.panels["fit"]
+    window.show_panel("fit")
+    # this test's cache has no demo database, and no database is open: only "none"
+    assert panel.prior_choice() == "none"
+    enabled, tip = _item(panel, "demo")
+    assert not enabled and "not in the cache" in tip
+    enabled, tip = _item(panel, "database")
+    assert not enabled and "No database is open" in tip
+    panel.prior_combo.setCurrentIndex(panel.prior_combo.findData("demo"))  # an unavailable item cannot be chosen
+    assert panel.prior_choice() == "none"
+
+    # the demo database appears in the cache (here a small generated one): it becomes the default
+    generate_database(4, seed=3).save(default_database_path())
+    window.set_database(face_database(3, resolution=20))  # another topology: "the open database" is refused
+    wait_idle(qtbot, window)
+    assert _item(panel, "demo")[0] and panel.prior_choice() == "demo"
+    enabled, tip = _item(panel, "database")
+    assert not enabled and "not in the topology" in tip and "400 vertices" in tip
+
+    # a database in the template's topology: available, but not chosen by itself
+    database = generate_database(4, seed=3)
+    window.set_database(database)
+    wait_idle(qtbot, window)
+    enabled, tip = _item(panel, "database")
+    assert enabled and "36 shapes of 4 subjects" in tip
+    assert panel.prior_choice() == "demo"
+    _choose_prior(panel, "database")
+    request = panel.prior_request()
+    assert (request.choice, request.database, request.database_name, request.prior) == (
+        "database", database, "(in memory)", None)
+
+    # the chosen database closes: the default is shown; the choice comes back with a database it can use
+    window.set_database(face_database(3, resolution=20))
+    wait_idle(qtbot, window)
+    assert panel.prior_choice() == "demo"
+    window.set_database(database)
+    wait_idle(qtbot, window)
+    assert panel.prior_choice() == "database"
+
+
+def test_fit_with_the_open_database_then_set_aside_then_the_demo_prior(qtbot, main_window, simulated, tmp_path,
+                                                                      monkeypatch):
+    import threading
+
+    import core.assist
+
+    built_on_ui_thread = []  # one entry per prior built: whether it was built on the UI thread
+    build = core.assist.shape_prior_job
+
+    def recording_build(*args, **kwargs):
+        built_on_ui_thread.append(threading.current_thread() is threading.main_thread())
+        return (yield from build(*args, **kwargs))
+
+    monkeypatch.setattr(core.assist, "shape_prior_job", recording_build)
+    scan, template = simulated
+    window = main_window
+    assert window.save_workspace_as(tmp_path / "ws")
+    database = generate_database(4, seed=3)
+    window.set_database(database)
+    wait_idle(qtbot, window)
+    panel = _annotated(qtbot, window, scan, template)
+    _choose_prior(panel, "database")
+
+    # the open database's prior (built in the worker) reaches the fit and is used
+    report = _fit(qtbot, panel)
+    prior = panel.review.prior
+    assert prior is not None and prior.model.n_samples == 36
+    assert report["shape_prior"] == prior.source and prior.source.startswith("database (in memory): 4 subjects")
+    assert report["shape_prior_residual_mm"] < 3.0 and "shape_prior_note" not in report
+    summary = panel.summary_label.text()
+    assert "Shape prior: the open database (in memory) (36 shapes, 35 components)" in summary
+    assert f"{report['shape_prior_residual_mm']:.2f} mm (RMS)" in summary
+    assert np.percentile(panel.review.measured, 95) < 0.2
+    assert built_on_ui_thread == [False]
+    fit_id = panel.set_verdict("accepted", "with the open database's prior")
+    assert fit_id is not None, panel.last_error
+    record = next(f for f in window.workspace.fits() if f.id == fit_id)
+    assert record.parameters["shape_prior"] == {"choice": "database", "database": "(in memory)",
+                                                "source": prior.source}
+    assert record.qa_metrics["shape_prior"] == prior.source
+    assert record.qa_metrics["shape_prior_residual_mm"] == pytest.approx(report["shape_prior_residual_mm"])
+
+    # a caricature (40 % wider, 20 % shorter) no face of the database is like: the fit sets the prior aside
+    centre = template.vertices.mean(axis=0)
+    caricature = synthesize_scan(centre + (template.vertices - centre) * [1.4, 0.8, 1.0], template, seed=4,
+                                 clean=True, options=ScanOptions(target_vertices=20_000))
+    panel = _annotated(qtbot, window, caricature, template, name="F102_neutral.ply")
+    assert panel.prior_choice() == "database"
+    report = _fit(qtbot, panel)
+    assert panel.review.prior is prior and built_on_ui_thread == [False]  # kept while the database is open
+    assert report["shape_prior"] is None and report["shape_prior_residual_mm"] > 3.0
+    note = report["shape_prior_note"]
+    assert note.startswith("not used: the model fit lies")
+    summary = panel.summary_label.text()
+    assert "the open database (in memory)" in summary and "set aside" in summary and note in summary
+    fit_id = panel.set_verdict("rejected", "prior set aside")
+    record = next(f for f in window.workspace.fits() if f.id == fit_id)
+    assert record.parameters["shape_prior"] == {"choice": "database", "database": "(in memory)",
+                                                "source": prior.source}
+    assert record.qa_metrics["shape_prior"] is None and record.qa_metrics["shape_prior_note"] == note
+
+    # the demo database (a small generated one in this test's cache): model="auto", resolved in the worker
+    generate_database(4, seed=3).save(default_database_path())
+    window.set_database(database)  # the items are checked again when a database opens
+    wait_idle(qtbot, window)
+    panel = _annotated(qtbot, window, scan, template, name="F103_neutral.ply")
+    _choose_prior(panel, "demo")
+    report = _fit(qtbot, panel)
+    assert report["shape_prior"].startswith("demo database ") and report["shape_prior"] == panel.review.prior.source
+    assert "Shape prior: demo database (36 shapes, 35 components)" in panel.summary_label.text()
+    assert built_on_ui_thread == [False, False]  # the demo prior, built once into the cache, in the worker
+    fit_id = panel.set_verdict("accepted")
+    record = next(f for f in window.workspace.fits() if f.id == fit_id)
+    assert record.parameters["shape_prior"] == {"choice": "demo", "database": None, "source": report["shape_prior"]}
