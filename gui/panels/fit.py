@@ -434,6 +434,8 @@ class FitPanel(Panel):
         self.histogram = pg.PlotWidget(background="#1e1e1e")
         self.histogram.setObjectName("residual_histogram")
         self.histogram.setLabel("bottom", "scan to fit distance (mm)")
+        for side in ("bottom", "left"):  # mm stay mm (not 0..900 "(x0.001)"), counts stay counts
+            self.histogram.getAxis(side).enableAutoSIPrefix(False)
         self.histogram.setLabel("left", "scan vertices")
         self.histogram.setMouseEnabled(x=False, y=False)
         self.histogram_curve = self.histogram.plot([0.0, 1.0], [0.0], stepMode="center", fillLevel=0,
@@ -870,20 +872,23 @@ class FitPanel(Panel):
         self._update_buttons()
 
     def _frame_face(self, result: FitResult) -> None:
-        """Look at the face from the front: the template's +z (its front) and +y (up), in the scan's frame."""
+        """Look at the fitted face from the front (the template's +z and +y, in the scan's frame), filling most of
+        the view: a raw scan's neck, shoulders and hair cap stay at the edges."""
         rotation = result.template_to_scan[:3, :3]
         front = rotation @ np.array([0.0, 0.0, 1.0])
         up = rotation @ np.array([0.0, 1.0, 0.0])
         front, up = front / np.linalg.norm(front), up / np.linalg.norm(up)
-        centre = np.asarray(self._scan_poly.center)
-        size = float(np.linalg.norm(np.ptp(np.asarray(self._scan_poly.points), axis=0)))
+        face = result.vertices_in_scan_frame()[self.template.region("face")]
+        low, high = face.min(axis=0), face.max(axis=0)
+        centre, size = (low + high) / 2, float(np.linalg.norm(high - low))
         camera = self.plotter.camera
+        distance = 0.55 * size / np.tan(np.radians(camera.view_angle) / 2)
         camera.focal_point = tuple(centre)
-        camera.position = tuple(centre + front * 3 * size)
+        camera.position = tuple(centre + front * distance)
         camera.up = tuple(up)
         camera.azimuth = -20
         camera.elevation = 8
-        self.plotter.reset_camera(render=False)
+        self.plotter.renderer.reset_camera_clipping_range()
         self.plotter.render()
         self._framed = True
 
