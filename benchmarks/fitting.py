@@ -19,8 +19,8 @@ scan is of its own ICT subject, and their shape prior (with ``--model both|auto`
 
 Shape prior (``--model``): ``both`` (default) fits every scan without and with a prior; ``auto`` / ``none`` only one
 way; a database folder uses that database's prior. The prior is the demo database's (seed 0, 187 subjects drawn with
-``default_rng([0, k])``); the scanned subjects are drawn with ``default_rng(seed)`` (seed 1..N) and their faces made
-with the default posture style, so none of them is in the prior's training set: held out. The fit uses the prior's
+``default_rng([0, k])``); the scanned subjects are drawn with ``default_rng(seed)`` (seed 1..N), each with its own
+posture style drawn as the database's subjects' are, so none of them is in the prior's training set: held out. The fit uses the prior's
 leading ``FitOptions.prior_components`` components (chosen on scans of seeds 21-40, not on the reported 1-20).
 
 p95: the mean of the scans' own 95th percentiles, and the 95th percentile of all their vertex errors pooled.
@@ -48,8 +48,9 @@ NEAR_MM = 10.0
 def make_scan(template, seed):
     rng = np.random.default_rng(seed)
     identity = face.sample_identity(rng, "female" if seed % 2 else "male", ("asian", "white", "black")[seed % 3])
+    style = generate.subject_style(identity, rng)  # the subject's own posture amplitudes, as the database's have
     posture = generate.POSTURES[seed % len(generate.POSTURES)]
-    vertices = generate.generate_face(identity, posture)
+    vertices = generate.generate_face(identity, posture, style)
     return posture, synthesize_scan(vertices, template, seed=seed, unit=("mm", "cm", "m")[seed % 3])
 
 
