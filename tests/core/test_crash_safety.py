@@ -106,8 +106,9 @@ def test_sigkill_during_save_and_autosave_loses_nothing_committed(tmp_path):
             autosave, saved = workspace.autosaved_state(), workspace.saved_state()
             if last["V"]:
                 assert saved is not None and saved["edit"] >= last["V"], (kill, saved, last)
-            if last["S"] > last["V"]:  # an autosave after the last save: kept, and offered for recovery
-                assert autosave is not None and autosave["edit"] >= last["S"], (kill, autosave, last)
+            superseded = saved is not None and saved["edit"] >= last["S"]  # a save committed, killed before its report
+            if last["S"] > last["V"] and not superseded:  # an autosave after the last save: kept, offered for recovery
+                assert autosave is not None and autosave["edit"] >= last["S"], (kill, autosave, saved, last)
                 assert workspace.recovery_state() is not None
             # no annotation edit older than the last autosave is lost
             newest_snapshot = max((s["edit"] for s in (autosave, saved) if s), default=0)
