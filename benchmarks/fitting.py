@@ -38,7 +38,8 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core.fitting import _vertex_normals, fit
+from core.fitting import fit
+from core.mesh import vertex_normals
 from core.synth import face, generate
 from core.synth.scan import UNIT_SCALE, synthesize_scan
 
@@ -63,7 +64,7 @@ def score(template, vertices_mm, truth_mm, near):
     """Correspondence errors over the face region: mean, p95, normal / tangential means, near / far means."""
     face_ids = template.region("face")
     difference = (vertices_mm - truth_mm)[face_ids]
-    normals = _vertex_normals(truth_mm, template.faces)[face_ids]
+    normals = vertex_normals(truth_mm, template.faces)[face_ids]
     error = np.linalg.norm(difference, axis=1)
     normal = np.abs(np.einsum("ij,ij->i", difference, normals))
     tangential = np.sqrt(np.maximum(error ** 2 - normal ** 2, 0.0))

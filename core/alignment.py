@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from core.errors import OmoteError
-from core.mesh import Mesh
+from core.mesh import Mesh, vertex_normals
 from core.progress import Progress, run
 
 
@@ -279,8 +279,6 @@ def boundary_faces(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     return vertex[faces].any(axis=1) | open_edge.reshape(3, -1).any(axis=0)
 
 
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    return Mesh(vertices, faces).vertex_normals()
 
 
 def fit_shape_model_job(
@@ -396,7 +394,7 @@ def fit_shape_model_job(
         """One alternation; returns (coefficients, pose, energy before the update)."""
         scale, rotation, translation = pose
         shape = mean + (coefficients @ flat).reshape(-1, 3)
-        normals = _vertex_normals(shape, faces)[samples]
+        normals = vertex_normals(shape, faces)[samples]
         posed = apply_similarity(shape[samples], scale, rotation, translation)
         positions, face_ids, _, distances = surface_index.query(posed)
         found = ((positions - translation) @ rotation) / scale  # back into the model frame

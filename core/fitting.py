@@ -73,7 +73,7 @@ from scipy.spatial import cKDTree
 from core.alignment import SurfaceIndex, ThinPlateWarp, apply_similarity, closest_points_on_triangles, \
     fit_shape_model_job, similarity_transform
 from core.errors import OmoteError
-from core.mesh import Mesh
+from core.mesh import Mesh, vertex_normals
 from core.progress import Job, Progress, run
 from core.template import CLOSED_FEATURE_LINES, PRIMARY_LANDMARKS, Template
 
@@ -417,7 +417,7 @@ class _ScanSurface:
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
         self.vertices, self.faces = vertices, faces
-        self.vertex_normals = _vertex_normals(vertices, faces)
+        self.vertex_normals = vertex_normals(vertices, faces)
         self.boundary = boundary_vertices(faces, len(vertices))
         used = np.zeros(len(vertices), dtype=bool)
         used[faces.ravel()] = True
@@ -470,14 +470,6 @@ class _ScanSurface:
         support = bary > 1e-6
         on_boundary = np.all(~support | self.boundary[corner_ids], axis=1) & (support.sum(axis=1) < 3)
         return positions, faces, bary, distances, normals, on_boundary
-
-
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    tri = vertices[faces]
-    weighted = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normals = np.stack([np.bincount(faces.ravel(), np.repeat(weighted[:, k], 3), minlength=len(vertices))
-                        for k in range(3)], axis=1)
-    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
 
 
 def _annotated_pieces(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray, distance: float) -> np.ndarray:
@@ -731,7 +723,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     clock = time.perf_counter()
     data_ok = ~graph.rim
     cos_limit = np.cos(np.radians(options.max_normal_angle_deg))
-    surface.orient_like(current, _vertex_normals(current, template.faces), options.max_distance_mm[0])
+    surface.orient_like(current, vertex_normals(current, template.faces), options.max_distance_mm[0])
     schedule = [alpha for alpha in (options.stiffness if prior is None else options.prior_stiffness)
                 for _ in range(options.iterations)]
     far, near = options.max_distance_mm
@@ -739,7 +731,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     solver = _ReusingSolver()
     for step, alpha in enumerate(schedule):
         threshold = far + (near - far) * step / max(steps - 1, 1)
-        normals = _vertex_normals(current, template.faces)
+        normals = vertex_normals(current, template.faces)
         positions, _, _, distances, scan_normals, on_boundary = surface.closest(current, options.neighbours)
         weights = (data_ok & (distances < threshold) & ~on_boundary
                    & (np.einsum("ij,ij->i", normals, scan_normals) > cos_limit)).astype(np.float64)
@@ -770,7 +762,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     constraint_normal = select.T @ sparse.diags(constraint_weights) @ select
     refine_solver = _ReusingSolver()
     for step in range(options.refine_iterations):
-        normals = _vertex_normals(current, template.faces)
+        normals = vertex_normals(current, template.faces)
         positions, _, _, distances, scan_normals, on_boundary = surface.closest(current, options.neighbours)
         weights = (data_ok & (distances < near) & ~on_boundary
                    & (np.einsum("ij,ij->i", normals, scan_normals) > cos_limit)).astype(np.float64)
@@ -790,7 +782,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     clock = time.perf_counter()
     yield Progress(0.86, "projecting onto the scan", preview(current))
     positions, face_ids, bary, distances = index.query(current)
-    normals = _vertex_normals(current, template.faces)
+    normals = vertex_normals(current, template.faces)
     corner_ids = scan_faces[face_ids]
     scan_normals = np.einsum("ij,ijk->ik", bary, surface.vertex_normals[corner_ids])
     scan_normals /= np.maximum(np.linalg.norm(scan_normals, axis=1, keepdims=True), 1e-12)

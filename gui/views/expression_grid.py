@@ -28,23 +28,12 @@ from vtkmodules.vtkCommonDataModel import vtkPointLocator
 from vtkmodules.vtkFiltersCore import vtkDecimatePro  # (``import vtk`` loads every VTK module: ~1 s at startup)
 
 from core.database import POSTURES
+from gui.views.scan_display import vertex_normals
 
 FACE_COLOUR = (0.87, 0.75, 0.62)
 REFERENCE_COLOUR = (0.65, 0.72, 0.82)
 COLOURINGS = ("plain", "texture", "scalars")
 
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) float32 area-weighted unit vertex normals (numpy, a few ms for 10k vertices)."""
-    tri = vertices[faces]
-    weighted = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normals = np.zeros((len(vertices), 3))
-    for axis in range(3):
-        for corner in range(3):
-            normals[:, axis] += np.bincount(faces[:, corner], weighted[:, axis], minlength=len(vertices))
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    length[length == 0] = 1
-    return (normals / length).astype(np.float32)
 
 
 def _vtk_faces(faces: np.ndarray) -> np.ndarray:

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.mesh import vertex_normals as mesh_vertex_normals
+
 DISPLAY_FACES = 300_000  # untextured meshes with more faces are drawn decimated
 
 
@@ -78,15 +80,8 @@ class DisplayMesh:
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) float32 area-weighted unit vertex normals (bincount: ~0.1 s for 1M faces)."""
-    tri = vertices[faces]
-    weighted = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normals = np.zeros((len(vertices), 3))
-    for corner in range(3):
-        for axis in range(3):
-            normals[:, axis] += np.bincount(faces[:, corner], weights=weighted[:, axis], minlength=len(vertices))
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    return np.divide(normals, length, out=np.zeros_like(normals), where=length > 0).astype(np.float32)
+    """(n, 3) float32 area-weighted unit vertex normals (:func:`core.mesh.vertex_normals`, as VTK wants them)."""
+    return mesh_vertex_normals(vertices, faces).astype(np.float32)
 
 
 def cluster_vertices(vertices: np.ndarray, faces: np.ndarray, cell: float, colors: np.ndarray | None = None):
