@@ -280,18 +280,19 @@ def test_cli_fit_model_option(template, clean_scan, tmp_path, capsys):
 
 
 FRAN_CUT = Path(__file__).resolve().parents[3] / "shared" / "data" / "scans" / "fran_cut.vtk"
+HAND_LANDMARKS = Path(__file__).resolve().parents[1] / "data" / "real_scan_hand_landmarks.json"
 
 
 @pytest.mark.skipif(not FRAN_CUT.is_file(), reason=f"{FRAN_CUT} (VTK example data, ../shared) is absent")
 def test_real_textured_scan_fran_cut(template):
     """A real partial textured face (metres, wound the other way, no neck): five hand-placed landmarks
-    (tests/data/fran_cut_landmarks.json), the assisted placement proposes the rest, the fit lies on the scan and
-    carries its texture over."""
+    (tests/data/real_scan_hand_landmarks.json: our own five clicks, no scan data), the assisted placement proposes
+    the rest, the fit lies on the scan and carries its texture over."""
     from core.annotation import curves
     from core.assist import propose
 
     scan = read_mesh(FRAN_CUT)
-    spec = json.loads((Path(__file__).resolve().parents[1] / "data" / "fran_cut_landmarks.json").read_text())
+    spec = json.loads(HAND_LANDMARKS.read_text())
     proposal = propose(scan, template, {name: np.array(p) for name, p in spec["landmarks"].items()})
     landmarks = {name: point.position for name, point in proposal.landmarks.items()}
     result = fit(scan, template, landmarks, curves(scan, proposal, template))
@@ -312,7 +313,7 @@ def test_a_prior_that_cannot_reach_the_face_is_set_aside(template, small_prior):
     from core.assist import propose
 
     scan = read_mesh(FRAN_CUT)
-    spec = json.loads((Path(__file__).resolve().parents[1] / "data" / "fran_cut_landmarks.json").read_text())
+    spec = json.loads(HAND_LANDMARKS.read_text())
     proposal = propose(scan, template, {name: np.array(p) for name, p in spec["landmarks"].items()})
     landmarks, lines = {name: point.position for name, point in proposal.landmarks.items()}, \
         curves(scan, proposal, template)
