@@ -16,6 +16,7 @@ other sizes scale that mix proportionally (largest remainders, deterministic). A
 
 from __future__ import annotations
 
+import filecmp
 import os
 import shutil
 import tempfile
@@ -185,7 +186,16 @@ def default_database_path() -> Path:
 
 
 def _matches_default_template(folder: Path) -> bool:
-    """Whether the database in `folder` is on the shipped default template (same vertices and triangles)."""
+    """Whether the database in `folder` is on the shipped default template. Its template files are compared with the
+    shipped ones byte for byte (milliseconds: this runs at every start of the app; a database saves its template
+    with the same writer); without shipped files (the template is then built), vertices and triangles are."""
+    from core.resources import resources_dir
+
+    shipped = resources_dir() / "templates" / "default"
+    names = ("template.json", "template.ply")
+    if all((shipped / name).is_file() for name in names):
+        return all((folder / "template" / name).is_file()
+                   and filecmp.cmp(shipped / name, folder / "template" / name, shallow=False) for name in names)
     try:
         cached = FaceDatabase.load(folder).template
     except (OmoteError, OSError, ValueError):
