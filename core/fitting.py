@@ -600,7 +600,8 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
 
     # 1. align: scan -> template frame (mm), the template scaled to the subject's size
     names = list(landmarks)
-    template_points = template.vertices[[template.landmarks[name] for name in names]]
+    landmark_ids = np.array([template.landmarks[name] for name in names])
+    template_points = template.vertices[landmark_ids]
     scan_points = np.stack([landmarks[name] for name in names])
     scale, rotation, translation = similarity_transform(scan_points, template_points)
     if options.unit is not None:
@@ -657,7 +658,6 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
             rim=surface.boundary[scan_faces].any(axis=1),
             starts=prior.starts if len(prior.starts) else None), 0.03, 0.05, preview(current))
         ids, targets = _line_targets(template, shape_fit.vertices, work_lines, work_landmarks)
-        landmark_ids = np.array([template.landmarks[name] for name in names])
         gaps = np.concatenate([np.linalg.norm(shape_fit.vertices[ids] - targets, axis=1),
                                np.linalg.norm(shape_fit.vertices[landmark_ids]
                                               - np.stack([work_landmarks[n] for n in names]), axis=1)])
@@ -678,7 +678,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     # the closed-mouth template) to follow an open mouth, the graph (split by the openings) can.
     clock = time.perf_counter()
     if len(names) >= 4 and np.linalg.matrix_rank(template_points - template_points.mean(axis=0), tol=1e-3) == 3:
-        current = ThinPlateWarp(current[[template.landmarks[n] for n in names]],
+        current = ThinPlateWarp(current[landmark_ids],
                                 np.stack([work_landmarks[n] for n in names]), options.warp_smoothing)(current)
     line_ids, line_targets = _line_targets(template, current, work_lines, work_landmarks)
     yield Progress(0.06, "warping along the feature lines", preview(current))
@@ -700,7 +700,6 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     g_matrix = sparse.diags([1.0, 1.0, 1.0, options.gamma])
     stiffness = sparse.kron(incidence, g_matrix).tocsr()
     stiffness_normal = (stiffness.T @ stiffness).tocsc()
-    landmark_ids = np.array([template.landmarks[name] for name in names])
     landmark_targets = (np.stack([work_landmarks[name] for name in names]) - centre) / extent
     landmark_rows = d_matrix[landmark_ids]
     sample_targets = (line_targets - centre) / extent
