@@ -30,6 +30,7 @@ import traceback
 from collections.abc import Callable
 from typing import Any
 
+import shiboken6
 from PySide6.QtCore import QObject, QRunnable, QThreadPool, QTimer, Signal, Slot
 from PySide6.QtWidgets import QApplication, QHBoxLayout, QLabel, QMessageBox, QProgressBar, QPushButton, QWidget
 
@@ -97,7 +98,12 @@ def collect_garbage_on_the_ui_thread() -> UiThreadGarbageCollector | None:
 
 
 def active_jobs() -> tuple["Job", ...]:
-    """The jobs that have started and not yet finished (tests wait for this to be empty)."""
+    """The jobs that have started and not yet finished (tests wait for this to be empty). A job whose QObject was
+    deleted with its parent (a closed panel) after its worker ended never receives its queued outcome: it is
+    forgotten here instead of counting as running for ever."""
+    for job in tuple(_ACTIVE):
+        if job._done_event.is_set() and not shiboken6.isValid(job):
+            _ACTIVE.discard(job)
     return tuple(_ACTIVE)
 
 

@@ -44,3 +44,17 @@ def test_cycles_are_collected_on_the_ui_thread_not_in_workers(qtbot):
     del ballast
     assert set(_Cycle.freed_in) == {threading.main_thread().name}
     assert collector.collections > 0
+
+
+def test_a_job_deleted_with_its_parent_before_its_outcome_arrives_is_not_active_for_ever(qtbot):
+    """The worker ends, then its panel is deleted before the queued outcome reaches the Job: the Job must not stay
+    in active_jobs() (every later wait for idle would time out)."""
+    import shiboken6
+    from PySide6.QtCore import QObject
+
+    parent = QObject()
+    job = run_job(parent, lambda: 1, show_progress=False)
+    assert job.wait(10)
+    shiboken6.delete(parent)  # deletes the Job's C++ object with it; its queued outcome is dropped
+    qtbot.wait(50)
+    assert job not in active_jobs()
