@@ -408,6 +408,65 @@ def _control_points(surface, to_scan, chain: np.ndarray, closed: bool, scale: fl
             for k in chosen]
 
 
+# what a detection gives the proposal: landmarks held exactly by the warp, and lines taken from the detected contours.
+# Measured on simulated raw scans (MediaPipe on shaded renders, frontal view): the eye corners, nose tip, glabella,
+# and lip midpoints come within ~1-5 mm; the chin (MediaPipe's lowest outline point, 16 mm from the template's chin),
+# the alae and the subnasale are left to the warp.
+DETECTED_CONSTRAINTS = PRIMARY_LANDMARKS + ("eye_inner_left", "eye_inner_right", "glabella", "upper_lip_mid",
+                                            "lower_lip_mid")
+DETECTED_LINES = ("eye_left", "eye_right", "mouth", "upper_lip", "lower_lip")
+
+
+def propose_from_detection_job(scan: Mesh, template: Template, detection, given: dict | None = None,
+                               model=None) -> Generator[Progress, None, Annotation]:
+    """Propose every line and landmark of `template` on `scan` from a :class:`core.landmarks.Detection`.
+
+    The detected landmarks of :data:`DETECTED_CONSTRAINTS`, with `given` positions (scan coordinates) replacing
+    them as hard constraints, drive :func:`propose_annotation`; the lines of :data:`DETECTED_LINES` are then the
+    detected contours themselves, projected onto the scan (a closed mouth's inner lip loop runs along the line where
+    the lips meet, both halves on it). The annotation's ``closed_openings`` are the detection's.
+    """
+    given = dict(given or {})
+    landmarks = {n: p for n, p in detection.landmarks().items() if n in DETECTED_CONSTRAINTS
+                 and n in template.landmarks}
+    landmarks.update(given)
+    annotation = yield from propose_annotation(scan, template, landmarks, model=model)
+    surface = surface_of(scan)
+    curves = detection.lines()
+    for name in DETECTED_LINES:
+        if name not in template.feature_lines:
+            continue
+        curve = curves[name]
+        if name in detection.closed and name == "mouth":
+            curve = _closed_loop(curve)
+        annotation = annotation.with_line(FeatureLineAnnotation(
+            name, tuple(surface.snap_many(curve)), template.feature_lines[name].closed))
+    for name in given:
+        annotation = annotation.with_landmark(name, surface.snap(given[name]))
+    return _with_closed(annotation, detection.closed)
+
+
+def _closed_loop(loop: np.ndarray) -> np.ndarray:
+    """A lip (or lid) loop from corner to corner over the top and back underneath, with both halves moved onto the
+    line where they meet (their mean): the contour of a closed opening."""
+    half = (len(loop) + 2) // 2  # corner, upper points..., corner; then the lower points in reverse
+    upper = loop[:half]
+    lower = np.concatenate([loop[:1], loop[half:][::-1], loop[half - 1:half]])
+    if len(lower) != len(upper):
+        return loop
+    seam = (upper + lower) / 2.0
+    return np.concatenate([seam, seam[1:-1][::-1]])
+
+
+def _with_closed(annotation: Annotation, closed) -> Annotation:
+    """`annotation` marked with its closed openings (when the annotation format knows them)."""
+    import dataclasses
+
+    if "closed_openings" in {f.name for f in dataclasses.fields(annotation)}:
+        return dataclasses.replace(annotation, closed_openings=tuple(closed))
+    return annotation
+
+
 def propose(scan: Mesh, template: Template, landmarks: dict[str, np.ndarray],
             base: Annotation | None = None, model="auto") -> Annotation:
     """:func:`propose_annotation` run to the end."""
@@ -422,47 +481,71 @@ def propose(scan: Mesh, template: Template, landmarks: dict[str, np.ndarray],
 def add_annotate_command(subparsers) -> None:
     from pathlib import Path
 
-    p = subparsers.add_parser("annotate", help="propose every feature line and landmark of a scan from 5 landmarks")
+    p = subparsers.add_parser("annotate", help="propose every feature line and landmark of a scan: detected "
+                                               "automatically, or from given landmarks")
     p.add_argument("scan", type=Path, help="scan mesh file (any pose and unit)")
-    p.add_argument("--landmarks", type=Path, required=True,
-                   help='JSON {"landmarks": {name: [x, y, z], ...}} in the scan\'s coordinates, holding at least '
-                        + ", ".join(PRIMARY_LANDMARKS) + " (a simulated scan's truth file is one)")
+    p.add_argument("--landmarks", type=Path,
+                   help='JSON {"landmarks": {name: [x, y, z], ...}} in the scan\'s coordinates (a simulated scan\'s '
+                        "truth file, or `omote landmarks` output, is one): hard constraints; the detection fills in "
+                        "the rest. Default: none (zero clicks: everything from the detection)")
+    p.add_argument("--no-detect", action="store_true",
+                   help="do not detect: propose from --landmarks alone (it must hold "
+                        + ", ".join(PRIMARY_LANDMARKS) + ")")
     p.add_argument("--out", type=Path, required=True, help="annotation JSON to write (Omote format)")
     p.add_argument("--template", default="default", help="template name or folder (default: default)")
-    p.add_argument("--model", default="auto", metavar="DB",
-                   help="shape prior: a database folder in the template's topology, 'none', or 'auto' (default: the "
-                        "demo database's prior for the default template, only if the demo database is already "
-                        "cached)")
+    p.add_argument("--model", default="none", metavar="DB",
+                   help="shape prior: 'none' (default, as for `omote fit`), a database folder in the template's "
+                        "topology, or 'auto' (the demo database's prior for the default template, if the demo "
+                        "database is cached)")
     p.set_defaults(handler=_annotate_command)
 
 
 def _annotate_command(args) -> int:
     import json
+    import sys
 
     from core.annotation import read_landmarks_json, save_annotation
-    from core.io import read_mesh
+    from core.cli import _run_job
+    from core.io import guess_unit, read_mesh
     from core.template import load_template
 
     template = load_template(args.template)
+    if args.no_detect and args.landmarks is None:
+        raise AnnotationError("--no-detect needs --landmarks (the five landmarks at least)")
+    landmarks = read_landmarks_json(args.landmarks) if args.landmarks is not None else {}
+    unknown = [n for n in landmarks if n not in template.landmarks]
+    if unknown:
+        raise AnnotationError(f"{args.landmarks}: {', '.join(unknown)}: not landmarks of template {template.name!r}")
     scan = read_mesh(args.scan)
     if scan.is_point_cloud:
         raise AnnotationError(f"{args.scan}: a point cloud; annotation needs a surface")
-    landmarks = read_landmarks_json(args.landmarks)
-    chosen = {n: p for n, p in landmarks.items() if n in PRIMARY_LANDMARKS}
-    missing = [n for n in PRIMARY_LANDMARKS if n not in chosen]
-    if missing:
-        raise AnnotationError(f"{args.landmarks}: missing the landmarks {', '.join(missing)}")
-    import sys
-
-    from core.progress import run
-
-    prior, used = run(shape_prior_from_option(args.model, template))
+    prior, used = _run_job(shape_prior_from_option(args.model, template))
     print(f"shape prior: {used}", file=sys.stderr)
-    annotation = propose(scan, template, chosen, model=prior)
-    annotation = Annotation(annotation.template_name, annotation.landmarks, annotation.lines, None, str(args.scan),
-                            annotation.scan_hash, annotation.n_scan_faces)
+    detection, unit_note = None, None
+    if not args.no_detect:
+        from core.landmarks import check_unit, detect_landmarks_job
+
+        detection = _run_job(detect_landmarks_job(scan))
+        unit_note = check_unit(detection, guess_unit(scan).unit)
+        if unit_note:
+            print(f"omote: warning: {unit_note}", file=sys.stderr)
+        annotation = _run_job(propose_from_detection_job(scan, template, detection, landmarks, model=prior))
+    else:
+        missing = [n for n in PRIMARY_LANDMARKS if n not in landmarks]
+        if missing:
+            raise AnnotationError(f"{args.landmarks}: missing the landmarks {', '.join(missing)}")
+        annotation = _run_job(propose_annotation(scan, template, landmarks, model=prior))
+    import dataclasses
+
+    annotation = dataclasses.replace(annotation, scan_id=None, scan_path=str(args.scan))
     save_annotation(args.out, annotation)
-    print(json.dumps({"out": str(args.out), "lines": {n: len(l) for n, l in annotation.lines.items()},
-                      "landmarks": len(annotation.landmarks),
-                      "ready_to_fit": annotation.ready_to_fit(template), "shape_prior": used}))
+    summary = {"out": str(args.out), "lines": {n: len(l) for n, l in annotation.lines.items()},
+               "landmarks": len(annotation.landmarks), "ready_to_fit": annotation.ready_to_fit(template),
+               "shape_prior": used, "detected": detection is not None}
+    if detection is not None:
+        summary.update(unit_from_face=detection.unit, unit_from_size=guess_unit(scan).unit,
+                       closed_openings=list(detection.closed))
+        if unit_note:
+            summary["unit_note"] = unit_note
+    print(json.dumps(summary))
     return 0

@@ -599,6 +599,7 @@ def _fit(args) -> int:
 
 
 from core.assist import add_annotate_command as _add_annotate  # noqa: E402
+from core.landmarks import add_landmarks_command as _add_landmarks  # noqa: E402
 
 COMMANDS: list[Callable] = [
     _add_demo,
@@ -608,6 +609,7 @@ COMMANDS: list[Callable] = [
     _add_synth_scan,
     _add_mesh,
     _add_clean,
+    _add_landmarks,
     _add_annotate,
     _add_fit,
     _add_db,

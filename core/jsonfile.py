@@ -22,3 +22,21 @@ def read_json(path: str | Path, what: str, error: type[Exception] = OmoteError):
         raise error(f"{path}: no such {what}") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as problem:
         raise error(f"{path}: not a readable {what} ({problem})") from None
+
+
+def write_json_atomic(path: str | Path, value, indent: int | None = 1) -> Path:
+    """Write `value` as JSON beside `path` and rename it into place (a crash never leaves half a file)."""
+    import os
+    import tempfile
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, staging = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(handle, "w", encoding="utf-8") as stream:
+            json.dump(value, stream, indent=indent, allow_nan=False)
+        os.replace(staging, path)
+    except BaseException:
+        Path(staging).unlink(missing_ok=True)
+        raise
+    return path
