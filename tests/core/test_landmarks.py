@@ -1,0 +1,190 @@
+"""Landmark detection (MediaPipe on rendered views of a scan) and the zero-click annotation built on it.
+
+The scans are Omote's own simulated raw scans (noise, spikes, holes, neck, hair, random pose) and the real scan in
+../shared; every number asserted was measured first (see each comment).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.cli import main
+from core.landmarks import (
+    LANDMARK_POINTS, LINE_POINTS, N_POINTS, DetectionError, check_unit, detect_landmarks, model_path,
+    unit_from_face,
+)
+from core.mesh import Mesh
+from core.synth import face, generate
+from core.synth.scan import UNIT_SCALE, ScanOptions, synthesize_scan
+from core.template import load_template
+
+FRAN_CUT = Path(__file__).resolve().parents[3] / "shared" / "data" / "scans" / "fran_cut.vtk"
+KEY_LANDMARKS = ("eye_outer_left", "eye_outer_right", "eye_inner_left", "eye_inner_right", "mouth_corner_left",
+                 "mouth_corner_right", "nose_tip")
+
+
+@pytest.fixture(scope="module")
+def template():
+    return load_template()
+
+
+def neutral_scan(template, seed: int, unit: str = "mm", posture: str = "neutral"):
+    rng = np.random.default_rng(seed)
+    identity = face.sample_identity(rng, "female" if seed % 2 else "male", "asian" if seed % 3 else "white")
+    vertices = generate.generate_face(identity, posture)
+    return synthesize_scan(vertices, template, seed=seed, unit=unit, options=ScanOptions(target_vertices=60_000))
+
+
+@pytest.fixture(scope="module")
+def scan_mm(template):
+    return neutral_scan(template, 101)
+
+
+@pytest.fixture(scope="module")
+def detection_mm(scan_mm):
+    return detect_landmarks(scan_mm.mesh)
+
+
+def test_the_model_ships_with_its_licence_and_notice():
+    folder = model_path().parent
+    assert model_path().is_file() and model_path().stat().st_size == 3_758_596
+    notice = (folder / "NOTICE").read_text()
+    assert "64184e229b263107bc2b804c6625db1341ff2bb731874b0bcc2fe6544e0bc9ff" in notice
+    assert "Apache License" in (folder / "LICENSE-Apache-2.0.txt").read_text()
+
+
+def test_the_table_names_every_template_landmark_and_line(template):
+    assert set(LANDMARK_POINTS) == set(template.landmarks)
+    assert set(LINE_POINTS) == set(template.feature_lines)
+    for specs in list(LANDMARK_POINTS.values()) + list(LINE_POINTS.values()):
+        ids = np.concatenate([np.atleast_1d(s) for s in specs])
+        assert ids.min() >= 0 and ids.max() < N_POINTS
+
+
+def test_detects_the_landmarks_of_a_simulated_raw_scan(scan_mm, detection_mm):
+    """A raw scan in a random pose (neck, hair, spikes, holes): the key landmarks within a few mm of the truth
+    (measured mean 2.5 mm, max 4.6 mm on this seed), the frame's z out of the face, the unit from the face."""
+    found = detection_mm.landmarks()
+    errors = {n: float(np.linalg.norm(found[n] - scan_mm.landmarks[n])) for n in KEY_LANDMARKS}
+    assert np.mean(list(errors.values())) < 4.0, errors
+    assert max(errors.values()) < 8.0, errors
+    assert detection_mm.unit == "mm" and 80 < detection_mm.eye_span < 110
+    nose_out = (scan_mm.landmarks["nose_tip"] - (scan_mm.landmarks["eye_outer_left"]
+                                                 + scan_mm.landmarks["eye_outer_right"]) / 2) @ detection_mm.frame[2]
+    assert nose_out > 10.0  # z points out of the face
+    assert detection_mm.found.mean() > 0.85
+    assert len(detection_mm.views) == 3 and detection_mm.views[0].pixels.shape == (N_POINTS, 2)
+
+
+@pytest.mark.parametrize("unit", ["cm", "m"])
+def test_the_unit_from_the_face_agrees_with_the_size_guess(template, detection_mm, unit):
+    from core.io import guess_unit
+
+    scan = neutral_scan(template, 101, unit=unit)
+    detection = detect_landmarks(scan.mesh, yaws_deg=(0.0,))
+    assert detection.unit == unit == guess_unit(scan.mesh).unit
+    assert check_unit(detection, unit) is None
+    assert detection.eye_span / UNIT_SCALE[unit] == pytest.approx(detection_mm.eye_span, rel=0.05)
+
+
+def test_a_unit_disagreement_is_said():
+    assert unit_from_face(0.092) == "m" and unit_from_face(9.2) == "cm" and unit_from_face(92.0) == "mm"
+    with pytest.raises(DetectionError):
+        unit_from_face(0.0)
+
+
+def test_no_face_is_a_clear_error():
+    import pyvista as pv
+
+    sphere = pv.Sphere(radius=90.0, theta_resolution=60, phi_resolution=60).triangulate()
+    mesh = Mesh(np.asarray(sphere.points, dtype=np.float64), np.asarray(sphere.faces).reshape(-1, 4)[:, 1:])
+    with pytest.raises(DetectionError, match="no face was found.*by hand"):
+        detect_landmarks(mesh)
+    with pytest.raises(DetectionError, match="point cloud"):
+        detect_landmarks(Mesh(mesh.vertices, np.zeros((0, 3), dtype=np.int64)))
+
+
+def test_input_mesh_is_not_modified(scan_mm):
+    before = scan_mm.mesh.vertices.copy()
+    detect_landmarks(scan_mm.mesh, yaws_deg=(0.0,))
+    assert np.array_equal(before, scan_mm.mesh.vertices)
+
+
+@pytest.mark.skipif(not FRAN_CUT.is_file(), reason=f"{FRAN_CUT} (VTK example data, ../shared) is absent")
+def test_detects_the_real_scan_closed_mouth_and_eyes():
+    """fran_cut: a real textured partial face in metres, wound inwards (its mean normal points into the head: the
+    first view sees the hollow back, mirrored, and is rejected). Measured: eye span 93 mm, 473 of 478 points on the
+    surface; the nose tip is the face's most protruding point."""
+    from core.io import read_mesh
+
+    scan = read_mesh(FRAN_CUT)
+    detection = detect_landmarks(scan)
+    assert detection.unit == "m" and 85 < detection.eye_span * 1000 < 105
+    assert detection.found.mean() > 0.9
+    assert "mouth" in detection.closed and {"eye_left", "eye_right"} <= set(detection.closed)
+    landmarks = detection.landmarks()
+    centre = (landmarks["eye_outer_left"] + landmarks["eye_outer_right"] + landmarks["mouth_corner_left"]
+              + landmarks["mouth_corner_right"]) / 4
+    near = scan.vertices[np.linalg.norm(scan.vertices - landmarks["nose_tip"], axis=1) < 0.015]
+    heights = (near - centre) @ detection.frame[2]
+    assert (landmarks["nose_tip"] - centre) @ detection.frame[2] > heights.max() - 0.003  # within 3 mm of the top
+    hand = json.loads((Path(__file__).resolve().parents[1] / "data" / "real_scan_hand_landmarks.json").read_text())
+    for name in ("eye_outer_left", "eye_outer_right", "mouth_corner_left", "mouth_corner_right"):
+        assert np.linalg.norm(landmarks[name] - hand["landmarks"][name]) < 0.016  # our rough clicks: 4-14 mm off
+
+
+def test_cli_landmarks_and_zero_click_annotate(template, scan_mm, tmp_path, capfd):
+    from core.annotation import load_annotation
+    from core.io import write_mesh
+
+    scan_file = write_mesh(tmp_path / "scan.ply", scan_mm.mesh)
+    assert main(["landmarks", str(scan_file), "--out", str(tmp_path / "l.json"), "--views",
+                 str(tmp_path / "views")]) == 0
+    spec = json.loads((tmp_path / "l.json").read_text())
+    assert set(spec["landmarks"]) == set(template.landmarks) and len(spec["mediapipe_points"]) == N_POINTS
+    assert spec["unit"] == "mm" and sorted(p.name for p in (tmp_path / "views").iterdir())[0] == "view0.png"
+    assert main(["annotate", str(scan_file), "--out", str(tmp_path / "a.json")]) == 0
+    out, err = capfd.readouterr()
+    assert "INFO" not in err and "W0000" not in err  # MediaPipe's native log stays quiet
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["ready_to_fit"] and summary["detected"] and summary["shape_prior"] == "none"
+    annotation = load_annotation(tmp_path / "a.json", template)
+    assert annotation.ready_to_fit(template)
+    # the detected landmarks feed `annotate --landmarks` (the given points are kept as hard constraints)
+    assert main(["annotate", str(scan_file), "--landmarks", str(tmp_path / "l.json"), "--out",
+                 str(tmp_path / "b.json")]) == 0
+    given = load_annotation(tmp_path / "b.json", template)
+    for name in ("nose_tip", "chin"):
+        assert np.linalg.norm(given.landmarks[name].position - np.array(spec["landmarks"][name])) < 1.0
+
+
+def test_cli_annotate_without_a_face_says_what_to_do(tmp_path, capsys):
+    import pyvista as pv
+
+    from core.io import write_mesh
+
+    sphere = pv.Sphere(radius=90.0).triangulate()
+    path = write_mesh(tmp_path / "ball.ply", Mesh(np.asarray(sphere.points, float),
+                                                  np.asarray(sphere.faces).reshape(-1, 4)[:, 1:]))
+    assert main(["annotate", str(path), "--out", str(tmp_path / "a.json")]) == 2
+    assert "place the five landmarks by hand" in capsys.readouterr().err
+    assert not (tmp_path / "a.json").exists()
+
+
+def test_nothing_is_printed_at_interpreter_exit(scan_mm, tmp_path):
+    """MediaPipe's landmarker raises in __del__ at exit when left open; ours is closed explicitly."""
+    from core.io import write_mesh
+
+    path = write_mesh(tmp_path / "scan.ply", scan_mm.mesh)
+    code = ("import sys; from core.io import read_mesh; from core.landmarks import detect_landmarks; "
+            f"detect_landmarks(read_mesh({str(path)!r}), yaws_deg=(0.0,)); print('done')")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          cwd=Path(__file__).resolve().parents[2])
+    assert done.returncode == 0 and done.stdout.strip() == "done"
+    assert done.stderr.strip() == "", done.stderr[-2000:]
