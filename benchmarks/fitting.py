@@ -55,6 +55,32 @@ def make_scan(template, seed):
     return posture, synthesize_scan(vertices, template, seed=seed, unit=("mm", "cm", "m")[seed % 3])
 
 
+KEY_LANDMARKS = ("eye_outer_left", "eye_outer_right", "eye_inner_left", "eye_inner_right", "mouth_corner_left",
+                 "mouth_corner_right", "nose_tip")
+
+
+def user_annotation(scan, template, annotator, model=None):
+    """What a user's path gives: `detected` (zero clicks: `omote annotate SCAN`) or `five` (the five primary truth
+    landmarks given, the detection filling the rest: `omote annotate SCAN --landmarks L`), the proposal unreviewed.
+    Returns (landmarks, lines, key landmark errors in mm, detect + annotate seconds, closed openings)."""
+    from core.annotation import curves
+    from core.assist import propose_from_detection_job
+    from core.landmarks import detect_landmarks
+    from core.progress import run
+    from core.template import PRIMARY_LANDMARKS
+
+    start = time.perf_counter()
+    detection = detect_landmarks(scan.mesh)
+    given = {n: scan.landmarks[n] for n in PRIMARY_LANDMARKS} if annotator == "five" else {}
+    proposal = run(propose_from_detection_job(scan.mesh, template, detection, given, model=model))
+    elapsed = time.perf_counter() - start
+    scale = UNIT_SCALE[scan.unit]
+    found = detection.landmarks()
+    errors = [float(np.linalg.norm(found[n] - scan.landmarks[n]) / scale) for n in KEY_LANDMARKS]
+    landmarks = {name: point.position for name, point in proposal.landmarks.items()}
+    return landmarks, curves(scan.mesh, proposal, template), errors, elapsed, detection.closed
+
+
 def perfect_annotation(scan, template):
     return ({n: scan.landmarks[n] for n in template.landmarks},
             {n: scan.truth_vertices[line.vertex_array()] for n, line in template.feature_lines.items()})
@@ -111,12 +137,22 @@ def prior_column(report):
     return f"{residual:4.1f}{'x' if report.get('shape_prior_note') else ' '}"
 
 
-def fit_scans(template, scans, trimesh_count, model=None):
+def fit_scans(template, scans, trimesh_count, model=None, annotator="perfect"):
     near = near_annotation(template)
     rows = []
     header()
     for k, (seed, posture, scan) in enumerate(scans):
-        landmarks, lines = perfect_annotation(scan, template)
+        extra = {}
+        if annotator == "perfect":
+            landmarks, lines = perfect_annotation(scan, template)
+        else:
+            try:
+                landmarks, lines, key_errors, detect_time, closed = user_annotation(scan, template, annotator, model)
+            except Exception as error:  # noqa: BLE001 - a scan the detection cannot read counts as a failure
+                print(f"{seed:4d} {posture:12} {scan.unit:4} detection/annotation FAILED: {error}", flush=True)
+                rows.append(dict(seed=seed, posture=posture, failed=True))
+                continue
+            extra = dict(landmark_mean=float(np.mean(key_errors)), detect_time=detect_time)
         start = time.perf_counter()
         result = fit(scan.mesh, template, landmarks, lines, model=model)
         elapsed = time.perf_counter() - start
@@ -124,10 +160,12 @@ def fit_scans(template, scans, trimesh_count, model=None):
         truth_mm = scan.truth_vertices @ transform[:3, :3].T + transform[:3, 3]
         row = dict(seed=seed, posture=posture, surf=result.report["surface_distance_mean_mm"], time=elapsed,
                    errors=np.linalg.norm((result.vertices - truth_mm)[template.region("face")], axis=1),
-                   **score(template, result.vertices, truth_mm, near))
+                   **score(template, result.vertices, truth_mm, near), **extra)
         line = (f"{seed:4d} {posture:12} {scan.unit:4} {scan.mesh.n_vertices:7d} {row['mean']:5.2f} {row['p95']:5.2f}"
                 f" {row['normal']:5.2f} {row['tangential']:5.2f} {row['near']:5.2f} {row['far']:5.2f}"
                 f" {row['surf']:5.3f} {elapsed:5.2f} {prior_column(result.report)}")
+        if extra:
+            line += f" | landmarks {extra['landmark_mean']:5.2f} mm, detect+annotate {extra['detect_time']:5.2f} s"
         if k < trimesh_count:
             deformed, trimesh_time = run_trimesh(template, scan, result, landmarks)
             theirs = score(template, deformed, truth_mm, near)
@@ -140,6 +178,13 @@ def fit_scans(template, scans, trimesh_count, model=None):
 
 
 def summarise(rows):
+    failed = [r for r in rows if r.get("failed")]
+    rows = [r for r in rows if not r.get("failed")]
+    if failed:
+        print(f"\n{len(failed)} scan(s) FAILED detection or annotation (seeds "
+              f"{', '.join(str(r['seed']) for r in failed)}): not in the figures below")
+    if not rows:
+        return
     print(f"\nper posture (mean over its scans): {'n':>2} {'mean':>5} {'p95':>5} {'tang':>5} {'near':>5} {'far':>5} "
           f"{'surf':>5}")
     for posture in dict.fromkeys(r["posture"] for r in rows):
@@ -155,6 +200,11 @@ def summarise(rows):
           f"surface distance mean {np.mean([r['surf'] for r in rows]):.3f} mm (target <= 0.3); time per fit "
           f"{np.mean([r['time'] for r in rows]):.2f} s (median {np.median([r['time'] for r in rows]):.2f}, "
           f"max {np.max([r['time'] for r in rows]):.2f})")
+    if any("landmark_mean" in r for r in rows):
+        print(f"detected key landmarks (eye corners, mouth corners, nose tip): mean error "
+              f"{np.mean([r['landmark_mean'] for r in rows]):.2f} mm (target <= 2); detect + annotate "
+              f"{np.mean([r['detect_time'] for r in rows]):.2f} s per scan, detect + annotate + fit "
+              f"{np.mean([r['detect_time'] + r['time'] for r in rows]):.2f} s (target <= 15)")
     compared = [r for r in rows if "t_time" in r]
     if compared:
         ours = np.mean([r["time"] for r in compared])
@@ -204,6 +254,13 @@ def main() -> None:
                                                                            "(other than the scanned ones)")
     parser.add_argument("--model", default="both", help="shape prior: both (default), auto, none, or a database "
                                                         "folder (it must not hold the scanned subjects)")
+    parser.add_argument("--annotator", choices=("perfect", "detected", "five"), default="perfect",
+                        help="perfect: the truth landmarks and lines (default); detected: zero clicks (MediaPipe "
+                             "detection and the proposal, unreviewed); five: the five primary truth landmarks given, "
+                             "the detection filling the rest")
+    parser.add_argument("--first-seed", type=int, default=1,
+                        help="the scans' seeds are FIRST..FIRST+SCANS-1 (the zero-click figures use 201: seeds no "
+                             "test uses)")
     args = parser.parse_args()
     template = load_template()
     prior = None
@@ -229,12 +286,13 @@ def main() -> None:
     else:
         print("shape prior: none")
     print(f"load: {os.getloadavg()[0]:.1f} (1 min average) on {os.cpu_count()} cores")
-    scans = [(seed, *make_scan(template, seed)) for seed in range(1, args.scans + 1)]
+    print(f"annotator: {args.annotator}")
+    scans = [(seed, *make_scan(template, seed)) for seed in range(args.first_seed, args.first_seed + args.scans)]
     print(f"default template: {template.n_vertices} vertices")
     runs = [None] if prior is None else [None, prior] if args.model == "both" else [prior]
     for model in runs:
         print(f"\n== {'without a shape prior' if model is None else 'with the shape prior'} ==")
-        fit_scans(template, scans, args.trimesh if model is runs[-1] else 0, model)
+        fit_scans(template, scans, args.trimesh if model is runs[-1] else 0, model, args.annotator)
     if args.ict:
         ict_template, ict, ict_prior = ict_scans(args.ict, 0 if args.model == "none" else args.ict_prior_subjects)
         if ict:

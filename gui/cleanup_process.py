@@ -1,4 +1,5 @@
-"""One child process for pymeshlab work started from the GUI (cleanup pipelines, Poisson reconstruction).
+"""One child process for pymeshlab and MediaPipe work started from the GUI (cleanup pipelines, Poisson
+reconstruction, landmark detection).
 
 pymeshlab never runs in a thread of the GUI process: there it corrupted the heap (segfaults inside
 ``meshing_remove_duplicate_vertices``, aborts in malloc after a screened Poisson reconstruction) although the same
@@ -30,6 +31,20 @@ def _child_init(queue) -> None:
 
 def child_clean(mesh, pipeline: Pipeline):
     job = run_pipeline(mesh, pipeline)
+    while True:
+        try:
+            report = next(job)
+        except StopIteration as stop:
+            return stop.value
+        _CHILD_QUEUE.put((report.fraction, report.message))
+
+
+def child_detect(mesh):
+    """Landmark detection (MediaPipe imports OpenCV, whose wheel brings its own Qt plugins: never in the GUI
+    process). The views' images come back for display; MediaPipe's native log stays in the child."""
+    from core.landmarks import detect_landmarks_job
+
+    job = detect_landmarks_job(mesh)
     while True:
         try:
             report = next(job)

@@ -184,6 +184,9 @@ class AnnotatePanel(Panel):
         layout.addWidget(self.ready_label)
         grid = QGridLayout()
         self.open_button = QPushButton("Open Scan…")
+        self.detect_button = QPushButton("Detect (zero clicks)")
+        self.detect_button.setToolTip("Find the face automatically (MediaPipe on rendered views) and propose every "
+                                      "line and landmark; landmarks you placed are kept")
         self.propose_button = QPushButton("Propose from 5 landmarks")
         self.propose_button.setToolTip("Place " + ", ".join(PRIMARY_LANDMARKS) + "; Omote proposes the rest")
         self.mirror_button = QPushButton("Mirror to other side (M)")
@@ -191,8 +194,8 @@ class AnnotatePanel(Panel):
         self.clear_button = QPushButton("Clear item")
         self.import_button = QPushButton("Import…")
         self.export_button = QPushButton("Export…")
-        for k, button in enumerate((self.open_button, self.propose_button, self.mirror_button, self.delete_button,
-                                    self.clear_button, self.import_button, self.export_button)):
+        for k, button in enumerate((self.open_button, self.detect_button, self.propose_button, self.mirror_button,
+                                    self.delete_button, self.clear_button, self.import_button, self.export_button)):
             grid.addWidget(button, k // 2, k % 2)
         layout.addLayout(grid)
         hint = QLabel("Click: add point · Shift+click: insert · drag a point: slide it · N/P: next/previous · "
@@ -202,6 +205,7 @@ class AnnotatePanel(Panel):
         layout.addWidget(hint)
         self.open_button.clicked.connect(self._open_scan_dialog)
         self.propose_button.clicked.connect(self.propose)
+        self.detect_button.clicked.connect(self.detect)
         self.mirror_button.clicked.connect(self.mirror_current)
         self.delete_button.clicked.connect(self.delete_point)
         self.clear_button.clicked.connect(self.clear_current)
@@ -281,6 +285,7 @@ class AnnotatePanel(Panel):
         closest-point index is built now (else when the view needs it, in a worker)."""
         self.scan = mesh
         self.scan_path = path
+        self.detection = None
         if build_index:
             surface_of(mesh)
         self._workspace_scan_id = None
@@ -475,6 +480,50 @@ class AnnotatePanel(Panel):
 
         self._job = run_job(self, lambda: propose_annotation(scan, template, landmarks, annotation), done,
                             description="proposing feature lines")
+
+    def detect(self) -> None:
+        """Zero-click annotation: landmark detection (in the child process), then the proposal from it (in a
+        worker); landmarks already placed are hard constraints. The result is one undo step; the detected points
+        are drawn until the next scan."""
+        from core.assist import propose_from_detection_job
+        from gui.cleanup_process import child_detect, in_child
+
+        annotation = self.state.annotation
+        if annotation is None or self.scan is None:
+            return
+        scan, template = self.scan, self.template
+        given = {n: p.position for n, p in annotation.landmarks.items()}
+
+        def job():
+            detection = yield from in_child(child_detect, (scan,), "detecting landmarks", span=(0.0, 0.6))
+            result = yield from propose_from_detection_job(scan, template, detection, given)
+            return detection, result
+
+        def done(outcome) -> None:
+            detection, result = outcome
+            if self.state.annotation is not annotation:
+                return
+            self.detection = detection
+            closed = ", ".join(detection.closed) or "none"
+            self.push(result, "detect landmarks and propose every line")
+            message = (f"detected {int(detection.found.sum())} of {len(detection.found)} face points; closed: "
+                       f"{closed}; unit from the face: {detection.unit}")
+            self.document.status_message.emit(message)
+            self._draw_detection()
+
+        self._job = run_job(self, job, done, description="detecting landmarks")
+
+    def _draw_detection(self) -> None:
+        if not self._scene_current():
+            return
+        plotter = self.scan_view.plotter
+        plotter.remove_actor("detection", render=False)
+        detection = getattr(self, "detection", None)
+        if detection is not None:
+            points = detection.points[np.isfinite(detection.points).all(axis=1)]
+            plotter.add_mesh(pv.PolyData(points), color="#19a974", point_size=4, render_points_as_spheres=True,
+                             name="detection", pickable=False, reset_camera=False, render=False)
+        plotter.render()
 
     def select_item(self, name: str) -> None:
         self.state.set_current(name)

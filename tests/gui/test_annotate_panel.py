@@ -196,3 +196,20 @@ def test_reload_from_autosave_after_a_crash(qtbot, main_window, simulated, tmp_p
         assert reopened.annotation.line("eye_left").closed and not reopened.annotation.line("nose_bridge").closed
     finally:
         second.close()
+
+
+def test_detect_annotates_with_zero_clicks_in_one_undo_step(qtbot, main_window, simulated):
+    """Detect: MediaPipe in the child process, the proposal in a worker; every line and landmark placed, the
+    detected points drawn, one undo step that undo removes."""
+    scan, template = simulated
+    panel = _panel(qtbot, main_window, scan)
+    count = main_window.document.undo_stack.count()
+    panel.detect_button.click()
+    qtbot.waitUntil(lambda: main_window.document.undo_stack.count() == count + 1, timeout=180_000)
+    assert panel.annotation.ready_to_fit(template)
+    found = panel.annotation.landmarks["nose_tip"].position
+    assert np.linalg.norm(found - scan.landmarks["nose_tip"]) < 6.0  # measured ~2 mm on simulated scans
+    assert panel.detection is not None and panel.detection.found.mean() > 0.8
+    assert "detection" in panel.scan_view.plotter.actors
+    main_window.document.undo_stack.undo()
+    assert not panel.annotation.ready_to_fit(template)
