@@ -22,7 +22,7 @@ all the chin of an open mouth, which nearest-surface matching cannot slide down.
 :class:`~core.pca.ShapeModel` of faces in all nine postures plus each posture's mean coefficients as starting
 points), :func:`core.alignment.fit_shape_model` first fits similarity pose + coefficients to the landmarks and the
 scan surface (robust point-to-plane, Mahalanobis prior, the best of the posture starts); the warp of step 2 then
-starts from that fitted face instead of the template. ``model="auto"`` (the default) uses the demo database's
+starts from that fitted face instead of the template. ``model="auto"`` uses the demo database's
 prior for the default template when the demo database is already in the user cache (it is never generated here):
 building it once costs about 20 s (a Gram matrix of 1683 shapes) and it is then cached as
 ``cache_dir()/models/assist-prior-default-v1-k60.npz`` (19 MB, loads in well under a second); the fit itself costs
@@ -291,13 +291,13 @@ class _FacePart:
 
 
 def propose_annotation(scan: Mesh, template: Template, landmarks: dict[str, np.ndarray],
-                       base: Annotation | None = None, model="auto") -> Generator[Progress, None, Annotation]:
+                       base: Annotation | None = None, model=None) -> Generator[Progress, None, Annotation]:
     """Propose every line and landmark of `template` on `scan` from landmark positions (scan coordinates).
 
     scan : the scan mesh (any unit and pose). landmarks : name -> (3,) position; must hold the five primary
     landmarks. base : an annotation to fill (its lines are replaced); default an empty one.
-    model : the shape prior (see the module docstring): "auto" (the cached demo prior for the default template,
-        else none), None (no prior), a :class:`ShapePrior`, a :class:`~core.pca.ShapeModel` (mean start only) or
+    model : the shape prior (see the module docstring): None (the default: no prior), "auto" (the cached demo
+        prior for the default template, else none), a :class:`ShapePrior`, a :class:`~core.pca.ShapeModel` (mean start only) or
         a FaceDatabase in the template's topology (its prior is built, ~0.1 s per shape).
     """
     missing = [n for n in PRIMARY_LANDMARKS if n not in landmarks]
@@ -427,12 +427,16 @@ def propose_from_detection_job(scan: Mesh, template: Template, detection, given:
     the lips meet, both halves on it). The annotation's ``closed_openings`` are the detection's.
     """
     given = dict(given or {})
-    landmarks = {n: p for n, p in detection.landmarks().items() if n in DETECTED_CONSTRAINTS
-                 and n in template.landmarks}
+    detected = detection.landmarks()
+    curves = detection.lines()
+    yield Progress(0.0, "matching the scan's openings to the detected eyes and mouth")
+    for name, (loop, corners) in scan_openings(scan, detection).items():
+        curves[name] = loop
+        detected.update(corners)
+    landmarks = {n: p for n, p in detected.items() if n in DETECTED_CONSTRAINTS and n in template.landmarks}
     landmarks.update(given)
     annotation = yield from propose_annotation(scan, template, landmarks, model=model)
     surface = surface_of(scan)
-    curves = detection.lines()
     for name in DETECTED_LINES:
         if name not in template.feature_lines:
             continue
@@ -444,6 +448,72 @@ def propose_from_detection_job(scan: Mesh, template: Template, detection, given:
     for name in given:
         annotation = annotation.with_landmark(name, surface.snap(given[name]))
     return _with_closed(annotation, detection.closed)
+
+
+OPENING_CORNERS = {"eye_left": ("eye_inner_left", "eye_outer_left"), "eye_right": ("eye_outer_right", "eye_inner_right"),
+                   "mouth": ("mouth_corner_right", "mouth_corner_left")}
+"""Each opening's corner landmarks, at its extremes along the face's x (to the subject's left): (lower x, higher x)."""
+
+
+def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str, np.ndarray]]]:
+    """The scan's own openings that match the detected eyes and mouth: name -> (ordered boundary loop (k, 3),
+    corner landmarks).
+
+    A range scan often has a hole where the eye or the open mouth is (and the template's eye and inner-lip lines
+    are exactly its hole rims). A boundary loop of the scan matches an opening when its centre lies within half the
+    detected contour's width of the contour's centre, its width along the face's x is 0.6-1.6 times the contour's,
+    the detected contour lies on average within a fifth of that width of it and no part of the loop lies farther
+    than that from the contour (a rim that runs off into a scan's dropout is another hole). The matched loop (ordered
+    around its centre in the face's plane) replaces the detected contour, its extremes along x the corners: the
+    scan's edge is where the opening is, a detector's points are an estimate of it. Closed openings are left alone.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    faces = scan.faces
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    keys = edges[:, 0] * np.int64(scan.n_vertices) + edges[:, 1]
+    unique, counts = np.unique(keys, return_counts=True)
+    single = unique[counts == 1]
+    boundary = np.stack([single // scan.n_vertices, single % scan.n_vertices], axis=1)
+    if len(boundary) == 0:
+        return {}
+    graph = coo_matrix((np.ones(len(boundary)), (boundary[:, 0], boundary[:, 1])),
+                       shape=(scan.n_vertices, scan.n_vertices))
+    _, labels = connected_components(graph, directed=False)
+    on_boundary = np.unique(boundary.ravel())
+    loops = {}
+    for label in np.unique(labels[on_boundary]):
+        members = on_boundary[labels[on_boundary] == label]
+        if len(members) >= 8:
+            loops[label] = scan.vertices[members]
+    x_axis, y_axis, _ = detection.frame
+    found = {}
+    for name, contour in detection.lines().items():
+        if name not in OPENING_CORNERS or name in detection.closed:
+            continue
+        width = float(np.ptp(contour @ x_axis))
+        centre = contour.mean(axis=0)
+        best, best_gap = None, np.inf
+        for points in loops.values():
+            loop_width = float(np.ptp(points @ x_axis))
+            if np.linalg.norm(points.mean(axis=0) - centre) > 0.5 * width or not 0.6 < loop_width / width < 1.6:
+                continue
+            gap = float(cKDTree(points).query(contour)[0].mean())
+            dense = np.concatenate([np.linspace(a, b, 8) for a, b in zip(contour, np.roll(contour, -1, axis=0))])
+            stray = float(np.percentile(cKDTree(dense).query(points)[0], 98))  # no part of the loop far off it
+            if gap < 0.2 * width and stray < 0.2 * width and gap < best_gap:
+                near = cKDTree(dense).query(points)[0] < 0.1 * width  # the rim itself, not a stray vertex by it
+                best, best_gap = points[near], gap
+        if best is None:
+            continue
+        relative = best - best.mean(axis=0)
+        order = np.argsort(np.arctan2(relative @ y_axis, relative @ x_axis))
+        ordered = best[order]
+        low, high = OPENING_CORNERS[name]
+        found[name] = (ordered, {low: best[np.argmin(best @ x_axis)], high: best[np.argmax(best @ x_axis)]})
+    return found
 
 
 def _closed_loop(loop: np.ndarray) -> np.ndarray:
@@ -468,7 +538,7 @@ def _with_closed(annotation: Annotation, closed) -> Annotation:
 
 
 def propose(scan: Mesh, template: Template, landmarks: dict[str, np.ndarray],
-            base: Annotation | None = None, model="auto") -> Annotation:
+            base: Annotation | None = None, model=None) -> Annotation:
     """:func:`propose_annotation` run to the end."""
     from core.progress import run
 

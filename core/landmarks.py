@@ -457,10 +457,25 @@ def _cast(view: View, pixels: np.ndarray, surface: _Surface, orientation: float)
     directions = view.rays(pixels[hit])
     cosines = -orientation * np.einsum("ij,ij->i", surface.surface.face_normals[faces], directions)
     good = (distances < surface.tolerance) & (cosines > 0.0)
+    good &= ~_behind_neighbours(view, pixels[hit], estimates[hit])
     rows = np.flatnonzero(hit)[good]
     positions[rows] = closest[good]
     facing[rows] = cosines[good]
     return positions, facing
+
+
+def _behind_neighbours(view: View, pixels: np.ndarray, positions: np.ndarray) -> np.ndarray:
+    """(k,) bool: points whose ray passed the face's outline and hit something far behind it (the neck under the
+    chin, a shoulder beside the cheek): deeper than their 2D neighbours by more than a fifth of the face's size."""
+    if len(pixels) < 8:
+        return np.zeros(len(pixels), dtype=bool)
+    from scipy.spatial import cKDTree
+
+    depths = (positions - view.position) @ view.forward
+    _, neighbours = cKDTree(pixels).query(pixels, k=8)
+    reference = np.median(depths[neighbours[:, 1:]], axis=1)
+    size = float(np.linalg.norm(np.ptp(positions, axis=0)))
+    return depths - reference > 0.2 * size
 
 
 def _orientation(view: View, pixels: np.ndarray, surface: _Surface) -> float:
@@ -525,11 +540,13 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
             for k, yaw in enumerate(yaws_deg):
                 yield Progress(0.3 + 0.6 * k / len(yaws_deg), f"detecting landmarks (view {k + 1}/{len(yaws_deg)})")
                 view = renderer.render(*_face_camera(frame, face_centre, height, yaw))
-                faces = landmarker.detect(view.image)
-                if not faces:
+                pixels = _detect_anywhere(view.image, landmarker)
+                if pixels is None and k == 0:  # the close-up lost the face: keep the view it was found in
+                    view, pixels = first[1], first[1].pixels
+                if pixels is None:
                     views.append(view)
                     continue
-                view = view.with_pixels(_largest(faces)[:, :2])
+                view = view.with_pixels(pixels)
                 views.append(view)
                 positions, facing = _cast(view, view.pixels, surface, orientation)
                 if k > 0 and not _agrees(positions, facing, best, best_facing, points):
@@ -538,9 +555,6 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                 best[better] = positions[better]
                 best_facing[better] = facing[better]
                 view_of[better] = k
-        if views[0].pixels is None:
-            raise DetectionError("the face was found from afar but not from its front; place the five landmarks "
-                                 "by hand")
         yield Progress(0.92, "placing the points over openings")
         found = np.isfinite(best).all(axis=1)
         points = _fill_openings(best, views[0], surface)
@@ -571,10 +585,10 @@ def _whole_camera(mesh: Mesh, extent: float, towards: np.ndarray, up: np.ndarray
 def _face_in(view: View, landmarker: FaceLandmarker, surface: "_Surface"):
     """A face seen in `view`: None (no face), (None, ...) (a mirrored face: the surface's back), or
     (frame, view with its pixels, surface points, winding orientation)."""
-    faces = landmarker.detect(view.image)
-    if not faces or not _plausible(view.image, _largest(faces)):
+    pixels = _detect_anywhere(view.image, landmarker)
+    if pixels is None:
         return None
-    view = view.with_pixels(_largest(faces)[:, :2])
+    view = view.with_pixels(pixels)
     orientation = _orientation(view, view.pixels, surface)
     points, _ = _cast(view, view.pixels, surface, orientation)
     points = _fill_openings(points, view, surface)
@@ -584,6 +598,34 @@ def _face_in(view: View, landmarker: FaceLandmarker, surface: "_Surface"):
     if frame[2] @ view.forward >= 0:  # the face looks away from the camera: seen from behind, mirrored
         return (None, view, points, orientation)
     return (frame, view, points, orientation)
+
+
+def _detect_anywhere(image: np.ndarray, landmarker: FaceLandmarker) -> np.ndarray | None:
+    """MediaPipe's points (478, 2) of a plausible face in `image` (pixels), or None. A face that fills little of
+    the view (a head on shoulders, seen whole) is found in enlarged crops: halves, then thirds of the image, each
+    where the scan covers enough of it."""
+    faces = landmarker.detect(image)
+    if faces and _plausible(image, _largest(faces)):
+        return _largest(faces)[:, :2]
+    from PIL import Image
+
+    height, width = image.shape[:2]
+    background = np.asarray(BACKGROUND_RGB) * 255.0
+    covered = np.abs(image.astype(np.float64) - background).max(axis=2) > 8
+    for parts in (2, 3):
+        size = int(round(min(height, width) / parts))
+        step = size // 2
+        for top in range(0, height - size + 1, step):
+            for left in range(0, width - size + 1, step):
+                if covered[top:top + size, left:left + size].mean() < 0.25:
+                    continue
+                crop = np.asarray(Image.fromarray(image[top:top + size, left:left + size]).resize(
+                    (width, height), Image.Resampling.BICUBIC))
+                faces = landmarker.detect(crop)
+                if faces and _plausible(crop, _largest(faces)):
+                    points = _largest(faces)[:, :2] * (size / np.array([width, height]))
+                    return points + np.array([left, top])
+    return None
 
 
 def _agrees(positions, facing, best, best_facing, first_points) -> bool:

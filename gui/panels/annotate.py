@@ -523,6 +523,12 @@ class AnnotatePanel(Panel):
             points = detection.points[np.isfinite(detection.points).all(axis=1)]
             plotter.add_mesh(pv.PolyData(points), color="#19a974", point_size=4, render_points_as_spheres=True,
                              name="detection", pickable=False, reset_camera=False, render=False)
+            front = detection.views[0]  # look at the face from the front, as the detection saw it
+            plotter.camera.position = tuple(front.position)
+            plotter.camera.focal_point = tuple(front.focal_point)
+            plotter.camera.up = tuple(front.up)
+            plotter.camera.view_angle = front.view_angle_deg
+            plotter.reset_camera_clipping_range()
         plotter.render()
 
     def select_item(self, name: str) -> None:
