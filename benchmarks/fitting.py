@@ -282,7 +282,8 @@ def main() -> None:
             print("shape prior: none available (the demo database is not in the user cache)")
         else:
             print(f"shape prior: {prior.source} -- {source}, {prior.model.n_components} components; HELD OUT: the "
-                  f"scanned subjects are drawn from default_rng(seed), seed 1..{args.scans}, none is in the prior")
+                  f"scanned subjects are drawn from default_rng(seed), seed {args.first_seed}.."
+                  f"{args.first_seed + args.scans - 1}, none is in the prior")
     else:
         print("shape prior: none")
     print(f"load: {os.getloadavg()[0]:.1f} (1 min average) on {os.cpu_count()} cores")

@@ -433,6 +433,7 @@ def propose_from_detection_job(scan: Mesh, template: Template, detection, given:
     for name, (loop, corners) in scan_openings(scan, detection).items():
         curves[name] = loop
         detected.update(corners)
+    detected["nose_tip"] = nose_tip_on_scan(scan, detection)
     landmarks = {n: p for n, p in detected.items() if n in DETECTED_CONSTRAINTS and n in template.landmarks}
     landmarks.update(given)
     annotation = yield from propose_annotation(scan, template, landmarks, model=model)
@@ -514,6 +515,27 @@ def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str
         low, high = OPENING_CORNERS[name]
         found[name] = (ordered, {low: best[np.argmin(best @ x_axis)], high: best[np.argmax(best @ x_axis)]})
     return found
+
+
+NOSE_SEARCH = 0.15  # of the eye span: the radius around the detected nose tip searched for the pronasale
+NOSE_TOP = 25  # scan vertices averaged at the top (a spike is a few vertices)
+
+
+def nose_tip_on_scan(scan: Mesh, detection) -> np.ndarray:
+    """The pronasale: the scan's most protruding point (along the face's z) near the detected nose tip.
+
+    MediaPipe's point 4 lies within a few mm of the tip; the tip itself is a geometric fact of the surface. The
+    median of the :data:`NOSE_TOP` highest vertices within :data:`NOSE_SEARCH` eye spans of the detection, so a
+    spike or a noisy vertex does not win.
+    """
+    detected = detection.landmarks()["nose_tip"]
+    radius = NOSE_SEARCH * detection.eye_span
+    near = scan.vertices[np.linalg.norm(scan.vertices - detected, axis=1) < radius]
+    if len(near) < 2 * NOSE_TOP:
+        return detected
+    heights = (near - detected) @ detection.frame[2]
+    top = near[np.argsort(heights)[-NOSE_TOP:]]
+    return surface_of(scan).snap(np.median(top, axis=0)).position
 
 
 def _closed_loop(loop: np.ndarray) -> np.ndarray:
