@@ -251,8 +251,10 @@ def test_cli_annotate(scan, template, tmp_path, capsys):
                  "--out", str(tmp_path / "m.json"), "--model", str(tmp_path / "no-such-db")]) == 2
     (tmp_path / "l.json").write_text(json.dumps({"landmarks": {"nose_tip": [0, 0, 0]}}))
     assert main(["annotate", str(tmp_path / "scan.ply"), "--landmarks", str(tmp_path / "l.json"),
-                 "--out", str(tmp_path / "b.json")]) == 2
+                 "--out", str(tmp_path / "b.json"), "--no-detect"]) == 2
     assert "missing the landmarks" in capsys.readouterr().err
+    assert main(["annotate", str(tmp_path / "scan.ply"), "--no-detect", "--out", str(tmp_path / "c.json")]) == 2
+    assert "--no-detect needs --landmarks" in capsys.readouterr().err
 
 
 def test_shape_model_fit_errors(scan, template):
