@@ -67,6 +67,7 @@ ANNOTATION_FORMAT = "omote-annotation"
 ANNOTATION_VERSION = 1
 STATUSES = ("missing", "partial", "complete")
 MIN_CONTROL_POINTS = {False: 2, True: 3}  # open, closed
+OPENING_NAMES = CLOSED_FEATURE_LINES  # the template's holes an annotation can mark closed ("mouth", "eye_left", ...)
 SLICER_SCHEMA = ("https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/Resources/"
                  "Schema/markups-schema-v1.0.3.json#")
 _BARYCENTRIC_TOLERANCE = 1e-6
@@ -216,6 +217,8 @@ class Annotation:
         scan's vertices and faces (:func:`scan_hash`), "" when unknown; n_scan_faces : the scan's face count (0 when
         unknown), against which face ids are checked.
     landmarks : name -> SurfacePoint. lines : name -> FeatureLineAnnotation (a line may be present and empty).
+    closed_openings : the openings shown closed on the scan, among :data:`OPENING_NAMES` ("mouth", "eye_left",
+        "eye_right"): the fit closes the template's hole there (its two rims meet). Kept in template order.
     """
 
     template_name: str = "default"
@@ -226,9 +229,16 @@ class Annotation:
     scan_hash: str = ""
     n_scan_faces: int = 0
     version: int = ANNOTATION_VERSION
+    closed_openings: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "landmarks", dict(self.landmarks))
+        closed = (self.closed_openings,) if isinstance(self.closed_openings, str) else tuple(self.closed_openings)
+        unknown = [name for name in closed if name not in OPENING_NAMES]
+        if unknown:
+            raise AnnotationError(f"closed openings must be among {', '.join(OPENING_NAMES)}, got "
+                                  f"{', '.join(map(repr, unknown))}")
+        object.__setattr__(self, "closed_openings", tuple(name for name in OPENING_NAMES if name in closed))
         object.__setattr__(self, "lines", {k: v for k, v in self.lines.items()})
         if self.n_scan_faces:
             for what, point in self._points():
@@ -248,7 +258,8 @@ class Annotation:
         lines_a = {k: v for k, v in self.lines.items() if len(v)}
         lines_b = {k: v for k, v in other.lines.items() if len(v)}
         return (self.template_name == other.template_name and self.landmarks == other.landmarks and lines_a == lines_b
-                and self.scan_hash == other.scan_hash and self.n_scan_faces == other.n_scan_faces)
+                and self.scan_hash == other.scan_hash and self.n_scan_faces == other.n_scan_faces
+                and self.closed_openings == other.closed_openings)
 
     @classmethod
     def for_scan(cls, mesh: Mesh, template: Template | str = "default", scan_id: int | None = None,
@@ -299,6 +310,11 @@ class Annotation:
     def with_line(self, line: FeatureLineAnnotation) -> "Annotation":
         return replace(self, lines={**self.lines, line.name: line})
 
+    def with_closed(self, name: str, closed: bool = True) -> "Annotation":
+        """A copy with opening `name` (``mouth``, ``eye_left``, ``eye_right``) marked closed or open."""
+        others = tuple(n for n in self.closed_openings if n != name)
+        return replace(self, closed_openings=others + ((name,) if closed else ()))
+
     def add_point(self, name: str, point: SurfacePoint) -> "Annotation":
         return self.with_line(self.line(name).add(point))
 
@@ -323,6 +339,7 @@ class Annotation:
             "landmarks": {name: point.to_json() for name, point in self.landmarks.items()},
             "lines": {name: {"closed": line.closed, "control_points": [p.to_json() for p in line.control_points]}
                       for name, line in self.lines.items()},
+            "closed_openings": list(self.closed_openings),
         }
 
     @classmethod
@@ -385,9 +402,13 @@ class Annotation:
                 for name, line in template.feature_lines.items():
                     lines.setdefault(name, FeatureLineAnnotation(name, (), line.closed))
             scan_id = scan.get("id")
+            closed = spec.get("closed_openings") or []  # absent in older files: nothing closed
+            if not isinstance(closed, list) or not all(isinstance(name, str) for name in closed):
+                raise AnnotationError(f"{where}: closed_openings must be a list of opening names "
+                                      f"({', '.join(OPENING_NAMES)}), got {closed!r}")
             return cls(str(spec.get("template", "default")), landmarks, lines,
                        None if scan_id is None else int(scan_id), scan.get("path"), str(scan.get("sha256") or ""),
-                       n_faces)
+                       n_faces, closed_openings=tuple(closed))
         except AnnotationError:
             raise
         except (KeyError, TypeError, ValueError, AttributeError, OmoteError) as error:

@@ -73,6 +73,7 @@ from scipy.spatial import cKDTree
 from core.alignment import SurfaceIndex, ThinPlateWarp, apply_similarity, closest_points_on_triangles, \
     fit_shape_model_job, similarity_transform
 from core.errors import OmoteError
+from core.fit_quality import fit_quality, opening_rims, template_openings
 from core.mesh import Mesh, vertex_normals
 from core.progress import Job, Progress, run
 from core.template import CLOSED_FEATURE_LINES, PRIMARY_LANDMARKS, Template
@@ -93,6 +94,9 @@ class FitOptions:
         (at least 3 landmarks, or landmarks and line points together at least 4 points not on one line).
     unit : the scan's unit ("mm", "cm", "m"), or None to take the one nearest the landmark similarity's scale.
     stiffness : the alpha schedule of the non-rigid ICP; iterations : solves per stiffness value.
+    closed_openings : the template openings ("mouth", "eye_left", "eye_right") the scan shows closed
+        (``Annotation.closed_openings``): their two rims are made to meet (``closed_weight`` per rim vertex, in the
+        warp, the NICP and the refinement) on the annotated line, and their rims take scan data like any vertex.
     """
 
     required_landmarks: tuple[str, ...] = PRIMARY_LANDMARKS
@@ -126,8 +130,18 @@ class FitOptions:
     prior_max_residual_mm: float = 3.0
     prior_line_weight: float = 2.0
     prior_stiffness: tuple[float, ...] = (50.0, 20.0, 5.0, 2.0, 0.8)
+    closed_openings: tuple[str, ...] = ()
+    closed_weight: float = 30.0
 
     def __post_init__(self) -> None:
+        closed = (self.closed_openings,) if isinstance(self.closed_openings, str) else tuple(self.closed_openings)
+        unknown = [name for name in closed if name not in CLOSED_FEATURE_LINES]
+        if unknown:
+            raise FittingError(f"closed openings must be among {', '.join(CLOSED_FEATURE_LINES)}, got "
+                               f"{', '.join(map(repr, unknown))}")
+        object.__setattr__(self, "closed_openings", tuple(n for n in CLOSED_FEATURE_LINES if n in closed))
+        if not (np.isfinite(self.closed_weight) and self.closed_weight > 0):
+            raise FittingError(f"closed_weight must be > 0, got {self.closed_weight}")
         if self.unit is not None and self.unit not in UNIT_TO_MM:
             raise FittingError(f"unknown scan unit {self.unit!r}; use one of {', '.join(UNIT_TO_MM)}")
         for name in ("stiffness", "prior_stiffness"):
@@ -326,6 +340,7 @@ class _Graph:
     node_edges: np.ndarray  # (f, 2) node index pairs
     blend: sparse.csr_matrix  # (N, K) rows sum to 1
     rim: np.ndarray  # (N,) bool: vertices on or next to the eye/mouth openings (the closed feature lines)
+    rims: dict  # opening name -> (N,) bool, its part of `rim`
     boundary: np.ndarray  # (N,) bool: template boundary vertices
 
 
@@ -398,14 +413,17 @@ def _graph(template: Template, spacing: float) -> _Graph:
     rows, columns, weights = rows[keep], columns[keep], weights[keep]
     blend = sparse.csr_matrix((weights, (rows, columns)), shape=(n, k))
     blend = sparse.diags(1.0 / np.asarray(blend.sum(axis=1)).ravel()) @ blend
-    rim = np.zeros(n, dtype=bool)
+    rims = {}
     for name in CLOSED_FEATURE_LINES:
         if name in template.feature_lines:
+            rim = np.zeros(n, dtype=bool)
             rim[template.feature_lines[name].vertex_array()] = True
-    rim_ring = rim.copy()
-    rim_ring[edges[rim[edges[:, 0]], 1]] = True
-    rim_ring[edges[rim[edges[:, 1]], 0]] = True
-    return _Graph(edges, nodes, node_edges, blend.tocsr(), rim_ring, boundary_vertices(template.faces, n))
+            ring = rim.copy()
+            ring[edges[rim[edges[:, 0]], 1]] = True
+            ring[edges[rim[edges[:, 1]], 0]] = True
+            rims[name] = ring
+    rim_ring = np.logical_or.reduce(list(rims.values())) if rims else np.zeros(n, dtype=bool)
+    return _Graph(edges, nodes, node_edges, blend.tocsr(), rim_ring, rims, boundary_vertices(template.faces, n))
 
 
 # -- closest points on the scan --------------------------------------------------------------------------------------
@@ -561,6 +579,41 @@ def _line_targets(template: Template, current: np.ndarray, lines: dict, landmark
     return np.concatenate(ids), np.concatenate(targets)
 
 
+def _closure_rows(template: Template, closed: tuple[str, ...]) -> sparse.csr_matrix:
+    """(p, N) rows ``v_i - ((1 - w) v_a + w v_b)`` for every rim vertex of the `closed` openings and the point of
+    the other rim at its arc fraction (:meth:`core.fit_quality.OpeningRims.pairs`); (0, N) when none is closed."""
+    rows, cols, values, p = [], [], [], 0
+    for name in closed:
+        ids, a, b, w = opening_rims(template, name).pairs()
+        k = np.arange(p, p + len(ids))
+        rows += [k, k, k]
+        cols += [ids, a, b]
+        values += [np.ones(len(ids)), -(1 - w), -w]
+        p += len(ids)
+    if not p:
+        return sparse.csr_matrix((0, template.n_vertices))
+    return sparse.csr_matrix((np.concatenate(values), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(p, template.n_vertices))
+
+
+def _closed_line_targets(template: Template, closed: tuple[str, ...], ids: np.ndarray,
+                         targets: np.ndarray) -> np.ndarray:
+    """Line targets with each closed opening's two rims sent to one curve: every rim vertex's target becomes the
+    mean of its own and its partner's (the other rim's targets at the same arc fraction). A copy."""
+    targets = targets.copy()
+    for name in closed:
+        loop = template.feature_lines[name].vertex_array()
+        rows = np.flatnonzero(np.isin(ids, loop))
+        if not len(rows):
+            continue
+        row_of = np.full(template.n_vertices, -1, dtype=np.int64)
+        row_of[ids[rows]] = rows
+        pair_ids, a, b, w = opening_rims(template, name).pairs()
+        partner = (1 - w)[:, None] * targets[row_of[a]] + w[:, None] * targets[row_of[b]]
+        targets[row_of[pair_ids]] = 0.5 * (targets[row_of[pair_ids]] + partner)
+    return targets
+
+
 # -- the shape model -------------------------------------------------------------------------------------------------
 
 
@@ -681,6 +734,9 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
         current = ThinPlateWarp(current[landmark_ids],
                                 np.stack([work_landmarks[n] for n in names]), options.warp_smoothing)(current)
     line_ids, line_targets = _line_targets(template, current, work_lines, work_landmarks)
+    closed = tuple(name for name in options.closed_openings if name in template_openings(template))
+    line_targets = _closed_line_targets(template, closed, line_ids, line_targets)
+    pairs = _closure_rows(template, closed)  # (p, n): upper rim - lower rim at the same arc fraction, and back
     yield Progress(0.06, "warping along the feature lines", preview(current))
     graph = _graph(template, float(options.node_spacing_mm))
     n, k = template.n_vertices, len(graph.nodes)
@@ -709,6 +765,9 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     beta_l, beta_c = options.landmark_weight, options.line_weight
     constraint_normal = beta_l ** 2 * (landmark_rows.T @ landmark_rows) + beta_c ** 2 * (sample_rows.T @ sample_rows)
     constraint_rhs = beta_l ** 2 * (landmark_rows.T @ landmark_targets) + beta_c ** 2 * (sample_rows.T @ sample_targets)
+    if pairs.shape[0]:  # closed openings: the rims' differences pulled to zero (the rows sum to 0: no target)
+        pair_rows = pairs @ d_matrix
+        constraint_normal = constraint_normal + options.closed_weight ** 2 * (pair_rows.T @ pair_rows)
     yield Progress(0.07, "warping along the feature lines", preview(current))  # cancel points ~0.2 s apart
     # solve for the change from the identity affines, so the stiffness holds the template's own shape
     change = _solve(options.warp_stiffness ** 2 * stiffness_normal + constraint_normal,
@@ -720,7 +779,11 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
 
     # 3. optimal-step non-rigid ICP on the node graph
     clock = time.perf_counter()
-    data_ok = ~graph.rim
+    open_rim = np.zeros(n, dtype=bool)  # the rims of open openings follow their lines, not the scan
+    for name, ring in graph.rims.items():
+        if name not in closed:
+            open_rim |= ring
+    data_ok = ~open_rim
     cos_limit = np.cos(np.radians(options.max_normal_angle_deg))
     surface.orient_like(current, vertex_normals(current, template.faces), options.max_distance_mm[0])
     schedule = [alpha for alpha in (options.stiffness if prior is None else options.prior_stiffness)
@@ -759,6 +822,9 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     select = sparse.csr_matrix((np.ones(len(constrained)), (np.arange(len(constrained)), constrained)),
                                shape=(len(constrained), n))
     constraint_normal = select.T @ sparse.diags(constraint_weights) @ select
+    if pairs.shape[0]:
+        constraint_normal = constraint_normal + options.closed_weight ** 2 * (pairs.T @ pairs).tocsc()
+    pair_normal = options.closed_weight ** 2 * (pairs.T @ pairs)
     refine_solver = _ReusingSolver()
     for step in range(options.refine_iterations):
         normals = vertex_normals(current, template.faces)
@@ -770,7 +836,8 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
         displacement = refine_solver.solve(
             options.refine_membrane * membrane + sparse.diags(weights) + constraint_normal,
             weights[:, None] * (positions - current)
-            + select.T @ (constraint_weights[:, None] * (constraint_positions - current[constrained])),
+            + select.T @ (constraint_weights[:, None] * (constraint_positions - current[constrained]))
+            - pair_normal @ current,
             reuse=step > 0)
         current = current + displacement
         yield Progress(0.7 + 0.15 * (step + 1) / max(options.refine_iterations, 1), "refining detail",
@@ -797,7 +864,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     yield Progress(0.9, "measuring the fit", preview(current))
 
     clock = time.perf_counter()
-    report = fit_report(template, current, scan_vertices, scan_faces, work_lines, work_landmarks)
+    report = fit_report(template, current, scan_vertices, scan_faces, work_lines, work_landmarks, closed=closed)
     timings["report"] = time.perf_counter() - clock
     report["scan_to_template"] = scan_to_template.tolist()
     report["unit"] = unit
@@ -805,6 +872,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     report["vertices_on_scan"] = int(on_scan.sum())
     report["shape_prior"] = None if prior is None else (prior.source or "a shape model")
     report["shape_prior_residual_mm"] = prior_residual
+    report["closed_openings"] = list(closed)
     if prior_note:
         report["shape_prior_note"] = prior_note
     report["timings_s"] = dict(timings)
@@ -814,25 +882,16 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
 
 
 def fit_report(template: Template, vertices: np.ndarray, scan_vertices: np.ndarray, scan_faces: np.ndarray,
-               lines: dict, landmarks: dict, max_distance_mm: float = 10.0, max_points: int = 30_000) -> dict:
+               lines: dict, landmarks: dict, max_distance_mm: float = 10.0, max_points: int = 30_000,
+               closed: tuple[str, ...] = ()) -> dict:
     """How well a fit (template frame, mm) matches its scan (same frame).
 
-    surface distances : from every scan vertex (of `scan_faces`) whose closest point on the fit lies inside the
-        fit's ``face`` region and not on its boundary, and is nearer than `max_distance_mm` (spikes beyond are
-        outliers), to the fit's surface; at most `max_points` scan vertices, evenly subsampled. Per line: the distance of each annotated curve point to the fitted
-        template chain (mean and max). Per landmark: annotated position to the fitted landmark vertex.
+    Surface distances both ways, the scan points left out and why, the triangles, the openings and the verdict:
+    :func:`core.fit_quality.fit_quality` (`max_distance_mm` is its gate: spikes beyond are outliers; at most
+    `max_points` scan vertices, evenly subsampled; `closed`: the openings annotated closed). Per line: the
+    distance of each annotated curve point to the fitted template chain (mean and max). Per landmark: annotated
+    position to the fitted landmark vertex.
     """
-    used = np.unique(scan_faces.ravel())
-    used = used[:: max(len(used) // max_points, 1)]  # an even subsample keeps the report fast on dense scans
-    _, face_ids, bary, distances = SurfaceIndex(Mesh(vertices, template.faces)).query(scan_vertices[used])
-    face_region = np.zeros(template.n_vertices, dtype=bool)
-    face_region[template.region("face")] = True
-    boundary = boundary_vertices(template.faces, template.n_vertices)
-    corner_ids = template.faces[face_ids]
-    support = bary > 1e-6
-    on_boundary = np.any(support & boundary[corner_ids], axis=1)
-    inside = np.all(face_region[corner_ids], axis=1) & ~on_boundary & (distances < max_distance_mm)
-    measured = distances[inside]
     line_errors = {}
     for name, curve in lines.items():
         line = template.feature_lines[name]
@@ -845,13 +904,9 @@ def fit_report(template: Template, vertices: np.ndarray, scan_vertices: np.ndarr
         line_errors[name] = {"mean_mm": float(error.mean()), "max_mm": float(error.max())}
     landmark_errors = {name: float(np.linalg.norm(vertices[template.landmarks[name]] - position))
                        for name, position in landmarks.items()}
-    return {
-        "surface_distance_mean_mm": float(measured.mean()) if len(measured) else float("nan"),
-        "surface_distance_p95_mm": float(np.percentile(measured, 95)) if len(measured) else float("nan"),
-        "surface_points_measured": int(len(measured)),
-        "line_errors_mm": line_errors,
-        "landmark_errors_mm": landmark_errors,
-    }
+    quality = fit_quality(template, vertices, scan_vertices, scan_faces, landmark_errors, closed, max_distance_mm,
+                          max_points)
+    return {**quality, "line_errors_mm": line_errors, "landmark_errors_mm": landmark_errors}
 
 
 def fit(scan: Mesh, template: Template, landmarks: dict, lines: dict | None = None,
