@@ -29,19 +29,12 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(f"{self.prog}: {message}")
 
 
-def _print_progress(report) -> None:
-    if sys.stderr.isatty():
-        print(f"\r{report.fraction * 100:5.1f}%  {report.message[:60]:<60}", end="", file=sys.stderr, flush=True)
-
-
 def _run_job(job):
-    from core.progress import run
+    """Run a core job with its progress on stderr (core.progress.TextProgress: a carriage-return line on a
+    terminal, plain lines in a pipe or a log; stdout keeps only the command's result)."""
+    from core.progress import run_with_text_progress
 
-    try:
-        return run(job, _print_progress)
-    finally:
-        if sys.stderr.isatty():
-            print("\r" + " " * 70 + "\r", end="", file=sys.stderr, flush=True)
+    return run_with_text_progress(job)
 
 
 def _after_checks(job, on_start: Callable[[], None]):
@@ -544,13 +537,15 @@ def _add_fit(subparsers) -> None:
                         "(not holding the scanned subject, for a fair measure), or 'auto' (the demo database's prior "
                         "for the default template, only if the demo database is already cached)")
     p.add_argument("--out", type=Path, required=True, help="fitted mesh to write (format from its suffix)")
-    p.add_argument("--report", type=Path, help="report JSON to write (surface distances, line errors, transform, "
-                                               "stage times)")
+    p.add_argument("--report", type=Path, help="report JSON to write (surface distances both ways, the scan points "
+                                               "left out and why, line errors, the QA verdict, transform, stage "
+                                               "times)")
     p.set_defaults(handler=_fit)
 
 
 def _read_fit_annotations(path: Path, scan, template):
-    """(landmarks, lines) in scan coordinates from an Omote annotation file or the simple JSON form."""
+    """(landmarks, lines, closed openings) in scan coordinates from an Omote annotation file or the simple JSON
+    form (which may also give "closed_openings": ["mouth", ...])."""
     from core.jsonfile import read_json
 
     spec = read_json(path, "annotation file", UsageError)
@@ -559,13 +554,16 @@ def _read_fit_annotations(path: Path, scan, template):
 
         annotation = load_annotation(path, template, scan)
         landmarks = {name: point.position for name, point in annotation.landmarks.items()}
-        return landmarks, curves(scan, annotation, template)
+        return landmarks, curves(scan, annotation, template), annotation.closed_openings
     if not isinstance(spec, dict) or not isinstance(spec.get("landmarks"), dict):
         raise UsageError(f'{path}: expected an Omote annotation or {{"landmarks": {{...}}, "lines": {{...}}}}')
     lines = spec.get("lines") or {}
     if not isinstance(lines, dict):
         raise UsageError(f'{path}: "lines" must map line names to lists of [x, y, z] points')
-    return spec["landmarks"], lines
+    closed = spec.get("closed_openings") or []
+    if not isinstance(closed, list) or not all(isinstance(name, str) for name in closed):
+        raise UsageError(f'{path}: "closed_openings" must be a list of opening names (mouth, eye_left, eye_right)')
+    return spec["landmarks"], lines, tuple(closed)
 
 
 def _fit(args) -> int:
@@ -575,10 +573,9 @@ def _fit(args) -> int:
 
     template = load_template(args.template)
     scan = read_mesh(args.scan)
-    landmarks, lines = _read_fit_annotations(args.annotations, scan, template)
-    options = FitOptions(unit=None if args.unit == "auto" else args.unit)
-    if args.partial:
-        options = FitOptions(unit=options.unit, required_landmarks=(), required_lines=())
+    landmarks, lines, closed = _read_fit_annotations(args.annotations, scan, template)
+    required = dict(required_landmarks=(), required_lines=()) if args.partial else {}
+    options = FitOptions(unit=None if args.unit == "auto" else args.unit, closed_openings=closed, **required)
     from core.assist import shape_prior_from_option
     from core.fitting import FittingError
 
@@ -592,8 +589,11 @@ def _fit(args) -> int:
         args.report.parent.mkdir(parents=True, exist_ok=True)
         args.report.write_text(json.dumps(report, indent=2))
     note = "" if guess.unit == result.unit else f" (the scan's size suggests {guess.unit}: check the landmarks)"
-    print(f"wrote {args.out} ({args.frame} frame): surface distance mean {result.report['surface_distance_mean_mm']:.3f}"
-          f" mm, p95 {result.report['surface_distance_p95_mm']:.3f} mm; scan unit {result.unit}{note}; "
+    qa = result.report["qa"]
+    print(f"wrote {args.out} ({args.frame} frame): QA {qa['verdict']}"
+          + (f" ({'; '.join(qa['reasons'])})" if qa["reasons"] else "")
+          + f"; surface distance mean {result.report['surface_distance_mean_mm']:.3f} mm, p95 "
+          f"{result.report['surface_distance_p95_mm']:.3f} mm; scan unit {result.unit}{note}; "
           f"{sum(result.timings.values()):.1f} s; shape prior: {used}")
     return 0
 

@@ -36,3 +36,50 @@ def run(job: Job[T], on_progress: Callable[[Progress], Any] | None = None) -> T:
             return stop.value
         if on_progress is not None:
             on_progress(report)
+
+
+class TextProgress:
+    """A :func:`run` progress callback for command-line tools: reports on `stream` (default: stderr), never stdout.
+
+    On a terminal: one line rewritten in place (carriage return), cleared by :meth:`close`. Otherwise (a pipe, a
+    log file): a plain line when the stage changes (the message up to its first ":") or every `interval` seconds,
+    none in the first `delay` seconds (a command that fails on its arguments prints its one error line only).
+    """
+
+    def __init__(self, stream=None, interval: float = 2.0, delay: float = 1.0, width: int = 70) -> None:
+        import sys
+        import time
+
+        self.stream = stream if stream is not None else sys.stderr
+        self.interval, self.delay, self.width = interval, delay, width
+        self._clock = time.monotonic
+        self._start = self._clock()
+        self._last_time, self._last_stage = None, None
+        isatty = getattr(self.stream, "isatty", None)
+        self.terminal = bool(isatty and isatty())
+
+    def __call__(self, report: Progress) -> None:
+        text = f"{report.fraction * 100:5.1f}%  {report.message}"
+        if self.terminal:
+            print("\r" + text[:self.width].ljust(self.width), end="", file=self.stream, flush=True)
+            return
+        now = self._clock()
+        if now - self._start < self.delay:
+            return
+        stage = report.message.split(":", 1)[0]
+        if stage != self._last_stage or self._last_time is None or now - self._last_time >= self.interval:
+            print(text, file=self.stream, flush=True)
+            self._last_time, self._last_stage = now, stage
+
+    def close(self) -> None:
+        if self.terminal:
+            print("\r" + " " * self.width + "\r", end="", file=self.stream, flush=True)
+
+
+def run_with_text_progress(job: Job[T], stream=None) -> T:
+    """Run `job` to the end reporting its progress as text on `stream` (default stderr; :class:`TextProgress`)."""
+    progress = TextProgress(stream)
+    try:
+        return run(job, progress)
+    finally:
+        progress.close()

@@ -28,10 +28,14 @@ Running
 
 Result
     The central view shows the scan and the fit over it (each can be hidden; the fit's opacity is a slider), or the
-    scan coloured by its residual: each scan vertex's distance to the fitted surface in mm, measured where the fit
-    covers the scan the way core.fitting.fit_report measures (inside the template's face region, off its boundary,
-    nearer than :data:`RESIDUAL_LIMIT_MM`); elsewhere it is grey. A colour bar in mm; below, the histogram of those
-    residuals (pyqtgraph). The dock lists the report's per-feature-line and per-landmark errors. The scan is drawn as
+    scan coloured by its residual: each scan vertex's distance to the fitted surface in mm, measured over the skin
+    the fit covers by the fit report's rules (core.fit_quality.scan_distances: closest point inside the template's
+    face region, off its rims, not across an eye or the mouth, nearer than :data:`RESIDUAL_LIMIT_MM`); elsewhere it
+    is grey. A colour bar in mm; below, the histogram of those residuals (pyqtgraph). The dock shows the report's
+    QA verdict (``pass`` / ``check`` / ``fail``, core.fit_quality.verdict) as a green / amber / red banner with its
+    reasons, then the summary: the scan-to-fit distance over the same scan vertices as the histogram (all of them,
+    not the report's subsample), with the left-out vertices counted per reason, and the report's fit-to-scan
+    distance; then the per-feature-line and per-landmark errors. The scan is drawn as
     its shared display mesh (gui.views.scan_display: a decimated copy above DISPLAY_FACES faces, each of its vertices
     coloured by the mean residual of the scan vertices clustered into it); residuals, the histogram and the report
     use the full scan.
@@ -51,10 +55,11 @@ Review
 
 from __future__ import annotations
 
+import html
 import logging
 import re
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -67,10 +72,10 @@ from PySide6.QtWidgets import (
     QWidget, QDoubleSpinBox,
 )
 
-from core.alignment import SurfaceIndex
 from core.database import POSTURES
 from core.errors import OmoteError
-from core.fitting import UNIT_TO_MM, FitOptions, FitResult, boundary_vertices, fit_job
+from core.fit_quality import EXCLUSION_REASONS, MEASURED, scan_distances
+from core.fitting import UNIT_TO_MM, FitOptions, FitResult, fit_job
 from core.mesh import Mesh
 from core.progress import Progress
 from core.template import load_template
@@ -87,6 +92,9 @@ RESIDUAL_LIMIT_MM = 10.0
 PREVIEW_INTERVAL_MS = 100
 HISTOGRAM_BINS = 40
 PRIOR_LABELS = {"none": "none", "demo": "demo database", "database": "the open database"}
+QA_COLOURS = {"pass": "#7fd67f", "check": "#ffc857", "fail": "#ff7070"}
+REASON_LABELS = {"outside_face_region": "outside the face region", "inside_opening": "inside an eye or the mouth",
+                 "hole_boundary": "on a hole's rim", "beyond_gate": f"beyond {RESIDUAL_LIMIT_MM:g} mm"}
 VERDICT_LABELS = {"accepted": "approved", "rejected": "rejected", "unreviewed": "unreviewed",
                   "needs_work": "needs work"}
 
@@ -100,7 +108,7 @@ class FitReview:
 
     scan : the scan that was fitted (its own frame and unit).  result : the core FitResult.
     residual_mm : (n_scan_vertices,) float, each scan vertex's distance to the fitted surface in mm; NaN where it is
-        not measured (see :func:`scan_residuals`).
+        not measured (see :func:`scan_residuals`); excluded : the left-out vertices counted per reason.
     shown_residual_mm : the same on the vertices of the scan's display mesh (gui.views.scan_display: the mean over
         the vertices clustered into each vertex of a decimated copy; ``residual_mm`` itself for a small scan).
     prior_request : the :class:`PriorRequest` it was fitted with.  prior : the core.assist.ShapePrior that request
@@ -116,6 +124,7 @@ class FitReview:
     shown_residual_mm: np.ndarray | None = None
     prior_request: "PriorRequest | None" = None
     prior: object | None = None  # the core.assist.ShapePrior offered to the fit (None: none asked for or available)
+    excluded: dict | None = None  # reason -> scan vertices left out of residual_mm (core.fit_quality)
 
     @property
     def measured(self) -> np.ndarray:
@@ -126,6 +135,27 @@ class FitReview:
         request = self.prior_request or PriorRequest()
         return {"choice": request.choice, "database": request.database_name or None,
                 "source": None if self.prior is None else self.prior.source}
+
+    def summary(self, n_template_vertices: int) -> str:
+        """The summary label: distances both ways over the populations the histogram shows, what was left out."""
+        report, measured = self.result.report, self.measured
+        used = int(np.isfinite(self.residual_mm).sum() + sum((self.excluded or {}).values()))
+        left_out = ", ".join(f"{count:,} {REASON_LABELS[name]}" for name, count in (self.excluded or {}).items()
+                             if count)
+        scan_to_fit = (f"scan to fit: mean {measured.mean():.3f} mm, p95 {np.percentile(measured, 95):.3f} mm over "
+                       f"{len(measured):,} scan vertices on the skin the fit covers (of {used:,}"
+                       + (f"; left out: {left_out}" if left_out else "") + ")") if len(measured) else \
+            "scan to fit: no scan vertex lies on the skin the fit covers"
+        back = report.get("fit_to_scan_mean_mm")
+        fit_to_scan = (f"fit to scan: mean {back:.3f} mm, p95 {report['fit_to_scan_p95_mm']:.3f} mm over "
+                       f"{report['fit_to_scan_vertices']:,} face vertices with scan data; ") \
+            if back is not None and np.isfinite(back) else ""
+        closed = report.get("closed_openings") or []
+        return (f"{scan_to_fit}; {fit_to_scan}{report['vertices_on_scan']:,} of {n_template_vertices:,} template "
+                f"vertices on the scan; " + (f"closed: {', '.join(n.replace('_', ' ') for n in closed)}; "
+                                             if closed else "")
+                + f"unit {self.result.unit}, size ×{self.result.relative_size:.3f}; {self.seconds:.1f} s. "
+                + self.prior_summary())
 
     def prior_summary(self) -> str:
         """One sentence for the summary label: the prior the fit used, or why it used none (the fit's note)."""
@@ -145,24 +175,19 @@ class FitReview:
         return f"Shape prior: {label}; its model fit lies {residual:.2f} mm (RMS) from the annotation."
 
 
-def scan_residuals(scan: Mesh, result: FitResult, limit_mm: float = RESIDUAL_LIMIT_MM) -> np.ndarray:
-    """(n,) float mm: every scan vertex's distance to the fit's surface (both in the scan's frame); NaN for vertices
-    no face uses and where the closest fit point is outside the template's face region, on the fit's boundary, or
-    farther than `limit_mm` (the rules of core.fitting.fit_report)."""
-    template = result.template
-    to_mm = UNIT_TO_MM[result.unit]
-    _, face_ids, bary, distances = SurfaceIndex(Mesh(result.vertices_in_scan_frame(), template.faces)).query(
-        np.asarray(scan.vertices, dtype=np.float64))
-    distances = distances * to_mm
-    face_region = np.zeros(template.n_vertices, dtype=bool)
-    face_region[template.region("face")] = True
-    boundary = boundary_vertices(template.faces, template.n_vertices)
-    corners = template.faces[face_ids]
-    on_boundary = np.any((bary > 1e-6) & boundary[corners], axis=1)
+def scan_residuals(scan: Mesh, result: FitResult, limit_mm: float = RESIDUAL_LIMIT_MM) -> tuple[np.ndarray, dict]:
+    """((n,) float mm, left-out counts): every scan vertex's distance to the fit's surface, measured by the rules of
+    the fit report (core.fit_quality.scan_distances: the skin the fit covers, nearer than `limit_mm`); NaN for
+    vertices no face uses and for those left out, counted per reason (core.fit_quality.EXCLUSION_REASONS)."""
     used = np.zeros(scan.n_vertices, dtype=bool)
     used[np.asarray(scan.faces).ravel()] = True
-    inside = used & np.all(face_region[corners], axis=1) & ~on_boundary & (distances < limit_mm)
-    return np.where(inside, distances, np.nan)
+    transform = result.scan_to_template
+    points = np.asarray(scan.vertices, dtype=np.float64)[used] @ transform[:3, :3].T + transform[:3, 3]
+    distances, reasons = scan_distances(result.template, result.vertices, points, limit_mm)
+    residual = np.full(scan.n_vertices, np.nan)
+    residual[np.flatnonzero(used)[reasons == MEASURED]] = distances[reasons == MEASURED]
+    excluded = {name: int((reasons == k + 1).sum()) for k, name in enumerate(EXCLUSION_REASONS)}
+    return residual, excluded
 
 
 @dataclass(frozen=True, eq=False)
@@ -233,9 +258,10 @@ def fit_review_job(scan: Mesh, template, landmarks: dict, lines: dict, options: 
     start = 0.25 if building else 0.0
     result = yield from _progress_between(fit_job(scan, template, landmarks, lines, options, prior), start, 0.97)
     yield Progress(0.98, "measuring residuals")
-    residual = scan_residuals(scan, result)
+    residual, excluded = scan_residuals(scan, result)
     shown = display_of(scan).vertex_values(residual)  # the heat map is drawn on the scan's display mesh
-    return FitReview(scan, result, options, residual, time.perf_counter() - started, shown, prior_request, prior)
+    return FitReview(scan, result, options, residual, time.perf_counter() - started, shown, prior_request, prior,
+                     excluded)
 
 
 def _demo_database_folder() -> Path | None:
@@ -382,6 +408,10 @@ class FitPanel(Panel):
         form.addRow("Colour max", self.limit_spin)
         layout.addWidget(show)
 
+        self.qa_label = QLabel(objectName="fit_qa", wordWrap=True)
+        self.qa_label.setTextFormat(Qt.TextFormat.RichText)
+        self.qa_label.setVisible(False)
+        layout.addWidget(self.qa_label)
         self.summary_label = QLabel(objectName="fit_summary", wordWrap=True)
         layout.addWidget(self.summary_label)
         self.line_table = QTableWidget(0, 3, objectName="line_residuals")
@@ -693,7 +723,7 @@ class FitPanel(Panel):
             return
         try:
             scan, landmarks, annotation, name = self.fit_inputs()
-            options = self.options()
+            options = replace(self.options(), closed_openings=annotation.closed_openings)
             prior_request = self.prior_request()
         except OmoteError as error:
             self.last_error = str(error)
@@ -707,6 +737,7 @@ class FitPanel(Panel):
         self._framed = scan is self._scan_shown and self._framed
         self._show_scan(scan)
         self.summary_label.setText("fitting…")
+        self.qa_label.setVisible(False)
         self.verdict_label.setText("")
         template = self.template
 
@@ -851,12 +882,8 @@ class FitPanel(Panel):
         if not self._framed:
             self._frame_face(result)
         self._draw_histogram(measured, p95)
-        self.summary_label.setText(
-            f"scan to fit: mean {report['surface_distance_mean_mm']:.3f} mm, p95 "
-            f"{report['surface_distance_p95_mm']:.3f} mm over {report['surface_points_measured']:,} scan points; "
-            f"{report['vertices_on_scan']:,} of {self.template.n_vertices:,} template vertices on the scan; "
-            f"unit {result.unit}, size ×{result.relative_size:.3f}; {review.seconds:.1f} s. "
-            + review.prior_summary())
+        self._show_qa(report.get("qa"))
+        self.summary_label.setText(review.summary(self.template.n_vertices))
         self.summary_label.setToolTip(f"shape prior: {review.prior.source}" if review.prior is not None else "")
         rows = [(name.replace("_", " "), e["mean_mm"], e["max_mm"]) for name, e in report["line_errors_mm"].items()]
         rows += [("• " + name.replace("_", " "), e, e) for name, e in report["landmark_errors_mm"].items()]
@@ -870,6 +897,22 @@ class FitPanel(Panel):
         self.verdict_label.setText("not reviewed yet")
         self.mesh_view.set_caption(f"fit of {self._scan_name}")
         self._update_buttons()
+
+    def _show_qa(self, qa: dict | None) -> None:
+        """The report's QA verdict as a coloured banner with its reasons (core.fit_quality.verdict)."""
+        if not qa:
+            self.qa_label.setVisible(False)
+            return
+        colour = QA_COLOURS.get(qa["verdict"], QA_COLOURS["check"])
+        reasons = qa["reasons"] or ["no fold, no collapsed triangle, the fit lies on the scan"]
+        items = "".join(f"<li>{html.escape(reason)}</li>" for reason in reasons)
+        self.qa_label.setText(f"<b>QA: {qa['verdict'].upper()}</b> &nbsp; {qa['flipped_triangles']:,} flipped, "
+                              f"{qa['degenerate_triangles']:,} degenerate triangles"
+                              f"<ul style='margin-left: -20px; margin-top: 2px; margin-bottom: 0px'>{items}</ul>")
+        self.qa_label.setStyleSheet(f"QLabel#fit_qa {{ background: {colour}; color: #101010; padding: 6px; "
+                                    "border-radius: 4px; }")
+        self.qa_label.setToolTip("Thresholds: " + ", ".join(f"{k} {v:g}" for k, v in qa.get("thresholds", {}).items()))
+        self.qa_label.setVisible(True)
 
     def _frame_face(self, result: FitResult) -> None:
         """Look at the fitted face from the front (the template's +z and +y, in the scan's frame), filling most of
@@ -901,8 +944,10 @@ class FitPanel(Panel):
         top = max(min(float(measured.max()), max(3 * p95, self.limit_spin.value())), 1e-3)
         counts, edges = np.histogram(np.minimum(measured, top), bins=HISTOGRAM_BINS, range=(0.0, top))
         beyond = int((measured > top).sum())
-        self.histogram.setTitle(f"{len(measured):,} scan vertices; {beyond:,} beyond {top:.2f} mm (in the last bin)"
-                                if beyond else f"{len(measured):,} scan vertices", color="#cccccc", size="9pt")
+        self.histogram.setTitle(f"{len(measured):,} scan vertices on the skin the fit covers; {beyond:,} beyond "
+                                f"{top:.2f} mm (in the last bin)" if beyond else
+                                f"{len(measured):,} scan vertices on the skin the fit covers", color="#cccccc",
+                                size="9pt")
         self.histogram_curve.setData(edges, counts)
         self.p95_line.setValue(p95)
         self.p95_line.setVisible(True)

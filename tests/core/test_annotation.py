@@ -331,3 +331,27 @@ def test_scan_hash_is_remembered_per_mesh(scan):
     assert scan_hash(twin) == first
     moved = scan.mesh.with_vertices(scan.mesh.vertices + [0.0, 0.0, 1e-3])
     assert scan_hash(moved) != first
+
+
+def test_closed_openings_persist_through_edits_and_files(annotated, scan, template, tmp_path):
+    """Annotation.closed_openings: kept in template order by every edit, saved as "closed_openings", absent in an
+    older file (nothing closed), unknown names refused."""
+    closed = annotated.with_closed("eye_left").with_closed("mouth")
+    assert closed.closed_openings == ("eye_left", "mouth") and annotated.closed_openings == ()
+    surface = surface_of(scan.mesh)
+    edited = closed.with_landmark("chin", surface.snap(scan.landmarks["chin"])).add_point(
+        "jaw", surface.snap(scan.landmarks["chin"])).delete_point("jaw", 0)
+    assert edited.closed_openings == ("eye_left", "mouth")
+    assert closed != annotated and closed.with_closed("eye_left", False).with_closed("mouth", False) == annotated
+    path = save_annotation(tmp_path / "closed.json", closed)
+    assert json.loads(path.read_text())["closed_openings"] == ["eye_left", "mouth"]
+    assert load_annotation(path, template, scan.mesh).closed_openings == ("eye_left", "mouth")
+    spec = closed.to_json()
+    del spec["closed_openings"]  # a file written before the field existed
+    assert Annotation.from_json(spec, template, scan.mesh).closed_openings == ()
+    with pytest.raises(AnnotationError, match="closed openings must be among"):
+        Annotation.from_json({**spec, "closed_openings": ["nose"]}, template, scan.mesh)
+    with pytest.raises(AnnotationError, match="closed_openings must be a list"):
+        Annotation.from_json({**spec, "closed_openings": "mouth"}, template, scan.mesh)
+    with pytest.raises(AnnotationError, match="closed openings"):
+        annotated.with_closed("nostril")
