@@ -904,7 +904,7 @@ class FitPanel(Panel):
             self.qa_label.setVisible(False)
             return
         colour = QA_COLOURS.get(qa["verdict"], QA_COLOURS["check"])
-        reasons = qa["reasons"] or ["no fold, no collapsed triangle, the fit lies on the scan"]
+        reasons = qa["reasons"] or ["every measure within its pass threshold (hover for the thresholds)"]
         items = "".join(f"<li>{html.escape(reason)}</li>" for reason in reasons)
         self.qa_label.setText(f"<b>QA: {qa['verdict'].upper()}</b> &nbsp; {qa['flipped_triangles']:,} flipped, "
                               f"{qa['degenerate_triangles']:,} degenerate triangles"

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from core.alignment import SurfaceIndex
 from core.fit_quality import (
     EXCLUSION_REASONS, MEASURED, QaThresholds, opening_gaps, opening_rims, scan_distances, triangle_quality, verdict,
 )
@@ -150,7 +151,8 @@ def test_points_under_an_open_slot_are_counted_not_measured(template, closed_mou
     opened[rims.lower, 1] -= np.interp(rims.lower_t, rims.upper_t, lift)
     distances, reasons = scan_distances(template, opened, scan_vertices)
     inside = reasons == EXCLUSION_REASONS.index("inside_opening") + 1
-    assert inside.sum() > 100 and distances[inside].max() > 1.0
+    _, _, _, unspanned = SurfaceIndex(Mesh(opened, template.faces)).query(scan_vertices[inside])
+    assert inside.sum() > 100 and unspanned.max() > 1.0  # to the fit alone: what they would add to the mean
     report = fit_report(template, opened, scan_vertices, closed_mouth_scan.mesh.faces, {}, {})
     assert report["surface_distance_mean_mm"] < 0.1 and report["surface_points_excluded"]["inside_opening"] > 100
     assert report["qa"]["verdict"] == "fail" and any("mouth open" in r for r in report["qa"]["reasons"])
@@ -234,8 +236,8 @@ def test_text_progress_on_a_pipe_and_on_a_terminal():
         clock.now = t
         progress(Progress(t / 4, message))
     progress.close()
-    assert pipe.getvalue().splitlines() == ["30.0%  warping", "32.5%  non-rigid ICP: stiffness 50",
-                                            "87.5%  non-rigid ICP: stiffness 5"]
+    assert [line.strip() for line in pipe.getvalue().splitlines()] == [
+        "30.0%  warping", "32.5%  non-rigid ICP: stiffness 50", "87.5%  non-rigid ICP: stiffness 5"]
 
     class Terminal(io.StringIO):
         def isatty(self):

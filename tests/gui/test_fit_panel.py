@@ -96,6 +96,15 @@ def test_fit_preview_cancel_result_approve_reopen_estimate_database(qtbot, main_
     assert panel.line_table.rowCount() == len(review.result.report["line_errors_mm"]) + \
         len(review.result.report["landmark_errors_mm"])
     assert "mean" in panel.summary_label.text()
+    # the QA verdict, prominent; the summary counts the histogram's population, and what it left out
+    qa = review.result.report["qa"]
+    assert qa["verdict"] == "pass" and panel.qa_label.isVisible() and "QA: PASS" in panel.qa_label.text()
+    assert "#7fd67f" in panel.qa_label.styleSheet()
+    summary = panel.summary_label.text()
+    assert f"over {len(measured):,} scan vertices on the skin the fit covers" in summary
+    assert f"of {scan.mesh.n_vertices:,}" in summary and "left out:" in summary
+    assert sum(review.excluded.values()) + len(measured) == scan.mesh.n_vertices
+    assert f"{len(measured):,} scan vertices on the skin the fit covers" in panel.histogram.plotItem.titleLabel.text
 
     # display toggles, transparency, heat map with its colour bar in mm
     panel.show_fit_check.setChecked(False)
