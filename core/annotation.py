@@ -61,7 +61,7 @@ from core.alignment import SurfaceIndex, closest_points_on_mesh
 from core.errors import AnnotationError, OmoteError
 from core.jsonfile import read_json
 from core.mesh import Mesh
-from core.template import CLOSED_FEATURE_LINES, FEATURE_LINE_NAMES, LANDMARK_NAMES, Template
+from core.template import CLOSED_FEATURE_LINES, FEATURE_LINE_NAMES, LANDMARK_NAMES, Template, checked_openings
 
 ANNOTATION_FORMAT = "omote-annotation"
 ANNOTATION_VERSION = 1
@@ -233,12 +233,7 @@ class Annotation:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "landmarks", dict(self.landmarks))
-        closed = (self.closed_openings,) if isinstance(self.closed_openings, str) else tuple(self.closed_openings)
-        unknown = [name for name in closed if name not in OPENING_NAMES]
-        if unknown:
-            raise AnnotationError(f"closed openings must be among {', '.join(OPENING_NAMES)}, got "
-                                  f"{', '.join(map(repr, unknown))}")
-        object.__setattr__(self, "closed_openings", tuple(name for name in OPENING_NAMES if name in closed))
+        object.__setattr__(self, "closed_openings", checked_openings(self.closed_openings, AnnotationError))
         object.__setattr__(self, "lines", {k: v for k, v in self.lines.items()})
         if self.n_scan_faces:
             for what, point in self._points():

@@ -22,7 +22,8 @@ Stages of :func:`fit_job` (each timed in :attr:`FitResult.timings`):
    beta^2 ||D_L X - U_L||^2`` with M the node graph's edge-node incidence, G = diag(1, 1, 1, gamma), D the
    blended rows ``w_ij [v_i^T 1]`` of every template vertex, U the closest scan points, W the weights with
    rejections (distance, normal angle > ``max_normal_angle_deg``, closest point on the scan's boundary, and the
-   eye and mouth hole rims, which follow their feature lines instead so the openings stay open), and D_L / U_L the
+   rims of the open eye and mouth holes, which follow their feature lines instead so the openings stay open), and
+   D_L / U_L the
    landmarks and feature-line vertices with their stage-2 targets (weights ``landmark_weight`` and
    ``line_weight``, against 1 per scan point). The scan's normals are first oriented like the
    template's (scans come wound either way). Why nodes: the
@@ -32,7 +33,20 @@ Stages of :func:`fit_job` (each timed in :attr:`FitResult.timings`):
 4. ``refine`` -- per-vertex detail: a membrane-regularised displacement of every template vertex toward its
    closest scan point, with the same landmark and line targets (one n x n system for x, y and z together), twice.
 5. ``project`` -- template vertices with a valid, close closest point (exact, VTK cell locator) are put on the
-   scan surface; the scan's texture coordinates at those points carry over to the fit (``FitResult.uv``).
+   scan surface; the scan's texture coordinates at those points carry over to the fit (``FitResult.uv``). The
+   rims of the openings are not projected (a closed opening's two rims stay together).
+6. ``report`` -- :func:`fit_report`: the QA of :mod:`core.fit_quality` (distances both ways over the skin the fit
+   covers, the scan points left out and why, folded / collapsed / stretched triangles, the openings' gaps, the
+   verdict ``pass`` / ``check`` / ``fail`` with its reasons), per-line and per-landmark errors.
+
+Closed openings (``FitOptions.closed_openings``, from ``Annotation.closed_openings``: a scan with closed lips or
+eyelids). The template has holes at the eyes and the mouth; for each opening marked closed its two rims are split
+at the corners (the loop's extreme x) and every rim vertex is tied to the point of the other rim at the same
+arc-length fraction (:meth:`core.fit_quality.OpeningRims.pairs`): rows ``v_i - (1 - w) v_a - w v_b = 0`` with weight
+``closed_weight`` join the landmark and line constraints of the warp, the NICP (through the node blend D) and the
+refinement. Both rims' line targets become one curve (each the mean of its own and its partner's target), and the
+rims of a closed opening take scan data like any vertex (only open ones are excluded). On a closed-mouth scan the
+rims meet within 0.02 mm (tests/core/test_fit_quality.py).
 
 Closest points during the iterations come from a KD-tree of the scan's vertices: the exact closest point on the
 triangles around the ``k`` nearest vertices (:func:`core.alignment.closest_points_on_triangles`); the final
@@ -76,7 +90,7 @@ from core.errors import OmoteError
 from core.fit_quality import fit_quality, opening_rims, template_openings
 from core.mesh import Mesh, vertex_normals
 from core.progress import Job, Progress, run
-from core.template import CLOSED_FEATURE_LINES, PRIMARY_LANDMARKS, Template
+from core.template import CLOSED_FEATURE_LINES, PRIMARY_LANDMARKS, Template, checked_openings
 
 UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 
@@ -134,12 +148,7 @@ class FitOptions:
     closed_weight: float = 30.0
 
     def __post_init__(self) -> None:
-        closed = (self.closed_openings,) if isinstance(self.closed_openings, str) else tuple(self.closed_openings)
-        unknown = [name for name in closed if name not in CLOSED_FEATURE_LINES]
-        if unknown:
-            raise FittingError(f"closed openings must be among {', '.join(CLOSED_FEATURE_LINES)}, got "
-                               f"{', '.join(map(repr, unknown))}")
-        object.__setattr__(self, "closed_openings", tuple(n for n in CLOSED_FEATURE_LINES if n in closed))
+        object.__setattr__(self, "closed_openings", checked_openings(self.closed_openings, FittingError))
         if not (np.isfinite(self.closed_weight) and self.closed_weight > 0):
             raise FittingError(f"closed_weight must be > 0, got {self.closed_weight}")
         if self.unit is not None and self.unit not in UNIT_TO_MM:

@@ -27,6 +27,17 @@ FEATURE_LINE_NAMES = (
     "upper_lip", "lower_lip", "mouth", "jaw", "midline",
 )
 CLOSED_FEATURE_LINES = ("eye_left", "eye_right", "mouth")
+
+
+def checked_openings(names, error: type[Exception]) -> tuple[str, ...]:
+    """`names` (a name or names of closed feature lines: the openings "mouth", "eye_left", "eye_right") as a tuple
+    in :data:`CLOSED_FEATURE_LINES` order, duplicates dropped; `error` names any other."""
+    names = (names,) if isinstance(names, str) else tuple(names)
+    unknown = [name for name in names if name not in CLOSED_FEATURE_LINES]
+    if unknown:
+        raise error(f"closed openings must be among {', '.join(CLOSED_FEATURE_LINES)}, got "
+                    f"{', '.join(map(repr, unknown))}")
+    return tuple(name for name in CLOSED_FEATURE_LINES if name in names)
 LANDMARK_NAMES = (
     "eye_outer_left", "eye_outer_right", "eye_inner_left", "eye_inner_right", "nose_tip", "subnasale",
     "alar_left", "alar_right", "mouth_corner_left", "mouth_corner_right", "upper_lip_mid", "lower_lip_mid",

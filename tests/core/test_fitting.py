@@ -236,14 +236,18 @@ def test_line_correspondence_splits_at_landmarks():
     assert np.allclose(line_correspondence(loop, shifted, True, [(10, loop[10])]), loop, atol=1e-9)
 
 
-def test_cli_fit_writes_fit_and_report(template, clean_scan, tmp_path):
+def test_cli_fit_writes_fit_and_report(template, clean_scan, tmp_path, capsys):
     write_mesh(tmp_path / "scan.ply", clean_scan.mesh)
     landmarks, lines = annotation(clean_scan, template)
     (tmp_path / "a.json").write_text(json.dumps({"landmarks": {k: v.tolist() for k, v in landmarks.items()},
                                                  "lines": {k: v.tolist() for k, v in lines.items()}}))
+    capsys.readouterr()
     code = main(["fit", str(tmp_path / "scan.ply"), "--annotations", str(tmp_path / "a.json"),
                  "--out", str(tmp_path / "fit.ply"), "--report", str(tmp_path / "r.json")])
     assert code == 0
+    out, err = capsys.readouterr()
+    assert out.count("\n") == 1 and "QA pass" in out  # stdout: the result line only
+    assert "non-rigid ICP" in err and all("%" in line for line in err.splitlines())  # progress lines on stderr
     fitted = read_mesh(tmp_path / "fit.ply")
     assert fitted.n_vertices == template.n_vertices
     assert np.abs(fitted.vertices - template.vertices).max() < 0.5  # template frame, mm
@@ -251,6 +255,20 @@ def test_cli_fit_writes_fit_and_report(template, clean_scan, tmp_path):
     assert report["surface_distance_mean_mm"] < 0.05 and report["surface_distance_p95_mm"] < 0.2
     assert np.array(report["scan_to_template"]).shape == (4, 4)
     assert set(report["timings_s"]) >= {"align", "warp", "nicp"} and "mouth" in report["line_errors_mm"]
+    assert report["qa"]["verdict"] == "pass" and report["closed_openings"] == []
+    assert report["surface_points_measured"] + sum(report["surface_points_excluded"].values()) == \
+        report["surface_points_sampled"]
+    # an Omote annotation file marking the mouth closed: the fit closes it
+    from core.annotation import annotation_from_positions, save_annotation
+
+    marked = annotation_from_positions(clean_scan.mesh, template, landmarks, {k: list(v) for k, v in lines.items()},
+                                       "test").with_closed("mouth")
+    save_annotation(tmp_path / "closed.json", marked)
+    assert main(["fit", str(tmp_path / "scan.ply"), "--annotations", str(tmp_path / "closed.json"),
+                 "--out", str(tmp_path / "closed.ply"), "--report", str(tmp_path / "closed_report.json")]) == 0
+    closed = json.loads((tmp_path / "closed_report.json").read_text())
+    assert closed["closed_openings"] == ["mouth"] and closed["qa"]["openings"]["mouth"]["closed"]
+    assert closed["qa"]["openings"]["mouth"]["gap_max_mm"] < 0.5
     code = main(["fit", str(tmp_path / "scan.ply"), "--annotations", str(tmp_path / "a.json"), "--frame", "scan",
                  "--out", str(tmp_path / "fit_scan.ply"), "--report", str(tmp_path / "r2.json")])
     assert code == 0
