@@ -8,11 +8,15 @@ What is measured (:func:`fit_quality`, called by :func:`core.fitting.fit_report`
   reason each: ``inside_opening`` (its closest point is on a span: a closed lip or eyelid under an open slot of the
   fit, the inside of a mouth or an eye socket), ``outside_face_region`` (the closest triangle leaves the template's
   ``face`` region: neck, ears, hair), ``hole_boundary`` (the closest point is on a triangle touching the fit's
-  boundary, so the offset is not along the normal) and ``beyond_gate`` (farther than the gate: spikes, stray
-  pieces). Why the spans: without them a scan point on closed lips between the rims of an open slot finds its
-  closest point on the lips' inner triangles (one or two rows in from the rim, so not "on the boundary") at up to
-  half the slot's width; on fran_cut (closed mouth and eyes, subdivided to 136k vertices) those points raised
-  the mean from 0.12 to over 1 mm. They are counted, not measured.
+  boundary, so the offset is not along the normal), ``facing_away`` (the scan's surface there faces away from the
+  fit's: the back of a thin shell or a surface closed behind the face, the inner walls of a cavity; it would be
+  measured from behind) and ``beyond_gate`` (farther than the gate: spikes, stray pieces).
+  Why the spans: most points under an open slot already had their closest point on a rim triangle; the spans name
+  them and also catch those whose closest point falls on the inner triangles of the lips or lids, a row or two in
+  from the rim. Why the facing test: a scan closed behind the face (a thin shell, a watertight reconstruction)
+  puts a second surface a few millimetres behind the skin, whose points find their closest point on the face from
+  behind, inside the face region and off the rims, and were measured (a 3 mm shell: mean 0.02 -> 1.5 mm).
+  Left-out points are counted, not measured.
 - **fit to scan** (:func:`fit_to_scan_distances`): each vertex of the fit's face region to the scan surface, for
   the vertices with scan data within the gate whose closest scan point is not on the scan's boundary (a fit vertex
   over a scan hole has nothing to be measured against).
@@ -39,11 +43,11 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from core.alignment import SurfaceIndex, similarity_transform
-from core.mesh import Mesh
+from core.mesh import Mesh, vertex_normals
 from core.template import CLOSED_FEATURE_LINES, Template
 
 OPENINGS = CLOSED_FEATURE_LINES  # the eye and mouth holes: each bounded by its closed feature line
-EXCLUSION_REASONS = ("outside_face_region", "inside_opening", "hole_boundary", "beyond_gate")
+EXCLUSION_REASONS = ("outside_face_region", "inside_opening", "hole_boundary", "facing_away", "beyond_gate")
 MEASURED = 0  # scan_distances' reason code of a measured point; reason k + 1 is EXCLUSION_REASONS[k]
 DEGENERATE_AREA_RATIO = 0.02
 DEGENERATE_ANGLE_DEG = 1.0
@@ -176,11 +180,12 @@ def _region_mask(template: Template) -> np.ndarray:
     return mask
 
 
-def scan_distances(template: Template, vertices: np.ndarray, points: np.ndarray,
-                   gate_mm: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+def scan_distances(template: Template, vertices: np.ndarray, points: np.ndarray, gate_mm: float = 10.0,
+                   normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Each scan point's distance to the fit where the fit covers it (see the module docstring).
 
-    vertices : (N, 3) the fit (template topology); points : (n, 3) scan points, same frame.
+    vertices : (N, 3) the fit (template topology); points : (n, 3) scan points, same frame; normals : (n, 3) the
+    scan's normals at them (either winding), for the ``facing_away`` test (skipped when None).
     Returns (distances (n,) float, the distance to the fit with its openings spanned; reasons (n,) int8,
     :data:`MEASURED` or ``1 + EXCLUSION_REASONS.index(reason)``).
     """
@@ -197,8 +202,17 @@ def scan_distances(template: Template, vertices: np.ndarray, points: np.ndarray,
     outside = ~np.all(_region_mask(template)[corners], axis=1)
     on_boundary = np.any((bary > 1e-6) & boundary[corners], axis=1)
     beyond = distances >= gate_mm
-    for mask, name in ((beyond, "beyond_gate"), (on_boundary, "hole_boundary"), (outside, "outside_face_region"),
-                       (on_fill, "inside_opening")):  # the last that holds wins: openings first
+    facing_away = np.zeros(len(points), dtype=bool)
+    if normals is not None:
+        fit_normals = np.einsum("ij,ijk->ik", bary, vertex_normals(vertices, faces)[corners])
+        agreement = np.einsum("ij,ij->i", fit_normals, normals)
+        kept = ~(on_fill | outside | on_boundary | beyond)
+        nearest = kept & (distances <= np.median(distances[kept])) if kept.any() else kept
+        if nearest.any() and np.median(agreement[nearest]) < 0:  # the scan is wound the other way (judged on the
+            agreement = -agreement  # nearer half: a surface behind the skin may hold as many points as the skin)
+        facing_away = agreement < 0
+    for mask, name in ((beyond, "beyond_gate"), (on_boundary, "hole_boundary"), (facing_away, "facing_away"),
+                       (outside, "outside_face_region"), (on_fill, "inside_opening")):  # the last that holds wins
         reasons[mask] = code[name]
     return distances, reasons
 
@@ -239,6 +253,16 @@ def _planar_edges(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return edges, normal
 
 
+def flipped_faces(template: Template, vertices: np.ndarray) -> np.ndarray:
+    """(m,) bool over the template's triangles: the fit's triangle normal points against the template's after the
+    best rotation of the fit's face region onto the template's (a fold)."""
+    ids = template.region("face")
+    _, rotation, _ = similarity_transform(vertices[ids], template.vertices[ids])
+    _, rest_normal = _planar_edges(template.vertices[template.faces])
+    _, fit_normal = _planar_edges(vertices[template.faces] @ rotation.T)
+    return np.einsum("ij,ij->i", fit_normal, rest_normal) < 0
+
+
 def triangle_quality(template: Template, vertices: np.ndarray) -> dict:
     """Flipped, degenerate and stretched triangles of the fit's face region against the template (module docs).
 
@@ -248,9 +272,9 @@ def triangle_quality(template: Template, vertices: np.ndarray) -> dict:
     ids = np.unique(faces)
     scale, rotation, _ = similarity_transform(vertices[ids], template.vertices[ids])
     fit_corners = vertices[faces] @ rotation.T
-    rest_edges, rest_normal = _planar_edges(template.vertices[faces])
-    fit_edges, fit_normal = _planar_edges(fit_corners)
-    flipped = np.einsum("ij,ij->i", fit_normal, rest_normal) < 0
+    rest_edges, _ = _planar_edges(template.vertices[faces])
+    fit_edges, _ = _planar_edges(fit_corners)
+    flipped = flipped_faces(template, vertices)[_face_triangles(template)]
     rest_area = 0.5 * np.abs(np.linalg.det(rest_edges))
     fit_area = 0.5 * np.abs(np.linalg.det(fit_edges))
     smallest_angle = np.full(len(faces), 180.0)
@@ -293,7 +317,8 @@ def fit_quality(template: Template, vertices: np.ndarray, scan_vertices: np.ndar
     used = np.unique(np.asarray(scan_faces).ravel())
     population = len(used)
     sample = used[:: max(population // max_points, 1)]  # an even subsample keeps the report fast on dense scans
-    distances, reasons = scan_distances(template, vertices, scan_vertices[sample], gate_mm)
+    normals = vertex_normals(scan_vertices, scan_faces)[sample]
+    distances, reasons = scan_distances(template, vertices, scan_vertices[sample], gate_mm, normals)
     measured = distances[reasons == MEASURED]
     mean, p95, worst = _stats(measured)
     excluded = {name: int((reasons == k + 1).sum()) for k, name in enumerate(EXCLUSION_REASONS)}

@@ -76,7 +76,7 @@ from core.database import POSTURES
 from core.errors import OmoteError
 from core.fit_quality import EXCLUSION_REASONS, MEASURED, scan_distances
 from core.fitting import UNIT_TO_MM, FitOptions, FitResult, fit_job
-from core.mesh import Mesh
+from core.mesh import Mesh, vertex_normals
 from core.progress import Progress
 from core.template import load_template
 from gui.panels import Panel, register_panel
@@ -94,7 +94,8 @@ HISTOGRAM_BINS = 40
 PRIOR_LABELS = {"none": "none", "demo": "demo database", "database": "the open database"}
 QA_COLOURS = {"pass": "#7fd67f", "check": "#ffc857", "fail": "#ff7070"}
 REASON_LABELS = {"outside_face_region": "outside the face region", "inside_opening": "inside an eye or the mouth",
-                 "hole_boundary": "on a hole's rim", "beyond_gate": f"beyond {RESIDUAL_LIMIT_MM:g} mm"}
+                 "hole_boundary": "on a hole's rim", "facing_away": "facing away (behind the fit)",
+                 "beyond_gate": f"beyond {RESIDUAL_LIMIT_MM:g} mm"}
 VERDICT_LABELS = {"accepted": "approved", "rejected": "rejected", "unreviewed": "unreviewed",
                   "needs_work": "needs work"}
 
@@ -183,7 +184,8 @@ def scan_residuals(scan: Mesh, result: FitResult, limit_mm: float = RESIDUAL_LIM
     used[np.asarray(scan.faces).ravel()] = True
     transform = result.scan_to_template
     points = np.asarray(scan.vertices, dtype=np.float64)[used] @ transform[:3, :3].T + transform[:3, 3]
-    distances, reasons = scan_distances(result.template, result.vertices, points, limit_mm)
+    normals = vertex_normals(np.asarray(scan.vertices, dtype=np.float64), scan.faces)[used] @ transform[:3, :3].T
+    distances, reasons = scan_distances(result.template, result.vertices, points, limit_mm, normals)
     residual = np.full(scan.n_vertices, np.nan)
     residual[np.flatnonzero(used)[reasons == MEASURED]] = distances[reasons == MEASURED]
     excluded = {name: int((reasons == k + 1).sum()) for k, name in enumerate(EXCLUSION_REASONS)}

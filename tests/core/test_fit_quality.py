@@ -16,7 +16,7 @@ from core.fit_quality import (
 )
 from core.fitting import FitOptions, FittingError, fit, fit_report
 from core.io import read_mesh
-from core.mesh import Mesh
+from core.mesh import Mesh, vertex_normals
 from core.progress import Progress, TextProgress
 from core.synth import face, generate
 from core.synth.scan import ScanOptions, synthesize_scan
@@ -149,14 +149,39 @@ def test_points_under_an_open_slot_are_counted_not_measured(template, closed_mou
     lift = np.r_[0.0, np.sin(np.linspace(0, np.pi, len(rims.upper)))[1:-1], 0.0] * 4.0
     opened[rims.upper, 1] += lift
     opened[rims.lower, 1] -= np.interp(rims.lower_t, rims.upper_t, lift)
-    distances, reasons = scan_distances(template, opened, scan_vertices)
+    normals = vertex_normals(scan_vertices, closed_mouth_scan.mesh.faces)
+    distances, reasons = scan_distances(template, opened, scan_vertices, normals=normals)
     inside = reasons == EXCLUSION_REASONS.index("inside_opening") + 1
     _, _, _, unspanned = SurfaceIndex(Mesh(opened, template.faces)).query(scan_vertices[inside])
     assert inside.sum() > 100 and unspanned.max() > 1.0  # to the fit alone: what they would add to the mean
     report = fit_report(template, opened, scan_vertices, closed_mouth_scan.mesh.faces, {}, {})
     assert report["surface_distance_mean_mm"] < 0.1 and report["surface_points_excluded"]["inside_opening"] > 100
     assert report["qa"]["verdict"] == "fail" and any("mouth open" in r for r in report["qa"]["reasons"])
-    assert (reasons == MEASURED).sum() == report["surface_points_measured"]  # no subsample below 30,000 points
+    assert (reasons == MEASURED).sum() == report["surface_points_measured"]  # the report's rules, every vertex
+
+
+def test_a_surface_behind_the_face_is_left_out_as_facing_away(template, closed_mouth_scan, good_fit):
+    """A scan closed behind the face (a thin shell: the skin and, 3 mm behind it, the same surface wound the other
+    way) puts points behind the fit inside its face region, off its rims: without the facing test they are measured
+    (mean 1.5 mm for a fit 0.02 mm from the skin), with it they are counted as facing_away."""
+    transform = good_fit.scan_to_template
+    skin = closed_mouth_scan.mesh.vertices @ transform[:3, :3].T + transform[:3, 3]
+    normals = vertex_normals(skin, closed_mouth_scan.mesh.faces)
+    normals *= np.sign(np.median(normals[:, 2]))  # outward (+z, the template's front)
+    faces = closed_mouth_scan.mesh.faces
+    shell = np.concatenate([skin, skin - 3.0 * normals])
+    shell_faces = np.concatenate([faces, faces[:, ::-1] + len(skin)])
+    outward = np.concatenate([normals, -normals])
+    distances, reasons = scan_distances(template, good_fit.vertices, shell, normals=outward)
+    back = np.arange(len(shell)) >= len(skin)
+    facing_away = EXCLUSION_REASONS.index("facing_away") + 1
+    assert (reasons[back] == facing_away).mean() > 0.9 and (reasons[~back] == facing_away).mean() < 0.01
+    assert distances[reasons == MEASURED].mean() < 0.05
+    unchecked, reasons_unchecked = scan_distances(template, good_fit.vertices, shell)
+    assert unchecked[reasons_unchecked == MEASURED].mean() > 1.0  # what the report said before
+    report = fit_report(template, good_fit.vertices, shell, shell_faces, {}, {})
+    assert report["surface_distance_mean_mm"] < 0.05 and report["surface_points_excluded"]["facing_away"] > \
+        0.4 * report["surface_points_sampled"]
 
 
 def test_verdict_thresholds():
