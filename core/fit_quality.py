@@ -236,7 +236,8 @@ def fit_to_scan_distances(template: Template, vertices: np.ndarray, scan: Surfac
 # -- triangles -----------------------------------------------------------------------------------------------------
 
 
-def _face_triangles(template: Template) -> np.ndarray:
+def face_triangles(template: Template) -> np.ndarray:
+    """(k,) ids of the template's triangles with all three corners in its ``face`` region (where QA counts)."""
     return np.flatnonzero(np.all(_region_mask(template)[template.faces], axis=1))
 
 
@@ -268,13 +269,13 @@ def triangle_quality(template: Template, vertices: np.ndarray) -> dict:
 
     Returns {"flipped_triangles", "degenerate_triangles", "max_stretch", "stretch_p99", "flipped_ids" (list of
     template face ids, at most 100)}."""
-    faces = template.faces[_face_triangles(template)]
+    faces = template.faces[face_triangles(template)]
     ids = np.unique(faces)
     scale, rotation, _ = similarity_transform(vertices[ids], template.vertices[ids])
     fit_corners = vertices[faces] @ rotation.T
     rest_edges, _ = _planar_edges(template.vertices[faces])
     fit_edges, _ = _planar_edges(fit_corners)
-    flipped = flipped_faces(template, vertices)[_face_triangles(template)]
+    flipped = flipped_faces(template, vertices)[face_triangles(template)]
     rest_area = 0.5 * np.abs(np.linalg.det(rest_edges))
     fit_area = 0.5 * np.abs(np.linalg.det(fit_edges))
     smallest_angle = np.full(len(faces), 180.0)
@@ -292,7 +293,7 @@ def triangle_quality(template: Template, vertices: np.ndarray) -> dict:
     return {"flipped_triangles": int(flipped.sum()), "degenerate_triangles": int(degenerate.sum()),
             "max_stretch": float(stretch.max()) if len(stretch) else 1.0,
             "stretch_p99": float(np.percentile(stretch, 99)) if len(stretch) else 1.0,
-            "flipped_ids": _face_triangles(template)[flipped][:100].tolist()}
+            "flipped_ids": face_triangles(template)[flipped][:100].tolist()}
 
 
 # -- the whole QA ----------------------------------------------------------------------------------------------------

@@ -33,7 +33,7 @@ Result
     face region, off its rims, not across an eye or the mouth, nearer than :data:`RESIDUAL_LIMIT_MM`); elsewhere it
     is grey. A colour bar in mm; below, the histogram of those residuals (pyqtgraph). The dock shows the report's
     QA verdict (``pass`` / ``check`` / ``fail``, core.fit_quality.verdict) as a green / amber / red banner with its
-    reasons, then the summary: the scan-to-fit distance over the same scan vertices as the histogram (all of them,
+    reasons (the fit's flipped triangles are drawn red over it), then the summary: the scan-to-fit distance over the same scan vertices as the histogram (all of them,
     not the report's subsample), with the left-out vertices counted per reason, and the report's fit-to-scan
     distance; then the per-feature-line and per-landmark errors. The scan is drawn as
     its shared display mesh (gui.views.scan_display: a decimated copy above DISPLAY_FACES faces, each of its vertices
@@ -74,7 +74,7 @@ from PySide6.QtWidgets import (
 
 from core.database import POSTURES
 from core.errors import OmoteError
-from core.fit_quality import EXCLUSION_REASONS, MEASURED, scan_distances
+from core.fit_quality import EXCLUSION_REASONS, MEASURED, face_triangles, flipped_faces, scan_distances
 from core.fitting import UNIT_TO_MM, FitOptions, FitResult, fit_job
 from core.mesh import Mesh, vertex_normals
 from core.progress import Progress
@@ -87,6 +87,7 @@ from gui.workers import report_error, run_job
 log = logging.getLogger("omote.gui")
 
 FIT_COLOUR = "#6fa8ff"
+FOLD_COLOUR = "#ff3030"
 NO_DATA_COLOUR = "#6a6a6a"
 RESIDUAL_LIMIT_MM = 10.0
 PREVIEW_INTERVAL_MS = 100
@@ -126,6 +127,7 @@ class FitReview:
     prior_request: "PriorRequest | None" = None
     prior: object | None = None  # the core.assist.ShapePrior offered to the fit (None: none asked for or available)
     excluded: dict | None = None  # reason -> scan vertices left out of residual_mm (core.fit_quality)
+    folds: np.ndarray | None = None  # (k,) template face ids of the fit's flipped face-region triangles
 
     @property
     def measured(self) -> np.ndarray:
@@ -262,8 +264,10 @@ def fit_review_job(scan: Mesh, template, landmarks: dict, lines: dict, options: 
     yield Progress(0.98, "measuring residuals")
     residual, excluded = scan_residuals(scan, result)
     shown = display_of(scan).vertex_values(residual)  # the heat map is drawn on the scan's display mesh
+    faces = face_triangles(template)
+    folds = faces[flipped_faces(template, result.vertices)[faces]]
     return FitReview(scan, result, options, residual, time.perf_counter() - started, shown, prior_request, prior,
-                     excluded)
+                     excluded, folds)
 
 
 def _demo_database_folder() -> Path | None:
@@ -855,8 +859,19 @@ class FitPanel(Panel):
 
     def _remove_fit_actor(self) -> None:
         if not self.mesh_view.closed:
+            self.plotter.remove_actor("folds", render=False)
             self.plotter.remove_actor("fit", render=True)
         self._fit_poly = None
+
+    def _draw_folds(self, vertices: np.ndarray, folds: np.ndarray | None) -> None:
+        """The fit's flipped triangles (the QA's folds) in red over the fit, shown with it."""
+        self.plotter.remove_actor("folds", render=False)
+        if folds is None or not len(folds):
+            return
+        poly = pv.PolyData(np.asarray(vertices, dtype=np.float64), _faces_for_vtk(self.template.faces[folds]))
+        self.plotter.add_mesh(poly, color=FOLD_COLOUR, name="folds", reset_camera=False, render=False,
+                              show_edges=True, edge_color=FOLD_COLOUR, line_width=2)
+        self._update_visibility(render=False)
 
     def _update_visibility(self, *_args, render: bool = True) -> None:
         if self.mesh_view.closed:
@@ -864,6 +879,8 @@ class FitPanel(Panel):
         actors = self.plotter.actors
         if "scan" in actors:
             actors["scan"].SetVisibility(self.show_scan_check.isChecked())
+        if "folds" in actors:
+            actors["folds"].SetVisibility(self.show_fit_check.isChecked())
         if "fit" in actors:
             actors["fit"].SetVisibility(self.show_fit_check.isChecked())
             actors["fit"].GetProperty().SetOpacity(self.opacity_slider.value() / 100)
@@ -874,6 +891,7 @@ class FitPanel(Panel):
         review = self.review
         result, report = review.result, review.result.report
         self._set_fit_points(result.vertices_in_scan_frame())
+        self._draw_folds(result.vertices_in_scan_frame(), review.folds)
         measured = review.measured
         p95 = float(np.percentile(measured, 95)) if len(measured) else float("nan")
         if len(measured):  # a colour scale that shows the spread: twice the p95, at least 0.1 mm

@@ -100,6 +100,7 @@ def test_fit_preview_cancel_result_approve_reopen_estimate_database(qtbot, main_
     qa = review.result.report["qa"]
     assert qa["verdict"] == "pass" and panel.qa_label.isVisible() and "QA: PASS" in panel.qa_label.text()
     assert "#7fd67f" in panel.qa_label.styleSheet()
+    assert len(review.folds) == qa["flipped_triangles"] and ("folds" in panel.plotter.actors) == bool(len(review.folds))
     summary = panel.summary_label.text()
     assert f"over {len(measured):,} scan vertices on the skin the fit covers" in summary
     assert f"of {scan.mesh.n_vertices:,}" in summary and "left out:" in summary
