@@ -87,7 +87,7 @@ from scipy.spatial import cKDTree
 from core.alignment import SurfaceIndex, ThinPlateWarp, apply_similarity, closest_points_on_triangles, \
     fit_shape_model_job, similarity_transform
 from core.errors import OmoteError
-from core.fit_quality import fit_quality, opening_rims, template_openings
+from core.fit_quality import fit_quality, flipped_faces, opening_rims, template_openings
 from core.mesh import Mesh, vertex_normals
 from core.progress import Job, Progress, run
 from core.template import CLOSED_FEATURE_LINES, PRIMARY_LANDMARKS, Template, checked_openings
@@ -132,6 +132,7 @@ class FitOptions:
     refine_iterations: int = 2
     refine_membrane: float = 2.0
     project_distance_mm: float = 2.0
+    untangle_rounds: int = 20
     # with a shape model (fit_job's `model`): its prior weight, how many of its leading components the model fit
     # uses (more components fit the surface's normal residual with tangential motion the surface cannot check:
     # held-out simulated scans of seeds 21-40, mean / p95 mm: 15: 0.80 / 2.14, 20: 0.77 / 2.21, 25: 0.76 / 2.17,
@@ -866,6 +867,22 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     on_scan = ((distances < options.project_distance_mm) & ~on_boundary & ~graph.rim
                & (np.einsum("ij,ij->i", normals, scan_normals) > cos_limit))
     current = np.where(on_scan[:, None], positions, current)
+    relaxed = _untangle(template, graph.edges, current, np.concatenate([landmark_ids, np.flatnonzero(graph.rim)]),
+                        options.untangle_rounds)
+    moved = np.flatnonzero(on_scan & np.any(relaxed != current, axis=1))
+    if len(moved):  # back onto the scan, except where that folds a triangle again
+        projected = index.query(relaxed[moved])[0]
+        stay = np.zeros(template.n_vertices, dtype=bool)
+        for _ in range(4):
+            trial = relaxed.copy()
+            trial[moved] = projected
+            trial[stay] = relaxed[stay]
+            folded = flipped_faces(template, trial) & ~flipped_faces(template, relaxed)
+            if not folded.any():
+                break
+            stay[template.faces[folded].ravel()] = True
+        relaxed = trial
+    current = relaxed
     uv = None
     if scan.uv is not None:
         uv = np.einsum("ij,ijk->ik", bary, scan.uv[corner_ids])
@@ -888,6 +905,39 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     yield Progress(1.0, "fitted", preview(current))
     return FitResult(template, current, scan_to_template, unit, relative_size, on_scan, uv,
                      scan.texture if uv is not None else None, report, timings)
+
+
+def _untangle(template: Template, edges: np.ndarray, vertices: np.ndarray, fixed: np.ndarray, rounds: int):
+    """The fit with its folds relaxed: the vertices of flipped triangles (and their neighbours) move to the mean of
+    their neighbours, a few Jacobi steps per round, until no triangle is flipped or `rounds` run out.
+
+    A projection onto a coarse or noisy scan can fold thin slivers of the template (creases at the temples, beside
+    a nostril, at a mouth corner): each vertex lies on the scan, yet a triangle between them faces backwards. The
+    landmark vertices and the openings' rims (`fixed`) stay; the moved vertices leave the scan by a fraction of an
+    edge."""
+    flipped = flipped_faces(template, vertices)
+    if not flipped.any() or rounds <= 0:
+        return vertices
+    n = template.n_vertices
+    adjacency = sparse.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]],
+                                                             np.r_[edges[:, 1], edges[:, 0]])), shape=(n, n)).tocsr()
+    degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
+    keep = np.zeros(n, dtype=bool)
+    keep[fixed] = True
+    result = vertices.copy()
+    for _ in range(rounds):
+        moving = np.zeros(n, dtype=bool)
+        moving[template.faces[flipped].ravel()] = True
+        for _ in range(2):  # and two rings of neighbours
+            moving |= (adjacency @ moving.astype(np.float64)) > 0
+        moving &= ~keep
+        for _ in range(5):
+            mean = (adjacency @ result) / degree[:, None]
+            result[moving] = mean[moving]
+        flipped = flipped_faces(template, result)
+        if not flipped.any():
+            break
+    return result
 
 
 def fit_report(template: Template, vertices: np.ndarray, scan_vertices: np.ndarray, scan_faces: np.ndarray,
