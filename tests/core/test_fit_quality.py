@@ -274,3 +274,23 @@ def test_text_progress_on_a_pipe_and_on_a_terminal():
     progress.close()
     assert terminal.getvalue().startswith("\r 50.0%  fitting") and terminal.getvalue().endswith("\r")
     assert "\n" not in terminal.getvalue()
+
+
+def test_zero_click_closed_mouth_fits_closed(template, closed_mouth_scan, tmp_path, capsys):
+    """The user's path on a scan with the lips together: `omote annotate SCAN` (no landmarks) finds the mouth
+    closed, then `omote fit` closes the template's mouth: rims within 0.5 mm, no fold at the lips."""
+    from core.cli import main
+    from core.io import write_mesh
+
+    path = write_mesh(tmp_path / "closed.ply", closed_mouth_scan.mesh)
+    assert main(["annotate", str(path), "--out", str(tmp_path / "a.json")]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert "mouth" in summary["closed_openings"]
+    assert "mouth" in json.loads((tmp_path / "a.json").read_text())["closed_openings"]
+    assert main(["fit", str(path), "--annotations", str(tmp_path / "a.json"), "--out", str(tmp_path / "f.ply"),
+                 "--report", str(tmp_path / "r.json")]) == 0
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert "mouth" in report["closed_openings"] and report["qa"]["openings"]["mouth"]["gap_max_mm"] < 0.5
+    lips = set(template.region("lips").tolist())
+    assert not [f for f in report["qa"]["flipped_ids"] if set(template.faces[f].tolist()) & lips]
+    assert report["qa"]["verdict"] != "fail"
