@@ -143,6 +143,7 @@ class FitOptions:
     prior_weight: float = 1.0
     prior_components: int = 30
     prior_max_residual_mm: float = 3.0
+    prior_max_flipped: int = 10  # a fit with the prior folding more triangles than this is redone without it
     prior_line_weight: float = 2.0
     prior_stiffness: tuple[float, ...] = (50.0, 20.0, 5.0, 2.0, 0.8)
     closed_openings: tuple[str, ...] = ()
@@ -902,6 +903,22 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     if prior_note:
         report["shape_prior_note"] = prior_note
     report["timings_s"] = dict(timings)
+    flipped = report.get("qa", {}).get("flipped_triangles", 0)
+    if prior is not None and flipped > options.prior_max_flipped:
+        # the prior reached the annotation but folds the face (a masked CG head's mouth corners): without it
+        yield Progress(0.95, "the shape prior folds the face: fitting without it", preview(current))
+        redo = fit_job(scan, template, landmarks, lines, options, None)
+        try:
+            while True:
+                step = next(redo)
+                yield Progress(0.95 + 0.05 * step.fraction, f"without the prior: {step.message}", step.preview)
+        except StopIteration as done:
+            without = done.value
+        without.report["shape_prior_note"] = (
+            f"not used: with it the fit folded {flipped} triangles of the face (more than "
+            f"{options.prior_max_flipped}); this fit is without it")
+        without.report["shape_prior_residual_mm"] = prior_residual
+        return without
     yield Progress(1.0, "fitted", preview(current))
     return FitResult(template, current, scan_to_template, unit, relative_size, on_scan, uv,
                      scan.texture if uv is not None else None, report, timings)

@@ -339,9 +339,15 @@ def test_a_prior_that_cannot_reach_the_face_is_set_aside(template, small_prior):
     assert result.report["shape_prior_residual_mm"] > FitOptions().prior_max_residual_mm
     assert result.report["shape_prior"] is None and "not used" in result.report["shape_prior_note"]
     assert result.report["surface_distance_mean_mm"] < 0.4
-    forced = fit(scan, template, landmarks, lines, FitOptions(prior_max_residual_mm=1e9), model=small_prior)
+    forced = fit(scan, template, landmarks, lines, FitOptions(prior_max_residual_mm=1e9, prior_max_flipped=10**9),
+                 model=small_prior)
     assert forced.report["shape_prior"] and forced.report["surface_distance_p95_mm"] > \
         result.report["surface_distance_p95_mm"]
+    assert forced.report["qa"]["flipped_triangles"] > 100  # the prior folds this face
+    # a prior that reaches the annotation but folds the face is set aside by the fit's own QA
+    guarded = fit(scan, template, landmarks, lines, FitOptions(prior_max_residual_mm=1e9), model=small_prior)
+    assert guarded.report["shape_prior"] is None and "folded" in guarded.report["shape_prior_note"]
+    assert guarded.report["qa"]["flipped_triangles"] <= result.report["qa"]["flipped_triangles"] + 5
 
 
 def test_reusing_solver_matches_a_direct_solve_and_reuses_its_factorisation():
