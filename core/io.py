@@ -13,9 +13,12 @@ Writable: ``.ply`` (binary), ``.obj`` (+ ``.mtl`` + ``.png`` texture), ``.stl`` 
 Polygons are fan-triangulated. Every unusable file gives a :class:`MeshError` naming the file and what is wrong
 (empty, truncated, NaN/Inf, out-of-range indices, too large, a point cloud when a surface is needed).
 
-Texture coordinates are per vertex in Omote. A file with per-corner texture coordinates (OBJ ``f v/vt``, PLY
-``texcoord``) is converted by giving each distinct (vertex, uv) pair its own vertex: vertices are duplicated only
-along uv seams, where one position has several uv. ``mesh.metadata["uv_seam_vertices"]`` counts the added vertices.
+Texture seams: a mesh with texture coordinates is read with one vertex per position (:func:`core.mesh.weld_seams`):
+where one position has several uv (a seam: OBJ ``f v/vt``, PLY ``texcoord`` lists, or vertices a file duplicated
+along its seams, as VTK and per-vertex PLY files do) the uv live per triangle corner in ``Mesh.wedge_uv``, so the
+filters and the statistics see one surface. ``mesh.metadata["uv_seam_vertices"]`` counts the vertices a per-point
+uv layout needs in addition (:meth:`Mesh.split_at_seams`). OBJ and PLY are written with per-corner uv (one vertex
+per position, the seams in the uv); VTK/VTP are written split at the seams (VTK's uv are per point).
 
 VTK-read formats are read in a child process. VTK's C++ readers can abort the whole process on a broken file
 (an uncaught ``std::length_error`` in the XML .vtp reader, a ``nlohmann::json`` type error in the glTF reader: both
@@ -56,7 +59,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import MeshError
-from core.mesh import Mesh
+from core.mesh import Mesh, unique_rows, weld_seams
 
 READ_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".coff", ".vtk", ".vtp", ".gltf", ".glb", ".wrl", ".vrml")
 WRITE_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".vtk", ".vtp")
@@ -113,6 +116,10 @@ def read_mesh(path: str | Path, *, allow_point_cloud: bool = False, limits: Read
         suffix, _read_with_vtk
     )
     mesh = reader(path, limits)
+    if mesh.uv is not None:
+        mesh = weld_seams(mesh)
+        mesh.metadata["uv_seam_vertices"] = (0 if mesh.wedge_uv is None
+                                             else mesh.split_at_seams()[0].n_vertices - mesh.n_vertices)
     if mesh.n_vertices == 0:
         raise MeshError(f"{path}: the file has no vertices")
     if mesh.is_point_cloud and not allow_point_cloud:
@@ -187,44 +194,6 @@ def triangulate_polygons(polygons: list[np.ndarray] | np.ndarray) -> np.ndarray:
         fan = np.stack([np.stack([block[:, 0], block[:, i], block[:, i + 1]], axis=1) for i in range(1, k - 1)], axis=1)
         triangles.append(fan.reshape(-1, 3))
     return np.concatenate(triangles) if triangles else np.zeros((0, 3), np.int64)
-
-
-def split_corner_uv(positions: np.ndarray, corner_vertex: np.ndarray, corner_uv: np.ndarray,
-                    colors: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, int]:
-    """Turn per-corner texture coordinates into per-vertex ones, duplicating vertices only at uv seams.
-
-    Parameters
-    ----------
-    positions : (n, 3) float vertex positions.
-    corner_vertex : (m, 3) int vertex id of each triangle corner.
-    corner_uv : (m, 3, 2) float uv of each triangle corner.
-    colors : (n, c) optional per-vertex colours, carried to the new vertices.
-
-    Returns
-    -------
-    vertices (n', 3), faces (m, 3), uv (n', 2), colors (n', c) or None, number of seam duplicates (n' - used).
-    Unused vertices of `positions` are kept (with uv 0) so vertex ids of seam-free meshes do not change.
-    """
-    n = len(positions)
-    flat_vertex = corner_vertex.reshape(-1)
-    flat_uv = corner_uv.reshape(-1, 2)
-    key = np.concatenate([flat_vertex[:, None].astype(np.float64), flat_uv], axis=1)
-    unique_key, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    source_vertex = flat_vertex[first]
-    # The first (vertex, uv) pair of each vertex keeps the vertex's id; further pairs become new vertices.
-    is_first = np.ones(len(unique_key), dtype=bool)
-    is_first[1:] = source_vertex[1:] != source_vertex[:-1]  # np.unique sorts by vertex id first
-    new_id = np.empty(len(unique_key), dtype=np.int64)
-    new_id[is_first] = source_vertex[is_first]
-    extra = np.flatnonzero(~is_first)
-    new_id[extra] = n + np.arange(len(extra))
-    vertices = np.concatenate([positions, positions[source_vertex[extra]]])
-    uv = np.zeros((len(vertices), 2))
-    uv[new_id] = unique_key[:, 1:]
-    out_colors = None if colors is None else np.concatenate([colors, colors[source_vertex[extra]]])
-    faces = new_id[inverse].reshape(-1, 3)
-    return vertices, faces, uv, out_colors, int(len(extra))
 
 
 def _load_texture(path: Path, image_path: Path) -> np.ndarray:
@@ -572,16 +541,15 @@ def _ply_mesh(path: Path, elements: list[_PlyElement], blocks: dict, comments: l
     if corner_uv is not None:
         if not np.isfinite(corner_uv).all():
             raise MeshError(f"{path}: texture coordinates contain NaN or infinite values")
-        vertices, faces, uv, colors, seams = split_corner_uv(vertices, faces, corner_uv, colors)
-        metadata["uv_seam_vertices"] = seams
+        uv = None  # the per-corner uv are the texture coordinates; read_mesh welds the positions
     texture = None
     texture_name = next((c.split(None, 1)[1] for c in comments if c.lower().startswith("texturefile") and len(c.split()) > 1), None)
-    if texture_name and uv is not None:
+    if texture_name and (uv is not None or corner_uv is not None):
         texture = _texture_or_warning(path, path.parent / texture_name, warnings)
         metadata["texture_file"] = texture_name
     if warnings:
         metadata["warnings"] = warnings
-    return _build(path, vertices, faces, uv=uv, colors=colors, texture=texture, metadata=metadata)
+    return _build(path, vertices, faces, uv=uv, colors=colors, texture=texture, metadata=metadata, wedge_uv=corner_uv)
 
 
 def _write_ply(path: Path, mesh: Mesh) -> None:
@@ -600,7 +568,10 @@ def _write_ply(path: Path, mesh: Mesh) -> None:
         names = "red green blue alpha".split()[: mesh.colors.shape[1]]
         fields += [(c, "u1") for c in names]
         header += [f"property uchar {c}" for c in names]
-    header += [f"element face {m}", "property list uchar int vertex_indices", "end_header"]
+    header += [f"element face {m}", "property list uchar int vertex_indices"]
+    if mesh.wedge_uv is not None:  # per-corner uv (MeshLab's layout): the seams without duplicated vertices
+        header.append("property list uchar float texcoord")
+    header.append("end_header")
     vertex_block = np.empty(n, dtype=fields)
     vertex_block["x"], vertex_block["y"], vertex_block["z"] = mesh.vertices.T
     if mesh.uv is not None:
@@ -608,9 +579,15 @@ def _write_ply(path: Path, mesh: Mesh) -> None:
     if mesh.colors is not None:
         for i, c in enumerate("red green blue alpha".split()[: mesh.colors.shape[1]]):
             vertex_block[c] = mesh.colors[:, i]
-    face_block = np.empty(m, dtype=[("count", "u1"), ("v", "<i4", (3,))])
+    face_fields = [("count", "u1"), ("v", "<i4", (3,))]
+    if mesh.wedge_uv is not None:
+        face_fields += [("uv_count", "u1"), ("uv", "<f4", (6,))]
+    face_block = np.empty(m, dtype=face_fields)
     face_block["count"] = 3
     face_block["v"] = mesh.faces
+    if mesh.wedge_uv is not None:
+        face_block["uv_count"] = 6
+        face_block["uv"] = mesh.wedge_uv.reshape(m, 6)
     with open(path, "wb") as stream:
         stream.write(("\n".join(header) + "\n").encode("ascii"))
         stream.write(vertex_block.tobytes())
@@ -706,18 +683,17 @@ def _read_obj(path: Path, limits: ReadLimits) -> Mesh:
     faces, corner_texcoord = _triangulate_corners(sizes, corner_v_array, corner_t_array)
     metadata: dict = {}
     warnings: list[str] = []
-    uv = None
+    wedge_uv = None
     if len(corner_texcoord) and (corner_texcoord >= 0).all():
-        vertices, faces, uv, colors, seams = split_corner_uv(vertices, faces, uv_table[corner_texcoord], colors)
-        metadata["uv_seam_vertices"] = seams
+        wedge_uv = uv_table[corner_texcoord]  # read_mesh welds the positions
     elif len(corner_texcoord) and (corner_texcoord >= 0).any():
         warnings.append("some faces have texture coordinates and some do not; texture coordinates were dropped")
     texture = None
-    if uv is not None and mtllibs:
+    if wedge_uv is not None and mtllibs:
         texture = _obj_texture(path, mtllibs, materials, warnings)
     if warnings:
         metadata["warnings"] = warnings
-    return _build(path, vertices, faces, uv=uv, colors=colors, texture=texture, metadata=metadata)
+    return _build(path, vertices, faces, colors=colors, texture=texture, metadata=metadata, wedge_uv=wedge_uv)
 
 
 def _triangulate_corners(sizes: np.ndarray, corner_v: np.ndarray, corner_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -770,7 +746,12 @@ def _write_obj(path: Path, mesh: Mesh) -> None:
     else:
         lines += [f"v {x:.17g} {y:.17g} {z:.17g}" for x, y, z in mesh.vertices.tolist()]
     one = mesh.faces + 1
-    if mesh.uv is not None:
+    if mesh.wedge_uv is not None:  # one vt per distinct corner uv: the seams without duplicated vertices
+        first, inverse = unique_rows(mesh.wedge_uv.reshape(-1, 2))
+        lines += [f"vt {u:.17g} {v:.17g}" for u, v in mesh.wedge_uv.reshape(-1, 2)[first].tolist()]
+        texcoord = inverse.reshape(-1, 3) + 1
+        lines += [f"f {a}/{ta} {b}/{tb} {c}/{tc}" for (a, b, c), (ta, tb, tc) in zip(one.tolist(), texcoord.tolist())]
+    elif mesh.uv is not None:
         lines += [f"vt {u:.17g} {v:.17g}" for u, v in mesh.uv.tolist()]
         lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in one.tolist()]
     else:
@@ -1175,6 +1156,7 @@ def _read_vrml(path: Path):
 def _write_with_vtk(path: Path, mesh: Mesh) -> None:
     import pyvista as pv
 
+    mesh, _ = mesh.split_at_seams()  # VTK's texture coordinates are per point
     surface = pv.PolyData.from_regular_faces(np.array(mesh.vertices), np.array(mesh.faces))
     if mesh.uv is not None:
         surface.active_texture_coordinates = np.array(mesh.uv)

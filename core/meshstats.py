@@ -1,8 +1,8 @@
 """Statistics of a scan mesh: counts, pieces, holes, non-manifold edges, size and area.
 
 Used by ``omote clean`` / ``omote mesh info`` and the Scan panel. Topology (pieces, boundary loops, non-manifold
-edges) is computed on the mesh as stored, except that a mesh with texture coordinates is first welded at exactly
-equal positions, so that vertices split at uv seams (see :mod:`core.io`) do not count as holes or pieces.
+edges) is computed on the mesh as stored: the mesh the cleanup filters see. (Files are read with one vertex per
+position and uv seams per corner, see :mod:`core.mesh`, so seams are no holes for either.)
 """
 
 from __future__ import annotations
@@ -36,15 +36,6 @@ class MeshStats:
 
     def as_dict(self) -> dict:
         return {**asdict(self), "size_mm": self.size_mm}
-
-
-def topology_faces(mesh: Mesh) -> tuple[np.ndarray, int]:
-    """Faces (m, 3) and vertex count for topology: welded at equal positions when the mesh has uv seams."""
-    if mesh.uv is None or mesh.n_faces == 0:
-        return np.asarray(mesh.faces), mesh.n_vertices
-    _, inverse = np.unique(mesh.vertices, axis=0, return_inverse=True)
-    inverse = inverse.reshape(-1)
-    return inverse[mesh.faces], int(inverse.max()) + 1
 
 
 def edge_face_counts(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
@@ -85,7 +76,7 @@ def boundary_loop_count(boundary_edges: np.ndarray, n_vertices: int) -> int:
 
 def mesh_stats(mesh: Mesh) -> MeshStats:
     """Counts, pieces, boundary loops (holes plus outer borders), non-manifold edges, bounding box and area."""
-    faces, n_topology = topology_faces(mesh)
+    faces, n_topology = np.asarray(mesh.faces), mesh.n_vertices
     referenced = np.zeros(mesh.n_vertices, dtype=bool)
     referenced[np.asarray(mesh.faces).reshape(-1)] = True
     if len(faces):

@@ -126,14 +126,19 @@ def test_ply_uv_names_colours_and_per_corner_texcoords(tmp_path):
     mesh = read_mesh(_ply(tmp_path / "uv.ply", header, body))
     np.testing.assert_allclose(mesh.uv, [[0, 0], [1, 0], [1, 1], [0, 1]])
     np.testing.assert_array_equal(mesh.colors[1], [0, 255, 0])
-    # MeshLab's per-corner texcoord list: vertex 0 has two uv (a seam), so it is duplicated once.
+    # MeshLab's per-corner texcoord list: vertex 0 has two uv (a seam): one vertex, the uv per corner.
     header = ["format ascii 1.0", "element vertex 4", "property float x", "property float y", "property float z",
               "element face 2", "property list uchar int vertex_indices", "property list uchar float texcoord"]
     body = "0 0 0\n1 0 0\n1 1 0\n0 1 0\n3 0 1 2 6 0 0 .5 0 .5 .5\n3 0 2 3 6 .9 .9 .5 .5 0 .5\n"
     mesh = read_mesh(_ply(tmp_path / "texcoord.ply", header, body))
-    assert mesh.n_vertices == 5 and mesh.metadata["uv_seam_vertices"] == 1
-    np.testing.assert_allclose(mesh.uv[mesh.faces[1]], [[0.9, 0.9], [0.5, 0.5], [0, 0.5]], atol=1e-7)
-    np.testing.assert_allclose(mesh.vertices[mesh.faces[1, 0]], [0, 0, 0])
+    assert mesh.n_vertices == 4 and mesh.metadata["uv_seam_vertices"] == 1 and mesh.n_seam_corners == 1
+    np.testing.assert_allclose(mesh.wedge_uv[1], [[0.9, 0.9], [0.5, 0.5], [0, 0.5]], atol=1e-7)
+    np.testing.assert_allclose(mesh.wedge_uv[0], [[0, 0], [0.5, 0], [0.5, 0.5]], atol=1e-7)
+    np.testing.assert_array_equal(mesh.faces, [[0, 1, 2], [0, 2, 3]])
+    split, source = mesh.split_at_seams()  # what VTK draws: the seam vertex twice
+    assert split.n_vertices == 5 and split.wedge_uv is None
+    np.testing.assert_array_equal(source, [0, 1, 2, 3, 0])
+    np.testing.assert_allclose(split.uv[split.faces], mesh.wedge_uv, atol=1e-7)
 
 
 def test_obj_negative_indices_polygons_and_seams(tmp_path):
@@ -142,11 +147,11 @@ def test_obj_negative_indices_polygons_and_seams(tmp_path):
                     "f -4/1 -3/2 -2/3 -1/4\n"              # a quad with relative indices
                     "v 2 0 0\nf 2/5 5/5 3/5\n")           # vertices 2 and 3 get a second uv: two seam copies
     mesh = read_mesh(path)
-    assert mesh.n_faces == 3 and mesh.metadata["uv_seam_vertices"] == 2
+    assert mesh.n_faces == 3 and mesh.n_vertices == 5 and mesh.metadata["uv_seam_vertices"] == 2
     assert mesh.area() == pytest.approx(1.5)
-    np.testing.assert_allclose(mesh.uv[mesh.faces[0]], [[0, 0], [1, 0], [1, 1]])
-    np.testing.assert_allclose(mesh.uv[mesh.faces[2]], [[0.5, 0.5]] * 3)
-    assert mesh_stats(mesh).n_boundary_loops == 1  # the seam copies are welded for topology
+    np.testing.assert_allclose(mesh.corner_uv[0], [[0, 0], [1, 0], [1, 1]])
+    np.testing.assert_allclose(mesh.corner_uv[2], [[0.5, 0.5]] * 3)
+    assert mesh_stats(mesh).n_boundary_loops == 1  # one vertex per position: the seam is no hole
 
 
 def test_ascii_stl_is_welded(tmp_path):
