@@ -26,8 +26,8 @@ import numpy as np
 
 from core.errors import MeshError, OmoteError
 from core.jsonfile import read_json
-from core.mesh import Mesh
-from core.meshstats import edge_face_counts, face_components
+from core.mesh import Mesh, unique_rows, weld_seams  # noqa: F401 (unique_rows: also imported from here)
+from core.meshstats import boundary_loop_labels, edge_face_counts, face_components
 from core.progress import Job, Progress, run
 
 PIPELINE_FORMAT = "omote-cleanup-pipeline"
@@ -175,34 +175,44 @@ def step_parameters(step_type: type[CleanupStep]) -> list[ParameterInfo]:
 # Mesh <-> pymeshlab
 
 
-def to_meshset(mesh: Mesh):
-    """A pymeshlab MeshSet holding `mesh` (positions, triangles, per-vertex colours and uv)."""
+def to_meshset(mesh: Mesh, face_scalar: np.ndarray | None = None):
+    """A pymeshlab MeshSet holding `mesh` (positions, triangles, per-vertex colours and uv, per-corner uv) and,
+    when given, `face_scalar` (m,) float as the faces' quality (``fq`` in pymeshlab's selection conditions)."""
     import pymeshlab
 
-    attributes = {}
+    attributes = {} if face_scalar is None else {"f_scalar_array": np.asarray(face_scalar, dtype=np.float64)}
     if mesh.colors is not None:
         rgba = mesh.colors if mesh.colors.shape[1] == 4 else np.c_[mesh.colors, np.full(mesh.n_vertices, 255, np.uint8)]
         attributes["v_color_matrix"] = rgba / 255.0
     if mesh.uv is not None:
         attributes["v_tex_coords_matrix"] = np.array(mesh.uv)
+    if mesh.wedge_uv is not None:
+        attributes["w_tex_coords_matrix"] = np.array(mesh.wedge_uv).reshape(-1, 2)
     meshset = pymeshlab.MeshSet()
     meshset.add_mesh(pymeshlab.Mesh(vertex_matrix=np.array(mesh.vertices),
                                     face_matrix=np.asarray(mesh.faces, dtype=np.int32), **attributes))
     return meshset
 
 
-def from_meshset(meshset, like: Mesh) -> Mesh:
-    """The current mesh of `meshset` as a Mesh carrying the attributes `like` has (colours, uv, texture, metadata)."""
+def from_meshset(meshset, like: Mesh, new_faces_from: int | None = None) -> Mesh:
+    """The current mesh of `meshset` as a Mesh carrying the attributes `like` has (colours, uv, per-corner uv,
+    texture, metadata). `new_faces_from`: faces from this index on were added by the filter (hole patches): their
+    per-corner uv are taken from the per-vertex uv."""
     current = meshset.current_mesh()
     if not current.is_compact():
         current.compact()
-    colors = uv = None
+    colors = uv = wedge_uv = None
     if like.colors is not None and current.has_vertex_color():
         colors = np.clip(np.round(current.vertex_color_matrix() * 255.0), 0, 255).astype(np.uint8)[:, : like.colors.shape[1]]
     if like.uv is not None and current.has_vertex_tex_coord():
         uv = current.vertex_tex_coord_matrix()
-    return Mesh(current.vertex_matrix(), current.face_matrix(), uv=uv, colors=colors,
-                texture=like.texture if uv is not None else None, metadata=dict(like.metadata))
+    faces = current.face_matrix()
+    if like.wedge_uv is not None and uv is not None and current.has_wedge_tex_coord():
+        wedge_uv = current.wedge_tex_coord_matrix().reshape(-1, 3, 2)
+        if new_faces_from is not None and new_faces_from < len(faces):  # VCG leaves new faces' wedges undefined
+            wedge_uv[new_faces_from:] = uv[faces[new_faces_from:]]
+    return Mesh(current.vertex_matrix(), faces, uv=uv, colors=colors,
+                texture=like.texture if uv is not None else None, metadata=dict(like.metadata), wedge_uv=wedge_uv)
 
 
 def _submesh(mesh: Mesh, face_keep: np.ndarray, vertex_keep: np.ndarray | None = None, what: str = "") -> Mesh:
@@ -219,43 +229,7 @@ def _submesh(mesh: Mesh, face_keep: np.ndarray, vertex_keep: np.ndarray | None =
     new_id = np.cumsum(used) - 1
     return Mesh(mesh.vertices[used], new_id[faces], uv=None if mesh.uv is None else mesh.uv[used],
                 colors=None if mesh.colors is None else mesh.colors[used], texture=mesh.texture,
-                metadata=dict(mesh.metadata))
-
-
-def unique_rows(table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exactly equal rows of a float table.
-
-    Parameters
-    ----------
-    table : (n, k) float
-
-    Returns
-    -------
-    first : (u,) int index of the first occurrence of each distinct row, increasing.
-    inverse : (n,) int, row i equals row first[inverse[i]].
-    """
-    table = np.ascontiguousarray(np.asarray(table, dtype=np.float64) + 0.0)  # + 0.0 makes -0.0 equal to 0.0
-    words = table.view(np.uint64)
-    key = np.zeros(len(table), dtype=np.uint64)
-    with np.errstate(over="ignore"):
-        for column in range(words.shape[1]):  # a 64-bit hash of the row (splitmix64 mixing), checked exactly below
-            key = (key ^ words[:, column]) + np.uint64(0x9E3779B97F4A7C15)
-            key = (key ^ (key >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-            key = (key ^ (key >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-            key ^= key >> np.uint64(31)
-    order = np.argsort(key)
-    sorted_key = key[order]
-    starts = np.flatnonzero(np.concatenate([[True], sorted_key[1:] != sorted_key[:-1]]))
-    group = np.empty(len(table), dtype=np.int64)
-    group[order] = np.cumsum(np.concatenate([[False], sorted_key[1:] != sorted_key[:-1]]))
-    first = np.minimum.reduceat(order, starts) if len(order) else np.zeros(0, np.int64)
-    if not np.array_equal(table[first[group]], table):  # a hash collision: fall back to a full sort
-        _, first, group = np.unique(table, axis=0, return_index=True, return_inverse=True)
-        group = group.reshape(-1)
-    by_first = np.argsort(first)
-    rank = np.empty_like(by_first)
-    rank[by_first] = np.arange(len(by_first))
-    return first[by_first], rank[group]
+                metadata=dict(mesh.metadata), wedge_uv=None if mesh.wedge_uv is None else mesh.wedge_uv[face_keep])
 
 
 # ------------------------------------------------------------------------------------------------------------------
@@ -266,11 +240,11 @@ def unique_rows(table: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class RemoveDuplicates(MeshLabStep):
     kind: ClassVar[str] = "remove_duplicates"
     label: ClassVar[str] = "Remove duplicate vertices and faces"
-    description: ClassVar[str] = ("Merges vertices with exactly equal position (and uv and colour, so uv seams stay "
-                                  "open), then removes faces that repeat another face's vertices or use a vertex twice.")
+    description: ClassVar[str] = ("Merges vertices with exactly equal position (uv seams move to per-corner uv), then "
+                                  "removes faces that repeat another face's vertices or use a vertex twice.")
 
     def runs_in_meshset(self, mesh: Mesh) -> bool:
-        return mesh.uv is None and mesh.colors is None  # pymeshlab merges by position alone
+        return mesh.uv is None and mesh.colors is None  # pymeshlab merges by position alone, dropping the uv
 
     def run_meshset(self, meshset) -> None:
         meshset.meshing_remove_duplicate_vertices()  # (VCG also deletes the faces that then use a vertex twice)
@@ -279,17 +253,18 @@ class RemoveDuplicates(MeshLabStep):
     def apply(self, mesh: Mesh) -> Mesh:
         if self.runs_in_meshset(mesh):
             return super().apply(mesh)
-        columns = [mesh.vertices] + [a for a in (mesh.uv, mesh.colors) if a is not None]
-        first, inverse = unique_rows(np.concatenate(columns, axis=1))
-        faces = inverse[mesh.faces]
+        welded = weld_seams(mesh)
+        faces = np.asarray(welded.faces)
         degenerate = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) | (faces[:, 2] == faces[:, 0])
         first_face, _ = unique_rows(np.sort(faces, axis=1))
         keep = np.zeros(len(faces), dtype=bool)
         keep[first_face] = True
         keep &= ~degenerate
-        return Mesh(mesh.vertices[first], faces[keep], uv=None if mesh.uv is None else mesh.uv[first],
-                    colors=None if mesh.colors is None else mesh.colors[first], texture=mesh.texture,
-                    metadata=dict(mesh.metadata))
+        if keep.all():
+            return welded
+        wedge_uv = None if welded.wedge_uv is None else welded.wedge_uv[keep]
+        return Mesh(welded.vertices, faces[keep], uv=welded.uv, colors=welded.colors, texture=welded.texture,
+                    metadata=dict(welded.metadata), wedge_uv=wedge_uv)
 
 
 @dataclass(frozen=True)
@@ -351,48 +326,125 @@ class RepairNonManifold(MeshLabStep):
         meshset.meshing_repair_non_manifold_vertices(vertdispratio=0.0)
 
 
-@dataclass(frozen=True)
-class CloseHoles(MeshLabStep):
-    kind: ClassVar[str] = "close_holes"
-    label: ClassVar[str] = "Close holes"
-    description: ClassVar[str] = ("Fills holes whose border has at most the given number of edges; larger openings "
-                                  "(eyes, mouth, the outer border) stay open. Needs a two-manifold mesh.")
-    max_hole_edges: int = parameter(30, "Largest hole closed", "boundary edges", 3, 100_000)
-    refine: bool = parameter(False, "Refine the patches", help="add vertices so the patch matches the surrounding edge length")
+OPENING_LANDMARKS = ("eye_outer_left", "eye_outer_right", "eye_inner_left", "eye_inner_right", "mouth_corner_left",
+                     "mouth_corner_right", "upper_lip_mid", "lower_lip_mid")  # landmarks at the template's openings
 
-    def run_meshset(self, meshset) -> None:
-        meshset.meshing_close_holes(maxholesize=self.max_hole_edges, selfintersection=False, refinehole=self.refine)
+
+@dataclass(frozen=True)
+class HoleInfo:
+    """One boundary loop. edges: (k, 2) vertex ids; size_mm: bounding-box diagonal of its vertices; perimeter_mm."""
+
+    edges: np.ndarray
+    size_mm: float
+    perimeter_mm: float
+    low: np.ndarray
+    high: np.ndarray
+
+
+def boundary_holes(mesh: Mesh) -> list[HoleInfo]:
+    """Every boundary loop of `mesh` (holes and outer borders), largest first."""
+    faces = np.asarray(mesh.faces)
+    edges, counts = edge_face_counts(faces, mesh.n_vertices)
+    boundary = edges[counts == 1]
+    n_loops, label = boundary_loop_labels(boundary, mesh.n_vertices)
+    order = np.argsort(label, kind="stable")
+    starts = np.searchsorted(label[order], np.arange(n_loops + 1))
+    holes = []
+    for loop in range(n_loops):
+        loop_edges = boundary[order[starts[loop]:starts[loop + 1]]]
+        points = mesh.vertices[np.unique(loop_edges)]
+        low, high = points.min(axis=0), points.max(axis=0)
+        perimeter = float(np.linalg.norm(mesh.vertices[loop_edges[:, 0]] - mesh.vertices[loop_edges[:, 1]], axis=1).sum())
+        holes.append(HoleInfo(loop_edges, float(np.linalg.norm(high - low)), perimeter, low, high))
+    return sorted(holes, key=lambda hole: -hole.size_mm)
+
+
+@dataclass(frozen=True)
+class CloseHoles(CleanupStep):
+    kind: ClassVar[str] = "close_holes"
+    label: ClassVar[str] = "Close small holes"
+    description: ClassVar[str] = ("Fills holes up to a size in mm (the diagonal of the box round the hole's border); "
+                                  "larger openings (eyes, mouth, nostrils of a sculpted head, the outer border) stay "
+                                  "open, and with landmarks so does any hole at the eyes or the mouth. Needs a "
+                                  "two-manifold mesh.")
+    max_size_mm: float = parameter(10.0, "Largest hole closed", "mm", 0.0, 10_000.0,
+                                   help="holes whose border spans more (box diagonal) stay open")
+    max_hole_edges: int = parameter(0, "Most border edges of a closed hole", "edges", 0, 100_000, help="0 = no limit")
+    refine: bool = parameter(False, "Refine the patches", help="add vertices so the patch matches the surrounding edge length")
+    uses_landmarks: ClassVar[bool] = True
+
+    def chosen_holes(self, mesh: Mesh, landmarks: dict | None = None) -> list[HoleInfo]:
+        """The holes this step closes on `mesh`."""
+        openings = np.array([landmarks[name] for name in OPENING_LANDMARKS if name in (landmarks or {})],
+                            dtype=np.float64).reshape(-1, 3)
+        chosen = []
+        for hole in boundary_holes(mesh):
+            if hole.size_mm > self.max_size_mm or (self.max_hole_edges and len(hole.edges) > self.max_hole_edges):
+                continue
+            if len(openings) and np.any(np.all((openings >= hole.low - 5.0) & (openings <= hole.high + 5.0), axis=1)):
+                continue  # a hole at an eye or the mouth: an opening the template has
+            chosen.append(hole)
+        return chosen
+
+    def apply(self, mesh: Mesh, landmarks: dict | None = None) -> Mesh:
+        import pymeshlab
+
+        holes = self.chosen_holes(mesh, landmarks)
+        if not holes:
+            return mesh
+        border = np.zeros(mesh.n_vertices, dtype=bool)
+        for hole in holes:
+            border[hole.edges.reshape(-1)] = True
+        selected = border[np.asarray(mesh.faces)].any(axis=1)  # faces touching a chosen hole's border
+        meshset = to_meshset(mesh, face_scalar=selected.astype(np.float64))
+        meshset.compute_selection_by_condition_per_face(condselect="fq > 0.5")
+        longest = max(len(hole.edges) for hole in holes)
+        try:
+            meshset.meshing_close_holes(maxholesize=longest + 1, selected=True, selfintersection=False,
+                                        refinehole=self.refine)
+        except pymeshlab.PyMeshLabException as error:
+            message = "; ".join(line.strip() for line in str(error).splitlines() if line.strip())
+            if "manifold" in message.lower():
+                message += "; add a 'repair_non_manifold' step before this one"
+            raise MeshError(f"cleanup step {self.kind!r}: {message}") from None
+        return from_meshset(meshset, mesh, new_faces_from=mesh.n_faces)
 
 
 @dataclass(frozen=True)
 class RemoveSpikes(CleanupStep):
     kind: ClassVar[str] = "remove_spikes"
     label: ClassVar[str] = "Remove spikes"
-    description: ClassVar[str] = ("Deletes vertices (and their faces) that stand out of the average of their "
-                                  "neighbours by more than a multiple of the median edge length; the small holes left "
-                                  "are filled by a later 'close_holes'.")
-    max_ratio: float = parameter(3.0, "Spike height limit", "x median edge", 0.5, 100.0)
+    description: ClassVar[str] = ("Deletes vertices (and their faces) that stand out of the centre of their neighbours "
+                                  "by more than a multiple of the neighbours' own spread: thin, few-face outliers. "
+                                  "Scale-free, so large flat triangles and sharp rims are no spikes. The small holes "
+                                  "left are filled by a later 'close_holes'.")
+    max_ratio: float = parameter(3.0, "Spike height limit", "x neighbour spread", 0.5, 100.0,
+                                 help="a vertex this many times farther from its neighbours' centre than they "
+                                      "are from it (RMS) is a spike")
     iterations: int = parameter(3, "Passes", "", 1, 20)
+
+    def spikes(self, mesh: Mesh) -> np.ndarray:
+        """(n,) bool: the vertices one pass removes."""
+        faces = np.asarray(mesh.faces)
+        edges, _ = edge_face_counts(faces, mesh.n_vertices)
+        ends = np.concatenate([edges[:, 0], edges[:, 1]])
+        others = np.concatenate([edges[:, 1], edges[:, 0]])
+        degree = np.bincount(ends, minlength=mesh.n_vertices).astype(np.float64)
+        has = degree >= 3  # fewer neighbours: a fan too small to tell
+        safe = np.maximum(degree, 1.0)[:, None]
+        neighbour_mean = np.stack([np.bincount(ends, weights=mesh.vertices[others, axis], minlength=mesh.n_vertices)
+                                   for axis in range(3)], axis=1) / safe
+        square_sum = np.bincount(ends, weights=(mesh.vertices[others] ** 2).sum(axis=1), minlength=mesh.n_vertices)
+        spread = np.sqrt(np.maximum(square_sum / safe[:, 0] - (neighbour_mean ** 2).sum(axis=1), 0.0))
+        offset = np.linalg.norm(mesh.vertices - neighbour_mean, axis=1)
+        return has & (offset > self.max_ratio * spread)
 
     def apply(self, mesh: Mesh) -> Mesh:
         for _ in range(self.iterations):
-            faces = np.asarray(mesh.faces)
-            edges, _ = edge_face_counts(faces, mesh.n_vertices)
-            lengths = np.linalg.norm(mesh.vertices[edges[:, 0]] - mesh.vertices[edges[:, 1]], axis=1)
-            scale = float(np.median(lengths))
-            ends = np.concatenate([edges[:, 0], edges[:, 1]])
-            others = np.concatenate([edges[:, 1], edges[:, 0]])
-            degree = np.bincount(ends, minlength=mesh.n_vertices).astype(np.float64)
-            neighbour_sum = np.stack([np.bincount(ends, weights=mesh.vertices[others, axis], minlength=mesh.n_vertices)
-                                      for axis in range(3)], axis=1)
-            has_neighbours = degree > 0
-            offset = np.zeros(mesh.n_vertices)
-            offset[has_neighbours] = np.linalg.norm(
-                mesh.vertices[has_neighbours] - neighbour_sum[has_neighbours] / degree[has_neighbours, None], axis=1)
-            spikes = offset > self.max_ratio * scale
+            spikes = self.spikes(mesh)
             if not spikes.any():
                 break
-            mesh = _submesh(mesh, np.ones(len(faces), dtype=bool), vertex_keep=~spikes, what=self.kind)
+            mesh = _submesh(mesh, np.ones(mesh.n_faces, dtype=bool), vertex_keep=~spikes, what=self.kind)
         return mesh
 
 
@@ -489,6 +541,51 @@ class CropPlane(CleanupStep):
 
 
 @dataclass(frozen=True)
+class CropToHead(CleanupStep):
+    kind: ClassVar[str] = "crop_to_head"
+    label: ClassVar[str] = "Crop to the head"
+    description: ClassVar[str] = ("Cuts off the neck, shoulders and a bust's base with a plane below the chin, and "
+                                  "whatever lies behind the ears with a plane behind the nose tip. The face's frame "
+                                  "comes from the landmarks when the scan has them (chin, nose tip, glabella, outer "
+                                  "eye corners), else from the chin and nose tip given here, else it is estimated "
+                                  "(core.io.rough_face_pose, nose_tip_estimate: a frontal face scan).")
+    below_chin_mm: float = parameter(15.0, "Keep below the chin", "mm", 0.0, 500.0)
+    behind_nose_tip_mm: float = parameter(150.0, "Keep behind the nose tip", "mm", 10.0, 1000.0,
+                                          help="the ears are about 100 mm behind the nose tip")
+    chin: Vector3 | None = parameter(None, "Chin (empty: landmarks or estimate)", "mm")
+    nose_tip: Vector3 | None = parameter(None, "Nose tip (empty: landmarks or estimate)", "mm")
+    uses_landmarks: ClassVar[bool] = True
+
+    def face_frame(self, mesh: Mesh, landmarks: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(chin (3,), nose tip (3,), rotation (3, 3)): rows x (the subject's left), y up, z out of the face."""
+        from core.io import nose_tip_estimate, rough_face_pose
+
+        landmarks = landmarks or {}
+        rotation = None
+        if all(k in landmarks for k in ("chin", "glabella", "eye_outer_left", "eye_outer_right")):
+            x_axis = np.asarray(landmarks["eye_outer_left"], float) - np.asarray(landmarks["eye_outer_right"], float)
+            up = np.asarray(landmarks["glabella"], float) - np.asarray(landmarks["chin"], float)
+            depth = np.cross(x_axis, up)
+            if np.linalg.norm(depth) > 1e-9:
+                depth /= np.linalg.norm(depth)
+                x_axis /= np.linalg.norm(x_axis)
+                rotation = np.stack([x_axis, np.cross(depth, x_axis), depth])
+        if rotation is None:
+            rotation = rough_face_pose(mesh)[:3, :3]
+        nose = self.nose_tip if self.nose_tip is not None else landmarks.get("nose_tip")
+        nose = nose_tip_estimate(mesh) if nose is None else np.asarray(nose, dtype=np.float64)
+        chin = self.chin if self.chin is not None else landmarks.get("chin")
+        chin = nose - 72.0 * rotation[1] if chin is None else np.asarray(chin, dtype=np.float64)  # the template's
+        return chin, nose, rotation
+
+    def apply(self, mesh: Mesh, landmarks: dict | None = None) -> Mesh:
+        chin, nose, rotation = self.face_frame(mesh, landmarks)
+        keep = ((mesh.vertices - chin) @ rotation[1] >= -self.below_chin_mm) & \
+               ((mesh.vertices - nose) @ rotation[2] >= -self.behind_nose_tip_mm)
+        return _submesh(mesh, np.ones(mesh.n_faces, dtype=bool), vertex_keep=keep, what=self.kind)
+
+
+@dataclass(frozen=True)
 class RecomputeNormals(MeshLabStep):
     kind: ClassVar[str] = "recompute_normals"
     label: ClassVar[str] = "Recompute normals"
@@ -516,7 +613,7 @@ STEP_TYPES: dict[str, type[CleanupStep]] = {
     step.kind: step
     for step in (RemoveDuplicates, RemoveUnreferencedVertices, RemoveSmallPieces, KeepLargestPiece, RepairNonManifold,
                  RemoveSpikes, CloseHoles, TaubinSmooth, Decimate, IsotropicRemesh, CropBox, CropSphere, CropPlane,
-                 RecomputeNormals)
+                 CropToHead, RecomputeNormals)
 }
 
 
@@ -578,21 +675,29 @@ class Pipeline:
 
 
 def default_pipeline() -> Pipeline:
-    """The cleanup used when none is given: topology fixes, small islands, spikes, small holes, light smoothing."""
+    """The cleanup used when none is given: topology fixes, small islands, spikes, small holes, normals. Every step
+    is safe on a clean scan (one piece, no holes: nothing changes but the face orientation); smoothing is not in it
+    (it moves the surface, and texture seams with it) and neither is a crop (add ``crop_to_head`` for a bust)."""
     return Pipeline((
         RemoveDuplicates(),
         RemoveUnreferencedVertices(),
         RemoveSpikes(),  # before the small pieces and the repair: deleting spikes leaves fragments, touching fans
         RemoveSmallPieces(min_diameter_mm=40.0),
         RepairNonManifold(),
-        CloseHoles(max_hole_edges=30),
-        TaubinSmooth(iterations=5),
+        CloseHoles(),
         RecomputeNormals(),
     ))
 
 
-def run_pipeline(mesh: Mesh, pipeline: Pipeline) -> Job[Mesh]:
+def _apply(step: CleanupStep, mesh: Mesh, landmarks: dict | None) -> Mesh:
+    return step.apply(mesh, landmarks) if getattr(step, "uses_landmarks", False) else step.apply(mesh)
+
+
+def run_pipeline(mesh: Mesh, pipeline: Pipeline, landmarks: dict | None = None) -> Job[Mesh]:
     """Run the steps in order; yields Progress(fraction done, step label) before each step, returns the result.
+
+    landmarks : {name: (3,) mm} of the scan (template landmark names), optional: ``close_holes`` keeps the holes at
+        the eyes and the mouth open, ``crop_to_head`` takes the face's frame from them.
 
     Stopping iteration between steps cancels the run; the input mesh is never modified.
     """
@@ -607,13 +712,13 @@ def run_pipeline(mesh: Mesh, pipeline: Pipeline) -> Job[Mesh]:
             continue
         if meshset is not None:
             mesh, meshset = from_meshset(meshset, mesh), None
-        mesh = step.apply(mesh)
+        mesh = _apply(step, mesh, landmarks)
     if meshset is not None:
         mesh = from_meshset(meshset, mesh)
     yield Progress(1.0, "cleanup done")
     return mesh
 
 
-def clean(mesh: Mesh, pipeline: Pipeline | None = None) -> Mesh:
+def clean(mesh: Mesh, pipeline: Pipeline | None = None, landmarks: dict | None = None) -> Mesh:
     """`mesh` cleaned by `pipeline` (the :func:`default_pipeline` when None)."""
-    return run(run_pipeline(mesh, pipeline or default_pipeline()))
+    return run(run_pipeline(mesh, pipeline or default_pipeline(), landmarks))

@@ -64,14 +64,25 @@ def face_components(faces: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray
     return int(len(used_labels)), face_label.reshape(-1)
 
 
-def boundary_loop_count(boundary_edges: np.ndarray, n_vertices: int) -> int:
-    """Number of boundary loops: connected groups of boundary edges (edges used by one face), (b, 2) int."""
+def boundary_loop_labels(boundary_edges: np.ndarray, n_vertices: int) -> tuple[int, np.ndarray]:
+    """Boundary loops: connected groups of boundary edges (edges used by one face), (b, 2) int.
+
+    Returns
+    -------
+    number of loops, (b,) int loop label of each edge (0 .. loops - 1).
+    """
     if len(boundary_edges) == 0:
-        return 0
+        return 0, np.zeros(0, np.int64)
     graph = coo_matrix((np.ones(len(boundary_edges), np.int8), (boundary_edges[:, 0], boundary_edges[:, 1])),
                        shape=(n_vertices, n_vertices))
     _, label = connected_components(graph, directed=False)
-    return int(len(np.unique(label[boundary_edges[:, 0]])))
+    used, edge_label = np.unique(label[boundary_edges[:, 0]], return_inverse=True)
+    return int(len(used)), edge_label.reshape(-1)
+
+
+def boundary_loop_count(boundary_edges: np.ndarray, n_vertices: int) -> int:
+    """Number of boundary loops (see :func:`boundary_loop_labels`)."""
+    return boundary_loop_labels(boundary_edges, n_vertices)[0]
 
 
 def mesh_stats(mesh: Mesh) -> MeshStats:

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from core.cleanup import (STEP_TYPES, CleanupStep, CloseHoles, CropBox, CropPlane, CropSphere, Decimate,
+from core.cleanup import (STEP_TYPES, boundary_holes, CleanupStep, CloseHoles, CropBox, CropPlane, CropSphere, Decimate,
                           IsotropicRemesh, KeepLargestPiece, Pipeline, PipelineError, RecomputeNormals,
                           RemoveDuplicates, RemoveSmallPieces, RemoveSpikes, RemoveUnreferencedVertices,
                           RepairNonManifold, TaubinSmooth, clean, default_pipeline, run_pipeline, step_parameters,
@@ -54,12 +54,17 @@ def test_removing_islands_leaves_one_piece(raw):
 def test_closing_holes_leaves_eyes_mouth_and_outer_border():
     manifold = KeepLargestPiece().apply(face_scan(small_holes=True, islands=3, noise_mm=0.2))
     assert mesh_stats(manifold).n_boundary_loops == 4 + 3  # outer, eyes, mouth + three small holes
-    closed = CloseHoles(max_hole_edges=20).apply(manifold)
-    stats = mesh_stats(closed)
-    assert stats.n_boundary_loops == 4
-    assert stats.n_vertices == manifold.n_vertices  # hole filling adds faces only
-    assert 0 < closed.n_faces - manifold.n_faces < 40
-    everything = CloseHoles(max_hole_edges=10_000).apply(manifold)
+    for step in (CloseHoles(), CloseHoles(max_size_mm=20.0, max_hole_edges=20)):
+        closed = step.apply(manifold)
+        stats = mesh_stats(closed)
+        assert stats.n_boundary_loops == 4
+        assert stats.n_vertices == manifold.n_vertices  # hole filling adds faces only
+        assert 0 < closed.n_faces - manifold.n_faces < 40
+    sizes = sorted(hole.size_mm for hole in boundary_holes(manifold))
+    assert 5.0 < sizes[2] < 10.0 < 25.0 < sizes[3]  # three small holes; eyes, mouth, border are larger
+    assert mesh_stats(CloseHoles(max_size_mm=sizes[1] + 1e-6).apply(manifold)).n_boundary_loops == 5
+    assert mesh_stats(CloseHoles(max_hole_edges=2).apply(manifold)).n_boundary_loops == 7  # too many edges
+    everything = CloseHoles(max_size_mm=10_000).apply(manifold)
     assert mesh_stats(everything).n_boundary_loops < 4
 
 
@@ -112,7 +117,7 @@ def test_crop_sphere_around_the_nose_tip_and_box():
         CropBox(minimum=(1000, 1000, 1000), maximum=(2000, 2000, 2000)).apply(scan)
 
 
-def test_remove_duplicates_welds_a_triangle_soup_but_keeps_uv_seams():
+def test_remove_duplicates_welds_a_triangle_soup_and_keeps_uv_seams_per_corner():
     face = textured(face_scan(spacing=4.0))
     soup = Mesh(face.vertices[face.faces].reshape(-1, 3), np.arange(3 * face.n_faces).reshape(-1, 3),
                 uv=face.uv[face.faces].reshape(-1, 2))
@@ -122,10 +127,12 @@ def test_remove_duplicates_welds_a_triangle_soup_but_keeps_uv_seams():
     assert (welded.n_vertices, welded.n_faces) == (face.n_vertices, face.n_faces)
     assert mesh_stats(Mesh(welded.vertices, welded.faces)).n_pieces == 1
     seam_uv = soup.uv.copy()
-    seam_uv[0] += 0.25  # corner 0 now has its own uv: its vertex must stay apart
+    seam_uv[0] += 0.25  # corner 0 now has its own uv: one vertex still, the uv per corner
     kept = RemoveDuplicates().apply(Mesh(soup.vertices, soup.faces, uv=seam_uv))
-    assert kept.n_vertices == face.n_vertices + 1
-    np.testing.assert_allclose(kept.uv[kept.faces[0, 0]], seam_uv[0])
+    assert kept.n_vertices == face.n_vertices and kept.n_seam_corners == 1
+    np.testing.assert_allclose(kept.wedge_uv[0, 0], seam_uv[0])
+    np.testing.assert_allclose(kept.wedge_uv.reshape(-1, 2)[1:], seam_uv[1:])
+    assert mesh_stats(kept).n_pieces == 1 and mesh_stats(kept).n_boundary_loops == 4
 
 
 def test_remove_duplicates_without_uv_welds_through_pymeshlab_like_the_numpy_path():
@@ -290,7 +297,7 @@ def test_unreadable_pipeline_files(tmp_path):
 
 
 def test_every_step_describes_its_parameters_for_a_gui():
-    assert len(STEP_TYPES) == 14
+    assert len(STEP_TYPES) == 15
     for kind, step_type in STEP_TYPES.items():
         assert issubclass(step_type, CleanupStep) and step_type.kind == kind
         assert step_type.label and step_type.description
