@@ -592,6 +592,21 @@ class RecomputeNormals(MeshLabStep):
     description: ClassVar[str] = ("Orients the faces of each piece coherently, keeping the orientation most of the "
                                   "area had, so vertex normals (Mesh.vertex_normals) are consistent.")
 
+    def runs_in_meshset(self, mesh: Mesh) -> bool:
+        return mesh.wedge_uv is None  # VCG flips a face's corners but not its per-corner uv: fixed in apply
+
+    def apply(self, mesh: Mesh) -> Mesh:
+        result = super().apply(mesh)
+        if mesh.wedge_uv is None or result.wedge_uv is None:
+            return result
+        before, after = np.asarray(mesh.faces), np.asarray(result.faces)
+        if len(before) != len(after) or not np.array_equal(np.sort(before, axis=1), np.sort(after, axis=1)):
+            raise RuntimeError("recompute_normals changed the faces, not only their orientation")
+        corner = np.argmax(after[:, :, None] == before[:, None, :], axis=2)  # (m, 3): the input corner of each
+        wedge_uv = np.take_along_axis(mesh.wedge_uv, corner[:, :, None], axis=1)
+        return Mesh(result.vertices, after, uv=result.uv, colors=result.colors, texture=result.texture,
+                    metadata=dict(result.metadata), wedge_uv=wedge_uv)
+
     def run_meshset(self, meshset) -> None:
         n_faces = meshset.current_mesh().face_number()
         sample = np.linspace(0, n_faces - 1, min(n_faces, 20_000)).astype(np.int64)  # enough to tell the majority
@@ -689,7 +704,8 @@ def default_pipeline() -> Pipeline:
     ))
 
 
-def _apply(step: CleanupStep, mesh: Mesh, landmarks: dict | None) -> Mesh:
+def apply_step(step: CleanupStep, mesh: Mesh, landmarks: dict | None = None) -> Mesh:
+    """`step` applied to `mesh`, given the scan's landmarks when the step uses them."""
     return step.apply(mesh, landmarks) if getattr(step, "uses_landmarks", False) else step.apply(mesh)
 
 
@@ -712,7 +728,7 @@ def run_pipeline(mesh: Mesh, pipeline: Pipeline, landmarks: dict | None = None) 
             continue
         if meshset is not None:
             mesh, meshset = from_meshset(meshset, mesh), None
-        mesh = _apply(step, mesh, landmarks)
+        mesh = apply_step(step, mesh, landmarks)
     if meshset is not None:
         mesh = from_meshset(meshset, mesh)
     yield Progress(1.0, "cleanup done")

@@ -476,7 +476,7 @@ def import_manifest(
             problems.append(f"row {row.line}: missing file {row.file}")
         else:
             try:
-                mesh = read_mesh(row.file)
+                mesh = read_mesh(row.file, weld=False)  # the template's vertex ids, seams or not
             except OmoteError as error:
                 problems.append(f"row {row.line}: {error}")
             else:

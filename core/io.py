@@ -84,7 +84,8 @@ DEFAULT_LIMITS = ReadLimits()
 # entry points
 
 
-def read_mesh(path: str | Path, *, allow_point_cloud: bool = False, limits: ReadLimits = DEFAULT_LIMITS) -> Mesh:
+def read_mesh(path: str | Path, *, allow_point_cloud: bool = False, limits: ReadLimits = DEFAULT_LIMITS,
+              weld: bool = True) -> Mesh:
     """Read a mesh file (units unchanged: see :func:`guess_unit`).
 
     Parameters
@@ -93,6 +94,9 @@ def read_mesh(path: str | Path, *, allow_point_cloud: bool = False, limits: Read
     allow_point_cloud : return a file without faces as a point cloud (``mesh.is_point_cloud``) instead of refusing
         it; :func:`reconstruct_surface` turns it into a surface.
     limits : size guard, checked on the file size and the declared counts before the body is loaded.
+    weld : a mesh with texture coordinates gets one vertex per position (:func:`core.mesh.weld_seams`); False
+        keeps the file's vertices and their ids (a mesh in a template's topology), the uv per corner as the file
+        has them.
 
     Returns
     -------
@@ -116,7 +120,7 @@ def read_mesh(path: str | Path, *, allow_point_cloud: bool = False, limits: Read
         suffix, _read_with_vtk
     )
     mesh = reader(path, limits)
-    if mesh.uv is not None:
+    if mesh.uv is not None and weld:
         mesh = weld_seams(mesh)
         mesh.metadata["uv_seam_vertices"] = (0 if mesh.wedge_uv is None
                                              else mesh.split_at_seams()[0].n_vertices - mesh.n_vertices)

@@ -1,0 +1,162 @@
+"""What each cleanup step changed: the area it removed and added, and how far it moved the surface.
+
+:func:`measure_change` compares a step's input and output meshes; :func:`run_pipeline_measured` runs a pipeline
+step by step and measures every step (``omote clean`` prints the table, the Scan panel draws the change map). The
+measures are geometric, so they hold for every step, whatever it does to the vertex ids:
+
+* displacement of an output vertex: its distance from the step's input surface (exactly its motion for a step that
+  keeps the topology, such as smoothing); 0 for a vertex the step kept in place;
+* area removed: the input triangles that are gone (for a step that keeps vertex positions, the triangles not in the
+  output; otherwise the input triangles whose centre lies farther than a quarter of the median edge from the output
+  surface); area added likewise the other way round (hole patches).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.mesh import Mesh, unique_rows
+from core.progress import Job, Progress
+
+
+@dataclass(frozen=True, eq=False)
+class StepChange:
+    """What one step did.
+
+    displacement_mm : (n_vertices_after,) float32, each output vertex's distance from the input surface.
+    removed_faces : (k,) int, the input faces the step removed (ids in its input mesh).
+    """
+
+    kind: str
+    label: str
+    n_vertices_before: int
+    n_vertices_after: int
+    n_faces_before: int
+    n_faces_after: int
+    area_removed_mm2: float
+    area_added_mm2: float
+    max_displacement_mm: float
+    mean_displacement_mm: float
+    displacement_mm: np.ndarray
+    removed_faces: np.ndarray
+
+    def as_dict(self) -> dict:
+        """The numbers (no per-vertex arrays), for JSON."""
+        return {name: getattr(self, name) for name in (
+            "kind", "label", "n_vertices_before", "n_vertices_after", "n_faces_before", "n_faces_after",
+            "area_removed_mm2", "area_added_mm2", "max_displacement_mm", "mean_displacement_mm")}
+
+
+def _face_areas(mesh: Mesh) -> np.ndarray:
+    tri = mesh.vertices[mesh.faces]
+    return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+
+
+def _surface_distance(points: np.ndarray, mesh: Mesh, upper: np.ndarray, above: float) -> np.ndarray:
+    """Distances (k,) of `points` from the surface of `mesh`, given an upper bound `upper` (k,) for each (the
+    distance to the nearest vertex); only points whose bound exceeds `above` are measured exactly."""
+    distance = np.array(upper, dtype=np.float64)
+    rest = np.flatnonzero(distance > above)
+    if len(rest) and mesh.n_faces:
+        from core.alignment import SurfaceIndex
+
+        distance[rest] = np.minimum(distance[rest], SurfaceIndex(mesh).query(points[rest])[3])
+    return distance
+
+
+def _same_faces(keys_a: np.ndarray, keys_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For two (k, 3) int tables of sorted vertex triples: which rows of each also occur in the other."""
+    _, group = unique_rows(np.concatenate([keys_a, keys_b]).astype(np.float64))
+    group_a, group_b = group[: len(keys_a)], group[len(keys_a):]
+    in_b = np.zeros(group.max() + 1 if len(group) else 0, dtype=bool)
+    in_b[group_b] = True
+    in_a = np.zeros_like(in_b)
+    in_a[group_a] = True
+    return in_b[group_a], in_a[group_b]
+
+
+def measure_change(before: Mesh, after: Mesh, kind: str = "", label: str = "") -> StepChange:
+    """What turned `before` into `after` (see the module docstring)."""
+    from scipy.spatial import cKDTree
+
+    area_before = _face_areas(before)
+    zero = np.zeros(after.n_vertices, dtype=np.float32)
+    removed = np.zeros(0, dtype=np.int64)
+    area_removed = area_added = 0.0
+    same_topology = before.n_vertices == after.n_vertices and np.array_equal(before.faces, after.faces)
+    if same_topology:
+        displacement = np.linalg.norm(after.vertices - before.vertices, axis=1)
+    else:
+        nearest, index = cKDTree(before.vertices).query(after.vertices)
+        if np.all(nearest == 0.0):  # every output vertex is an input vertex: a step that removes or adds triangles
+            displacement = nearest
+            _, canonical = unique_rows(before.vertices)  # equal positions are one vertex
+            kept, new = _same_faces(np.sort(canonical[before.faces], axis=1),
+                                    np.sort(canonical[index[after.faces]], axis=1))
+            removed = np.flatnonzero(~kept)
+            area_removed = float(area_before[removed].sum())
+            area_added = float(_face_areas(after)[~new].sum())
+        else:
+            edges = np.concatenate([before.faces[:, [0, 1]], before.faces[:, [1, 2]]])
+            tolerance = 0.25 * float(np.median(np.linalg.norm(before.vertices[edges[:, 0]] - before.vertices[edges[:, 1]],
+                                                              axis=1))) if before.n_faces else 0.0
+            displacement = _surface_distance(after.vertices, before, nearest, 0.0)
+            centres = before.vertices[before.faces].mean(axis=1)
+            gone = _surface_distance(centres, after, cKDTree(after.vertices).query(centres)[0], tolerance) > tolerance
+            removed = np.flatnonzero(gone)
+            area_removed = float(area_before[removed].sum())
+            after_centres = after.vertices[after.faces].mean(axis=1)
+            upper = cKDTree(before.vertices).query(after_centres)[0]
+            added = _surface_distance(after_centres, before, upper, tolerance) > tolerance
+            area_added = float(_face_areas(after)[added].sum())
+    displacement = displacement.astype(np.float32) if len(displacement) else zero
+    return StepChange(
+        kind=kind, label=label, n_vertices_before=before.n_vertices, n_vertices_after=after.n_vertices,
+        n_faces_before=before.n_faces, n_faces_after=after.n_faces, area_removed_mm2=area_removed,
+        area_added_mm2=area_added, max_displacement_mm=float(displacement.max(initial=0.0)),
+        mean_displacement_mm=float(displacement.mean()) if len(displacement) else 0.0,
+        displacement_mm=displacement, removed_faces=removed)
+
+
+@dataclass(frozen=True, eq=False)
+class MeasuredCleanup:
+    """The cleaned mesh, every step's change, and the change of the whole run (input -> result)."""
+
+    mesh: Mesh
+    steps: tuple[StepChange, ...]
+    total: StepChange
+
+
+def run_pipeline_measured(mesh: Mesh, pipeline, landmarks: dict | None = None) -> Job[MeasuredCleanup]:
+    """Run `pipeline` (a core.cleanup.Pipeline) step by step on `mesh`, measuring each step; yields Progress.
+
+    Slower than :func:`core.cleanup.run_pipeline` (each step converts to and from pymeshlab and is compared with
+    its input), the same result."""
+    from core.cleanup import apply_step
+
+    steps = pipeline.steps
+    changes = []
+    current = mesh
+    for number, step in enumerate(steps):
+        yield Progress(number / max(len(steps), 1), f"{step.label} ({number + 1}/{len(steps)})")
+        result = apply_step(step, current, landmarks)
+        changes.append(measure_change(current, result, step.kind, step.label))
+        current = result
+    yield Progress(1.0, "measuring the change")
+    total = measure_change(mesh, current, "pipeline", "whole pipeline")
+    return MeasuredCleanup(current, tuple(changes), total)
+
+
+def format_changes(run: MeasuredCleanup) -> str:
+    """A text table: one row per step and one for the whole run."""
+    header = ("step", "faces", "area removed (mm^2)", "area added (mm^2)", "max moved (mm)", "mean moved (mm)")
+    rows = [header]
+    for change in run.steps + (run.total,):
+        rows.append((change.kind, f"{change.n_faces_before} -> {change.n_faces_after}",
+                     f"{change.area_removed_mm2:.1f}", f"{change.area_added_mm2:.1f}",
+                     f"{change.max_displacement_mm:.3f}", f"{change.mean_displacement_mm:.4f}"))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(header))]
+    return "\n".join("  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(row, widths)))
+                     for row in rows)
