@@ -548,12 +548,15 @@ class CropToHead(CleanupStep):
                                   "whatever lies behind the ears with a plane behind the nose tip. The face's frame "
                                   "comes from the landmarks when the scan has them (chin, nose tip, glabella, outer "
                                   "eye corners), else from the chin and nose tip given here, else it is estimated "
-                                  "(core.io.rough_face_pose, nose_tip_estimate: a frontal face scan).")
+                                  "(core.io.rough_face_pose, nose_tip_estimate: a frontal face scan; give the up "
+                                  "direction for a bust, whose shoulders mislead the estimate).")
     below_chin_mm: float = parameter(15.0, "Keep below the chin", "mm", 0.0, 500.0)
     behind_nose_tip_mm: float = parameter(150.0, "Keep behind the nose tip", "mm", 10.0, 1000.0,
                                           help="the ears are about 100 mm behind the nose tip")
     chin: Vector3 | None = parameter(None, "Chin (empty: landmarks or estimate)", "mm")
     nose_tip: Vector3 | None = parameter(None, "Nose tip (empty: landmarks or estimate)", "mm")
+    up: Vector3 | None = parameter(None, "Up direction (empty: landmarks or estimate)", "",
+                                   help="e.g. 0, 1, 0 for a scanner that writes y up; helps the estimate on a bust")
     uses_landmarks: ClassVar[bool] = True
 
     def face_frame(self, mesh: Mesh, landmarks: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -571,7 +574,7 @@ class CropToHead(CleanupStep):
                 x_axis /= np.linalg.norm(x_axis)
                 rotation = np.stack([x_axis, np.cross(depth, x_axis), depth])
         if rotation is None:
-            rotation = rough_face_pose(mesh)[:3, :3]
+            rotation = rough_face_pose(mesh, up_hint=None if self.up is None else np.array(self.up))[:3, :3]
         nose = self.nose_tip if self.nose_tip is not None else landmarks.get("nose_tip")
         nose = nose_tip_estimate(mesh) if nose is None else np.asarray(nose, dtype=np.float64)
         chin = self.chin if self.chin is not None else landmarks.get("chin")
@@ -600,12 +603,13 @@ class RecomputeNormals(MeshLabStep):
         if mesh.wedge_uv is None or result.wedge_uv is None:
             return result
         before, after = np.asarray(mesh.faces), np.asarray(result.faces)
-        if len(before) != len(after) or not np.array_equal(np.sort(before, axis=1), np.sort(after, axis=1)):
+        if (len(before) != len(after) or result.n_vertices != mesh.n_vertices
+                or not np.array_equal(np.sort(before, axis=1), np.sort(after, axis=1))):
             raise RuntimeError("recompute_normals changed the faces, not only their orientation")
         corner = np.argmax(after[:, :, None] == before[:, None, :], axis=2)  # (m, 3): the input corner of each
         wedge_uv = np.take_along_axis(mesh.wedge_uv, corner[:, :, None], axis=1)
-        return Mesh(result.vertices, after, uv=result.uv, colors=result.colors, texture=result.texture,
-                    metadata=dict(result.metadata), wedge_uv=wedge_uv)
+        return Mesh(mesh.vertices, after, uv=mesh.uv, colors=mesh.colors, texture=mesh.texture,
+                    metadata=dict(result.metadata), wedge_uv=wedge_uv)  # (the vertices are the input's)
 
     def run_meshset(self, meshset) -> None:
         n_faces = meshset.current_mesh().face_number()

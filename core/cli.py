@@ -299,12 +299,19 @@ def _synth_scan(args) -> int:
 
 
 def _add_clean(subparsers) -> None:
-    p = subparsers.add_parser("clean", help="clean a raw scan with a replayable pipeline; prints before/after stats")
+    p = subparsers.add_parser("clean", help="clean a raw scan with a replayable pipeline; prints before/after stats "
+                                            "and what each step changed")
     p.add_argument("scan", type=Path, help="scan file (ply, obj, stl, off, vtk, vtp, gltf, glb, wrl)")
     p.add_argument("--pipeline", type=Path, help="pipeline JSON (default: the built-in default pipeline)")
-    p.add_argument("--out", type=Path, help="cleaned mesh to write, in millimetres (format from its suffix)")
+    p.add_argument("--out", type=Path, help="cleaned mesh to write, in millimetres (format from its suffix); never "
+                                            "the scan file itself unless --in-place")
+    p.add_argument("--in-place", action="store_true",
+                   help="write the cleaned mesh over the scan file (in millimetres; its format from its suffix)")
     p.add_argument("--unit", choices=("auto", "mm", "cm", "m"), default="auto",
                    help="unit of the scan file (default: guessed from the size of a face)")
+    p.add_argument("--landmarks", type=Path, metavar="JSON",
+                   help='{"landmarks": {name: [x, y, z]}} in the scan file\'s unit: close_holes keeps the eyes and '
+                        "mouth open, crop_to_head takes the face's frame from them")
     p.add_argument("--reconstruct", action="store_true",
                    help="a point cloud without faces: reconstruct a surface (screened Poisson) first")
     p.add_argument("--write-default-pipeline", type=Path, metavar="JSON",
@@ -334,26 +341,60 @@ def _read_scan_in_mm(path: Path, unit: str, reconstruct: bool = False):
     return to_millimetres(mesh, used), used, guess
 
 
+def _clean_outputs(args) -> Path:
+    """The mesh file `omote clean` writes, checked before any work: a writable format and folder, and neither it
+    nor its texture files overwrite the scan or the scan's texture unless --in-place."""
+    from core.io import READ_SUFFIXES, check_output_path, written_paths
+
+    if args.out is None and not args.in_place:
+        raise UsageError("omote clean: --out is required (or --in-place, or --write-default-pipeline)")
+    out = args.scan if args.out is None else args.out
+    check_output_path(out)
+    if not args.scan.is_file():
+        raise UsageError(f"omote clean: {args.scan}: no such file")
+    if args.scan.suffix.lower() not in READ_SUFFIXES:
+        raise UsageError(f"omote clean: {args.scan}: unknown mesh format {args.scan.suffix or '(no suffix)'!r}")
+    inputs = [args.scan.resolve()] + [p.resolve() for p in args.scan.parent.glob(args.scan.stem + ".*")
+                                      if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".mtl")]
+    clashes = [p for p in written_paths(out, textured=True) if p.resolve() in inputs]
+    if clashes and not args.in_place:
+        raise UsageError(f"omote clean: writing {out} would overwrite {', '.join(str(p) for p in clashes)} (the "
+                         "scan or its texture); choose another --out, or pass --in-place to replace the scan")
+    return out
+
+
 def _clean(args) -> int:
-    from core.cleanup import Pipeline, default_pipeline, run_pipeline
-    from core.io import write_mesh
+    from core.cleanup import Pipeline, default_pipeline
+    from core.cleanup_changes import format_changes, run_pipeline_measured
+    from core.io import UNIT_SCALES, write_mesh
     from core.meshstats import format_stats, mesh_stats
 
     if args.write_default_pipeline:
         default_pipeline().save(args.write_default_pipeline)
         print(f"wrote the default pipeline to {args.write_default_pipeline}")
         return 0
-    if args.out is None:
-        raise UsageError("omote clean: --out is required (or --write-default-pipeline)")
+    out = _clean_outputs(args)
     pipeline = Pipeline.load(args.pipeline) if args.pipeline else default_pipeline()
+    landmarks = None
+    if args.landmarks:
+        from core.annotation import read_landmarks_json
+
+        landmarks = read_landmarks_json(args.landmarks)
     mesh, unit, guess = _read_scan_in_mm(args.scan, args.unit, args.reconstruct)
     print(f"unit: {unit} ({'given' if args.unit != 'auto' else 'guessed'}; {guess.reason})")
+    if landmarks is not None:
+        landmarks = {name: position * UNIT_SCALES[unit] for name, position in landmarks.items()}
     for warning in mesh.metadata.get("warnings", []):
         print(f"warning: {warning}")
-    cleaned = _run_job(run_pipeline(mesh, pipeline))
+    measured = _run_job(run_pipeline_measured(mesh, pipeline, landmarks))
+    cleaned = measured.mesh
     print(format_stats({"before": mesh_stats(mesh), "after": mesh_stats(cleaned)}))
-    write_mesh(args.out, cleaned)
-    print(f"wrote {args.out} ({len(pipeline.steps)} steps: {', '.join(s.kind for s in pipeline.steps)})")
+    print(f"largest vertex displacement {measured.total.max_displacement_mm:.3f} mm (mean "
+          f"{measured.total.mean_displacement_mm:.4f} mm); area removed {measured.total.area_removed_mm2:.1f} mm^2, "
+          f"added {measured.total.area_added_mm2:.1f} mm^2")
+    print(format_changes(measured))
+    write_mesh(out, cleaned)
+    print(f"wrote {out} ({len(pipeline.steps)} steps: {', '.join(s.kind for s in pipeline.steps)})")
     return 0
 
 

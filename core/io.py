@@ -138,18 +138,40 @@ def read_mesh(path: str | Path, *, allow_point_cloud: bool = False, limits: Read
 def write_mesh(path: str | Path, mesh: Mesh) -> Path:
     """Write `mesh` in the format its suffix names (see :data:`WRITE_SUFFIXES`); returns the path written.
 
-    OBJ also writes ``<stem>.mtl`` and ``<stem>.png`` beside it when the mesh has a texture.
+    OBJ also writes ``<stem>.mtl`` and ``<stem>.png`` beside it when the mesh has a texture (PLY, VTK and VTP the
+    ``.png``): :func:`written_paths`.
     """
     path = Path(path)
-    suffix = path.suffix.lower()
+    check_output_path(path)
     writers = {".ply": _write_ply, ".obj": _write_obj, ".stl": _write_stl, ".off": _write_off,
                ".vtk": _write_with_vtk, ".vtp": _write_with_vtk}
-    if suffix not in writers:
+    writers[path.suffix.lower()](path, mesh)
+    return path
+
+
+def check_output_path(path: str | Path) -> None:
+    """Raise MeshError unless :func:`write_mesh` can write `path`: a writable format and an existing folder."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in WRITE_SUFFIXES:
         raise MeshError(f"{path}: cannot write format {suffix or '(no suffix)'!r}; writable: {', '.join(WRITE_SUFFIXES)}")
     if not path.parent.is_dir():
         raise MeshError(f"{path}: folder {path.parent} does not exist")
-    writers[suffix](path, mesh)
-    return path
+    if path.is_dir():
+        raise MeshError(f"{path}: is a folder")
+    if not os.access(path.parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise MeshError(f"{path}: not writable")
+
+
+def written_paths(path: str | Path, textured: bool) -> list[Path]:
+    """The files :func:`write_mesh` writes for `path`: the mesh, and for a textured mesh its image (and OBJ's .mtl)."""
+    path = Path(path)
+    paths = [path]
+    if textured and path.suffix.lower() in (".obj", ".ply", ".vtk", ".vtp"):
+        paths.append(path.with_suffix(".png"))
+        if path.suffix.lower() == ".obj":
+            paths.append(path.with_suffix(".mtl"))
+    return paths
 
 
 # ------------------------------------------------------------------------------------------------------------------

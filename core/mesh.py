@@ -135,10 +135,10 @@ class Mesh:
 
     @property
     def n_seam_corners(self) -> int:
-        """How many triangle corners have a uv other than their vertex's ``uv`` (0: no seam)."""
+        """How many triangle corners have a uv other than their vertex's ``uv`` (by more than 1e-6; 0: no seam)."""
         if self.wedge_uv is None:
             return 0
-        return int(np.any(self.wedge_uv != self.uv[self.faces], axis=2).sum())
+        return int((np.abs(self.wedge_uv - self.uv[self.faces]).max(axis=2, initial=0.0) > 1e-6).sum())
 
     def split_at_seams(self) -> tuple["Mesh", np.ndarray]:
         """This mesh with per-vertex uv exact everywhere: vertices duplicated along uv seams (for VTK drawing and for

@@ -18,7 +18,8 @@ def seamed_template_mesh(texture_size: int = 256) -> Mesh:
     """The default template (mm) with per-corner uv split along its midline and a texture drawn for both charts.
 
     The right half (x < 0) is mapped to u in [0, 0.45], the left half to u in [0.55, 1]: one vertex per position,
-    the seam in ``wedge_uv``. The picture is continuous across the seam (both charts show the same pattern)."""
+    the seam in ``wedge_uv``. The picture is continuous across the seam (both charts show the same pattern); the gap
+    between the charts is black, so a triangle whose uv straddle it (a lost seam) shows black stripes."""
     from core.template import load_template
 
     template = load_template("default")
@@ -36,6 +37,7 @@ def seamed_template_mesh(texture_size: int = 256) -> Mesh:
     u, v = np.meshgrid((np.arange(size) + 0.5) / size, 1.0 - (np.arange(size) + 0.5) / size)
     s_of_u = np.where(u < 0.5, u / 0.9, 0.5 + (u - 0.55) / 0.9)
     texture = _pattern(np.clip(s_of_u, 0, 1), v)
+    texture[:, (u[0] > 0.45) & (u[0] < 0.55)] = 0  # the gap between the charts: black where a seam is smeared
     return weld_seams(Mesh(vertices, faces, texture=texture, wedge_uv=wedge))
 
 
