@@ -351,3 +351,59 @@ def test_largest_piece_of_a_seamed_mesh_read_split_is_the_whole_mesh(tmp_path, s
     write_mesh(tmp_path / "seamed.vtk", seamed)  # VTK: split at the seams in the file
     back = read_mesh(tmp_path / "seamed.vtk")
     assert KeepLargestPiece().apply(back).n_faces == seamed.n_faces
+
+
+# -- omote clean: checks before work, never overwrites its input ---------------------------------------------------
+
+
+def test_clean_command_checks_the_output_before_reading_the_scan(tmp_path, capsys):
+    from core.cli import main
+
+    (tmp_path / "broken.ply").write_text("ply\nformat ascii 1.0\n")  # reading it would fail: the output is checked first
+    assert main(["clean", str(tmp_path / "broken.ply"), "--out", str(tmp_path / "clean.xyz")]) == 2
+    assert "cannot write format '.xyz'" in capsys.readouterr().err
+    assert main(["clean", str(tmp_path / "broken.ply"), "--out", str(tmp_path / "absent" / "clean.ply")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["clean", str(tmp_path / "broken.ply")]) == 2
+    assert "--in-place" in capsys.readouterr().err
+
+
+def test_clean_command_never_overwrites_its_input_unless_in_place(tmp_path, seamed, capsys):
+    from core.cli import main
+
+    scan = tmp_path / "head.obj"
+    write_mesh(scan, seam_split(seamed))  # head.obj, head.mtl, head.png
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    assert main(["clean", str(scan), "--out", str(scan)]) == 2
+    assert "would overwrite" in capsys.readouterr().err
+    assert main(["clean", str(scan), "--out", str(tmp_path / "head.ply")]) == 2  # head.png is the scan's texture
+    assert "head.png" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
+    assert main(["clean", str(scan), "--out", str(tmp_path / "cleaned.ply")]) == 0
+    output = capsys.readouterr().out
+    assert "largest vertex displacement 0.000 mm" in output and "area removed 0.0 mm^2" in output
+    assert "close_holes" in output and "max moved (mm)" in output
+    assert main(["clean", str(scan), "--in-place", "--unit", "mm"]) == 0
+    back = read_mesh(scan)
+    assert back.n_vertices == seamed.n_vertices and back.n_seam_corners == seamed.n_seam_corners  # welded, seams kept
+
+
+def test_clean_command_uses_landmarks(tmp_path, capsys):
+    import json
+
+    from core.cli import main
+
+    manifold = face_scan(small_holes=True)
+    small = sorted(boundary_holes(manifold), key=lambda hole: hole.size_mm)[0]
+    write_mesh(tmp_path / "face.ply", manifold.with_vertices(manifold.vertices / 10.0))  # in cm
+    centre = ((small.low + small.high) / 2 / 10.0).tolist()
+    (tmp_path / "landmarks.json").write_text(json.dumps({"landmarks": {"eye_inner_left": centre}}))
+    assert main(["clean", str(tmp_path / "face.ply"), "--landmarks", str(tmp_path / "landmarks.json"),
+                 "--out", str(tmp_path / "kept.ply")]) == 0
+    assert mesh_stats(read_mesh(tmp_path / "kept.ply")).n_boundary_loops == 5
+    assert main(["clean", str(tmp_path / "face.ply"), "--out", str(tmp_path / "closed.ply")]) == 0
+    assert mesh_stats(read_mesh(tmp_path / "closed.ply")).n_boundary_loops == 4
+    (tmp_path / "bad.json").write_text("{}")
+    assert main(["clean", str(tmp_path / "face.ply"), "--landmarks", str(tmp_path / "bad.json"),
+                 "--out", str(tmp_path / "x.ply")]) == 2
+    assert "landmarks" in capsys.readouterr().err
