@@ -9,8 +9,12 @@ Prints:
   no filter for it) through ``core.cleanup.clean``, Mesh in -> Mesh out, against the same pymeshlab filters with
   the same parameters called one after the other on one MeshSet (numpy arrays in -> numpy arrays out), listed in
   :data:`DIRECT_FILTERS`. Omote's side also includes what it does beyond those calls: the Mesh checks and copies,
-  the empty-result checks, and ``recompute_normals``' majority-orientation check. The scan has no uv or colours,
-  so ``remove_duplicates`` is pymeshlab's filter on both sides (with uv or colours Omote uses numpy instead).
+  the empty-result checks, ``recompute_normals``' majority-orientation check, and ``close_holes``' choice of holes
+  by size in mm (boundary loops found with numpy, the chosen ones selected; the direct run closes every hole of at
+  most 30 edges, which is what a size in edges gives). The scan has no uv or colours, so ``remove_duplicates`` is
+  pymeshlab's filter on both sides (with uv or colours Omote uses numpy instead);
+- the default pipeline measured step by step (``core.cleanup_changes.run_pipeline_measured``, what ``omote clean``
+  runs to print each step's change), for information.
 
 Every measurement is repeated (--repeats), Omote and direct runs alternating so that load from other users of the
 machine hits both alike; the minimum is the figure, the maximum is printed beside it.
@@ -29,7 +33,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from core.cleanup import Pipeline, RemoveSpikes, clean, default_pipeline  # noqa: E402
+from core.cleanup_changes import run_pipeline_measured  # noqa: E402
 from core.io import read_mesh, write_mesh  # noqa: E402
+from core.progress import run  # noqa: E402
 from core.mesh import Mesh  # noqa: E402
 
 
@@ -69,7 +75,6 @@ DIRECT_FILTERS = (
     ("meshing_repair_non_manifold_edges", {"method": "Remove Faces"}),  # repair_non_manifold
     ("meshing_repair_non_manifold_vertices", {"vertdispratio": 0.0}),
     ("meshing_close_holes", {"maxholesize": 30, "selfintersection": False, "refinehole": False}),  # close_holes
-    ("apply_coord_taubin_smoothing", {"lambda_": 0.5, "mu": -0.53, "stepsmoothnum": 5}),  # taubin_smooth
     ("meshing_re_orient_faces_coherently", {}),  # recompute_normals
 )
 
@@ -129,6 +134,13 @@ def main() -> int:
         full_times.append(time.perf_counter() - start)
     print(f"default pipeline ({len(default_pipeline().steps)} steps) through omote: {_spread(full_times)} "
           f"(target < 10 s), {scan.n_faces} -> {cleaned.n_faces} faces")
+
+    measured_times = []
+    for _ in range(args.repeats):
+        start = time.perf_counter()
+        run(run_pipeline_measured(scan, default_pipeline()))
+        measured_times.append(time.perf_counter() - start)
+    print(f"default pipeline measured step by step (omote clean): {_spread(measured_times)}")
 
     comparable = Pipeline(tuple(s for s in default_pipeline().steps if not isinstance(s, RemoveSpikes)))
     omote_times, direct_times = [], []

@@ -89,16 +89,21 @@ def measure_change(before: Mesh, after: Mesh, kind: str = "", label: str = "") -
     if same_topology:
         displacement = np.linalg.norm(after.vertices - before.vertices, axis=1)
     else:
-        nearest, index = cKDTree(before.vertices).query(after.vertices)
-        if np.all(nearest == 0.0):  # every output vertex is an input vertex: a step that removes or adds triangles
-            displacement = nearest
-            _, canonical = unique_rows(before.vertices)  # equal positions are one vertex
-            kept, new = _same_faces(np.sort(canonical[before.faces], axis=1),
-                                    np.sort(canonical[index[after.faces]], axis=1))
+        # equal positions are one vertex: group ids over both meshes (a hash, not a tree: ~0.2 s per million)
+        _, group = unique_rows(np.concatenate([before.vertices, after.vertices]))
+        group_before, group_after = group[: before.n_vertices], group[before.n_vertices:]
+        in_before = np.zeros(group.max() + 1, dtype=bool)
+        in_before[group_before] = True
+        if in_before[group_after].all():  # every output vertex is an input vertex: triangles removed or added
+            displacement = np.zeros(after.n_vertices)
+            kept, new = _same_faces(np.sort(group_before[before.faces], axis=1),
+                                    np.sort(group_after[after.faces], axis=1))
             removed = np.flatnonzero(~kept)
             area_removed = float(area_before[removed].sum())
             area_added = float(_face_areas(after)[~new].sum())
         else:
+            before_tree = cKDTree(before.vertices)
+            nearest = before_tree.query(after.vertices)[0]
             edges = np.concatenate([before.faces[:, [0, 1]], before.faces[:, [1, 2]]])
             tolerance = 0.25 * float(np.median(np.linalg.norm(before.vertices[edges[:, 0]] - before.vertices[edges[:, 1]],
                                                               axis=1))) if before.n_faces else 0.0
@@ -108,7 +113,7 @@ def measure_change(before: Mesh, after: Mesh, kind: str = "", label: str = "") -
             removed = np.flatnonzero(gone)
             area_removed = float(area_before[removed].sum())
             after_centres = after.vertices[after.faces].mean(axis=1)
-            upper = cKDTree(before.vertices).query(after_centres)[0]
+            upper = before_tree.query(after_centres)[0]
             added = _surface_distance(after_centres, before, upper, tolerance) > tolerance
             area_added = float(_face_areas(after)[added].sum())
     displacement = displacement.astype(np.float32) if len(displacement) else zero
