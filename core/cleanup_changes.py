@@ -27,6 +27,7 @@ class StepChange:
 
     displacement_mm : (n_vertices_after,) float32, each output vertex's distance from the input surface.
     removed_faces : (k,) int, the input faces the step removed (ids in its input mesh).
+    removed_triangles : (k, 3, 3) float32, their corners (to draw what was removed over the result).
     """
 
     kind: str
@@ -41,6 +42,7 @@ class StepChange:
     mean_displacement_mm: float
     displacement_mm: np.ndarray
     removed_faces: np.ndarray
+    removed_triangles: np.ndarray
 
     def as_dict(self) -> dict:
         """The numbers (no per-vertex arrays), for JSON."""
@@ -122,36 +124,61 @@ def measure_change(before: Mesh, after: Mesh, kind: str = "", label: str = "") -
         n_faces_before=before.n_faces, n_faces_after=after.n_faces, area_removed_mm2=area_removed,
         area_added_mm2=area_added, max_displacement_mm=float(displacement.max(initial=0.0)),
         mean_displacement_mm=float(displacement.mean()) if len(displacement) else 0.0,
-        displacement_mm=displacement, removed_faces=removed)
+        displacement_mm=displacement, removed_faces=removed,
+        removed_triangles=before.vertices[before.faces[removed]].astype(np.float32))
 
 
 @dataclass(frozen=True, eq=False)
 class MeasuredCleanup:
-    """The cleaned mesh, every step's change, and the change of the whole run (input -> result)."""
+    """The cleaned mesh, every step's change, and the change of the whole run (input -> result).
+
+    step_maps : one (n_vertices of mesh,) float32 per step: that step's displacement carried to the result's
+        vertices (each result vertex takes the value of the nearest vertex of the step's output), to draw every
+        step's change map on the one result.
+    """
 
     mesh: Mesh
     steps: tuple[StepChange, ...]
     total: StepChange
+    step_maps: tuple[np.ndarray, ...] = ()
 
 
-def run_pipeline_measured(mesh: Mesh, pipeline, landmarks: dict | None = None) -> Job[MeasuredCleanup]:
+def _on_result(result: Mesh, outputs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, ...]:
+    """Each step's per-vertex displacement (step output vertices (k, 3), values (k,)) on the result's vertices."""
+    from scipy.spatial import cKDTree
+
+    maps = []
+    for vertices, values in outputs:
+        if len(vertices) == result.n_vertices and np.array_equal(vertices, result.vertices):
+            maps.append(values)
+        elif not np.any(values):
+            maps.append(np.zeros(result.n_vertices, dtype=np.float32))
+        else:
+            maps.append(values[cKDTree(vertices).query(result.vertices)[1]])
+    return tuple(maps)
+
+
+def run_pipeline_measured(mesh: Mesh, pipeline, landmarks: dict | None = None,
+                          maps: bool = False) -> Job[MeasuredCleanup]:
     """Run `pipeline` (a core.cleanup.Pipeline) step by step on `mesh`, measuring each step; yields Progress.
+    maps: also carry each step's change map to the result (:attr:`MeasuredCleanup.step_maps`).
 
     Slower than :func:`core.cleanup.run_pipeline` (each step converts to and from pymeshlab and is compared with
     its input), the same result."""
     from core.cleanup import apply_step
 
     steps = pipeline.steps
-    changes = []
+    changes, outputs = [], []
     current = mesh
     for number, step in enumerate(steps):
         yield Progress(number / max(len(steps), 1), f"{step.label} ({number + 1}/{len(steps)})")
         result = apply_step(step, current, landmarks)
         changes.append(measure_change(current, result, step.kind, step.label))
+        outputs.append((result.vertices, changes[-1].displacement_mm))
         current = result
     yield Progress(1.0, "measuring the change")
     total = measure_change(mesh, current, "pipeline", "whole pipeline")
-    return MeasuredCleanup(current, tuple(changes), total)
+    return MeasuredCleanup(current, tuple(changes), total, _on_result(current, outputs) if maps else ())
 
 
 def format_changes(run: MeasuredCleanup) -> str:

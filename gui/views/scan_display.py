@@ -37,7 +37,10 @@ class DisplayMesh:
     vertices : (k, 3) float.  faces : (f, 3) int64.  normals : (k, 3) float32 unit vertex normals.
     colors : (k, 3|4) uint8 or None.  uv, texture : the mesh's own texture (never on a decimated copy), or None.
     vertex_map : (n,) int64, the copy's vertex of each vertex of the mesh (-1: on no face of the copy); None when
-        this is the mesh itself (k == n, the same vertex order).
+        this is the mesh itself (k == n, the same vertex order) or the mesh split at its uv seams.
+    source_vertex : (k,) int64, for a mesh with per-corner uv drawn split at its seams (VTK's texture coordinates
+        are per point, :meth:`core.mesh.Mesh.split_at_seams`): the mesh vertex each drawn vertex copies (the first n
+        are the mesh's own, the faces are the mesh's faces); None otherwise.
     n_source_faces : faces of the mesh it stands for.  bounds : (2, 3) float, the mesh's (minimum, maximum) corner.
     """
 
@@ -50,6 +53,7 @@ class DisplayMesh:
     vertex_map: np.ndarray | None = None
     n_source_faces: int = 0
     bounds: np.ndarray | None = None
+    source_vertex: np.ndarray | None = None
 
     @property
     def n_faces(self) -> int:
@@ -65,6 +69,8 @@ class DisplayMesh:
         the finite values of the vertices clustered into each (NaN where there is none). The values themselves (as
         float) when this is the mesh itself."""
         values = np.asarray(values, dtype=np.float64)
+        if self.source_vertex is not None:
+            return values[self.source_vertex]
         if self.vertex_map is None:
             return values
         if values.shape != self.vertex_map.shape:
@@ -167,7 +173,13 @@ def _make_display(mesh) -> DisplayMesh:
         copy = decimated_copy(mesh, DISPLAY_FACES * 5 // 6)
         if 0 < copy.n_faces < mesh.n_faces:
             return copy
-    return DisplayMesh(mesh.vertices, mesh.faces, vertex_normals(mesh.vertices, mesh.faces), mesh.colors,
+    normals = vertex_normals(mesh.vertices, mesh.faces)
+    if textured and mesh.wedge_uv is not None:  # drawn split at the seams; normals of the welded mesh (no seam line)
+        split, source = mesh.split_at_seams()
+        return DisplayMesh(split.vertices, split.faces, normals[source].astype(np.float32), split.colors, split.uv,
+                           mesh.texture, n_source_faces=mesh.n_faces, bounds=_bounds(np.asarray(mesh.vertices)),
+                           source_vertex=source)
+    return DisplayMesh(mesh.vertices, mesh.faces, normals, mesh.colors,
                        mesh.uv if textured else None, mesh.texture if textured else None,
                        n_source_faces=mesh.n_faces, bounds=_bounds(np.asarray(mesh.vertices)))
 

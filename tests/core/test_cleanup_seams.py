@@ -407,3 +407,16 @@ def test_clean_command_uses_landmarks(tmp_path, capsys):
     assert main(["clean", str(tmp_path / "face.ply"), "--landmarks", str(tmp_path / "bad.json"),
                  "--out", str(tmp_path / "x.ply")]) == 2
     assert "landmarks" in capsys.readouterr().err
+
+
+def test_step_change_maps_on_the_result():
+    raw = face_scan(small_holes=True, islands=3, spike=True, fin=True, noise_mm=0.2)
+    pipeline = Pipeline(default_pipeline().steps + (TaubinSmooth(iterations=3),))
+    measured = run(run_pipeline_measured(raw, pipeline, maps=True))
+    assert len(measured.step_maps) == len(pipeline.steps)
+    assert all(m.shape == (measured.mesh.n_vertices,) for m in measured.step_maps)
+    np.testing.assert_array_equal(measured.step_maps[-1], measured.steps[-1].displacement_mm)  # the last step's own
+    assert not measured.step_maps[0].any()
+    spikes = measured.steps[2]
+    assert spikes.kind == "remove_spikes" and spikes.removed_triangles.shape == (len(spikes.removed_faces), 3, 3)
+    assert run(run_pipeline_measured(raw, pipeline)).step_maps == ()
