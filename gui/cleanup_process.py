@@ -28,14 +28,26 @@ def _child_init(queue) -> None:
     _CHILD_QUEUE = queue
 
 
-def child_clean(mesh, pipeline: Pipeline):
-    job = run_pipeline(mesh, pipeline)
+def _reported(job):
+    """Run a core job to its end, its progress going to the parent through the queue."""
     while True:
         try:
             report = next(job)
         except StopIteration as stop:
             return stop.value
         _CHILD_QUEUE.put((report.fraction, report.message))
+
+
+def child_clean(mesh, pipeline: Pipeline):
+    return _reported(run_pipeline(mesh, pipeline))
+
+
+def child_clean_measured(mesh, pipeline: Pipeline):
+    """The pipeline run step by step, each step measured, its change map carried to the result
+    (core.cleanup_changes.MeasuredCleanup)."""
+    from core.cleanup_changes import run_pipeline_measured
+
+    return _reported(run_pipeline_measured(mesh, pipeline, maps=True))
 
 
 def child_reconstruct(cloud_mm, depth: int):

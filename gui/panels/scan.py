@@ -55,10 +55,11 @@ from core.errors import OmoteError
 from core.io import READ_SUFFIXES, UNIT_SCALES, guess_unit, read_mesh, rough_face_pose, to_millimetres
 from core.meshstats import MeshStats, mesh_stats
 from core.progress import Progress
-from gui.cleanup_process import child_clean, child_reconstruct, in_child, start_child
+from gui.cleanup_process import child_clean, child_clean_measured, child_reconstruct, in_child, start_child
 from gui.commands import SetScanState
 from gui.document import ScanState
 from gui.panels import Panel, register_panel
+from gui.views.cleanup_changes import CleanupChangesView, clear_change_map, draw_change_map
 from gui.views.mesh_view import BACKGROUND, FACE_COLOUR, MeshView
 from gui.views.scan_display import DisplayMesh, display_of, scan_polydata
 from gui.workers import run_job
@@ -169,6 +170,15 @@ def cleanup_job(mesh, pipeline: Pipeline):
     result = yield from in_child(child_clean, (mesh, pipeline), f"cleanup: {len(pipeline.steps)} step(s)")
     yield Progress(0.9, "statistics and normals of the result")
     return result, describe(result)
+
+
+def preview_job(mesh, pipeline: Pipeline):
+    """Run `pipeline` on `mesh` in the cleanup process step by step, measuring each step; returns (mesh, ScanInfo,
+    core.cleanup_changes.MeasuredCleanup)."""
+    measured = yield from in_child(child_clean_measured, (mesh, pipeline),
+                                   f"cleanup preview: {len(pipeline.steps)} step(s), each measured")
+    yield Progress(0.9, "statistics and normals of the result")
+    return measured.mesh, describe(measured.mesh), measured
 
 
 def describe_job(mesh):
@@ -284,6 +294,7 @@ class ScanPanel(Panel):
         self.steps: list[CleanupStep] = list(default_pipeline().steps)
         self.preview_mesh = None  # the mesh of the last preview, not in the document
         self._preview_key = None  # (base mesh id, steps json) the preview was computed for
+        self._preview_caption = ""
         self._info: OrderedDict[int, tuple[object, ScanInfo]] = OrderedDict()  # id(mesh) -> (mesh, info)
         self._jobs: set = set()
         self._count = 0
@@ -427,6 +438,8 @@ class ScanPanel(Panel):
         grid.addLayout(row)
         self.run_status = QLabel(objectName="scan_status", wordWrap=True)
         grid.addWidget(self.run_status)
+        self.changes_view = CleanupChangesView()  # what the preview's steps changed, and their change maps
+        grid.addWidget(self.changes_view)
         layout.addWidget(run_box)
         self.editor_box = QGroupBox("Step parameters", objectName="step_parameters")
         self.editor_form = QFormLayout(self.editor_box)
@@ -456,6 +469,7 @@ class ScanPanel(Panel):
         self.discard_button.clicked.connect(self.discard_preview)
         self.apply_step_button.clicked.connect(lambda: self.apply(self.selected_steps()))
         self.apply_all_button.clicked.connect(lambda: self.apply(self.steps))
+        self.changes_view.map_chosen.connect(self.show_change_map)
 
     def view(self) -> QWidget:
         return self.mesh_view
@@ -809,24 +823,42 @@ class ScanPanel(Panel):
         pipeline = Pipeline(tuple(steps))
 
         def done(result):
-            result_mesh, info = result
+            result_mesh, info, measured = result
             self._remember(result_mesh, info)
             if self.document.scan is not mesh:
                 return  # the scan changed meanwhile: the preview is stale
             self.preview_mesh, self._preview_key = result_mesh, key
-            self._show(result_mesh, f"PREVIEW (not applied): {self._describe_steps(steps)} — "
-                                    f"{result_mesh.n_faces:,} faces")
+            self._preview_caption = (f"PREVIEW (not applied): {self._describe_steps(steps)} — "
+                                     f"{result_mesh.n_faces:,} faces")
+            self.changes_view.set_changes(measured)
+            self._show(result_mesh, self._preview_caption)
             self._fill_stats()
             self.run_status.setText(f"preview of {self._describe_steps(steps)}: {mesh.n_faces:,} → "
                                     f"{result_mesh.n_faces:,} faces. Apply to keep it.")
             self._update_enabled()
             self.preview_ready.emit()
 
-        self._run(lambda: cleanup_job(mesh, pipeline), done, f"preview: {self._describe_steps(steps)}")
+        self._run(lambda: preview_job(mesh, pipeline), done, f"preview: {self._describe_steps(steps)}")
+
+    def show_change_map(self, index: int) -> None:
+        """Draw the preview coloured by step `index`'s change (-1: the plain preview; len(steps): the whole run)."""
+        if self.preview_mesh is None or self.mesh_view.closed:
+            return
+        chosen = self.changes_view.map_values(index)
+        if chosen is None:
+            self._show(self.preview_mesh, self._preview_caption)
+            return
+        values, removed, title = chosen
+        info = self._cached(self.preview_mesh)
+        draw_change_map(self.plotter, info.display if info is not None else display_of(self.preview_mesh), values,
+                        removed)
+        self.mesh_view.set_caption(f"{self._preview_caption} — change map: {title} (mm; removed in red)")
+        self.plotter.render()
 
     def discard_preview(self) -> None:
         if self.preview_mesh is None:
             return
+        self.changes_view.set_changes(None)
         self.preview_mesh, self._preview_key = None, None
         self._show_current()
         self._update_enabled()
@@ -859,6 +891,7 @@ class ScanPanel(Panel):
 
     def _push_cleaned(self, state: ScanState, mesh, steps, text: str) -> None:
         new = replace(state, mesh=mesh, steps=state.steps + tuple(step.to_json() for step in steps))
+        self.changes_view.set_changes(None)
         self.preview_mesh, self._preview_key = None, None
         self.document.undo_stack.push(SetScanState(self.document, new, text))
         self.run_status.setText(f"applied {self._describe_steps(steps)}: {state.mesh.n_faces:,} → {mesh.n_faces:,} "
@@ -910,6 +943,7 @@ class ScanPanel(Panel):
         state = self.document.scan_state
         if self.preview_mesh is not None and (state is None or self._preview_key[0] != id(state.mesh)):
             self.preview_mesh, self._preview_key = None, None
+            self.changes_view.set_changes(None)
         if state is None:
             self.file_label.setText("no scan")
             self.mesh_view.clear("No scan")
@@ -979,6 +1013,7 @@ class ScanPanel(Panel):
         first = self._shown_mesh is None
         plotter = self.plotter
         plotter.remove_actor("scan", render=False)
+        clear_change_map(plotter)
         if display.decimated:
             caption += f" — shown with {display.n_faces:,} of {mesh.n_faces:,} faces"
         poly = scan_polydata(display)

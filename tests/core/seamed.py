@@ -37,7 +37,7 @@ def seamed_template_mesh(texture_size: int = 256) -> Mesh:
     u, v = np.meshgrid((np.arange(size) + 0.5) / size, 1.0 - (np.arange(size) + 0.5) / size)
     s_of_u = np.where(u < 0.5, u / 0.9, 0.5 + (u - 0.55) / 0.9)
     texture = _pattern(np.clip(s_of_u, 0, 1), v)
-    texture[:, (u[0] > 0.45) & (u[0] < 0.55)] = 0  # the gap between the charts: black where a seam is smeared
+    texture[:, (u[0] > 0.46) & (u[0] < 0.54)] = 0  # the gap between the charts (padded by 0.01): black where a seam is smeared
     return weld_seams(Mesh(vertices, faces, texture=texture, wedge_uv=wedge))
 
 
