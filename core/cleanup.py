@@ -111,12 +111,17 @@ def _run_meshlab(step: MeshLabStep, meshset) -> None:
     try:
         step.run_meshset(meshset)
     except pymeshlab.PyMeshLabException as error:
-        message = "; ".join(line.strip() for line in str(error).splitlines() if line.strip())
-        if "manifold" in message.lower():
-            message += "; add a 'repair_non_manifold' step before this one"
-        raise MeshError(f"cleanup step {step.kind!r}: {message}") from None
+        raise _step_error(step.kind, error) from None
     if meshset.current_mesh().face_number() == 0:
         raise MeshError(f"cleanup step {step.kind!r} removed every face; check its parameters")
+
+
+def _step_error(kind: str, error: Exception) -> MeshError:
+    """A pymeshlab failure of step `kind` as the user's MeshError, with what to do about a non-manifold mesh."""
+    message = "; ".join(line.strip() for line in str(error).splitlines() if line.strip())
+    if "manifold" in message.lower():
+        message += "; add a 'repair_non_manifold' step before this one"
+    return MeshError(f"cleanup step {kind!r}: {message}")
 
 
 def _coerce(kind: str, info: ParameterInfo, value, hint) -> object:
@@ -403,10 +408,7 @@ class CloseHoles(CleanupStep):
             meshset.meshing_close_holes(maxholesize=longest + 1, selected=True, selfintersection=False,
                                         refinehole=self.refine)
         except pymeshlab.PyMeshLabException as error:
-            message = "; ".join(line.strip() for line in str(error).splitlines() if line.strip())
-            if "manifold" in message.lower():
-                message += "; add a 'repair_non_manifold' step before this one"
-            raise MeshError(f"cleanup step {self.kind!r}: {message}") from None
+            raise _step_error(self.kind, error) from None
         return from_meshset(meshset, mesh, new_faces_from=mesh.n_faces)
 
 
