@@ -10,9 +10,11 @@ Cleanup
     The step list starts as core.cleanup's default pipeline; each step's parameter editor is generated from the
     step's typed dataclass fields and their metadata (label, unit, range, choices). Steps can be added, removed,
     reordered; the list loads from and saves to pipeline JSON. *Preview* runs the selected step (or all steps) on
-    the current scan in a worker and shows the result without changing the Document; *Apply* pushes a
-    gui.commands.SetScanState (before/after references, no copies) so Edit > Undo / Redo go back and forth. The box
-    crop puts pyvista's box widget around the scan; its bounds are the parameters of a ``crop_box`` step.
+    the current scan in a worker and shows the result without changing the Document, with a table of what each step
+    changed and a change map per step (gui.views.cleanup_changes: displacement in mm, removed triangles in red);
+    *Apply* pushes a gui.commands.SetScanState (before/after references, no copies) so Edit > Undo / Redo go back
+    and forth. The box crop puts pyvista's box widget around the scan; its bounds are the parameters of a
+    ``crop_box`` step; ``crop_to_head`` (in the step list) cuts below the chin and behind the ears.
 
 Workers
     Reading, statistics and normals run in gui.workers threads. Every pymeshlab call (cleanup steps, Poisson) runs

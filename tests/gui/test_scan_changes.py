@@ -117,3 +117,22 @@ def test_change_maps_show_what_each_step_moved_and_removed(qtbot, main_window, t
     _save(_render(panel), "change_map_taubin.png")
     view.choose_map(-1)
     assert "removed" not in panel.plotter.actors and not panel.plotter.scalar_bars
+
+
+def test_crop_to_head_is_offered_and_cuts_the_shoulders(qtbot, main_window, tmp_path):
+    from core.meshstats import mesh_stats
+    from tests.core.raw_scans import face_scan
+
+    write_mesh(tmp_path / "bust.ply", face_scan(shoulders=True))
+    panel = _panel(main_window)
+    assert panel.add_combo.findData("crop_to_head") >= 0
+    panel.import_scans([tmp_path / "bust.ply"])
+    _wait(qtbot, panel)
+    panel.set_steps([])
+    step = panel.add_step("crop_to_head")
+    assert step.kind == "crop_to_head" and panel.editor("below_chin_mm") is not None
+    panel.set_steps([type(step)(up=(0.0, 1.0, 0.0))])
+    with qtbot.waitSignal(panel.preview_ready, timeout=60_000):
+        panel.preview(panel.steps)
+    assert mesh_stats(panel.preview_mesh).size_mm[0] < 145  # the shoulders (380 mm wide) are gone
+    assert float(panel.changes_view.table.item(0, 2).text()) > 10_000  # and the table says how much went
