@@ -715,30 +715,42 @@ def apply_step(step: CleanupStep, mesh: Mesh, landmarks: dict | None = None) -> 
     return step.apply(mesh, landmarks) if getattr(step, "uses_landmarks", False) else step.apply(mesh)
 
 
-def run_pipeline(mesh: Mesh, pipeline: Pipeline, landmarks: dict | None = None) -> Job[Mesh]:
+def run_pipeline(mesh: Mesh, pipeline: Pipeline, landmarks: dict | None = None,
+                 on_step: typing.Callable[[CleanupStep, Mesh, Mesh], None] | None = None) -> Job[Mesh]:
     """Run the steps in order; yields Progress(fraction done, step label) before each step, returns the result.
 
     landmarks : {name: (3,) mm} of the scan (template landmark names), optional: ``close_holes`` keeps the holes at
         the eyes and the mouth open, ``crop_to_head`` takes the face's frame from them.
+    on_step : called as ``on_step(step, before, after)`` after each step (then every step's result is made a Mesh,
+        which costs a conversion per pymeshlab step; consecutive pymeshlab steps still share one MeshSet).
 
     Stopping iteration between steps cancels the run; the input mesh is never modified.
     """
     steps = pipeline.steps
     meshset = None  # shared by consecutive pymeshlab steps
+    current = like = mesh  # current: the latest result (None while only the MeshSet has it); like: its attributes
     for number, step in enumerate(steps):
         yield Progress(number / max(len(steps), 1), f"{step.label} ({number + 1}/{len(steps)})")
-        if isinstance(step, MeshLabStep) and step.runs_in_meshset(mesh):
+        before = current
+        if isinstance(step, MeshLabStep) and step.runs_in_meshset(like):
             if meshset is None:
-                meshset = to_meshset(mesh)
+                meshset = to_meshset(current)
             _run_meshlab(step, meshset)
+            current = None
+            if on_step is not None:
+                current = from_meshset(meshset, like)
+                on_step(step, before, current)
             continue
-        if meshset is not None:
-            mesh, meshset = from_meshset(meshset, mesh), None
-        mesh = apply_step(step, mesh, landmarks)
-    if meshset is not None:
-        mesh = from_meshset(meshset, mesh)
+        if current is None:
+            current = from_meshset(meshset, like)
+        meshset = None
+        current = like = apply_step(step, current, landmarks)
+        if on_step is not None:
+            on_step(step, before, current)
+    if current is None:
+        current = from_meshset(meshset, like)
     yield Progress(1.0, "cleanup done")
-    return mesh
+    return current
 
 
 def clean(mesh: Mesh, pipeline: Pipeline | None = None, landmarks: dict | None = None) -> Mesh:

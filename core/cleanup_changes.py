@@ -163,22 +163,19 @@ def run_pipeline_measured(mesh: Mesh, pipeline, landmarks: dict | None = None,
     """Run `pipeline` (a core.cleanup.Pipeline) step by step on `mesh`, measuring each step; yields Progress.
     maps: also carry each step's change map to the result (:attr:`MeasuredCleanup.step_maps`).
 
-    Slower than :func:`core.cleanup.run_pipeline` (each step converts to and from pymeshlab and is compared with
-    its input), the same result."""
-    from core.cleanup import apply_step
+    Slower than :func:`core.cleanup.run_pipeline` (each step's result is made a Mesh and compared with its input),
+    the same result."""
+    from core.cleanup import run_pipeline
 
-    steps = pipeline.steps
     changes, outputs = [], []
-    current = mesh
-    for number, step in enumerate(steps):
-        yield Progress(number / max(len(steps), 1), f"{step.label} ({number + 1}/{len(steps)})")
-        result = apply_step(step, current, landmarks)
-        changes.append(measure_change(current, result, step.kind, step.label))
-        outputs.append((result.vertices, changes[-1].displacement_mm))
-        current = result
-    yield Progress(1.0, "measuring the change")
-    total = measure_change(mesh, current, "pipeline", "whole pipeline")
-    return MeasuredCleanup(current, tuple(changes), total, _on_result(current, outputs) if maps else ())
+
+    def measure(step, before: Mesh, after: Mesh) -> None:
+        changes.append(measure_change(before, after, step.kind, step.label))
+        outputs.append((after.vertices, changes[-1].displacement_mm))
+
+    result = yield from run_pipeline(mesh, pipeline, landmarks, on_step=measure)
+    total = measure_change(mesh, result, "pipeline", "whole pipeline")
+    return MeasuredCleanup(result, tuple(changes), total, _on_result(result, outputs) if maps else ())
 
 
 def format_changes(run: MeasuredCleanup) -> str:
