@@ -51,8 +51,9 @@ class StepChange:
             "area_removed_mm2", "area_added_mm2", "max_displacement_mm", "mean_displacement_mm")}
 
 
-def _face_areas(mesh: Mesh) -> np.ndarray:
-    tri = mesh.vertices[mesh.faces]
+def _face_areas(mesh: Mesh, faces: np.ndarray | None = None) -> np.ndarray:
+    """Areas of the faces `faces` (ids; all when None) of `mesh`."""
+    tri = mesh.vertices[mesh.faces if faces is None else mesh.faces[faces]]
     return 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
 
 
@@ -70,6 +71,11 @@ def _surface_distance(points: np.ndarray, mesh: Mesh, upper: np.ndarray, above: 
 
 def _same_faces(keys_a: np.ndarray, keys_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For two (k, 3) int tables of sorted vertex triples: which rows of each also occur in the other."""
+    size = int(max(keys_a.max(initial=0), keys_b.max(initial=0))) + 1
+    if size < 2**21:  # one int64 per triple
+        code_a = (keys_a[:, 0] * size + keys_a[:, 1]) * size + keys_a[:, 2]
+        code_b = (keys_b[:, 0] * size + keys_b[:, 1]) * size + keys_b[:, 2]
+        return np.isin(code_a, code_b), np.isin(code_b, code_a)
     _, group = unique_rows(np.concatenate([keys_a, keys_b]).astype(np.float64))
     group_a, group_b = group[: len(keys_a)], group[len(keys_a):]
     in_b = np.zeros(group.max() + 1 if len(group) else 0, dtype=bool)
@@ -79,30 +85,39 @@ def _same_faces(keys_a: np.ndarray, keys_b: np.ndarray) -> tuple[np.ndarray, np.
     return in_b[group_a], in_a[group_b]
 
 
+def _vertex_groups(before: Mesh, after: Mesh) -> tuple[np.ndarray, np.ndarray] | None:
+    """Ids such that equal positions share one id, for the vertices of `before` and of `after`; None when some
+    vertex of `after` is at no position of `before` (the step moved or made vertices)."""
+    if after.n_vertices == before.n_vertices and np.array_equal(after.vertices, before.vertices):
+        ids = np.arange(before.n_vertices)
+        return ids, ids
+    _, group = unique_rows(np.concatenate([before.vertices, after.vertices]))  # a hash: ~0.2 s per million
+    group_before, group_after = group[: before.n_vertices], group[before.n_vertices:]
+    in_before = np.zeros(group.max() + 1, dtype=bool)
+    in_before[group_before] = True
+    return (group_before, group_after) if in_before[group_after].all() else None
+
+
 def measure_change(before: Mesh, after: Mesh, kind: str = "", label: str = "") -> StepChange:
     """What turned `before` into `after` (see the module docstring)."""
     from scipy.spatial import cKDTree
 
-    area_before = _face_areas(before)
     zero = np.zeros(after.n_vertices, dtype=np.float32)
     removed = np.zeros(0, dtype=np.int64)
     area_removed = area_added = 0.0
     same_topology = before.n_vertices == after.n_vertices and np.array_equal(before.faces, after.faces)
+    groups = None if same_topology else _vertex_groups(before, after)
     if same_topology:
         displacement = np.linalg.norm(after.vertices - before.vertices, axis=1)
     else:
-        # equal positions are one vertex: group ids over both meshes (a hash, not a tree: ~0.2 s per million)
-        _, group = unique_rows(np.concatenate([before.vertices, after.vertices]))
-        group_before, group_after = group[: before.n_vertices], group[before.n_vertices:]
-        in_before = np.zeros(group.max() + 1, dtype=bool)
-        in_before[group_before] = True
-        if in_before[group_after].all():  # every output vertex is an input vertex: triangles removed or added
+        if groups is not None:  # every output vertex is an input vertex: triangles removed or added
+            group_before, group_after = groups
             displacement = np.zeros(after.n_vertices)
             kept, new = _same_faces(np.sort(group_before[before.faces], axis=1),
                                     np.sort(group_after[after.faces], axis=1))
             removed = np.flatnonzero(~kept)
-            area_removed = float(area_before[removed].sum())
-            area_added = float(_face_areas(after)[~new].sum())
+            area_removed = float(_face_areas(before, removed).sum())
+            area_added = float(_face_areas(after, np.flatnonzero(~new)).sum())
         else:
             before_tree = cKDTree(before.vertices)
             nearest = before_tree.query(after.vertices)[0]
@@ -113,7 +128,7 @@ def measure_change(before: Mesh, after: Mesh, kind: str = "", label: str = "") -
             centres = before.vertices[before.faces].mean(axis=1)
             gone = _surface_distance(centres, after, cKDTree(after.vertices).query(centres)[0], tolerance) > tolerance
             removed = np.flatnonzero(gone)
-            area_removed = float(area_before[removed].sum())
+            area_removed = float(_face_areas(before, removed).sum())
             after_centres = after.vertices[after.faces].mean(axis=1)
             upper = before_tree.query(after_centres)[0]
             added = _surface_distance(after_centres, before, upper, tolerance) > tolerance
