@@ -69,13 +69,22 @@ def _surface_distance(points: np.ndarray, mesh: Mesh, upper: np.ndarray, above: 
     return distance
 
 
+def _member(codes: np.ndarray, among: np.ndarray) -> np.ndarray:
+    """(k,) bool: which of `codes` occur in `among` (int64; a sort and a binary search, faster than np.isin)."""
+    if len(among) == 0:
+        return np.zeros(len(codes), dtype=bool)
+    ordered = np.sort(among)
+    position = np.minimum(np.searchsorted(ordered, codes), len(ordered) - 1)
+    return ordered[position] == codes
+
+
 def _same_faces(keys_a: np.ndarray, keys_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For two (k, 3) int tables of sorted vertex triples: which rows of each also occur in the other."""
     size = int(max(keys_a.max(initial=0), keys_b.max(initial=0))) + 1
     if size < 2**21:  # one int64 per triple
         code_a = (keys_a[:, 0] * size + keys_a[:, 1]) * size + keys_a[:, 2]
         code_b = (keys_b[:, 0] * size + keys_b[:, 1]) * size + keys_b[:, 2]
-        return np.isin(code_a, code_b), np.isin(code_b, code_a)
+        return _member(code_a, code_b), _member(code_b, code_a)
     _, group = unique_rows(np.concatenate([keys_a, keys_b]).astype(np.float64))
     group_a, group_b = group[: len(keys_a)], group[len(keys_a):]
     in_b = np.zeros(group.max() + 1 if len(group) else 0, dtype=bool)
