@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import numpy as np
 from PySide6.QtCore import Qt, Signal
+from PySide6.QtGui import QColor
 from PySide6.QtWidgets import (QAbstractItemView, QComboBox, QHBoxLayout, QHeaderView, QLabel, QTableWidget,
                                QTableWidgetItem, QVBoxLayout, QWidget)
 
-CHANGE_COLUMNS = ("step", "faces", "removed (mm²)", "added (mm²)", "max moved (mm)", "mean moved (mm)")
+CHANGE_COLUMNS = ("step", "faces", "removed mm²", "added mm²", "max moved mm", "mean mm")
 REMOVED_COLOUR = "#e0413c"
+CHANGED_COLOUR = "#c0392b"  # table rows of steps that removed or moved the surface (readable on light and dark)
 MAP_FLOOR_MM = 0.5  # the colour range spans at least 0 .. this (the limit for a clean scan)
 
 
@@ -58,16 +60,17 @@ class CleanupChangesView(QWidget):
         self.map_combo.blockSignals(True)
         self.table.setRowCount(len(changes))
         for row, change in enumerate(changes):
-            cells = (change.label if row < len(changes) - 1 else "whole pipeline",
+            cells = (change.kind if row < len(changes) - 1 else "whole pipeline",
                      f"{change.n_faces_before:,} → {change.n_faces_after:,}", f"{change.area_removed_mm2:.1f}",
                      f"{change.area_added_mm2:.1f}", f"{change.max_displacement_mm:.3f}",
                      f"{change.mean_displacement_mm:.4f}")
             for column, text in enumerate(cells):
                 item = QTableWidgetItem(text)
+                item.setToolTip(change.label)
                 if column:
                     item.setTextAlignment(Qt.AlignmentFlag.AlignRight | Qt.AlignmentFlag.AlignVCenter)
                 if change.area_removed_mm2 > 0 or change.max_displacement_mm > MAP_FLOOR_MM:
-                    item.setForeground(Qt.GlobalColor.yellow)  # this step changed the surface
+                    item.setForeground(QColor(CHANGED_COLOUR))  # this step changed the surface
                 self.table.setItem(row, column, item)
         self.table.setFixedHeight(24 + 20 * max(len(changes), 1) + 4)
         self.map_combo.clear()
