@@ -211,7 +211,7 @@ class Template:
         if spec.get("version") != TEMPLATE_VERSION:
             raise TemplateError(f"{json_path}: template version {spec.get('version')!r} is not supported "
                                 f"(this Omote reads version {TEMPLATE_VERSION})")
-        mesh = read_mesh(json_path.parent / spec.get("mesh", "template.ply"))
+        mesh = read_mesh(json_path.parent / spec.get("mesh", "template.ply"), weld=False)  # its own vertex ids
         try:
             lines = {
                 name: FeatureLine(tuple(entry["vertices"]), bool(entry.get("closed", False)), int(entry.get("samples", 0)))

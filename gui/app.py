@@ -117,7 +117,7 @@ def read_mesh_job(path):
     from core.io import read_mesh
 
     yield Progress(0.1, f"reading {Path(path).name}")
-    return read_mesh(path)
+    return read_mesh(path, weld=False)  # a face in a template's topology: the file's vertex ids, seams or not
 
 
 # -- the main window ---------------------------------------------------------------------------------------------
