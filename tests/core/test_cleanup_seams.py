@@ -420,3 +420,19 @@ def test_step_change_maps_on_the_result():
     spikes = measured.steps[2]
     assert spikes.kind == "remove_spikes" and spikes.removed_triangles.shape == (len(spikes.removed_faces), 3, 3)
     assert run(run_pipeline_measured(raw, pipeline)).step_maps == ()
+
+
+def test_a_pipeline_file_of_an_older_omote_still_loads(tmp_path):
+    import json
+
+    from core.cleanup import Pipeline
+
+    old = {"format": "omote-cleanup-pipeline", "version": 1, "steps": [
+        {"step": "close_holes", "max_hole_edges": 30, "refine": False},
+        {"step": "remove_spikes", "max_ratio": 3.0, "iterations": 3},
+        {"step": "taubin_smooth", "lambda_": 0.5, "mu": -0.53, "iterations": 5}]}
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    steps = Pipeline.load(tmp_path / "old.json").steps
+    assert steps[0] == CloseHoles(max_hole_edges=30) and steps[0].max_size_mm == 10.0
+    assert [s.kind for s in steps] == ["close_holes", "remove_spikes", "taubin_smooth"]
+    assert "taubin_smooth" not in [s.kind for s in default_pipeline().steps]
