@@ -105,11 +105,11 @@ class MeshLabStep(CleanupStep):
         return True
 
 
-def _run_meshlab(step: MeshLabStep, meshset) -> None:
+def _run_meshlab(step: MeshLabStep, meshset, landmarks: dict | None = None) -> None:
     import pymeshlab
 
     try:
-        step.run_meshset(meshset)
+        step.run_meshset(meshset, landmarks) if getattr(step, "uses_landmarks", False) else step.run_meshset(meshset)
     except pymeshlab.PyMeshLabException as error:
         raise _step_error(step.kind, error) from None
     if meshset.current_mesh().face_number() == 0:
@@ -180,12 +180,11 @@ def step_parameters(step_type: type[CleanupStep]) -> list[ParameterInfo]:
 # Mesh <-> pymeshlab
 
 
-def to_meshset(mesh: Mesh, face_scalar: np.ndarray | None = None):
-    """A pymeshlab MeshSet holding `mesh` (positions, triangles, per-vertex colours and uv, per-corner uv) and,
-    when given, `face_scalar` (m,) float as the faces' quality (``fq`` in pymeshlab's selection conditions)."""
+def to_meshset(mesh: Mesh):
+    """A pymeshlab MeshSet holding `mesh` (positions, triangles, per-vertex colours and uv, per-corner uv)."""
     import pymeshlab
 
-    attributes = {} if face_scalar is None else {"f_scalar_array": np.asarray(face_scalar, dtype=np.float64)}
+    attributes = {}
     if mesh.colors is not None:
         rgba = mesh.colors if mesh.colors.shape[1] == 4 else np.c_[mesh.colors, np.full(mesh.n_vertices, 255, np.uint8)]
         attributes["v_color_matrix"] = rgba / 255.0
@@ -365,7 +364,7 @@ def boundary_holes(mesh: Mesh) -> list[HoleInfo]:
 
 
 @dataclass(frozen=True)
-class CloseHoles(CleanupStep):
+class CloseHoles(MeshLabStep):
     kind: ClassVar[str] = "close_holes"
     label: ClassVar[str] = "Close small holes"
     description: ClassVar[str] = ("Fills holes up to a size in mm (the diagonal of the box round the hole's border); "
@@ -391,24 +390,33 @@ class CloseHoles(CleanupStep):
             chosen.append(hole)
         return chosen
 
-    def apply(self, mesh: Mesh, landmarks: dict | None = None) -> Mesh:
-        import pymeshlab
+    def runs_in_meshset(self, mesh: Mesh) -> bool:
+        return mesh.wedge_uv is None  # VCG leaves the new faces' per-corner uv undefined: set in apply
 
-        holes = self.chosen_holes(mesh, landmarks)
+    def run_meshset(self, meshset, landmarks: dict | None = None) -> None:
+        """Close the chosen holes of the MeshSet's current mesh: their border vertices get a custom attribute, the
+        faces touching them are selected, and VCG closes the holes with a selected border face."""
+        current = meshset.current_mesh()
+        if not current.is_compact():
+            current.compact()
+        holes = self.chosen_holes(Mesh(current.vertex_matrix(), current.face_matrix()), landmarks)
         if not holes:
-            return mesh
-        border = np.zeros(mesh.n_vertices, dtype=bool)
+            return
+        border = np.zeros(current.vertex_number())
         for hole in holes:
-            border[hole.edges.reshape(-1)] = True
-        selected = border[np.asarray(mesh.faces)].any(axis=1)  # faces touching a chosen hole's border
-        meshset = to_meshset(mesh, face_scalar=selected.astype(np.float64))
-        meshset.compute_selection_by_condition_per_face(condselect="fq > 0.5")
-        longest = max(len(hole.edges) for hole in holes)
-        try:
-            meshset.meshing_close_holes(maxholesize=longest + 1, selected=True, selfintersection=False,
-                                        refinehole=self.refine)
-        except pymeshlab.PyMeshLabException as error:
-            raise _step_error(self.kind, error) from None
+            border[hole.edges.reshape(-1)] = 1.0
+        current.add_vertex_custom_scalar_attribute(border, "omote_hole_border")
+        meshset.compute_selection_by_condition_per_vertex(condselect="omote_hole_border > 0.5")
+        meshset.compute_selection_transfer_vertex_to_face(inclusive=False)  # faces touching a chosen border
+        meshset.meshing_close_holes(maxholesize=max(len(hole.edges) for hole in holes) + 1, selected=True,
+                                    selfintersection=False, refinehole=self.refine)
+        meshset.set_selection_none()
+
+    def apply(self, mesh: Mesh, landmarks: dict | None = None) -> Mesh:
+        if not self.chosen_holes(mesh, landmarks):
+            return mesh
+        meshset = to_meshset(mesh)
+        _run_meshlab(self, meshset, landmarks)
         return from_meshset(meshset, mesh, new_faces_from=mesh.n_faces)
 
 
@@ -735,7 +743,7 @@ def run_pipeline(mesh: Mesh, pipeline: Pipeline, landmarks: dict | None = None,
         if isinstance(step, MeshLabStep) and step.runs_in_meshset(like):
             if meshset is None:
                 meshset = to_meshset(current)
-            _run_meshlab(step, meshset)
+            _run_meshlab(step, meshset, landmarks)
             current = None
             if on_step is not None:
                 current = from_meshset(meshset, like)
