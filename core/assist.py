@@ -22,7 +22,7 @@ all the chin of an open mouth, which nearest-surface matching cannot slide down.
 :class:`~core.pca.ShapeModel` of faces in all nine postures plus each posture's mean coefficients as starting
 points), :func:`core.alignment.fit_shape_model` first fits similarity pose + coefficients to the landmarks and the
 scan surface (robust point-to-plane, Mahalanobis prior, the best of the posture starts); the warp of step 2 then
-starts from that fitted face instead of the template. ``model="auto"`` (the default) uses the demo database's
+starts from that fitted face instead of the template. ``model="auto"`` uses the demo database's
 prior for the default template when the demo database is already in the user cache (it is never generated here):
 building it once costs about 20 s (a Gram matrix of 1683 shapes) and it is then cached as
 ``cache_dir()/models/assist-prior-default-v1-k60.npz`` (19 MB, loads in well under a second); the fit itself costs
@@ -291,13 +291,13 @@ class _FacePart:
 
 
 def propose_annotation(scan: Mesh, template: Template, landmarks: dict[str, np.ndarray],
-                       base: Annotation | None = None, model="auto") -> Generator[Progress, None, Annotation]:
+                       base: Annotation | None = None, model=None) -> Generator[Progress, None, Annotation]:
     """Propose every line and landmark of `template` on `scan` from landmark positions (scan coordinates).
 
     scan : the scan mesh (any unit and pose). landmarks : name -> (3,) position; must hold the five primary
     landmarks. base : an annotation to fill (its lines are replaced); default an empty one.
-    model : the shape prior (see the module docstring): "auto" (the cached demo prior for the default template,
-        else none), None (no prior), a :class:`ShapePrior`, a :class:`~core.pca.ShapeModel` (mean start only) or
+    model : the shape prior (see the module docstring): None (the default: no prior), "auto" (the cached demo
+        prior for the default template, else none), a :class:`ShapePrior`, a :class:`~core.pca.ShapeModel` (mean start only) or
         a FaceDatabase in the template's topology (its prior is built, ~0.1 s per shape).
     """
     missing = [n for n in PRIMARY_LANDMARKS if n not in landmarks]
@@ -408,8 +408,159 @@ def _control_points(surface, to_scan, chain: np.ndarray, closed: bool, scale: fl
             for k in chosen]
 
 
+# what a detection gives the proposal: landmarks held exactly by the warp, and lines taken from the detected contours.
+# Measured on simulated raw scans (MediaPipe on shaded renders, frontal view): the eye corners, nose tip, glabella,
+# and lip midpoints come within ~1-5 mm; the chin (MediaPipe's lowest outline point, 16 mm from the template's chin),
+# the alae and the subnasale are left to the warp.
+DETECTED_CONSTRAINTS = PRIMARY_LANDMARKS + ("eye_inner_left", "eye_inner_right", "glabella", "upper_lip_mid",
+                                            "lower_lip_mid")
+DETECTED_LINES = ("eye_left", "eye_right", "mouth", "upper_lip", "lower_lip")
+
+
+def propose_from_detection_job(scan: Mesh, template: Template, detection, given: dict | None = None,
+                               model=None) -> Generator[Progress, None, Annotation]:
+    """Propose every line and landmark of `template` on `scan` from a :class:`core.landmarks.Detection`.
+
+    The detected landmarks of :data:`DETECTED_CONSTRAINTS`, with `given` positions (scan coordinates) replacing
+    them as hard constraints, drive :func:`propose_annotation`; the lines of :data:`DETECTED_LINES` are then the
+    detected contours themselves, projected onto the scan (a closed mouth's inner lip loop runs along the line where
+    the lips meet, both halves on it). The annotation's ``closed_openings`` are the detection's.
+    """
+    given = dict(given or {})
+    detected = detection.landmarks()
+    curves = detection.lines()
+    yield Progress(0.0, "matching the scan's openings to the detected eyes and mouth")
+    for name, (loop, corners) in scan_openings(scan, detection).items():
+        curves[name] = loop
+        detected.update(corners)
+    detected["nose_tip"] = nose_tip_on_scan(scan, detection)
+    landmarks = {n: p for n, p in detected.items() if n in DETECTED_CONSTRAINTS and n in template.landmarks}
+    landmarks.update(given)
+    annotation = yield from propose_annotation(scan, template, landmarks, model=model)
+    surface = surface_of(scan)
+    for name in DETECTED_LINES:
+        if name not in template.feature_lines:
+            continue
+        curve = curves[name]
+        if name in detection.closed and name == "mouth":
+            curve = _closed_loop(curve)
+        annotation = annotation.with_line(FeatureLineAnnotation(
+            name, tuple(surface.snap_many(curve)), template.feature_lines[name].closed))
+    for name in given:
+        annotation = annotation.with_landmark(name, surface.snap(given[name]))
+    return _with_closed(annotation, detection.closed)
+
+
+OPENING_CORNERS = {"eye_left": ("eye_inner_left", "eye_outer_left"), "eye_right": ("eye_outer_right", "eye_inner_right"),
+                   "mouth": ("mouth_corner_right", "mouth_corner_left")}
+"""Each opening's corner landmarks, at its extremes along the face's x (to the subject's left): (lower x, higher x)."""
+
+
+def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str, np.ndarray]]]:
+    """The scan's own openings that match the detected eyes and mouth: name -> (ordered boundary loop (k, 3),
+    corner landmarks).
+
+    A range scan often has a hole where the eye or the open mouth is (and the template's eye and inner-lip lines
+    are exactly its hole rims). A boundary loop of the scan matches an opening when its centre lies within half the
+    detected contour's width of the contour's centre, its width along the face's x is 0.6-1.6 times the contour's,
+    the detected contour lies on average within a fifth of that width of it and no part of the loop lies farther
+    than that from the contour (a rim that runs off into a scan's dropout is another hole). The matched loop (ordered
+    around its centre in the face's plane) replaces the detected contour, its extremes along x the corners: the
+    scan's edge is where the opening is, a detector's points are an estimate of it. Closed openings are left alone.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    faces = scan.faces
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    keys = edges[:, 0] * np.int64(scan.n_vertices) + edges[:, 1]
+    unique, counts = np.unique(keys, return_counts=True)
+    single = unique[counts == 1]
+    boundary = np.stack([single // scan.n_vertices, single % scan.n_vertices], axis=1)
+    if len(boundary) == 0:
+        return {}
+    graph = coo_matrix((np.ones(len(boundary)), (boundary[:, 0], boundary[:, 1])),
+                       shape=(scan.n_vertices, scan.n_vertices))
+    _, labels = connected_components(graph, directed=False)
+    on_boundary = np.unique(boundary.ravel())
+    loops = {}
+    for label in np.unique(labels[on_boundary]):
+        members = on_boundary[labels[on_boundary] == label]
+        if len(members) >= 8:
+            loops[label] = scan.vertices[members]
+    x_axis, y_axis, _ = detection.frame
+    found = {}
+    for name, contour in detection.lines().items():
+        if name not in OPENING_CORNERS or name in detection.closed:
+            continue
+        width = float(np.ptp(contour @ x_axis))
+        centre = contour.mean(axis=0)
+        best, best_gap = None, np.inf
+        for points in loops.values():
+            loop_width = float(np.ptp(points @ x_axis))
+            if np.linalg.norm(points.mean(axis=0) - centre) > 0.5 * width or not 0.6 < loop_width / width < 1.6:
+                continue
+            gap = float(cKDTree(points).query(contour)[0].mean())
+            dense = np.concatenate([np.linspace(a, b, 8) for a, b in zip(contour, np.roll(contour, -1, axis=0))])
+            stray = float(np.percentile(cKDTree(dense).query(points)[0], 98))  # no part of the loop far off it
+            if gap < 0.2 * width and stray < 0.2 * width and gap < best_gap:
+                near = cKDTree(dense).query(points)[0] < 0.1 * width  # the rim itself, not a stray vertex by it
+                best, best_gap = points[near], gap
+        if best is None:
+            continue
+        relative = best - best.mean(axis=0)
+        order = np.argsort(np.arctan2(relative @ y_axis, relative @ x_axis))
+        ordered = best[order]
+        low, high = OPENING_CORNERS[name]
+        found[name] = (ordered, {low: best[np.argmin(best @ x_axis)], high: best[np.argmax(best @ x_axis)]})
+    return found
+
+
+NOSE_SEARCH = 0.15  # of the eye span: the radius around the detected nose tip searched for the pronasale
+NOSE_TOP = 25  # scan vertices averaged at the top (a spike is a few vertices)
+
+
+def nose_tip_on_scan(scan: Mesh, detection) -> np.ndarray:
+    """The pronasale: the scan's most protruding point (along the face's z) near the detected nose tip.
+
+    MediaPipe's point 4 lies within a few mm of the tip; the tip itself is a geometric fact of the surface. The
+    median of the :data:`NOSE_TOP` highest vertices within :data:`NOSE_SEARCH` eye spans of the detection, so a
+    spike or a noisy vertex does not win.
+    """
+    detected = detection.landmarks()["nose_tip"]
+    radius = NOSE_SEARCH * detection.eye_span
+    near = scan.vertices[np.linalg.norm(scan.vertices - detected, axis=1) < radius]
+    if len(near) < 2 * NOSE_TOP:
+        return detected
+    heights = (near - detected) @ detection.frame[2]
+    top = near[np.argsort(heights)[-NOSE_TOP:]]
+    return surface_of(scan).snap(np.median(top, axis=0)).position
+
+
+def _closed_loop(loop: np.ndarray) -> np.ndarray:
+    """A lip (or lid) loop from corner to corner over the top and back underneath, with both halves moved onto the
+    line where they meet (their mean): the contour of a closed opening."""
+    half = (len(loop) + 2) // 2  # corner, upper points..., corner; then the lower points in reverse
+    upper = loop[:half]
+    lower = np.concatenate([loop[:1], loop[half:][::-1], loop[half - 1:half]])
+    if len(lower) != len(upper):
+        return loop
+    seam = (upper + lower) / 2.0
+    return np.concatenate([seam, seam[1:-1][::-1]])
+
+
+def _with_closed(annotation: Annotation, closed) -> Annotation:
+    """`annotation` marked with its closed openings (when the annotation format knows them)."""
+    import dataclasses
+
+    if "closed_openings" in {f.name for f in dataclasses.fields(annotation)}:
+        return dataclasses.replace(annotation, closed_openings=tuple(closed))
+    return annotation
+
+
 def propose(scan: Mesh, template: Template, landmarks: dict[str, np.ndarray],
-            base: Annotation | None = None, model="auto") -> Annotation:
+            base: Annotation | None = None, model=None) -> Annotation:
     """:func:`propose_annotation` run to the end."""
     from core.progress import run
 
@@ -422,47 +573,71 @@ def propose(scan: Mesh, template: Template, landmarks: dict[str, np.ndarray],
 def add_annotate_command(subparsers) -> None:
     from pathlib import Path
 
-    p = subparsers.add_parser("annotate", help="propose every feature line and landmark of a scan from 5 landmarks")
+    p = subparsers.add_parser("annotate", help="propose every feature line and landmark of a scan: detected "
+                                               "automatically, or from given landmarks")
     p.add_argument("scan", type=Path, help="scan mesh file (any pose and unit)")
-    p.add_argument("--landmarks", type=Path, required=True,
-                   help='JSON {"landmarks": {name: [x, y, z], ...}} in the scan\'s coordinates, holding at least '
-                        + ", ".join(PRIMARY_LANDMARKS) + " (a simulated scan's truth file is one)")
+    p.add_argument("--landmarks", type=Path,
+                   help='JSON {"landmarks": {name: [x, y, z], ...}} in the scan\'s coordinates (a simulated scan\'s '
+                        "truth file, or `omote landmarks` output, is one): hard constraints; the detection fills in "
+                        "the rest. Default: none (zero clicks: everything from the detection)")
+    p.add_argument("--no-detect", action="store_true",
+                   help="do not detect: propose from --landmarks alone (it must hold "
+                        + ", ".join(PRIMARY_LANDMARKS) + ")")
     p.add_argument("--out", type=Path, required=True, help="annotation JSON to write (Omote format)")
     p.add_argument("--template", default="default", help="template name or folder (default: default)")
-    p.add_argument("--model", default="auto", metavar="DB",
-                   help="shape prior: a database folder in the template's topology, 'none', or 'auto' (default: the "
-                        "demo database's prior for the default template, only if the demo database is already "
-                        "cached)")
+    p.add_argument("--model", default="none", metavar="DB",
+                   help="shape prior: 'none' (default, as for `omote fit`), a database folder in the template's "
+                        "topology, or 'auto' (the demo database's prior for the default template, if the demo "
+                        "database is cached)")
     p.set_defaults(handler=_annotate_command)
 
 
 def _annotate_command(args) -> int:
     import json
+    import sys
 
     from core.annotation import read_landmarks_json, save_annotation
-    from core.io import read_mesh
+    from core.cli import _run_job
+    from core.io import guess_unit, read_mesh
     from core.template import load_template
 
     template = load_template(args.template)
+    if args.no_detect and args.landmarks is None:
+        raise AnnotationError("--no-detect needs --landmarks (the five landmarks at least)")
+    landmarks = read_landmarks_json(args.landmarks) if args.landmarks is not None else {}
+    unknown = [n for n in landmarks if n not in template.landmarks]
+    if unknown:
+        raise AnnotationError(f"{args.landmarks}: {', '.join(unknown)}: not landmarks of template {template.name!r}")
     scan = read_mesh(args.scan)
     if scan.is_point_cloud:
         raise AnnotationError(f"{args.scan}: a point cloud; annotation needs a surface")
-    landmarks = read_landmarks_json(args.landmarks)
-    chosen = {n: p for n, p in landmarks.items() if n in PRIMARY_LANDMARKS}
-    missing = [n for n in PRIMARY_LANDMARKS if n not in chosen]
-    if missing:
-        raise AnnotationError(f"{args.landmarks}: missing the landmarks {', '.join(missing)}")
-    import sys
-
-    from core.progress import run
-
-    prior, used = run(shape_prior_from_option(args.model, template))
+    prior, used = _run_job(shape_prior_from_option(args.model, template))
     print(f"shape prior: {used}", file=sys.stderr)
-    annotation = propose(scan, template, chosen, model=prior)
-    annotation = Annotation(annotation.template_name, annotation.landmarks, annotation.lines, None, str(args.scan),
-                            annotation.scan_hash, annotation.n_scan_faces)
+    detection, unit_note = None, None
+    if not args.no_detect:
+        from core.landmarks import check_unit, detect_landmarks_job
+
+        detection = _run_job(detect_landmarks_job(scan))
+        unit_note = check_unit(detection, guess_unit(scan).unit)
+        if unit_note:
+            print(f"omote: warning: {unit_note}", file=sys.stderr)
+        annotation = _run_job(propose_from_detection_job(scan, template, detection, landmarks, model=prior))
+    else:
+        missing = [n for n in PRIMARY_LANDMARKS if n not in landmarks]
+        if missing:
+            raise AnnotationError(f"{args.landmarks}: missing the landmarks {', '.join(missing)}")
+        annotation = _run_job(propose_annotation(scan, template, landmarks, model=prior))
+    import dataclasses
+
+    annotation = dataclasses.replace(annotation, scan_id=None, scan_path=str(args.scan))
     save_annotation(args.out, annotation)
-    print(json.dumps({"out": str(args.out), "lines": {n: len(l) for n, l in annotation.lines.items()},
-                      "landmarks": len(annotation.landmarks),
-                      "ready_to_fit": annotation.ready_to_fit(template), "shape_prior": used}))
+    summary = {"out": str(args.out), "lines": {n: len(l) for n, l in annotation.lines.items()},
+               "landmarks": len(annotation.landmarks), "ready_to_fit": annotation.ready_to_fit(template),
+               "shape_prior": used, "detected": detection is not None}
+    if detection is not None:
+        summary.update(unit_from_face=detection.unit, unit_from_size=guess_unit(scan).unit,
+                       closed_openings=list(detection.closed))
+        if unit_note:
+            summary["unit_note"] = unit_note
+    print(json.dumps(summary))
     return 0

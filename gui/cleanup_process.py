@@ -1,4 +1,5 @@
-"""One child process for pymeshlab work started from the GUI (cleanup pipelines, Poisson reconstruction).
+"""One child process for pymeshlab and MediaPipe work started from the GUI (cleanup pipelines, Poisson
+reconstruction, landmark detection).
 
 pymeshlab never runs in a thread of the GUI process: there it corrupted the heap (segfaults inside
 ``meshing_remove_duplicate_vertices``, aborts in malloc after a screened Poisson reconstruction) although the same
@@ -48,6 +49,14 @@ def child_clean_measured(mesh, pipeline: Pipeline):
     from core.cleanup_changes import run_pipeline_measured
 
     return _reported(run_pipeline_measured(mesh, pipeline, maps=True))
+
+
+def child_detect(mesh):
+    """Landmark detection (MediaPipe imports OpenCV, whose wheel brings its own Qt plugins: never in the GUI
+    process). The views' images come back for display; MediaPipe's native log stays in the child."""
+    from core.landmarks import detect_landmarks_job
+
+    return _reported(detect_landmarks_job(mesh))
 
 
 def child_reconstruct(cloud_mm, depth: int):
