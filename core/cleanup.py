@@ -557,9 +557,10 @@ class CropToHead(CleanupStep):
     description: ClassVar[str] = ("Cuts off the neck, shoulders and a bust's base with a plane below the chin, and "
                                   "whatever lies behind the ears with a plane behind the nose tip. The face's frame "
                                   "comes from the landmarks when the scan has them (chin, nose tip, glabella, outer "
-                                  "eye corners), else from the chin and nose tip given here, else it is estimated "
-                                  "(core.io.rough_face_pose, nose_tip_estimate: a frontal face scan; give the up "
-                                  "direction for a bust, whose shoulders mislead the estimate).")
+                                  "eye corners), else from landmarks detected on the scan (core.landmarks, MediaPipe "
+                                  "on rendered views; a few seconds), else from the chin and nose tip given here, "
+                                  "else it is estimated (core.io.rough_face_pose, nose_tip_estimate: a frontal face "
+                                  "scan; give the up direction for a bust, whose shoulders mislead the estimate).")
     below_chin_mm: float = parameter(15.0, "Keep below the chin", "mm", 0.0, 500.0)
     behind_nose_tip_mm: float = parameter(150.0, "Keep behind the nose tip", "mm", 10.0, 1000.0,
                                           help="the ears are about 100 mm behind the nose tip")
@@ -567,15 +568,26 @@ class CropToHead(CleanupStep):
     nose_tip: Vector3 | None = parameter(None, "Nose tip (empty: landmarks or estimate)", "mm")
     up: Vector3 | None = parameter(None, "Up direction (empty: landmarks or estimate)", "",
                                    help="e.g. 0, 1, 0 for a scanner that writes y up; helps the estimate on a bust")
+    detect: bool = parameter(True, "Detect the landmarks", help="when the scan has none and no chin or nose tip is "
+                                                                "given: find the face on rendered views (MediaPipe)")
     uses_landmarks: ClassVar[bool] = True
 
     def face_frame(self, mesh: Mesh, landmarks: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(chin (3,), nose tip (3,), rotation (3, 3)): rows x (the subject's left), y up, z out of the face."""
         from core.io import nose_tip_estimate, rough_face_pose
 
-        landmarks = landmarks or {}
+        landmarks = dict(landmarks or {})
+        frame_names = ("chin", "glabella", "eye_outer_left", "eye_outer_right")
+        if (self.detect and self.chin is None and self.nose_tip is None
+                and not all(k in landmarks for k in frame_names)):
+            from core.landmarks import DetectionError, detect_landmarks
+
+            try:
+                landmarks = {**detect_landmarks(mesh).landmarks(), **landmarks}
+            except DetectionError:
+                pass  # no face found: the estimate below
         rotation = None
-        if all(k in landmarks for k in ("chin", "glabella", "eye_outer_left", "eye_outer_right")):
+        if all(k in landmarks for k in frame_names):
             x_axis = np.asarray(landmarks["eye_outer_left"], float) - np.asarray(landmarks["eye_outer_right"], float)
             up = np.asarray(landmarks["glabella"], float) - np.asarray(landmarks["chin"], float)
             depth = np.cross(x_axis, up)

@@ -275,10 +275,10 @@ def test_close_holes_patches_carry_the_texture():
 def test_crop_to_head_removes_shoulders_with_and_without_landmarks():
     scan = face_scan(shoulders=True)
     assert mesh_stats(scan).size_mm[0] > 370
-    estimated = CropToHead(up=(0.0, 1.0, 0.0)).apply(scan)  # nose tip estimated, chin 72 mm below it
+    estimated = CropToHead(up=(0.0, 1.0, 0.0), detect=False).apply(scan)  # nose tip estimated, chin 72 mm below
     assert mesh_stats(estimated).size_mm[0] < 145 and mesh_stats(estimated).n_pieces == 1
     face_only = face_scan()  # without shoulders the pose is found: the cut lies 72 + 15 mm below the nose tip
-    assert mesh_stats(CropToHead().apply(face_only)).bbox_min[1] == pytest.approx(-87.0, abs=2.0)
+    assert mesh_stats(CropToHead(detect=False).apply(face_only)).bbox_min[1] == pytest.approx(-87.0, abs=2.0)
     landmarks = {"chin": np.array([0.0, -80.0, 60.0]), "glabella": np.array([0.0, 40.0, 70.0]),
                  "eye_outer_left": np.array([45.0, 25.0, 55.0]), "eye_outer_right": np.array([-45.0, 25.0, 55.0]),
                  "nose_tip": np.array([0.0, 0.0, 85.0])}
@@ -302,6 +302,12 @@ def test_crop_to_head_on_a_simulated_scan_in_its_own_pose():
     assert ((scan.mesh.vertices - chin) @ rotation[1]).min() < -40.0  # the neck and shoulders were there
     nose_distance = np.linalg.norm(cropped.vertices - scan.landmarks["nose_tip"], axis=1)
     assert nose_distance.min() < 5.0  # the face stays
+    # without landmarks: detected on the scan (MediaPipe), the cut within a few mm of the one the truth gives
+    detected_chin, _, detected_rotation = CropToHead().face_frame(scan.mesh)
+    assert np.linalg.norm(detected_chin - scan.landmarks["chin"]) < 6.0
+    assert float(detected_rotation[1] @ rotation[1]) > np.cos(np.radians(10.0))
+    by_detection = CropToHead().apply(scan.mesh)
+    assert abs(by_detection.n_faces - cropped.n_faces) < 0.05 * cropped.n_faces
 
 
 def test_crop_to_head_errors():

@@ -131,7 +131,7 @@ def test_crop_to_head_is_offered_and_cuts_the_shoulders(qtbot, main_window, tmp_
     panel.set_steps([])
     step = panel.add_step("crop_to_head")
     assert step.kind == "crop_to_head" and panel.editor("below_chin_mm") is not None
-    panel.set_steps([type(step)(up=(0.0, 1.0, 0.0))])
+    panel.set_steps([type(step)(up=(0.0, 1.0, 0.0), detect=False)])  # (the estimate: this test is about the panel)
     with qtbot.waitSignal(panel.preview_ready, timeout=60_000):
         panel.preview(panel.steps)
     assert mesh_stats(panel.preview_mesh).size_mm[0] < 145  # the shoulders (380 mm wide) are gone
