@@ -248,7 +248,7 @@ def test_close_holes_keeps_a_small_hole_at_an_eye_landmark():
     assert mesh_stats(CloseHoles().apply(manifold, {"nose_tip": at_hole})).n_boundary_loops == 4  # not an opening
 
 
-def test_close_holes_leaves_sculpted_eyes_mouth_and_nostrils_open(seamed):
+def test_close_holes_leaves_the_template_eyes_and_mouth_open(seamed):
     """The template's openings are larger than the default size: a sculpted head keeps its eyes and mouth."""
     sizes = sorted(hole.size_mm for hole in boundary_holes(seamed))
     assert sizes[0] > CloseHoles().max_size_mm
