@@ -328,7 +328,9 @@ class _Renderer:
         self.plotter.set_background(BACKGROUND_RGB)
         textured = mesh.uv is not None and mesh.texture is not None
         if textured:
-            poly.active_texture_coordinates = np.asarray(mesh.uv, dtype=np.float32)
+            split, _ = mesh.split_at_seams()  # VTK's uv are per point: the seams drawn as the file has them
+            poly = pv.PolyData(split.vertices, np.column_stack([np.full(split.n_faces, 3), split.faces]).ravel())
+            poly.active_texture_coordinates = np.asarray(split.uv, dtype=np.float32)
             texture = pv.Texture(np.ascontiguousarray(np.asarray(mesh.texture)[..., :3]))
             texture.interpolate = True
             self.plotter.add_mesh(poly, texture=texture, ambient=0.45, diffuse=0.6, specular=0.0)
