@@ -611,8 +611,7 @@ def _annotate_command(args) -> int:
     scan = read_mesh(args.scan)
     if scan.is_point_cloud:
         raise AnnotationError(f"{args.scan}: a point cloud; annotation needs a surface")
-    prior, used = _run_job(shape_prior_from_option(args.model, template))
-    print(f"shape prior: {used}", file=sys.stderr)
+    prior, used = _run_job(shape_prior_from_option(args.model, template))  # named in the summary on stdout
     detection, unit_note = None, None
     if not args.no_detect:
         from core.landmarks import check_unit, detect_landmarks_job

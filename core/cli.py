@@ -196,7 +196,7 @@ def _estimate(args) -> int:
     from core.mesh import Mesh
 
     database = FaceDatabase.load(args.db)
-    neutral = read_mesh(args.neutral)
+    neutral = read_mesh(args.neutral, weld=False)  # template topology: keep its vertex ids
     database.template.check_shape(neutral.vertices, f"{args.neutral}")
     result = estimate_expressions(
         database, neutral.vertices, args.components, args.exclude, n_neighbours=args.neighbours,
@@ -279,7 +279,7 @@ def _synth_scan(args) -> int:
         template, vertices = database.template, database.shape(args.subject, args.posture)
     else:
         template = load_template(args.template)
-        vertices = template.check_shape(read_mesh(args.mesh).vertices, str(args.mesh))
+        vertices = template.check_shape(read_mesh(args.mesh, weld=False).vertices, str(args.mesh))
     scan = synthesize_scan(vertices, template, seed=args.seed, unit=args.unit, clean=args.clean)
     write_mesh(args.out, scan.mesh)
     write_scan_truth(args.truth, scan)

@@ -694,9 +694,12 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     annotated = np.concatenate([np.stack(list(work_landmarks.values()))] + list(work_lines.values()))
     scan_vertices = to_work(scan.vertices)
     scan_faces = scan.faces
+    scan_corner_uv = scan.corner_uv  # (m, 3, 2): exact on both sides of a uv seam
     if options.annotated_pieces_only:
         keep = _annotated_pieces(scan_vertices, scan_faces, annotated, options.piece_distance_mm)
         scan_faces = scan_faces[keep]
+        if scan_corner_uv is not None:
+            scan_corner_uv = scan_corner_uv[keep]
     if len(scan_faces) == 0:
         raise FittingError("no part of the scan lies near the annotated points")
     yield Progress(0.01, "indexing the scan")
@@ -885,8 +888,8 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
         relaxed = trial
     current = relaxed
     uv = None
-    if scan.uv is not None:
-        uv = np.einsum("ij,ijk->ik", bary, scan.uv[corner_ids])
+    if scan_corner_uv is not None:
+        uv = np.einsum("ij,ijk->ik", bary, scan_corner_uv[face_ids])
     timings["project"] = time.perf_counter() - clock
     yield Progress(0.9, "measuring the fit", preview(current))
 

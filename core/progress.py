@@ -42,11 +42,14 @@ class TextProgress:
     """A :func:`run` progress callback for command-line tools: reports on `stream` (default: stderr), never stdout.
 
     On a terminal: one line rewritten in place (carriage return), cleared by :meth:`close`. Otherwise (a pipe, a
-    log file): a plain line when the stage changes (the message up to its first ":") or every `interval` seconds,
-    none in the first `delay` seconds (a command that fails on its arguments prints its one error line only).
+    log file) nothing, so that a failing command's stderr is its one error line, unless `lines` (default: the
+    environment variable ``OMOTE_PROGRESS=lines``): then a plain line when the stage changes (the message up to its
+    first ":") or every `interval` seconds, none in the first `delay` seconds.
     """
 
-    def __init__(self, stream=None, interval: float = 2.0, delay: float = 1.0, width: int = 70) -> None:
+    def __init__(self, stream=None, interval: float = 2.0, delay: float = 1.0, width: int = 70,
+                 lines: bool | None = None) -> None:
+        import os
         import sys
         import time
 
@@ -57,6 +60,7 @@ class TextProgress:
         self._last_time, self._last_stage = None, None
         isatty = getattr(self.stream, "isatty", None)
         self.terminal = bool(isatty and isatty())
+        self.lines = os.environ.get("OMOTE_PROGRESS") == "lines" if lines is None else lines
 
     def __call__(self, report: Progress) -> None:
         text = f"{report.fraction * 100:5.1f}%  {report.message}"
@@ -64,7 +68,7 @@ class TextProgress:
             print("\r" + text[:self.width].ljust(self.width), end="", file=self.stream, flush=True)
             return
         now = self._clock()
-        if now - self._start < self.delay:
+        if not self.lines or now - self._start < self.delay:
             return
         stage = report.message.split(":", 1)[0]
         if stage != self._last_stage or self._last_time is None or now - self._last_time >= self.interval:

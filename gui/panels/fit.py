@@ -297,7 +297,7 @@ def add_subject_job(database_folder: Path, subject: str, fit_files: dict[str, Pa
     from core.io import read_mesh
 
     yield Progress(0.05, f"reading {len(fit_files)} fits")
-    shapes = {posture: read_mesh(path).vertices for posture, path in fit_files.items()}
+    shapes = {posture: read_mesh(path, weld=False).vertices for posture, path in fit_files.items()}
     folder = Path(database_folder)
     if (folder / "database.json").is_file():
         yield Progress(0.3, f"opening {folder.name}")

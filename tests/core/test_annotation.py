@@ -243,7 +243,7 @@ def test_cli_annotate(scan, template, tmp_path, capsys):
                  "--out", str(tmp_path / "a.json")]) == 0
     annotation = load_annotation(tmp_path / "a.json", template)
     assert annotation.ready_to_fit(template)
-    assert "shape prior:" in capsys.readouterr().err
+    assert '"shape_prior": "none"' in capsys.readouterr().out  # the default (never whatever is cached)
     assert main(["annotate", str(tmp_path / "scan.ply"), "--landmarks", str(tmp_path / "truth.json"),
                  "--out", str(tmp_path / "n.json"), "--model", "none"]) == 0
     assert '"shape_prior": "none"' in capsys.readouterr().out

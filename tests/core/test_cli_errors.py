@@ -136,10 +136,17 @@ def _cases(f: dict[str, Path]) -> dict[str, list[tuple[list[str], str | None]]]:
                       "latin1.json"),
                      (["annotate", p["grid_mesh"], "--landmarks", p["wrong_json"], "--out", out + ".json"],
                       "wrong.json"),
+                     (["annotate", p["grid_mesh"], "--landmarks", p["few_landmarks"], "--no-detect", "--out",
+                       out + ".json"], "few.json"),
                      (["annotate", p["grid_mesh"], "--landmarks", p["few_landmarks"], "--out", out + ".json"],
-                      "few.json"),
+                      "by hand"),
+                     (["annotate", p["grid_mesh"], "--no-detect", "--out", out + ".json"], "--landmarks"),
                      (["annotate", p["grid_mesh"], "--landmarks", p["nan_landmarks"], "--out", out + ".json"],
                       "nan.json")],
+        "landmarks": [(["landmarks", p["missing"], "--out", out + ".json"], "no_such_file"),
+                      (["landmarks", p["grid_mesh"], "--out", out + ".json"], "by hand"),
+                      (["landmarks", p["grid_mesh"], "--out", out + ".json", "--views", str(f["a_file"])],
+                       "not a folder")],
         "fit": [(["fit", p["missing"], "--annotations", p["few_landmarks"], "--out", out + ".ply"], "no_such_file"),
                 (["fit", p["grid_mesh"], "--annotations", p["missing"], "--out", out + ".ply"], "no_such_file"),
                 (["fit", p["grid_mesh"], "--annotations", p["bad_json"], "--out", out + ".ply"], "bad.json"),
@@ -213,7 +220,8 @@ def _check_one_line(code: int, err: str, expected: str | None, argv: list[str]) 
 
 
 @pytest.mark.parametrize("command", sorted(["", "demo", "synth", "template", "import-ict", "synth-scan", "mesh",
-                                            "clean", "annotate", "fit", "db", "estimate", "evaluate"]))
+                                            "clean", "landmarks", "annotate", "fit", "db", "estimate",
+                                            "evaluate"]))
 def test_bad_input_is_one_line_exit_2(command, files, capsys):
     failures = []
     for argv, expected in _cases(files)[command]:

@@ -253,7 +253,7 @@ def test_text_progress_on_a_pipe_and_on_a_terminal():
             return self.now
 
     pipe = io.StringIO()
-    progress = TextProgress(pipe, interval=2.0, delay=1.0)
+    progress = TextProgress(pipe, interval=2.0, delay=1.0, lines=True)
     clock = progress._clock = Clock()
     progress._start = 0.0
     for t, message in ((0.5, "aligning"), (1.2, "warping"), (1.3, "non-rigid ICP: stiffness 50"),
@@ -263,6 +263,10 @@ def test_text_progress_on_a_pipe_and_on_a_terminal():
     progress.close()
     assert [line.strip() for line in pipe.getvalue().splitlines()] == [
         "30.0%  warping", "32.5%  non-rigid ICP: stiffness 50", "87.5%  non-rigid ICP: stiffness 5"]
+    quiet = io.StringIO()  # a pipe by default: nothing but the error line a failing command prints
+    progress = TextProgress(quiet, lines=False)
+    progress(Progress(0.5, "fitting"))
+    assert quiet.getvalue() == ""
 
     class Terminal(io.StringIO):
         def isatty(self):
