@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
-from core.fitting import fit
+from core.fitting import FitOptions, fit
 from core.mesh import vertex_normals
 from core.synth import face, generate
 from core.synth.scan import UNIT_SCALE, synthesize_scan
@@ -75,10 +75,11 @@ def user_annotation(scan, template, annotator, model=None):
     proposal = run(propose_from_detection_job(scan.mesh, template, detection, given, model=model))
     elapsed = time.perf_counter() - start
     scale = UNIT_SCALE[scan.unit]
-    found = detection.landmarks()
+    found = {name: point.position for name, point in proposal.landmarks.items()}  # as refined on the scan
     errors = [float(np.linalg.norm(found[n] - scan.landmarks[n]) / scale) for n in KEY_LANDMARKS]
-    landmarks = {name: point.position for name, point in proposal.landmarks.items()}
-    return landmarks, curves(scan.mesh, proposal, template), errors, elapsed, detection.closed
+    raw = detection.landmarks()  # MediaPipe's points as detected
+    raw_errors = [float(np.linalg.norm(raw[n] - scan.landmarks[n]) / scale) for n in KEY_LANDMARKS]
+    return found, curves(scan.mesh, proposal, template), (errors, raw_errors), elapsed, detection.closed
 
 
 def perfect_annotation(scan, template):
@@ -143,6 +144,7 @@ def fit_scans(template, scans, trimesh_count, model=None, annotator="perfect"):
     header()
     for k, (seed, posture, scan) in enumerate(scans):
         extra = {}
+        closed = ()
         if annotator == "perfect":
             landmarks, lines = perfect_annotation(scan, template)
         else:
@@ -152,9 +154,11 @@ def fit_scans(template, scans, trimesh_count, model=None, annotator="perfect"):
                 print(f"{seed:4d} {posture:12} {scan.unit:4} detection/annotation FAILED: {error}", flush=True)
                 rows.append(dict(seed=seed, posture=posture, failed=True))
                 continue
-            extra = dict(landmark_mean=float(np.mean(key_errors)), detect_time=detect_time)
+            extra = dict(landmark_mean=float(np.mean(key_errors[0])), raw_landmark_mean=float(np.mean(key_errors[1])),
+                         detect_time=detect_time)
         start = time.perf_counter()
-        result = fit(scan.mesh, template, landmarks, lines, model=model)
+        options = FitOptions(closed_openings=tuple(closed)) if annotator != "perfect" else None
+        result = fit(scan.mesh, template, landmarks, lines, options, model=model)
         elapsed = time.perf_counter() - start
         transform = result.scan_to_template
         truth_mm = scan.truth_vertices @ transform[:3, :3].T + transform[:3, 3]
@@ -165,7 +169,8 @@ def fit_scans(template, scans, trimesh_count, model=None, annotator="perfect"):
                 f" {row['normal']:5.2f} {row['tangential']:5.2f} {row['near']:5.2f} {row['far']:5.2f}"
                 f" {row['surf']:5.3f} {elapsed:5.2f} {prior_column(result.report)}")
         if extra:
-            line += f" | landmarks {extra['landmark_mean']:5.2f} mm, detect+annotate {extra['detect_time']:5.2f} s"
+            line += (f" | landmarks {extra['landmark_mean']:5.2f} mm (detected {extra['raw_landmark_mean']:5.2f}), "
+                     f"detect+annotate {extra['detect_time']:5.2f} s")
         if k < trimesh_count:
             deformed, trimesh_time = run_trimesh(template, scan, result, landmarks)
             theirs = score(template, deformed, truth_mm, near)
@@ -201,8 +206,9 @@ def summarise(rows):
           f"{np.mean([r['time'] for r in rows]):.2f} s (median {np.median([r['time'] for r in rows]):.2f}, "
           f"max {np.max([r['time'] for r in rows]):.2f})")
     if any("landmark_mean" in r for r in rows):
-        print(f"detected key landmarks (eye corners, mouth corners, nose tip): mean error "
-              f"{np.mean([r['landmark_mean'] for r in rows]):.2f} mm (target <= 2); detect + annotate "
+        print(f"key landmarks (eye corners, mouth corners, nose tip): mean error of the proposal's "
+              f"{np.mean([r['landmark_mean'] for r in rows]):.2f} mm (target <= 2), of MediaPipe's points as detected "
+              f"{np.mean([r['raw_landmark_mean'] for r in rows]):.2f} mm; detect + annotate "
               f"{np.mean([r['detect_time'] for r in rows]):.2f} s per scan, detect + annotate + fit "
               f"{np.mean([r['detect_time'] + r['time'] for r in rows]):.2f} s (target <= 15)")
     compared = [r for r in rows if "t_time" in r]
@@ -301,7 +307,7 @@ def main() -> None:
             ict_runs = [None] if ict_prior is None else [None, ict_prior] if args.model == "both" else [ict_prior]
             for model in ict_runs:
                 print(f"\n== ICT, {'without a shape prior' if model is None else 'with the ICT shape prior'} ==")
-                fit_scans(ict_template, ict, 0, model)
+                fit_scans(ict_template, ict, 0, model, args.annotator)
 
 
 if __name__ == "__main__":

@@ -236,7 +236,8 @@ def test_line_correspondence_splits_at_landmarks():
     assert np.allclose(line_correspondence(loop, shifted, True, [(10, loop[10])]), loop, atol=1e-9)
 
 
-def test_cli_fit_writes_fit_and_report(template, clean_scan, tmp_path, capsys):
+def test_cli_fit_writes_fit_and_report(template, clean_scan, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("OMOTE_PROGRESS", "lines")  # progress lines in a pipe (by default only on a terminal)
     write_mesh(tmp_path / "scan.ply", clean_scan.mesh)
     landmarks, lines = annotation(clean_scan, template)
     (tmp_path / "a.json").write_text(json.dumps({"landmarks": {k: v.tolist() for k, v in landmarks.items()},
