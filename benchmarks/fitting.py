@@ -55,6 +55,7 @@ def make_scan(template, seed):
     return posture, synthesize_scan(vertices, template, seed=seed, unit=("mm", "cm", "m")[seed % 3])
 
 
+FIT_OVERRIDES: dict = {}  # FitOptions fields set from the command line (--prior-max-residual)
 KEY_LANDMARKS = ("eye_outer_left", "eye_outer_right", "eye_inner_left", "eye_inner_right", "mouth_corner_left",
                  "mouth_corner_right", "nose_tip")
 
@@ -157,7 +158,7 @@ def fit_scans(template, scans, trimesh_count, model=None, annotator="perfect"):
             extra = dict(landmark_mean=float(np.mean(key_errors[0])), raw_landmark_mean=float(np.mean(key_errors[1])),
                          detect_time=detect_time)
         start = time.perf_counter()
-        options = FitOptions(closed_openings=tuple(closed)) if annotator != "perfect" else None
+        options = FitOptions(closed_openings=tuple(closed), **FIT_OVERRIDES)
         result = fit(scan.mesh, template, landmarks, lines, options, model=model)
         elapsed = time.perf_counter() - start
         transform = result.scan_to_template
@@ -267,7 +268,11 @@ def main() -> None:
     parser.add_argument("--first-seed", type=int, default=1,
                         help="the scans' seeds are FIRST..FIRST+SCANS-1 (the zero-click figures use 201: seeds no "
                              "test uses)")
+    parser.add_argument("--prior-max-residual", type=float,
+                        help="FitOptions.prior_max_residual_mm for these fits (default: the fit's own)")
     args = parser.parse_args()
+    if args.prior_max_residual is not None:
+        FIT_OVERRIDES["prior_max_residual_mm"] = args.prior_max_residual
     template = load_template()
     prior = None
     if args.model != "none":

@@ -143,7 +143,7 @@ class FitOptions:
     prior_weight: float = 1.0
     prior_components: int = 30
     prior_max_residual_mm: float = 3.0
-    prior_max_flipped: int = 10  # a fit with the prior folding more triangles than this is redone without it
+    prior_max_flipped: int = 100  # a fit with the prior folding more triangles than this (QA fail) is redone without it
     prior_line_weight: float = 2.0
     prior_stiffness: tuple[float, ...] = (50.0, 20.0, 5.0, 2.0, 0.8)
     closed_openings: tuple[str, ...] = ()
