@@ -128,6 +128,8 @@ class AnnotatePanel(Panel):
         self.state = AnnotationState(self)
         self.scan = None  # core.mesh.Mesh
         self.scan_path: str | None = None
+        self.detection = None  # the last Detect's core.landmarks.Detection
+        self._detected_landmarks: dict = {}  # name -> position that Detect placed (re-detected by the next Detect)
         self._workspace_scan_id: int | None = None
         self._display = None  # what the view draws of the scan (gui.views.scan_display.display_of)
         self._scene_scan = None  # the scan the 3D scene was built for (drawn lazily, when the view is visible)
@@ -286,6 +288,7 @@ class AnnotatePanel(Panel):
         self.scan = mesh
         self.scan_path = path
         self.detection = None
+        self._detected_landmarks = {}
         if build_index:
             surface_of(mesh)
         self._workspace_scan_id = None
@@ -483,7 +486,8 @@ class AnnotatePanel(Panel):
 
     def detect(self) -> None:
         """Zero-click annotation: landmark detection (in the child process), then the proposal from it (in a
-        worker); landmarks already placed are hard constraints. The result is one undo step; the detected points
+        worker); landmarks already placed (by hand, or restored) are hard constraints, those a previous Detect
+        placed are detected again. The result is one undo step; the detected points
         are drawn until the next scan."""
         from core.assist import propose_from_detection_job
         from gui.cleanup_process import child_detect, in_child
@@ -492,7 +496,9 @@ class AnnotatePanel(Panel):
         if annotation is None or self.scan is None:
             return
         scan, template = self.scan, self.template
-        given = {n: p.position for n, p in annotation.landmarks.items()}
+        detected = self._detected_landmarks  # what the previous Detect placed is detected again; the rest is kept
+        given = {n: p.position for n, p in annotation.landmarks.items()
+                 if n not in detected or not np.allclose(detected[n], p.position)}
 
         def job():
             detection = yield from in_child(child_detect, (scan,), "detecting landmarks", span=(0.0, 0.6))
@@ -504,6 +510,7 @@ class AnnotatePanel(Panel):
             if self.state.annotation is not annotation:
                 return
             self.detection = detection
+            self._detected_landmarks = {n: p.position for n, p in result.landmarks.items() if n not in given}
             closed = ", ".join(detection.closed) or "none"
             self.push(result, "detect landmarks and propose every line")
             message = (f"detected {int(detection.found.sum())} of {len(detection.found)} face points; closed: "

@@ -211,5 +211,17 @@ def test_detect_annotates_with_zero_clicks_in_one_undo_step(qtbot, main_window, 
     assert np.linalg.norm(found - scan.landmarks["nose_tip"]) < 6.0  # measured ~2 mm on simulated scans
     assert panel.detection is not None and panel.detection.found.mean() > 0.8
     assert "detection" in panel.scan_view.plotter.actors
+    # a landmark moved by hand is kept by the next Detect; the ones Detect placed are detected again
+    from core.annotation import surface_of
+
+    moved = surface_of(scan.mesh).snap(scan.landmarks["chin"] + np.array([0.0, 5.0, 0.0]))
+    panel.push(panel.annotation.with_landmark("chin", moved), "move chin")
+    count = main_window.document.undo_stack.count()
+    panel.detect_button.click()
+    qtbot.waitUntil(lambda: main_window.document.undo_stack.count() == count + 1, timeout=180_000)
+    assert np.allclose(panel.annotation.landmarks["chin"].position, moved.position)
+    assert "chin" not in panel._detected_landmarks and "nose_tip" in panel._detected_landmarks
+    main_window.document.undo_stack.undo()
+    main_window.document.undo_stack.undo()
     main_window.document.undo_stack.undo()
     assert not panel.annotation.ready_to_fit(template)
