@@ -448,7 +448,9 @@ def propose_from_detection_job(scan: Mesh, template: Template, detection, given:
             name, tuple(surface.snap_many(curve)), template.feature_lines[name].closed))
     for name in given:
         annotation = annotation.with_landmark(name, surface.snap(given[name]))
-    return _with_closed(annotation, detection.closed)
+    for name in detection.closed:
+        annotation = annotation.with_closed(name)
+    return annotation
 
 
 OPENING_CORNERS = {"eye_left": ("eye_inner_left", "eye_outer_left"), "eye_right": ("eye_outer_right", "eye_inner_right"),
@@ -468,27 +470,18 @@ def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str
     around its centre in the face's plane) replaces the detected contour, its extremes along x the corners: the
     scan's edge is where the opening is, a detector's points are an estimate of it. Closed openings are left alone.
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
-    faces = scan.faces
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    keys = edges[:, 0] * np.int64(scan.n_vertices) + edges[:, 1]
-    unique, counts = np.unique(keys, return_counts=True)
-    single = unique[counts == 1]
-    boundary = np.stack([single // scan.n_vertices, single % scan.n_vertices], axis=1)
-    if len(boundary) == 0:
-        return {}
-    graph = coo_matrix((np.ones(len(boundary)), (boundary[:, 0], boundary[:, 1])),
-                       shape=(scan.n_vertices, scan.n_vertices))
-    _, labels = connected_components(graph, directed=False)
-    on_boundary = np.unique(boundary.ravel())
-    loops = {}
-    for label in np.unique(labels[on_boundary]):
-        members = on_boundary[labels[on_boundary] == label]
+    from core.meshstats import boundary_loop_labels, edge_face_counts
+
+    edges, counts = edge_face_counts(scan.faces, scan.n_vertices)
+    boundary = edges[counts == 1]
+    n_loops, labels = boundary_loop_labels(boundary, scan.n_vertices)
+    loops = []
+    for label in range(n_loops):
+        members = np.unique(boundary[labels == label])
         if len(members) >= 8:
-            loops[label] = scan.vertices[members]
+            loops.append(scan.vertices[members])
     x_axis, y_axis, _ = detection.frame
     found = {}
     for name, contour in detection.lines().items():
@@ -497,7 +490,7 @@ def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str
         width = float(np.ptp(contour @ x_axis))
         centre = contour.mean(axis=0)
         best, best_gap = None, np.inf
-        for points in loops.values():
+        for points in loops:
             loop_width = float(np.ptp(points @ x_axis))
             if np.linalg.norm(points.mean(axis=0) - centre) > 0.5 * width or not 0.6 < loop_width / width < 1.6:
                 continue
@@ -548,15 +541,6 @@ def _closed_loop(loop: np.ndarray) -> np.ndarray:
         return loop
     seam = (upper + lower) / 2.0
     return np.concatenate([seam, seam[1:-1][::-1]])
-
-
-def _with_closed(annotation: Annotation, closed) -> Annotation:
-    """`annotation` marked with its closed openings (when the annotation format knows them)."""
-    import dataclasses
-
-    if "closed_openings" in {f.name for f in dataclasses.fields(annotation)}:
-        return dataclasses.replace(annotation, closed_openings=tuple(closed))
-    return annotation
 
 
 def propose(scan: Mesh, template: Template, landmarks: dict[str, np.ndarray],
