@@ -205,12 +205,14 @@ def _matches_default_template(folder: Path) -> bool:
             and np.allclose(cached.vertices, current.vertices, atol=1e-3))
 
 
-def ensure_default_database(progress: Callable[[Progress], object] | None = None) -> Path:
-    """Generate the demo database (187 subjects, seed 0) on first use, atomically; return its folder.
+def default_database_job() -> Job[Path]:
+    """Generator form of :func:`ensure_default_database`: yields Progress while the demo database (187 subjects,
+    seed 0) is generated on first use, atomically, and returns its folder (at once when it is cached).
 
     A cached database made on another generic mesh (an older Omote's template) is replaced: every shape prior,
     estimate and fit of the demo must be in the shipped template's topology."""
     target = default_database_path()
+    yield Progress(0.0, "checking the demo database")
     if (target / "database.json").is_file():
         if _matches_default_template(target):
             return target
@@ -220,7 +222,15 @@ def ensure_default_database(progress: Callable[[Progress], object] | None = None
     elif target.is_dir() and any(target.iterdir()):
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
-    database = generate_database(DEFAULT_SUBJECTS, DEFAULT_SEED, progress=progress)
+    generating = generate_database_job(DEFAULT_SUBJECTS, DEFAULT_SEED)
+    while True:
+        try:
+            report = next(generating)
+        except StopIteration as stop:
+            database = stop.value
+            break
+        yield Progress(0.95 * report.fraction, f"preparing the demo database (first use): {report.message}")
+    yield Progress(0.95, "preparing the demo database (first use): saving")
     staging = Path(tempfile.mkdtemp(prefix=".default-v1-", dir=target.parent))
     try:
         database.save(staging)
@@ -232,4 +242,10 @@ def ensure_default_database(progress: Callable[[Progress], object] | None = None
     finally:
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)
+    yield Progress(1.0, "demo database ready")
     return target
+
+
+def ensure_default_database(progress: Callable[[Progress], object] | None = None) -> Path:
+    """The demo database's folder, generated on first use (:func:`default_database_job`)."""
+    return run(default_database_job(), progress)
