@@ -1,6 +1,7 @@
 """The `omote` command line: thin argument parsing over the functions in core/.
 
-Every user error (bad argument, bad file) ends as one line on stderr and exit code 2; never a traceback.
+Every user error (bad argument, bad file) ends as one line on stderr and exit code 2; never a traceback. A bug
+ends as one line too (exit code 1), its traceback in a log file (:func:`internal_error_log`).
 Subcommands register themselves in ``COMMANDS`` below: each entry is a function ``add(subparsers)`` that adds its
 parser and sets ``handler`` with ``parser.set_defaults(handler=...)``; a handler takes the parsed arguments and
 returns an exit code.
@@ -24,7 +25,24 @@ class UsageError(OmoteError):
     """A bad command-line argument."""
 
 
+class _HelpFormatter(argparse.HelpFormatter):
+    """Help that states every option's default: ``(default: X)`` is added where the help text does not say it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if (not action.option_strings or "default" in text.lower() or default in (None, False, argparse.SUPPRESS)
+                or default == []):
+            return text
+        shown = ",".join(map(str, default)) if isinstance(default, (list, tuple)) else str(default)
+        return f"{text} (default: {shown.replace('%', '%%')})".lstrip()
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str):  # argparse prints usage + message and exits 2; we want one line
         raise UsageError(f"{self.prog}: {message}")
 
@@ -49,7 +67,9 @@ def _after_checks(job, on_start: Callable[[], None]):
 
 
 def _print_json(value) -> None:
-    print(json.dumps(value, indent=2, default=str))
+    from core.jsonfile import dumps
+
+    print(dumps(value, indent=2))
 
 
 def _components(text: str) -> int | float:
@@ -72,6 +92,17 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    """--seed: a whole number >= 0 (numpy's generators take no negative seed)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if not 0 <= value < 2**128:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0 (and < 2**128), got {text}")
     return value
 
 
@@ -105,7 +136,7 @@ def _add_db(subparsers) -> None:
 
     p = commands.add_parser("export", help="write every shape as a mesh plus manifest.csv (re-importable)")
     p.add_argument("database", type=Path)
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="folder to write (replaced as a whole if it exists)")
     p.add_argument("--format", default="ply", help="mesh file format (default ply)")
     p.set_defaults(handler=_db_export)
 
@@ -117,8 +148,9 @@ def _add_db(subparsers) -> None:
     p.add_argument("database", type=Path)
     p.add_argument("--components", type=_components, default=50, help="count, or variance fraction (default 50)")
     p.add_argument("--posture", action="append", help="only shapes of this posture (repeatable)")
-    p.add_argument("--group", help="only subjects of this metadata group")
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--group", help="only subjects of this metadata group: a group, or group/sex as db info lists "
+                                   "them")
+    p.add_argument("--out", type=Path, required=True, help="model file to write (.npz)")
     p.set_defaults(handler=_db_model)
 
 
@@ -178,12 +210,14 @@ def _add_estimate(subparsers) -> None:
     p.add_argument("--db", type=Path, required=True, help="database folder")
     p.add_argument("--neutral", type=Path, required=True, help="neutral face mesh in the database's template topology")
     p.add_argument("--out", type=Path, required=True, help="folder for <posture>.ply and estimate.json")
-    p.add_argument("--components", type=_components, default=50)
-    p.add_argument("--neighbours", type=_positive_int, default=5)
+    p.add_argument("--components", type=_components, default=50,
+                   help="model components: a count, or a variance fraction such as 0.95")
+    p.add_argument("--neighbours", type=_positive_int, default=5, help="how many nearest subjects to combine")
     p.add_argument("--weights", type=_weights, default="paper",
                    help="paper (0.50,0.25,0.10,0.10,0.05), uniform, inverse-distance, or a list like 0.6,0.4")
-    p.add_argument("--metric", choices=("euclidean", "mahalanobis"), default="euclidean")
-    p.add_argument("--group", help="only neighbours of this metadata group")
+    p.add_argument("--metric", choices=("euclidean", "mahalanobis"), default="euclidean",
+                   help="distance between neutrals in the model's coefficients")
+    p.add_argument("--group", help="only neighbours of this metadata group (a group, or group/sex)")
     p.add_argument("--exclude", action="append", default=[], help="hold this subject out (repeatable)")
     p.add_argument("--keep-detail", action="store_true", help="add the estimated change to the input itself")
     p.set_defaults(handler=_estimate)
@@ -229,7 +263,7 @@ def _add_import_ict(subparsers) -> None:
     p = subparsers.add_parser("import-ict", help="sample a face database from the ICT-FaceKit model")
     p.add_argument("path", type=Path, help="the ICT-FaceKit folder (or its FaceXModel/)")
     p.add_argument("--subjects", type=_positive_int, default=50, help="how many identities to sample (default 50)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0, help="random seed, a whole number >= 0")
     p.add_argument("--style-correlation", type=_fraction, default=0.5,
                    help="share of the expression-style variance explained by identity, in [0, 1] (default 0.5)")
     p.add_argument("--out", type=Path, required=True, help="database folder to write")
@@ -260,7 +294,7 @@ def _add_synth_scan(subparsers) -> None:
     p.add_argument("--out", type=Path, required=True, help="scan mesh file to write (.ply)")
     p.add_argument("--truth", type=Path, required=True, help="truth JSON to write")
     p.add_argument("--unit", choices=("mm", "cm", "m"), default="mm", help="the scan's unit (default mm)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0, help="random seed of the noise, a whole number >= 0")
     p.add_argument("--clean", action="store_true", help="no noise, spikes, dropout holes or extra pieces")
     p.set_defaults(handler=_synth_scan)
 
@@ -496,7 +530,7 @@ def _evaluate(args) -> int:
 def _add_synth(subparsers) -> None:
     p = subparsers.add_parser("synth", help="generate a synthetic face database (identities x nine postures)")
     p.add_argument("--subjects", type=_positive_int, default=187, help="how many subjects (default 187)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     p.add_argument("--style-correlation", type=_fraction, default=None,
                    help="how much posture amplitudes follow the subject's shape, in [0, 1] (default 0.7)")
     p.add_argument("--style-noise", type=_fraction, default=None, help="log-SD of posture amplitudes (default 0.25)")
@@ -507,8 +541,6 @@ def _add_synth(subparsers) -> None:
 def _synth(args) -> int:
     from core.synth import generate
 
-    if args.seed < 0:
-        raise UsageError(f"synth: --seed must be >= 0, got {args.seed}")
     options = {}
     if args.style_correlation is not None:
         options["style_correlation"] = args.style_correlation
@@ -694,22 +726,87 @@ def run(args: argparse.Namespace, desktop: Callable[[argparse.Namespace], int] |
 def main(argv: Sequence[str] | None = None, desktop: Callable[[argparse.Namespace], int] | None = None) -> int:
     """Entry point of `omote`; returns the exit code.
 
+    Whatever happens, stderr gets at most one line: ``omote: error: <what>`` and exit code 2 for a user error (a bad
+    argument or file, too little memory for the input), ``omote: error: internal error (...)`` and exit code 1 for a
+    bug, its traceback written to a log file (:func:`internal_error_log`), never to the terminal. A closed stdout
+    (``omote db info DB | head -2``) ends the command quietly, as git does (exit code 141).
+
     desktop : opens the desktop app for the parsed arguments (given by ``gui.launch``; core never imports Qt).
     """
     try:
         return run(parse(argv), desktop)
     except OmoteError as error:
-        print(f"omote: error: {error}", file=sys.stderr)
-        return 2
+        return _error_line(str(error), 2)
     except OSError as error:  # a path the user gave cannot be read or written (a file where a folder is needed, ...)
+        if isinstance(error, BrokenPipeError) or _stdout_closed(error):
+            return _closed_pipe()
         where = f"{error.filename}: " if error.filename else ""
-        print(f"omote: error: {where}{error.strerror or error}", file=sys.stderr)
-        return 2
+        return _error_line(f"{where}{error.strerror or error}", 2)
+    except MemoryError:
+        return _error_line("not enough memory for this input (use a smaller input or raise a limit)", 2)
+    except RecursionError:
+        return _error_line("the input is nested too deeply", 2)
     except KeyboardInterrupt:
         print("omote: interrupted", file=sys.stderr)
         return 130
     except SystemExit as exit_:  # --help and --version exit 0 through argparse
         return int(exit_.code or 0)
+    except Exception as error:  # noqa: BLE001 - a bug: one line here, the traceback in the log
+        log = internal_error_log(error)
+        detail = " ".join(str(error).split())[:300]
+        where = f"the traceback is in {log}" if log is not None else "no log could be written"
+        return _error_line(f"internal error ({type(error).__name__}: {detail}); {where}", 1)
+
+
+EXIT_INTERNAL_ERROR = 1
+EXIT_USER_ERROR = 2
+EXIT_CLOSED_PIPE = 141  # 128 + SIGPIPE, as a shell reports a command killed by a closed pipe
+
+
+def _error_line(message: str, code: int) -> int:
+    try:
+        print(f"omote: error: {message}", file=sys.stderr)
+    except (OSError, ValueError):
+        pass
+    return code
+
+
+def _stdout_closed(error: OSError) -> bool:
+    import errno
+
+    return error.errno == errno.EPIPE
+
+
+def _closed_pipe() -> int:
+    """The reader of stdout went away: point stdout at /dev/null so that the interpreter's final flush is silent."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):
+        pass
+    return EXIT_CLOSED_PIPE
+
+
+def internal_error_log(error: BaseException) -> Path | None:
+    """Append `error`'s traceback to ``<cache dir>/logs/errors.log`` (``OMOTE_CACHE_DIR`` respected); its path,
+    or None when no log can be written."""
+    import time
+    import traceback
+
+    from core.resources import cache_dir
+
+    try:
+        log = cache_dir() / "logs" / "errors.log"
+        log.parent.mkdir(parents=True, exist_ok=True)
+        with open(log, "a", encoding="utf-8") as stream:
+            stream.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} omote {' '.join(sys.argv[1:])}\n")
+            stream.write("".join(traceback.format_exception(type(error), error, error.__traceback__)))
+        return log
+    except Exception:  # noqa: BLE001 - the log is best effort; the one error line is printed anyway
+        return None
 
 
 if __name__ == "__main__":

@@ -1,9 +1,13 @@
-"""Reading a JSON file with one clear error line for a missing, unreadable or malformed file (no Qt)."""
+"""Reading a JSON file with one clear error line for a missing, unreadable or malformed file, and writing JSON that
+is JSON (no NaN or Infinity) (no Qt)."""
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
+
+import numpy as np
 
 from core.errors import OmoteError
 from core.safefile import TEXT_FILE_LIMIT, atomic_file, read_text
@@ -31,13 +35,35 @@ def parse_json(text: str, where: str, what: str, error: type[Exception] = OmoteE
     except RecursionError:
         raise error(f"{where}not a readable {what} (nested too deeply)") from None
     except ValueError as problem:  # JSONDecodeError, and integers over Python's digit limit
-        raise error(f"{where}not a readable {what} ({problem})") from None
+        raise error(f"{where}not a readable {what} ({str(problem)[:200]})") from None
+
+
+def json_safe(value):
+    """`value` with what strict JSON cannot hold made plain: NaN and infinities become None, numpy scalars and
+    arrays Python numbers and lists, paths and other objects their text."""
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, np.generic):
+        return json_safe(value.item())
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if value is None or isinstance(value, (str, int, bool)):
+        return value
+    return str(value)
+
+
+def dumps(value, indent: int | None = 1, separators: tuple[str, str] | None = None) -> str:
+    """`value` as strict JSON text (:func:`json_safe`: NaN and infinities written as null; never invalid JSON)."""
+    return json.dumps(json_safe(value), indent=indent, separators=separators, allow_nan=False)
 
 
 def write_json_atomic(path: str | Path, value, indent: int | None = 1) -> Path:
     """Write `value` as JSON beside `path` and rename it into place (a crash never leaves half a file)."""
     path = Path(path)
     with atomic_file(path) as staging:
-        with open(staging, "w", encoding="utf-8") as stream:
-            json.dump(value, stream, indent=indent, allow_nan=False)
+        staging.write_text(dumps(value, indent=indent), encoding="utf-8")
     return path
