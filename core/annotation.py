@@ -406,8 +406,8 @@ class Annotation:
                        n_faces, closed_openings=tuple(closed))
         except AnnotationError:
             raise
-        except (KeyError, TypeError, ValueError, AttributeError, OmoteError) as error:
-            raise AnnotationError(f"{where}: malformed annotation ({error})") from None
+        except (KeyError, TypeError, ValueError, AttributeError, OverflowError, OmoteError) as error:
+            raise AnnotationError(f"{where}: malformed annotation ({str(error)[:200]})") from None
 
 
 _HASHES: "weakref.WeakKeyDictionary[Mesh, str]" = weakref.WeakKeyDictionary()
@@ -781,7 +781,7 @@ def annotation_from_positions(scan: Mesh, template: Template, landmarks: dict[st
 def _position(value, where: str, name: str) -> np.ndarray:
     try:
         position = np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise AnnotationError(f"{where}: {name!r} has a position that is not 3 numbers ({value!r})") from None
     if position.shape != (3,) or not np.isfinite(position).all():
         raise AnnotationError(f"{where}: {name!r} has a position that is not 3 finite numbers ({value!r})")

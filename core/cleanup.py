@@ -156,13 +156,21 @@ def _coerce(kind: str, info: ParameterInfo, value, hint) -> object:
             if len(value) != 3 or not np.isfinite(value).all():
                 raise TypeError("must be three finite numbers")
             return value
+    except OverflowError:
+        raise PipelineError(f"{where}: {_short(value)} is too large a number") from None
     except (TypeError, ValueError) as error:
-        raise PipelineError(f"{where}: {value!r} {error}") from None
+        raise PipelineError(f"{where}: {_short(value)} {error}") from None
     if info.minimum is not None and value < info.minimum:
         raise PipelineError(f"{where}: {value} is below the minimum {info.minimum}")
     if info.maximum is not None and value > info.maximum:
         raise PipelineError(f"{where}: {value} is above the maximum {info.maximum}")
     return value
+
+
+def _short(value) -> str:
+    """`value` for an error line: its repr, cut to 60 characters (a 5000-digit number is not repeated whole)."""
+    text = repr(value)
+    return text if len(text) <= 60 else f"{text[:40]}... ({len(text)} characters)"
 
 
 def step_parameters(step_type: type[CleanupStep]) -> list[ParameterInfo]:
@@ -494,9 +502,28 @@ class IsotropicRemesh(MeshLabStep):
     target_edge_mm: float = parameter(1.0, "Target edge length", "mm", 0.01, 100.0)
     iterations: int = parameter(5, "Iterations", "", 1, 100)
 
+    def predicted_faces(self, area_mm2: float) -> int:
+        """About how many triangles the remeshed surface of `area_mm2` has: its area over that of an equilateral
+        triangle of the target edge length."""
+        return int(np.ceil(area_mm2 / (np.sqrt(3.0) / 4.0 * self.target_edge_mm ** 2)))
+
+    def check_size(self, area_mm2: float) -> None:
+        """MeshError, before any work, when remeshing a surface of `area_mm2` would make more triangles than a mesh
+        file may hold (:data:`core.io.DEFAULT_LIMITS`): a tiny target length cannot grow the mesh without bound."""
+        from core.io import DEFAULT_LIMITS
+
+        limit = DEFAULT_LIMITS.max_faces
+        predicted = self.predicted_faces(area_mm2)
+        if predicted > limit:
+            smallest = self.target_edge_mm * np.sqrt(predicted / limit)
+            raise MeshError(f"cleanup step {self.kind!r}: a target edge length of {self.target_edge_mm:g} mm would "
+                            f"make about {predicted:,} triangles of this {area_mm2:,.0f} mm^2 surface, over the limit "
+                            f"of {limit:,}; use a target edge length of at least {smallest:.3g} mm")
+
     def run_meshset(self, meshset) -> None:
         import pymeshlab
 
+        self.check_size(float(meshset.get_geometric_measures()["surface_area"]))
         meshset.meshing_isotropic_explicit_remeshing(iterations=self.iterations,
                                                      targetlen=pymeshlab.PureValue(self.target_edge_mm))
 

@@ -13,8 +13,8 @@ this module only describes those options so that ``omote --help`` lists them.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -31,8 +31,8 @@ class _HelpFormatter(argparse.HelpFormatter):
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
         default = action.default
-        if (not action.option_strings or "default" in text.lower() or default in (None, False, argparse.SUPPRESS)
-                or default == []):
+        if (not action.option_strings or "default" in text.lower() or default is None or default is False
+                or default is argparse.SUPPRESS or (isinstance(default, (list, tuple)) and not default)):
             return text
         shown = ",".join(map(str, default)) if isinstance(default, (list, tuple)) else str(default)
         return f"{text} (default: {shown.replace('%', '%%')})".lstrip()
@@ -44,7 +44,14 @@ class _Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
     def error(self, message: str):  # argparse prints usage + message and exits 2; we want one line
-        raise UsageError(f"{self.prog}: {message}")
+        raise UsageError(f"{_command_name(self.prog)}{message}")
+
+
+def _command_name(prog: str) -> str:
+    """``"synth: "`` for the parser of ``omote synth`` (the error line already begins with ``omote: error:``), ``""``
+    for ``omote`` itself."""
+    name = prog.removeprefix("omote").strip()
+    return f"{name}: " if name else ""
 
 
 def _run_job(job):
@@ -137,7 +144,7 @@ def _add_db(subparsers) -> None:
     p = commands.add_parser("export", help="write every shape as a mesh plus manifest.csv (re-importable)")
     p.add_argument("database", type=Path)
     p.add_argument("--out", type=Path, required=True, help="folder to write (replaced as a whole if it exists)")
-    p.add_argument("--format", default="ply", help="mesh file format (default ply)")
+    p.add_argument("--format", default="ply", help="mesh file format: ply, obj, stl, off, vtk or vtp (default ply)")
     p.set_defaults(handler=_db_export)
 
     p = commands.add_parser("info", help="print a JSON summary of a database")
@@ -154,17 +161,43 @@ def _add_db(subparsers) -> None:
     p.set_defaults(handler=_db_model)
 
 
+def _check_database_out(out: Path) -> None:
+    """Before any work: `out` can take a database (new, empty, or a database to replace), and the staging folders
+    that killed runs left beside it are removed."""
+    from core.jsonfile import check_writable
+    from core.safefile import remove_stale_staging
+
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{out}: exists and is not a folder; give a folder for the database")
+    if out.is_dir() and not (out / "database.json").is_file() and any(out.iterdir()):
+        raise UsageError(f"{out}: exists and is not an Omote database; refusing to replace it")
+    if not out.exists():
+        check_writable(out, "database folder", UsageError)
+    remove_stale_staging(out.parent)
+
+
+def _save_database(database, out: Path) -> None:
+    """`database` saved at `out` through a staging folder beside it (core.safefile.atomic_folder): a killed run
+    leaves only that staging folder, which the next run removes."""
+    from core.safefile import atomic_folder
+
+    _check_database_out(out)
+    with atomic_folder(out) as staging:
+        database.save(staging)
+
+
 def _missing_subcommand(parser) -> int:
-    raise UsageError(f"{parser.prog}: a command is required (see {parser.prog} --help)")
+    raise UsageError(f"{_command_name(parser.prog)}a command is required (see {parser.prog} --help)")
 
 
 def _db_import(args) -> int:
     from core.database import import_manifest
     from core.template import load_template
 
+    _check_database_out(args.out)
     template = load_template(args.template) if args.template else None
     database = _run_job(import_manifest(args.manifest, align=args.align, template=template))
-    database.save(args.out)
+    _save_database(database, args.out)
     print(f"wrote {args.out}: {database.n_shapes} shapes of {len(database.subject_ids)} subjects, "
           f"{database.n_vertices} vertices")
     return 0
@@ -172,9 +205,19 @@ def _db_import(args) -> int:
 
 def _db_export(args) -> int:
     from core.database import FaceDatabase, export_database
+    from core.io import WRITE_SUFFIXES
+    from core.jsonfile import check_writable
 
+    # before anything is read or written: a bad --format or --out leaves nothing behind
+    suffix = "." + args.format.lower().lstrip(".")
+    if suffix not in WRITE_SUFFIXES:
+        raise UsageError(f"db export: --format {args.format!r} is not a writable mesh format; writable: "
+                         f"{', '.join(s.lstrip('.') for s in WRITE_SUFFIXES)}")
+    if args.out.exists() and not args.out.is_dir():
+        raise UsageError(f"db export: --out {args.out} exists and is not a folder")
+    check_writable(args.out / "manifest.csv", "export folder", UsageError)
     database = FaceDatabase.load(args.database)
-    export_database(database, args.out, args.format)
+    export_database(database, args.out, suffix.lstrip("."))
     print(f"wrote {database.n_shapes} meshes and manifest.csv to {args.out}")
     return 0
 
@@ -225,10 +268,10 @@ def _add_estimate(subparsers) -> None:
 
 def _estimate(args) -> int:
     from core.database import FaceDatabase
-    from core.estimate import estimate_expressions
-    from core.io import read_mesh, write_mesh
-    from core.mesh import Mesh
+    from core.estimate import check_estimate_folder, estimate_expressions, write_estimate
+    from core.io import read_mesh
 
+    check_estimate_folder(args.out)  # before any work: a bad --out fails at once
     database = FaceDatabase.load(args.db)
     neutral = read_mesh(args.neutral, weld=False)  # template topology: keep its vertex ids
     database.template.check_shape(neutral.vertices, f"{args.neutral}")
@@ -236,11 +279,7 @@ def _estimate(args) -> int:
         database, neutral.vertices, args.components, args.exclude, n_neighbours=args.neighbours,
         weights=args.weights, metric=args.metric, group=args.group, keep_detail=args.keep_detail,
     )
-    args.out.mkdir(parents=True, exist_ok=True)
-    for posture in result.postures:
-        write_mesh(args.out / f"{posture}.ply", Mesh(result.shapes[posture], database.faces))
-    summary = {"database": str(args.db), "neutral": str(args.neutral), **result.summary()}
-    (args.out / "estimate.json").write_text(json.dumps(summary, indent=1))
+    write_estimate(args.out, result, database.faces, {"database": str(args.db), "neutral": str(args.neutral)})
     names = ", ".join(f"{n.subject} ({n.weight:.2f})" for n in result.neighbours)
     print(f"wrote {len(result.postures)} postures to {args.out}; neighbours: {names}")
     return 0
@@ -273,10 +312,11 @@ def _add_import_ict(subparsers) -> None:
 def _import_ict(args) -> int:
     from core.synth.ict import import_ict, install_ict_template
 
+    _check_database_out(args.out)
     database = _run_job(import_ict(args.path, args.subjects, args.seed, args.style_correlation))
     for line in database.provenance.get("warnings", []):
         print(f"omote: warning: {line}", file=sys.stderr)
-    database.save(args.out)
+    _save_database(database, args.out)
     cached = install_ict_template(database.template)
     print(f"wrote {args.out}: {database.n_shapes} shapes of {len(database.subject_ids)} subjects, "
           f"{database.n_vertices} vertices; template 'ict' cached in {cached}")
@@ -335,7 +375,7 @@ def _add_clean(subparsers) -> None:
     p.add_argument("--in-place", action="store_true",
                    help="write the cleaned mesh over the scan file (in millimetres; its format from its suffix)")
     p.add_argument("--unit", choices=("auto", "mm", "cm", "m"), default="auto",
-                   help="unit of the scan file (default: guessed from the size of a face)")
+                   help="unit of the scan file (default auto: guessed from the size of a face)")
     p.add_argument("--landmarks", type=Path, metavar="JSON",
                    help='{"landmarks": {name: [x, y, z]}} in the scan file\'s unit: close_holes keeps the eyes and '
                         "mouth open, crop_to_head takes the face's frame from them")
@@ -374,18 +414,18 @@ def _clean_outputs(args) -> Path:
     from core.io import READ_SUFFIXES, check_output_path, written_paths
 
     if args.out is None and not args.in_place:
-        raise UsageError("omote clean: --out is required (or --in-place, or --write-default-pipeline)")
+        raise UsageError("clean: --out is required (or --in-place, or --write-default-pipeline)")
     out = args.scan if args.out is None else args.out
     check_output_path(out)
     if not args.scan.is_file():
-        raise UsageError(f"omote clean: {args.scan}: no such file")
+        raise UsageError(f"clean: {args.scan}: no such file")
     if args.scan.suffix.lower() not in READ_SUFFIXES:
-        raise UsageError(f"omote clean: {args.scan}: unknown mesh format {args.scan.suffix or '(no suffix)'!r}")
+        raise UsageError(f"clean: {args.scan}: unknown mesh format {args.scan.suffix or '(no suffix)'!r}")
     inputs = [args.scan.resolve()] + [p.resolve() for p in args.scan.parent.glob(args.scan.stem + ".*")
                                       if p.suffix.lower() in (".png", ".jpg", ".jpeg", ".mtl")]
     clashes = [p for p in written_paths(out, textured=True) if p.resolve() in inputs]
     if clashes and not args.in_place:
-        raise UsageError(f"omote clean: writing {out} would overwrite {', '.join(str(p) for p in clashes)} (the "
+        raise UsageError(f"clean: writing {out} would overwrite {', '.join(str(p) for p in clashes)} (the "
                          "scan or its texture); choose another --out, or pass --in-place to replace the scan")
     return out
 
@@ -482,7 +522,7 @@ def _int_list(text: str) -> list[int]:
 
 
 def _add_evaluate(subparsers) -> None:
-    from core.evaluate import DEFAULT_COMPONENT_SWEEP, DEFAULT_NEIGHBOUR_SWEEP, METHODS
+    from core.evaluate import DEFAULT_COMPONENT_SWEEP, DEFAULT_COMPONENTS, DEFAULT_NEIGHBOUR_SWEEP, METHODS
 
     p = subparsers.add_parser(
         "evaluate", help="leave-one-subject-out accuracy of the estimator against baselines",
@@ -493,29 +533,35 @@ def _add_evaluate(subparsers) -> None:
     p.add_argument("--out", type=Path, required=True, help="folder for the report")
     p.add_argument("--methods", nargs="+", default=list(METHODS), metavar="METHOD",
                    help=f"methods to compare (default all): {', '.join(METHODS)}")
-    p.add_argument("--components", type=_positive_int, default=50, help="components for the method tables (50)")
-    p.add_argument("--neighbours", type=_positive_int, default=5, help="neighbours for the k-NN methods (5)")
+    p.add_argument("--components", type=_positive_int, default=None,
+                   help=f"components for the method tables (default {DEFAULT_COMPONENTS}, or fewer when the held-out "
+                        "models have fewer)")
+    p.add_argument("--neighbours", type=_positive_int, default=5, help="neighbours for the k-NN methods")
     p.add_argument("--components-sweep", type=_int_list, default=list(DEFAULT_COMPONENT_SWEEP), metavar="K,K,...",
-                   help="component counts for the sweep (paper method)")
-    p.add_argument("--neighbours-sweep", type=_int_list, default=list(DEFAULT_NEIGHBOUR_SWEEP), metavar="N,N,...",
-                   help="neighbour counts for the sweep (inverse-distance k-NN)")
+                   help="component counts for the sweep (paper method; counts over a held-out model's are skipped)")
+    p.add_argument("--neighbours-sweep", type=_int_list, default=None, metavar="N,N,...",
+                   help="neighbour counts for the sweep (inverse-distance k-NN) (default "
+                        f"{','.join(map(str, DEFAULT_NEIGHBOUR_SWEEP))}, without the counts over what the database "
+                        "holds)")
     p.add_argument("--subjects", nargs="+", help="hold out only these subjects (default all)")
     p.set_defaults(handler=_evaluate)
 
 
 def _evaluate(args) -> int:
     from core.database import FaceDatabase
-    from core.evaluate import evaluate, write_report
+    from core.evaluate import evaluate, evaluation_defaults, write_report
 
     database = FaceDatabase.load(args.database)
+    components, neighbour_sweep, notes = evaluation_defaults(database, args.components, args.neighbours_sweep)
 
     def announce() -> None:  # once the arguments are accepted, so that a bad one still gives a single error line
+        if notes:
+            print(f"omote: note: defaults fitted to this small database: {'; '.join(notes)}", file=sys.stderr)
         if not sys.stderr.isatty():
             print(f"evaluating {len(database.subject_ids)} subjects ...", file=sys.stderr)
 
     report = _run_job(_after_checks(evaluate(
-        database, args.methods, args.components, args.neighbours, args.components_sweep, args.neighbours_sweep,
-        args.subjects,
+        database, args.methods, components, args.neighbours, args.components_sweep, neighbour_sweep, args.subjects,
     ), announce))
     written = write_report(report, args.out, database)
     best = min(report.methods, key=lambda name: report.methods[name]["overall"].mean_mm)
@@ -541,13 +587,14 @@ def _add_synth(subparsers) -> None:
 def _synth(args) -> int:
     from core.synth import generate
 
+    _check_database_out(args.out)
     options = {}
     if args.style_correlation is not None:
         options["style_correlation"] = args.style_correlation
     if args.style_noise is not None:
         options["style_noise"] = args.style_noise
     database = _run_job(generate.generate_database_job(args.subjects, args.seed, **options))
-    database.save(args.out)
+    _save_database(database, args.out)
     print(f"wrote {len(database.subject_ids)} subjects x {len(database.posture_names)} postures "
           f"({database.n_vertices} vertices) to {args.out}")
     return 0
@@ -602,7 +649,7 @@ def _add_fit(subparsers) -> None:
                    help="frame of the written fit: the template's, in mm, the scan's pose removed (default), or the "
                         "scan's own frame and unit")
     p.add_argument("--unit", choices=("auto", "mm", "cm", "m"), default="auto",
-                   help="unit of the scan (default: from the landmarks' scale, checked against the scan's size)")
+                   help="unit of the scan (default auto: from the landmarks' scale, checked against the scan's size)")
     p.add_argument("--partial", action="store_true",
                    help="require no particular landmark or line (statues, dolls): fit with what is annotated")
     p.add_argument("--model", default="none", metavar="DB",
@@ -641,9 +688,10 @@ def _read_fit_annotations(path: Path, scan, template):
 
 def _fit(args) -> int:
     from core.fitting import FitOptions, fit_job
-    from core.io import guess_unit, read_mesh, write_mesh
+    from core.io import guess_unit, read_mesh
     from core.template import load_template
 
+    _check_fit_outputs(args)  # before any work: a bad --out or --report fails at once, leaving nothing
     template = load_template(args.template)
     scan = read_mesh(args.scan)
     landmarks, lines, closed = _read_fit_annotations(args.annotations, scan, template)
@@ -654,13 +702,10 @@ def _fit(args) -> int:
 
     model, used = _run_job(shape_prior_from_option(args.model, template, FittingError))
     result = _run_job(fit_job(scan, template, landmarks, lines, options, model))
-    write_mesh(args.out, result.mesh(args.frame))
     guess = guess_unit(scan)
     report = {"scan": str(args.scan), "template": template.name, "frame": args.frame, **result.report,
               "unit_guess_from_size": guess.unit, "shape_prior": used}
-    if args.report is not None:
-        args.report.parent.mkdir(parents=True, exist_ok=True)
-        args.report.write_text(json.dumps(report, indent=2))
+    _write_fit_outputs(args, result.mesh(args.frame), report)
     note = "" if guess.unit == result.unit else f" (the scan's size suggests {guess.unit}: check the landmarks)"
     qa = result.report["qa"]
     print(f"wrote {args.out} ({args.frame} frame): QA {qa['verdict']}"
@@ -669,6 +714,36 @@ def _fit(args) -> int:
           f"{result.report['surface_distance_p95_mm']:.3f} mm; scan unit {result.unit}{note}; "
           f"{sum(result.timings.values()):.1f} s; shape prior: {used}")
     return 0
+
+
+def _check_fit_outputs(args) -> None:
+    from core.io import WRITE_SUFFIXES
+    from core.jsonfile import check_writable
+
+    suffix = args.out.suffix.lower()
+    if suffix not in WRITE_SUFFIXES:
+        raise UsageError(f"fit: --out {args.out}: cannot write format {suffix or '(no suffix)'!r}; writable: "
+                         f"{', '.join(WRITE_SUFFIXES)}")
+    check_writable(args.out, "fitted mesh", UsageError)
+    if args.report is not None:
+        check_writable(args.report, "report file", UsageError)
+        if args.report.resolve() == args.out.resolve():
+            raise UsageError(f"fit: --report {args.report} is the same file as --out")
+
+
+def _write_fit_outputs(args, mesh, report: dict) -> None:
+    """The fitted mesh and the report, or neither: the report is written beside its target first and renamed into
+    place once the mesh is written (a failure removes what this command wrote)."""
+    from core.io import write_mesh
+    from core.jsonfile import dumps
+    from core.safefile import atomic_file
+
+    if args.report is None:
+        write_mesh(args.out, mesh)
+        return
+    with atomic_file(args.report) as staging:
+        staging.write_text(dumps(report, indent=2), encoding="utf-8")
+        write_mesh(args.out, mesh)
 
 
 from core.assist import add_annotate_command as _add_annotate  # noqa: E402
@@ -734,18 +809,22 @@ def main(argv: Sequence[str] | None = None, desktop: Callable[[argparse.Namespac
     desktop : opens the desktop app for the parsed arguments (given by ``gui.launch``; core never imports Qt).
     """
     try:
-        return run(parse(argv), desktop)
+        with warnings.catch_warnings():  # numpy's RuntimeWarnings (overflow, invalid value) are not for the terminal
+            warnings.simplefilter("ignore", RuntimeWarning)
+            code = run(parse(argv), desktop)
+        sys.stdout.flush()  # here, so that a closed pipe is seen below and not at the interpreter's exit
+        return code
     except OmoteError as error:
-        return _error_line(str(error), 2)
+        return _error_line(str(error), EXIT_USER_ERROR)
     except OSError as error:  # a path the user gave cannot be read or written (a file where a folder is needed, ...)
         if isinstance(error, BrokenPipeError) or _stdout_closed(error):
             return _closed_pipe()
         where = f"{error.filename}: " if error.filename else ""
-        return _error_line(f"{where}{error.strerror or error}", 2)
+        return _error_line(f"{where}{error.strerror or error}", EXIT_USER_ERROR)
     except MemoryError:
-        return _error_line("not enough memory for this input (use a smaller input or raise a limit)", 2)
+        return _error_line("not enough memory for this input (use a smaller input or raise a limit)", EXIT_USER_ERROR)
     except RecursionError:
-        return _error_line("the input is nested too deeply", 2)
+        return _error_line("the input is nested too deeply", EXIT_USER_ERROR)
     except KeyboardInterrupt:
         print("omote: interrupted", file=sys.stderr)
         return 130
@@ -755,7 +834,7 @@ def main(argv: Sequence[str] | None = None, desktop: Callable[[argparse.Namespac
         log = internal_error_log(error)
         detail = " ".join(str(error).split())[:300]
         where = f"the traceback is in {log}" if log is not None else "no log could be written"
-        return _error_line(f"internal error ({type(error).__name__}: {detail}); {where}", 1)
+        return _error_line(f"internal error ({type(error).__name__}: {detail}); {where}", EXIT_INTERNAL_ERROR)
 
 
 EXIT_INTERNAL_ERROR = 1

@@ -18,12 +18,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from core.database import POSTURES, FaceDatabase, check_posture
 from core.errors import EstimationError, OmoteError
 from core.pca import ShapeModel, ShapeSet
+
+ESTIMATE_FILE = "estimate.json"
+"""The summary file of an estimate folder (:func:`write_estimate`); a folder holding it may be replaced as a whole."""
 
 PAPER_WEIGHTS = (0.50, 0.25, 0.10, 0.10, 0.05)
 WEIGHT_SCHEMES = ("paper", "uniform", "inverse-distance")
@@ -274,3 +278,44 @@ def estimate_expressions(
 ) -> Estimate:
     """Build the estimator for `database` and estimate the postures of `neutral` (see ExpressionEstimator.estimate)."""
     return ExpressionEstimator(database, n_components, exclude_subjects).estimate(neutral, **options)
+
+
+# -- output --------------------------------------------------------------------------------------------------------
+
+
+def check_estimate_folder(folder: str | Path) -> Path:
+    """`folder` if :func:`write_estimate` may write it: new, empty, or an earlier estimate folder (it holds
+    estimate.json); EstimationError otherwise (a file, or a folder of something else, which would be replaced)."""
+    from core.jsonfile import check_writable
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        check_writable(folder, "folder for the estimate", EstimationError)
+    if folder.exists() or folder.is_symlink():
+        if not folder.is_dir():
+            raise EstimationError(f"{folder}: exists and is not a folder; give a folder for the estimate")
+        try:
+            holds = {entry.name for entry in folder.iterdir()}
+        except OSError as error:
+            raise EstimationError(f"{folder}: not readable ({error.strerror or error})") from None
+        if holds and ESTIMATE_FILE not in holds:
+            raise EstimationError(f"{folder}: exists and is not an estimate folder (no {ESTIMATE_FILE}); it would be "
+                                  "replaced as a whole, so give a new or empty folder")
+    return folder
+
+
+def write_estimate(folder: str | Path, estimate: Estimate, faces: np.ndarray, summary: dict | None = None) -> Path:
+    """Write `estimate` as ``<posture>.ply`` per posture and estimate.json (`summary` added to its summary) into
+    `folder`, as a whole: written beside it and swapped into place, so an earlier estimate there is replaced
+    entirely (no stale posture stays) and a failed or killed run leaves it as it was."""
+    from core.io import write_mesh
+    from core.jsonfile import dumps
+    from core.mesh import Mesh
+    from core.safefile import atomic_folder
+
+    folder = check_estimate_folder(folder)
+    with atomic_folder(folder) as staging:
+        for posture in estimate.postures:
+            write_mesh(staging / f"{posture}.ply", Mesh(estimate.shapes[posture], faces))
+        (staging / ESTIMATE_FILE).write_text(dumps({**(summary or {}), **estimate.summary()}), encoding="utf-8")
+    return folder

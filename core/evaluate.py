@@ -121,18 +121,52 @@ def _check_methods(methods: Sequence[str]) -> tuple[str, ...]:
     return tuple(dict.fromkeys(methods))
 
 
+DEFAULT_COMPONENTS = 50
+
+
+def _complete_subjects(database: FaceDatabase) -> list[str]:
+    """The subjects that have a neutral and every other posture of `database`."""
+    postures = [p for p in database.posture_names if p != "neutral"]
+    return [s for s in database.subject_ids if all(database.has(s, p) for p in ("neutral", *postures))]
+
+
+def evaluation_defaults(database: FaceDatabase, n_components: int | None = None,
+                        neighbour_sweep: Sequence[int] | None = None) -> tuple[int, tuple[int, ...], list[str]]:
+    """(components, neighbour sweep, notes): the given values unchanged, and for those not given (None) the
+    defaults cut to what `database` holds (a held-out subject has one subject fewer as neighbours, and a held-out
+    model one fewer shape than the rest), with one note per default that was cut."""
+    notes = []
+    if neighbour_sweep is None:
+        available = len(_complete_subjects(database)) - 1
+        neighbour_sweep = tuple(n for n in DEFAULT_NEIGHBOUR_SWEEP if n <= available) or DEFAULT_NEIGHBOUR_SWEEP
+        if neighbour_sweep != DEFAULT_NEIGHBOUR_SWEEP:
+            notes.append(f"neighbours sweep {','.join(map(str, neighbour_sweep))} (the default cut to the "
+                         f"{available} neighbours a held-out subject has)")
+    if n_components is None:
+        n_components = DEFAULT_COMPONENTS
+        subjects = database.subject_ids
+        if len(subjects) > 1:
+            rows_left = len(database.select(exclude_subjects=[subjects[0]])) - 1
+            if 1 <= rows_left < n_components:
+                n_components = rows_left
+                notes.append(f"{n_components} components (the default {DEFAULT_COMPONENTS} cut to what a "
+                             "held-out model has)")
+    return n_components, tuple(neighbour_sweep), notes
+
+
 def evaluate(
     database: FaceDatabase,
     methods: Sequence[str] = METHODS,
-    n_components: int = 50,
+    n_components: int | None = DEFAULT_COMPONENTS,
     n_neighbours: int = 5,
     component_sweep: Sequence[int] = DEFAULT_COMPONENT_SWEEP,
-    neighbour_sweep: Sequence[int] = DEFAULT_NEIGHBOUR_SWEEP,
+    neighbour_sweep: Sequence[int] | None = None,
     subjects: Sequence[str] | None = None,
     shape_set: ShapeSet | None = None,
 ):
     """Run the leave-one-subject-out protocol; a generator yielding Progress and returning an EvaluationReport.
 
+    n_components, neighbour_sweep : None for the defaults fitted to the database (:func:`evaluation_defaults`).
     subjects : the subjects to hold out in turn (default: every subject with a neutral and another posture).
     shape_set : a prepared ShapeSet over all of `database`'s shapes (the app has one), to skip its Gram matrix.
     The sweeps use the ``paper`` method over components and ``inverse-distance-knn`` over neighbours.
@@ -141,9 +175,10 @@ def evaluate(
     postures = [p for p in database.posture_names if p != "neutral"]
     if not postures:
         raise EvaluationError("the database has only neutral shapes: there is nothing to evaluate")
+    n_components, neighbour_sweep, _ = evaluation_defaults(database, n_components, neighbour_sweep)
     region = database.template.region("face")
     all_subjects = database.subject_ids
-    complete = [s for s in all_subjects if all(database.has(s, p) for p in ("neutral", *postures))]
+    complete = _complete_subjects(database)
     if subjects is None:
         subjects = [s for s in all_subjects if database.has(s, "neutral") and len(database.postures_of(s)) > 1]
     unknown = [s for s in subjects if s not in database.metadata]

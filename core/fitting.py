@@ -237,16 +237,18 @@ def _check_inputs(scan: Mesh, template: Template, landmarks: dict, lines: dict, 
         raise FittingError(f"the annotation is missing required feature line(s): {', '.join(missing)}")
     checked_landmarks = {}
     for name, position in landmarks.items():
-        position = np.asarray(position, dtype=np.float64)
-        if position.shape != (3,) or not np.isfinite(position).all():
-            raise FittingError(f"landmark {name!r} must be 3 finite coordinates, got {np.shape(position)}")
-        checked_landmarks[name] = position.copy()
+        position = _coordinates(position, f"landmark {name!r}", "3 finite coordinates")
+        if position.shape != (3,):
+            raise FittingError(f"landmark {name!r} must be 3 finite coordinates, got shape {position.shape}")
+        checked_landmarks[name] = position
     checked_lines = {}
     for name, points in lines.items():
-        points = np.asarray(points, dtype=np.float64)
-        if points.ndim != 2 or points.shape[1] != 3 or len(points) < 2 or not np.isfinite(points).all():
-            raise FittingError(f"feature line {name!r} must be at least 2 finite (x, y, z) points, got {points.shape}")
-        checked_lines[name] = points.copy()
+        points = _coordinates(points, f"feature line {name!r}", "at least 2 finite (x, y, z) points")
+        if points.ndim != 2 or points.shape[1] != 3 or len(points) < 2:
+            raise FittingError(f"feature line {name!r} must be at least 2 finite (x, y, z) points, got shape "
+                               f"{points.shape}")
+        checked_lines[name] = points
+    _check_spread(checked_landmarks, checked_lines)
     if len(checked_landmarks) < 3:
         raise FittingError(f"a fit needs at least 3 landmarks to fix pose and scale, got {len(checked_landmarks)}"
                            + (f" ({', '.join(checked_landmarks)})" if checked_landmarks else ""))
@@ -255,6 +257,39 @@ def _check_inputs(scan: Mesh, template: Template, landmarks: dict, lines: dict, 
     if np.linalg.matrix_rank(source - source.mean(axis=0), tol=1.0) < 2:
         raise FittingError(f"landmarks {', '.join(checked_landmarks)} lie on one line: pose is not fixed")
     return checked_landmarks, checked_lines
+
+
+COORDINATE_LIMIT = 1e9
+"""The largest annotation coordinate accepted, in the scan's unit: far beyond any scan (a kilometre in mm), far
+below where squares and products of coordinates overflow."""
+
+
+def _coordinates(value, what: str, expected: str) -> np.ndarray:
+    """`value` as a new float64 array; FittingError for text, nested objects, NaN, infinities or magnitudes over
+    :data:`COORDINATE_LIMIT` (never a numpy ValueError, TypeError or OverflowError)."""
+    if isinstance(value, (str, bytes, dict)):
+        raise FittingError(f"{what} must be {expected}, got {type(value).__name__} {str(value)[:40]!r}")
+    try:
+        array = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError):
+        raise FittingError(f"{what} must be {expected}, got {str(value)[:60]!r}") from None
+    if not np.isfinite(array).all():
+        raise FittingError(f"{what} must be {expected}; it has NaN or infinite values")
+    if array.size and np.abs(array).max() > COORDINATE_LIMIT:
+        raise FittingError(f"{what} has a coordinate of {np.abs(array).max():.3g}, beyond any scan (the limit is "
+                           f"{COORDINATE_LIMIT:.0e} in the scan's unit)")
+    return array
+
+
+def _check_spread(landmarks: dict[str, np.ndarray], lines: dict[str, np.ndarray]) -> None:
+    """FittingError when the annotated points span nothing (all at one point): no pose or scale can be fixed."""
+    points = [p[None] for p in landmarks.values()] + list(lines.values())
+    if not points:
+        return
+    stacked = np.concatenate(points)
+    if len(stacked) > 1 and np.ptp(stacked, axis=0).max() <= 0.0:
+        raise FittingError(f"the {len(stacked)} annotated points all lie at one point; they cannot fix the pose and "
+                           "scale of the fit")
 
 
 def resample_polyline(points: np.ndarray, count: int, closed: bool = False) -> np.ndarray:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -59,6 +60,24 @@ def json_safe(value):
 def dumps(value, indent: int | None = 1, separators: tuple[str, str] | None = None) -> str:
     """`value` as strict JSON text (:func:`json_safe`: NaN and infinities written as null; never invalid JSON)."""
     return json.dumps(json_safe(value), indent=indent, separators=separators, allow_nan=False)
+
+
+def check_writable(path: str | Path, what: str, error: type[Exception] = OmoteError) -> Path:
+    """`path` if an output can be written there (checked before the work that makes it): not an existing folder,
+    and its nearest existing folder writable (folders missing under it are made when writing); `error` otherwise."""
+    path = Path(path)
+    if path.is_dir():
+        raise error(f"{path}: is a folder; give a {what} to write")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise error(f"{path}: {what} is not writable")
+    folder = path.parent
+    while not (folder.exists() or folder.is_symlink()) and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise error(f"{path}: cannot write a {what} there ({folder} is not a folder)")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise error(f"{path}: cannot write a {what} there (folder {folder} is not writable)")
+    return path
 
 
 def write_json_atomic(path: str | Path, value, indent: int | None = 1) -> Path:
