@@ -79,12 +79,17 @@ def _print_json(value) -> None:
     print(dumps(value, indent=2))
 
 
+def _shown(text: str) -> str:
+    """`text` quoted for an error line, cut to 40 characters (a 5000-digit argument is not repeated whole)."""
+    return repr(text) if len(text) <= 40 else f"{text[:30]!r}... ({len(text)} characters)"
+
+
 def _components(text: str) -> int | float:
     """--components: a whole number, or a variance fraction such as 0.95."""
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        raise argparse.ArgumentTypeError(f"not a number: {_shown(text)}") from None
     if value.is_integer() and value >= 1:
         return int(value)
     if 0 < value < 1:
@@ -96,7 +101,7 @@ def _positive_int(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+        raise argparse.ArgumentTypeError(f"not a whole number: {_shown(text)}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
     return value
@@ -107,9 +112,9 @@ def _seed(text: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+        raise argparse.ArgumentTypeError(f"not a whole number: {_shown(text)}") from None
     if not 0 <= value < 2**128:
-        raise argparse.ArgumentTypeError(f"must be a whole number >= 0 (and < 2**128), got {text}")
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 0 (and < 2**128), got {_shown(text)}")
     return value
 
 
@@ -292,7 +297,7 @@ def _fraction(text: str) -> float:
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        raise argparse.ArgumentTypeError(f"not a number: {_shown(text)}") from None
     if not 0.0 <= value <= 1.0:
         raise argparse.ArgumentTypeError(f"must lie in [0, 1], got {text}")
     return value
@@ -817,7 +822,7 @@ def main(argv: Sequence[str] | None = None, desktop: Callable[[argparse.Namespac
     except OmoteError as error:
         return _error_line(str(error), EXIT_USER_ERROR)
     except OSError as error:  # a path the user gave cannot be read or written (a file where a folder is needed, ...)
-        if isinstance(error, BrokenPipeError) or _stdout_closed(error):
+        if _stdout_closed(error):
             return _closed_pipe()
         where = f"{error.filename}: " if error.filename else ""
         return _error_line(f"{where}{error.strerror or error}", EXIT_USER_ERROR)
@@ -851,9 +856,19 @@ def _error_line(message: str, code: int) -> int:
 
 
 def _stdout_closed(error: OSError) -> bool:
+    """Whether `error` is stdout's reader having gone away (and not a broken pipe to some other process, which is
+    an error like any other)."""
     import errno
+    import select
 
-    return error.errno == errno.EPIPE
+    if not (isinstance(error, BrokenPipeError) or error.errno == errno.EPIPE):
+        return False
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & (select.POLLERR | select.POLLHUP) for _, events in poller.poll(0))
+    except (OSError, ValueError, AttributeError):  # no real stdout (captured): take the broken pipe as stdout's
+        return True
 
 
 def _closed_pipe() -> int:

@@ -147,6 +147,7 @@ def _hostile_cases(f: dict[str, Path]) -> list[tuple[str, list, str | None]]:
         ("synth-scan --seed -1", ["synth-scan", "--db", f["db"], "--subject", "S000", "--out", out.with_suffix(".ply"),
                                   "--truth", out.with_suffix(".json"), "--seed", "-1"], "synth-scan: argument --seed"),
         ("synth --seed -1", ["synth", "--seed", "-1", "--out", out], "synth: argument --seed"),
+        ("synth --seed of 5000 digits", ["synth", "--seed", HUGE_INT, "--out", out], "5001 characters"),
         ("import-ict --seed 2**200", ["import-ict", f["root"], "--seed", str(2**200), "--out", out],
          "import-ict: argument --seed"),
         ("/dev/zero as pipeline", clean + ["--pipeline", "/dev/zero"], "not a regular file"),
