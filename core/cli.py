@@ -238,6 +238,9 @@ def _db_model(args) -> int:
     from core.database import FaceDatabase
     from core.pca import ShapeModel
 
+    from core.jsonfile import check_writable
+
+    check_writable(args.out, "model file", UsageError)  # before any work
     database = FaceDatabase.load(args.database)
     rows = database.select(postures=args.posture, group=args.group)
     if len(rows) < 2:
@@ -349,6 +352,13 @@ def _synth_scan(args) -> int:
     from core.synth.scan import synthesize_scan, write_scan_truth
     from core.template import load_template
 
+    from core.io import check_output_path
+    from core.jsonfile import check_writable
+
+    check_output_path(args.out)  # before any work: both outputs can be written
+    check_writable(args.truth, "truth file", UsageError)
+    if args.truth.resolve() == args.out.resolve():
+        raise UsageError(f"synth-scan: --truth {args.truth} is the same file as --out")
     if args.db is not None:
         from core.database import FaceDatabase
 
@@ -722,14 +732,10 @@ def _fit(args) -> int:
 
 
 def _check_fit_outputs(args) -> None:
-    from core.io import WRITE_SUFFIXES
+    from core.io import check_output_path
     from core.jsonfile import check_writable
 
-    suffix = args.out.suffix.lower()
-    if suffix not in WRITE_SUFFIXES:
-        raise UsageError(f"fit: --out {args.out}: cannot write format {suffix or '(no suffix)'!r}; writable: "
-                         f"{', '.join(WRITE_SUFFIXES)}")
-    check_writable(args.out, "fitted mesh", UsageError)
+    check_output_path(args.out)  # what write_mesh checks: a writable format in an existing, writable folder
     if args.report is not None:
         check_writable(args.report, "report file", UsageError)
         if args.report.resolve() == args.out.resolve():

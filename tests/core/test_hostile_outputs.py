@@ -303,3 +303,20 @@ def test_evaluation_defaults_keep_what_the_user_gives():
     assert sweep == (1, 2, 3) and components == 5 and len(notes) == 2
     assert evaluation_defaults(small, 3, (1, 20)) == (3, (1, 20), [])
     assert np.isfinite(components)
+
+
+def test_synth_scan_checks_both_outputs_before_any_work(inputs, tmp_path, capsys, monkeypatch):
+    import core.synth.scan
+
+    def never(*args, **kwargs):
+        raise AssertionError("the scan was simulated although an output cannot be written")
+
+    monkeypatch.setattr(core.synth.scan, "synthesize_scan", never)
+    source = ["synth-scan", "--db", inputs["db"], "--subject", "S000"]
+    for outputs, says in (([tmp_path / "scan.ply", inputs["a_file"] / "truth.json"], "plain_file"),
+                          ([tmp_path / "scan.xyz", tmp_path / "truth.json"], "xyz"),
+                          ([tmp_path / "missing" / "scan.ply", tmp_path / "truth.json"], "does not exist"),
+                          ([tmp_path / "scan.ply", tmp_path / "scan.ply"], "same file")):
+        code, _, err = _main(source + ["--out", outputs[0], "--truth", outputs[1]], capsys)
+        assert code == 2 and says in err and len(err.strip().splitlines()) == 1, err
+    assert list(tmp_path.iterdir()) == []
