@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -320,3 +321,36 @@ def test_synth_scan_checks_both_outputs_before_any_work(inputs, tmp_path, capsys
         code, _, err = _main(source + ["--out", outputs[0], "--truth", outputs[1]], capsys)
         assert code == 2 and says in err and len(err.strip().splitlines()) == 1, err
     assert list(tmp_path.iterdir()) == []
+
+
+KILLS = 6
+
+
+def test_estimate_killed_at_random_moments_leaves_old_or_new(inputs, tmp_path, capsys):
+    """SIGKILL `omote estimate` at random moments of its run (over an earlier estimate): after each kill the folder
+    is the earlier estimate or a complete new one, never a mix; the next run leaves no staging behind."""
+    import random
+
+    out = tmp_path / "estimate"
+    argv = [sys.executable, "-m", "core.cli", *map(str, _estimate_argv(inputs, out))]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    started = time.perf_counter()
+    assert subprocess.run(argv, capture_output=True, timeout=300, cwd=REPO, env=env).returncode == 0
+    duration = time.perf_counter() - started
+    new = _tree(out)
+    assert sorted(new) == ["estimate.json", "i.ply", "wide_open.ply"]
+    rng = random.Random(15)
+    outcomes = []
+    for _ in range(KILLS):
+        shutil.rmtree(out)
+        old = _old_estimate(out)
+        child = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=REPO, env=env)
+        time.sleep(rng.uniform(0.5, 1.1) * duration)
+        child.kill()
+        child.wait(timeout=60)
+        found = _tree(out)
+        assert found in (old, new), f"a mix of the old and new estimate: {sorted(found)}"
+        outcomes.append("old" if found == old else "new")
+    assert _main(_estimate_argv(inputs, out), capsys)[0] == 0
+    assert _staging(tmp_path) == [] and _tree(out) == new
+    print(f"{KILLS} kills over a {duration:.2f} s run: {outcomes}")
