@@ -61,6 +61,7 @@ from core.alignment import SurfaceIndex, closest_points_on_mesh
 from core.errors import AnnotationError, OmoteError
 from core.jsonfile import read_json
 from core.mesh import Mesh
+from core.safefile import read_text
 from core.template import CLOSED_FEATURE_LINES, FEATURE_LINE_NAMES, LANDMARK_NAMES, Template, checked_openings
 
 ANNOTATION_FORMAT = "omote-annotation"
@@ -839,12 +840,11 @@ def export_pp(path: str | Path, annotation: Annotation, scan_file: str = "") -> 
 def import_pp(path: str | Path, scan: Mesh, template: Template, base: Annotation | None = None) -> Annotation:
     """Read a MeshLab ``.pp`` file; inactive points (active="0") are skipped; positions snap to the scan."""
     path = Path(path)
+    text = read_text(path, "MeshLab picked-points file", error=AnnotationError)  # a FIFO or device is refused
     try:
-        root = ElementTree.fromstring(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise AnnotationError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, ElementTree.ParseError) as error:
-        raise AnnotationError(f"{path}: not a readable MeshLab picked-points file ({error})") from None
+        root = ElementTree.fromstring(text)
+    except (ElementTree.ParseError, RecursionError, ValueError) as error:
+        raise AnnotationError(f"{path}: not a readable MeshLab picked-points file ({str(error)[:200]})") from None
     if root.tag != "PickedPoints":
         raise AnnotationError(f"{path}: not a MeshLab picked-points file (root element is <{root.tag}>)")
     named = []

@@ -186,6 +186,27 @@ def test_landmark_reader_refuses_a_fifo_at_once(hostile):
         read_landmarks_json(hostile["fifo"])
 
 
+def test_every_annotation_reader_refuses_a_fifo_and_a_device(hostile):
+    from core.annotation import AnnotationError, import_pp, import_slicer, load_annotation
+
+    template = grid_template()
+    scan = Mesh(template.vertices, template.faces)
+    readers = {"omote": lambda path: load_annotation(path, None, scan),
+               "meshlab .pp": lambda path: import_pp(path, scan, template),
+               "slicer": lambda path: import_slicer(path, scan, template)}
+    for name, read in readers.items():
+        for path in (hostile["fifo"], Path("/dev/zero")):
+            with _alarm(10), pytest.raises(AnnotationError, match="not a regular file"):
+                read(path)
+    deep = hostile["root"] / "deep.pp"
+    deep.write_text("<PickedPoints>" + "<a>" * 100_000 + "</a>" * 100_000 + "</PickedPoints>")
+    with _alarm(30):
+        try:
+            import_pp(deep, scan, template)
+        except AnnotationError:
+            pass  # refused, or read (no point in it): either way no RecursionError
+
+
 def test_pipeline_reader_refuses_a_fifo_and_a_device(hostile):
     from core.cleanup import Pipeline, PipelineError
 
