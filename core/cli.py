@@ -260,7 +260,8 @@ def _add_estimate(subparsers) -> None:
     p = subparsers.add_parser("estimate", help="estimate the expressions of a neutral face from a database")
     p.add_argument("--db", type=Path, required=True, help="database folder")
     p.add_argument("--neutral", type=Path, required=True, help="neutral face mesh in the database's template topology")
-    p.add_argument("--out", type=Path, required=True, help="folder for <posture>.ply and estimate.json")
+    p.add_argument("--out", type=Path, required=True, help="folder for <posture>.ply and estimate.json, written as a whole (an existing folder "
+                                              "must be empty or an earlier estimate, which is replaced)")
     p.add_argument("--components", type=_components, default=50,
                    help="model components: a count, or a variance fraction such as 0.95")
     p.add_argument("--neighbours", type=_positive_int, default=5, help="how many nearest subjects to combine")
@@ -553,7 +554,8 @@ def _add_evaluate(subparsers) -> None:
                         "models have fewer)")
     p.add_argument("--neighbours", type=_positive_int, default=5, help="neighbours for the k-NN methods")
     p.add_argument("--components-sweep", type=_int_list, default=list(DEFAULT_COMPONENT_SWEEP), metavar="K,K,...",
-                   help="component counts for the sweep (paper method; counts over a held-out model's are skipped)")
+                   help="component counts for the sweep (paper method; counts over a held-out model's size are "
+                        "skipped)")
     p.add_argument("--neighbours-sweep", type=_int_list, default=None, metavar="N,N,...",
                    help="neighbour counts for the sweep (inverse-distance k-NN) (default "
                         f"{','.join(map(str, DEFAULT_NEIGHBOUR_SWEEP))}, without the counts over what the database "
