@@ -148,7 +148,8 @@ def _add_db(subparsers) -> None:
 
     p = commands.add_parser("export", help="write every shape as a mesh plus manifest.csv (re-importable)")
     p.add_argument("database", type=Path)
-    p.add_argument("--out", type=Path, required=True, help="folder to write (replaced as a whole if it exists)")
+    p.add_argument("--out", type=Path, required=True, help="folder to write the meshes, manifest.csv and template/ "
+                                                           "into")
     p.add_argument("--format", default="ply", help="mesh file format: ply, obj, stl, off, vtk or vtp (default ply)")
     p.set_defaults(handler=_db_export)
 
@@ -160,8 +161,7 @@ def _add_db(subparsers) -> None:
     p.add_argument("database", type=Path)
     p.add_argument("--components", type=_components, default=50, help="count, or variance fraction (default 50)")
     p.add_argument("--posture", action="append", help="only shapes of this posture (repeatable)")
-    p.add_argument("--group", help="only subjects of this metadata group: a group, or group/sex as db info lists "
-                                   "them")
+    p.add_argument("--group", help="only subjects of this metadata group (the group column of the metadata)")
     p.add_argument("--out", type=Path, required=True, help="model file to write (.npz)")
     p.set_defaults(handler=_db_model)
 
@@ -236,9 +236,8 @@ def _db_info(args) -> int:
 
 def _db_model(args) -> int:
     from core.database import FaceDatabase
-    from core.pca import ShapeModel
-
     from core.jsonfile import check_writable
+    from core.pca import ShapeModel
 
     check_writable(args.out, "model file", UsageError)  # before any work
     database = FaceDatabase.load(args.database)
@@ -260,8 +259,9 @@ def _add_estimate(subparsers) -> None:
     p = subparsers.add_parser("estimate", help="estimate the expressions of a neutral face from a database")
     p.add_argument("--db", type=Path, required=True, help="database folder")
     p.add_argument("--neutral", type=Path, required=True, help="neutral face mesh in the database's template topology")
-    p.add_argument("--out", type=Path, required=True, help="folder for <posture>.ply and estimate.json, written as a whole (an existing folder "
-                                              "must be empty or an earlier estimate, which is replaced)")
+    p.add_argument("--out", type=Path, required=True,
+                   help="folder for <posture>.ply and estimate.json, written as a whole (an existing folder must be "
+                        "empty or an earlier estimate, which is replaced)")
     p.add_argument("--components", type=_components, default=50,
                    help="model components: a count, or a variance fraction such as 0.95")
     p.add_argument("--neighbours", type=_positive_int, default=5, help="how many nearest subjects to combine")
@@ -269,7 +269,7 @@ def _add_estimate(subparsers) -> None:
                    help="paper (0.50,0.25,0.10,0.10,0.05), uniform, inverse-distance, or a list like 0.6,0.4")
     p.add_argument("--metric", choices=("euclidean", "mahalanobis"), default="euclidean",
                    help="distance between neutrals in the model's coefficients")
-    p.add_argument("--group", help="only neighbours of this metadata group (a group, or group/sex)")
+    p.add_argument("--group", help="only neighbours of this metadata group (the group column of the metadata)")
     p.add_argument("--exclude", action="append", default=[], help="hold this subject out (repeatable)")
     p.add_argument("--keep-detail", action="store_true", help="add the estimated change to the input itself")
     p.set_defaults(handler=_estimate)
@@ -349,12 +349,10 @@ def _add_synth_scan(subparsers) -> None:
 
 
 def _synth_scan(args) -> int:
-    from core.io import read_mesh, write_mesh
+    from core.io import check_output_path, read_mesh, write_mesh
+    from core.jsonfile import check_writable
     from core.synth.scan import synthesize_scan, write_scan_truth
     from core.template import load_template
-
-    from core.io import check_output_path
-    from core.jsonfile import check_writable
 
     check_output_path(args.out)  # before any work: both outputs can be written
     check_writable(args.truth, "truth file", UsageError)
