@@ -251,13 +251,15 @@ def polyline_distance(points: np.ndarray, polyline: np.ndarray) -> tuple[np.ndar
     a, b = polyline[:-1], polyline[1:]
     ab = b - a
     seg_len2 = np.maximum((ab ** 2).sum(1), 1e-12)
-    ap = points[:, None, :] - a[None]
-    t = np.clip((ap * ab[None]).sum(2) / seg_len2[None], 0, 1)
-    nearest = a[None] + t[..., None] * ab[None]
-    d2 = ((points[:, None, :] - nearest) ** 2).sum(2)
+    # per coordinate, (n, k) arrays only: the same arithmetic as the (n, k, 2) form, without its temporaries
+    px, py = points[:, :1], points[:, 1:2]
+    apx, apy = px - a[:, 0], py - a[:, 1]
+    t = np.clip((apx * ab[:, 0] + apy * ab[:, 1]) / seg_len2, 0, 1)
+    dx, dy = px - (a[:, 0] + t * ab[:, 0]), py - (a[:, 1] + t * ab[:, 1])
+    d2 = dx * dx + dy * dy
     k = d2.argmin(1)
     rows = np.arange(len(points))
-    cross = ab[k, 0] * ap[rows, k, 1] - ab[k, 1] * ap[rows, k, 0]
+    cross = ab[k, 0] * apy[rows, k] - ab[k, 1] * apx[rows, k]
     distance = np.sqrt(d2[rows, k]) * np.where(cross > 0, -1.0, 1.0)
     lengths = np.sqrt(seg_len2)
     cumulative = np.concatenate([[0], np.cumsum(lengths)])

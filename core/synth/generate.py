@@ -21,6 +21,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -127,8 +128,13 @@ def generate_database_job(
     postures=POSTURES,
     detail_amplitude: float = 0.6,
     generic: GenericMesh | None = None,
+    workers: int | None = None,
 ) -> Job[FaceDatabase]:
-    """Generator form of :func:`generate_database`: yields Progress after every subject, returns the database."""
+    """Generator form of :func:`generate_database`: yields Progress after every subject, returns the database.
+
+    workers : processes that generate subjects side by side (default: one per core, for 32 subjects or more; 1 runs
+        here). Every subject has a random stream of its own (``[seed, k]``), so the database is the same whatever
+        the number of workers."""
     if isinstance(n_subjects, bool) or not isinstance(n_subjects, (int, np.integer)) or not 1 <= n_subjects <= 5000:
         raise OmoteError(f"n_subjects must be a whole number in [1, 5000], got {n_subjects!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -146,27 +152,87 @@ def generate_database_job(
     n = generic.template.n_vertices
     shapes = np.empty((len(cells) * len(postures), n, 3), dtype=np.float32)
     subjects, names, metadata = [], [], {}
+    spec = _SubjectSpec(int(seed), float(style_correlation), float(style_noise), float(detail_amplitude), postures)
     yield Progress(0.0, f"generating {len(cells)} subjects")
-    for k, cell_index in enumerate(order):
-        sex, group = cells[cell_index]
-        subject_rng = np.random.default_rng([seed, k])
-        identity = face.sample_identity(subject_rng, sex, group, age=_age(subject_rng))
-        identity = face.Identity(identity.sex, identity.group, identity.measurements, identity.age,
-                                 identity.detail_seed, detail_amplitude)
-        style = subject_style(identity, subject_rng, style_correlation, style_noise)
+    subject_cells = [cells[i] for i in order]
+    for k, (faces, record) in enumerate((yield from _subjects_in_order(spec, subject_cells, generic, workers))):
         subject = f"S{k:03d}"
-        shapes[k * len(postures): (k + 1) * len(postures)] = generate_faces(identity, postures, style, generic)
+        shapes[k * len(postures): (k + 1) * len(postures)] = faces
         subjects += [subject] * len(postures)
         names += list(postures)
-        metadata[subject] = {"sex": sex, "group": group, "age": identity.age,
-                             "notes": "synthetic (core.synth.generate)",
-                             "measurements": {m: round(v, 2) for m, v in identity.measurements.items()},
-                             "style": {g: round(getattr(style, g), 4) for g in _STYLE_TERMS}}
-        yield Progress((k + 1) / len(cells), f"subject {subject} ({sex}, {group})")
+        metadata[subject] = record
     provenance = {"generator": "core.synth.generate", "n_subjects": int(n_subjects), "seed": int(seed),
                   "style_correlation": float(style_correlation), "style_noise": float(style_noise),
                   "detail_amplitude": float(detail_amplitude), "template": generic.template.name}
     return FaceDatabase(generic.template, shapes, subjects, names, metadata, provenance)
+
+
+@dataclass(frozen=True)
+class _SubjectSpec:
+    seed: int
+    style_correlation: float
+    style_noise: float
+    detail_amplitude: float
+    postures: tuple[str, ...]
+
+
+def _generate_subject(spec: _SubjectSpec, k: int, sex: str, group: str,
+                      generic: GenericMesh | None) -> tuple[np.ndarray, dict]:
+    """Subject k's faces in every posture, float32, and its metadata row (the same in any process)."""
+    generic = generic or default_generic_mesh()
+    subject_rng = np.random.default_rng([spec.seed, k])
+    identity = face.sample_identity(subject_rng, sex, group, age=_age(subject_rng))
+    identity = face.Identity(identity.sex, identity.group, identity.measurements, identity.age,
+                             identity.detail_seed, spec.detail_amplitude)
+    style = subject_style(identity, subject_rng, spec.style_correlation, spec.style_noise)
+    faces = generate_faces(identity, spec.postures, style, generic).astype(np.float32)
+    record = {"sex": sex, "group": group, "age": identity.age, "notes": "synthetic (core.synth.generate)",
+              "measurements": {m: round(v, 2) for m, v in identity.measurements.items()},
+              "style": {g: round(getattr(style, g), 4) for g in _STYLE_TERMS}}
+    return faces, record
+
+
+def _generate_chunk(spec: _SubjectSpec, first: int, cells: list[tuple[str, str]],
+                    generic: GenericMesh | None) -> list[tuple[np.ndarray, dict]]:
+    return [_generate_subject(spec, first + j, sex, group, generic) for j, (sex, group) in enumerate(cells)]
+
+
+def _subjects_in_order(spec: _SubjectSpec, cells: list[tuple[str, str]], generic: GenericMesh,
+                       workers: int | None):
+    """Yield Progress while every subject is generated (in worker processes when there are many); return the list
+    of (faces, metadata) in subject order. Stopping the job (closing the generator) cancels what is queued."""
+    if workers is None:
+        workers = (os.cpu_count() or 1) if len(cells) >= 32 else 1
+    workers = max(1, min(int(workers), len(cells)))
+    results: list[tuple[np.ndarray, dict]] = []
+    if workers == 1:
+        for k, (sex, group) in enumerate(cells):
+            results.append(_generate_subject(spec, k, sex, group, generic))
+            yield Progress((k + 1) / len(cells), f"subject S{k:03d} ({sex}, {group})")
+        return results
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    shipped = generic is default_generic_mesh()
+    chunk = max(1, min(8, len(cells) // (4 * workers)))
+    starts = list(range(0, len(cells), chunk))
+    done = [None] * len(starts)
+    finished = 0
+    # spawn: a child never inherits the caller's threads (a Qt application, BLAS pools)
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        futures = {pool.submit(_generate_chunk, spec, first, cells[first:first + chunk],
+                               None if shipped else generic): i for i, first in enumerate(starts)}
+        for future in as_completed(futures):
+            i = futures[future]
+            done[i] = future.result()
+            finished += len(done[i])
+            yield Progress(finished / len(cells), f"{finished} of {len(cells)} subjects")
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    for part in done:
+        results.extend(part)
+    return results
 
 
 def generate_database(n_subjects: int = DEFAULT_SUBJECTS, seed: int = DEFAULT_SEED,
