@@ -92,7 +92,7 @@ from core.alignment import SurfaceIndex, ThinPlateWarp, apply_similarity, closes
 from core.errors import OmoteError
 from core.fit_quality import fit_quality, flipped_faces, opening_rims, template_openings
 from core.mesh import Mesh, vertex_normals
-from core.progress import Job, Progress, run
+from core.progress import Job, Progress, run, scaled
 from core.template import CLOSED_FEATURE_LINES, PRIMARY_LANDMARKS, Template, checked_openings
 
 UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
@@ -722,11 +722,11 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
         if options.prior_line_weight > 0 and work_lines:
             ids, targets = _line_targets(template, current, work_lines, work_landmarks)
             extra = ((ids, targets, options.prior_line_weight),)
-        shape_fit = yield from _scaled(fit_shape_model_job(
+        shape_fit = yield from scaled(fit_shape_model_job(
             prior.model, surface, work_landmarks, template, prior_weight=options.prior_weight,
             n_components=options.prior_components, extra_targets=extra,
             rim=surface.boundary[scan_faces].any(axis=1),
-            starts=prior.starts if len(prior.starts) else None), 0.03, 0.05, preview(current))
+            starts=prior.starts if len(prior.starts) else None), 0.03, 0.05, preview=preview(current))
         ids, targets = _line_targets(template, shape_fit.vertices, work_lines, work_landmarks)
         gaps = np.concatenate([np.linalg.norm(shape_fit.vertices[ids] - targets, axis=1),
                                np.linalg.norm(shape_fit.vertices[landmark_ids]
@@ -997,12 +997,3 @@ def fit(scan: Mesh, template: Template, landmarks: dict, lines: dict | None = No
     return run(fit_job(scan, template, landmarks, lines, options, model), progress)
 
 
-def _scaled(job, start: float, stop: float, preview):
-    """Run a sub-generator, mapping its progress fractions into [start, stop] (with this fit's preview)."""
-    try:
-        report = next(job)
-        while True:
-            yield Progress(start + (stop - start) * report.fraction, report.message, preview)
-            report = next(job)
-    except StopIteration as done:
-        return done.value

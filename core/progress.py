@@ -38,6 +38,19 @@ def run(job: Job[T], on_progress: Callable[[Progress], Any] | None = None) -> T:
             on_progress(report)
 
 
+def scaled(job: Job[T], start: float, stop: float, prefix: str = "", preview=None) -> Job[T]:
+    """Run a sub-job inside a larger one: its fractions mapped into [start, stop], its messages after `prefix`, its
+    previews kept (or replaced by `preview` when given); returns the sub-job's result (``yield from scaled(...)``)."""
+    try:
+        report = next(job)
+        while True:
+            yield Progress(start + (stop - start) * report.fraction, prefix + report.message,
+                           report.preview if preview is None else preview)
+            report = next(job)
+    except StopIteration as finished:
+        return finished.value
+
+
 class TextProgress:
     """A :func:`run` progress callback for command-line tools: reports on `stream` (default: stderr), never stdout.
 

@@ -12,7 +12,8 @@ Startup: ``MainWindow(first_panel="database")`` (what ``omote demo`` does) build
 shown; ``build_remaining_panels()`` builds the others one per event-loop turn after the first paint (importing the
 3D views' pyvistaqt/VTK stack costs seconds), and results that need every panel wait for them (``after_panels``).
 With ``OMOTE_STARTUP_PROBE=1`` the app prints ``omote-startup <event> <time.time()>`` on stdout for ``first_paint``
-(the window's first paint is flushed), ``panels`` (every panel built) and ``model`` (the PCA model is built);
+(the window's first paint is flushed), ``preparing`` (a painted window shows a database being opened or prepared),
+``panels`` (every panel built) and ``model`` (the PCA model is built);
 ``OMOTE_STARTUP_PROBE=exit`` also quits once the model is ready (benchmarks/gui_latency.py).
 
 Workspaces (core.workspace): File > Save writes the Document's state into the workspace's SQLite index; an autosave
@@ -23,7 +24,6 @@ QSettings.
 
 from __future__ import annotations
 
-import inspect
 import logging
 import os
 import sys
@@ -46,7 +46,7 @@ from PySide6.QtWidgets import (
 )
 
 from core.errors import OmoteError
-from core.progress import Progress
+from core.progress import Progress, scaled
 from gui.document import Document
 from gui.panels import WORKFLOW, panel_class, registered_panels
 from gui.workers import JobProgress, active_jobs, report_error, run_job, set_default_progress, shutdown
@@ -81,19 +81,14 @@ def demo_database_job():
     from core.pca import ShapeSet
 
     try:
-        from core.synth.generate import ensure_default_database
+        from core.synth.generate import default_database_job
     except ImportError as error:
         raise OmoteError(f"the demo database generator is not available in this build ({error})") from None
-    yield Progress(0.02, "preparing the demo database")
-    result = ensure_default_database()
-    if inspect.isgenerator(result):
-        result = yield from result
-    if isinstance(result, FaceDatabase):
-        database, path = result, None
-    else:
-        path = Path(result)
-        database = FaceDatabase.load(path)
-    yield Progress(0.3, f"preparing {database.n_shapes} shapes for PCA")
+    yield Progress(0.0, "opening the demo database")
+    path = yield from scaled(default_database_job(), 0.0, 0.9)
+    yield Progress(0.9, "opening the demo database")
+    database = FaceDatabase.load(path)
+    yield Progress(0.95, f"preparing {database.n_shapes} shapes for PCA")
     shape_set = ShapeSet(database.shapes)
     yield Progress(1.0, "demo database ready")
     return database, shape_set, path
@@ -475,6 +470,7 @@ class MainWindow(QMainWindow):
 
         def done(result):
             database, shape_set = result
+            self.document.set_database_loading(None)
             self.document.set_database(database, path, shape_set)
             self.add_recent("database", path)
             self.document.status_message.emit(
@@ -482,14 +478,14 @@ class MainWindow(QMainWindow):
             if then is not None:
                 then()
 
-        self._database_job = run_job(self, lambda: load_database_job(path), done,
-                                     description=f"opening database {path.name}")
+        self._start_database_job(lambda: load_database_job(path), done, f"opening database {path.name}")
 
     def open_demo(self, then=None) -> None:
         """Open the default demo database (generated the first time, then cached); `then()` runs after it is in the
         Document."""
         def use(result):
             database, shape_set, path = result
+            self.document.set_database_loading(None)
             self.document.set_database(database, path, shape_set)
             self.document.status_message.emit(
                 f"demo database: {database.n_shapes} shapes of {len(database.subject_ids)} subjects")
@@ -512,7 +508,22 @@ class MainWindow(QMainWindow):
         except ImportError:
             pass  # the job reports it
 
-        self._database_job = run_job(self, demo_database_job, done, description="opening the demo database")
+        self._start_database_job(demo_database_job, done, "opening the demo database")
+
+    def _start_database_job(self, job_factory, done, description: str) -> None:
+        """Run a database-opening job; the Document's ``database_loading`` follows its progress (the Database
+        panel shows it) until `done` hands the database over, or the job fails or is cancelled."""
+        self.document.set_database_loading(Progress(0.0, description))
+
+        def ended(job) -> None:
+            if job is self._database_job:
+                self.document.set_database_loading(None)
+
+        job = run_job(self, job_factory, done, description=description)
+        self._database_job = job
+        job.progressed.connect(lambda report: job is self._database_job and self.document.set_database_loading(report))
+        job.failed.connect(lambda _error: ended(job))
+        job.cancelled.connect(lambda: ended(job))
 
     def set_database(self, database, path=None) -> None:
         """Use an in-memory database (the ShapeSet is prepared in a worker)."""
@@ -1006,6 +1017,8 @@ def run_app(args) -> int:
     # other panels (see MainWindow.build_remaining_panels).
     window = MainWindow(persist=screenshot is None, autosave=screenshot is None,
                         first_panel="database" if command == "demo" else None)
+    if command == "demo":  # the first paint already says what is coming (the first use prepares the database)
+        window.document.set_database_loading(Progress(0.0, "opening the demo database"))
     if size is not None:
         window.resize(*size)
     probe = os.environ.get("OMOTE_STARTUP_PROBE")
@@ -1083,7 +1096,13 @@ def _install_startup_probe(window: MainWindow, exit_when_ready: bool) -> None:
         window.close()
         QApplication.instance().quit()
 
+    def on_loading() -> None:  # the Database panel shows a database being prepared, on a painted window
+        if window._painted and window.document.database_loading is not None:
+            report("preparing")
+
     window.first_painted.connect(lambda: report("first_paint"))
+    window.first_painted.connect(on_loading)
+    window.document.database_loading_changed.connect(on_loading)
     window.panels_built.connect(lambda: report("panels"))
     if not window._deferred:
         window.first_painted.connect(lambda: report("panels"))

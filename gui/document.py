@@ -151,6 +151,7 @@ class Document(QObject):
     scan_changed = Signal(str)
     workspace_changed = Signal()
     fits_changed = Signal()
+    database_loading_changed = Signal()
 
     def __init__(self, parent: QObject | None = None) -> None:
         super().__init__(parent)
@@ -158,6 +159,9 @@ class Document(QObject):
         self.undo_stack.cleanChanged.connect(self._on_clean_changed)
         self.database: FaceDatabase | None = None
         self.database_path: Path | None = None
+        # While a database is being opened or prepared (the demo's first use generates it): the latest
+        # core.progress.Progress of that job, else None (see set_database_loading)
+        self.database_loading = None
         self.model_params = ModelParams()
         self.selected_subjects: tuple[str, ...] = ()
         self.input_subject: str | None = None
@@ -220,6 +224,12 @@ class Document(QObject):
         return self._extra_modified or not self.undo_stack.isClean()
 
     # -- loading (resets history) ------------------------------------------------------------------------------
+
+    def set_database_loading(self, report) -> None:
+        """A database is being opened: `report` is its job's latest core.progress.Progress (None when done,
+        failed or cancelled). Emits database_loading_changed."""
+        self.database_loading = report
+        self.database_loading_changed.emit()
 
     def set_database(self, database: FaceDatabase | None, path: str | Path | None = None,
                      shape_set: ShapeSet | None = None, keep_history: bool = False) -> None:

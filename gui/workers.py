@@ -133,6 +133,12 @@ class Job(QObject):
         self._done_event = threading.Event()
         self._report.connect(self._on_report)
         self._done.connect(self._on_done)
+        # Reports closer together than PROGRESS_INTERVAL are not sent; the latest of them is held, and this timer
+        # delivers it when the computation then goes quiet (the last message before a long stage is shown).
+        self._held: tuple[int, Progress] | None = None
+        self._delivered = -1  # sequence number of the last report handed to the UI
+        self._held_timer = QTimer(self, interval=int(PROGRESS_INTERVAL * 1000) + 1)
+        self._held_timer.timeout.connect(self._deliver_held)
 
     @property
     def running(self) -> bool:
@@ -144,6 +150,7 @@ class Job(QObject):
 
     def start(self) -> "Job":
         _ACTIVE.add(self)
+        self._held_timer.start()
         thread_pool().start(_Runner(self))
         return self
 
@@ -174,6 +181,7 @@ class Job(QObject):
 
     def _iterate(self, generator):
         last = 0.0
+        sequence = 0
         while True:
             if self._cancel.is_set():
                 generator.close()
@@ -182,10 +190,16 @@ class Job(QObject):
                 report = next(generator)
             except StopIteration as stop:
                 return stop.value
+            if not isinstance(report, Progress):
+                continue
+            sequence += 1
             now = time.monotonic()
-            if isinstance(report, Progress) and (now - last >= PROGRESS_INTERVAL or report.fraction >= 1.0):
+            if now - last >= PROGRESS_INTERVAL or report.fraction >= 1.0:
                 last = now
-                self._emit_report(report)
+                self._held = None
+                self._emit_report((sequence, report))
+            else:
+                self._held = (sequence, report)
 
     def _emit_report(self, report) -> None:
         try:
@@ -201,10 +215,17 @@ class Job(QObject):
 
     # -- UI thread -------------------------------------------------------------------------------------------
 
+    def _deliver_held(self) -> None:
+        held, self._held = self._held, None
+        if held is not None:
+            self._on_report(held)
+
     @Slot(object)
-    def _on_report(self, report: Progress) -> None:
-        if self.outcome is not None:
+    def _on_report(self, numbered: tuple[int, Progress]) -> None:
+        sequence, report = numbered
+        if self.outcome is not None or sequence <= self._delivered:  # a report older than one already shown
             return
+        self._delivered = sequence
         self.last_progress = report
         self.progressed.emit(report)
         if report.preview is not None:
@@ -212,6 +233,7 @@ class Job(QObject):
 
     @Slot(str, object)
     def _on_done(self, outcome: str, value) -> None:
+        self._held_timer.stop()
         self.outcome = outcome
         _ACTIVE.discard(self)
         try:

@@ -17,10 +17,12 @@ other sizes scale that mix proportionally (largest remainders, deterministic). A
 from __future__ import annotations
 
 import filecmp
+import logging
 import os
 import shutil
 import tempfile
 from collections.abc import Callable
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -28,10 +30,12 @@ import numpy as np
 
 from core.database import FaceDatabase
 from core.errors import OmoteError
-from core.progress import Job, Progress, run
+from core.progress import Job, Progress, run, scaled
 from core.synth import face
 from core.synth.generic_mesh import GenericMesh, default_generic_mesh
 from core.synth.postures import POSTURES, PostureStyle, check_posture, deform
+
+log = logging.getLogger("omote.synth")
 
 PAPER_MIX = ((("male", "asian"), 69), (("female", "asian"), 36), (("male", "white"), 45), (("female", "white"), 34),
              (("male", "black"), 2), (("female", "black"), 1))
@@ -128,13 +132,14 @@ def generate_database_job(
     postures=POSTURES,
     detail_amplitude: float = 0.6,
     generic: GenericMesh | None = None,
-    workers: int | None = None,
+    workers: int = 1,
 ) -> Job[FaceDatabase]:
     """Generator form of :func:`generate_database`: yields Progress after every subject, returns the database.
 
-    workers : processes that generate subjects side by side (default: one per core, for 32 subjects or more; 1 runs
-        here). Every subject has a random stream of its own (``[seed, k]``), so the database is the same whatever
-        the number of workers."""
+    workers : processes that generate subjects side by side (1: all in this process). Every subject has a random
+        stream of its own (``[seed, k]``), so the database is the same whatever the number of workers. Worker
+        processes are spawned, so a script that asks for them needs the ``if __name__ == "__main__":`` guard;
+        when they cannot start, the subjects are generated here."""
     if isinstance(n_subjects, bool) or not isinstance(n_subjects, (int, np.integer)) or not 1 <= n_subjects <= 5000:
         raise OmoteError(f"n_subjects must be a whole number in [1, 5000], got {n_subjects!r}")
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
@@ -197,24 +202,32 @@ def _generate_chunk(spec: _SubjectSpec, first: int, cells: list[tuple[str, str]]
     return [_generate_subject(spec, first + j, sex, group, generic) for j, (sex, group) in enumerate(cells)]
 
 
-def _subjects_in_order(spec: _SubjectSpec, cells: list[tuple[str, str]], generic: GenericMesh,
-                       workers: int | None):
+def _subjects_in_order(spec: _SubjectSpec, cells: list[tuple[str, str]], generic: GenericMesh, workers: int):
     """Yield Progress while every subject is generated (in worker processes when there are many); return the list
     of (faces, metadata) in subject order. Stopping the job (closing the generator) cancels what is queued."""
-    if workers is None:
-        workers = (os.cpu_count() or 1) if len(cells) >= 32 else 1
     workers = max(1, min(int(workers), len(cells)))
     results: list[tuple[np.ndarray, dict]] = []
-    if workers == 1:
-        for k, (sex, group) in enumerate(cells):
-            results.append(_generate_subject(spec, k, sex, group, generic))
-            yield Progress((k + 1) / len(cells), f"subject S{k:03d} ({sex}, {group})")
-        return results
+    if workers > 1:
+        try:
+            parts = yield from _subjects_in_workers(spec, cells, generic, workers)
+        except (BrokenProcessPool, OSError) as error:  # workers cannot start (an unguarded script, no semaphores)
+            log.warning("generating in this process: the worker processes failed (%s)", error)
+        else:
+            return [subject for part in parts for subject in part]
+    for k, (sex, group) in enumerate(cells):
+        results.append(_generate_subject(spec, k, sex, group, generic))
+        yield Progress((k + 1) / len(cells), f"subject S{k:03d} ({sex}, {group})")
+    return results
+
+
+def _subjects_in_workers(spec: _SubjectSpec, cells: list[tuple[str, str]], generic: GenericMesh, workers: int):
+    """:func:`_subjects_in_order` in `workers` spawned processes, a few subjects per task; returns the tasks'
+    results in subject order."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     shipped = generic is default_generic_mesh()
-    chunk = max(1, min(8, len(cells) // (4 * workers)))
+    chunk = 2  # small tasks: the first progress comes soon after the workers start
     starts = list(range(0, len(cells), chunk))
     done = [None] * len(starts)
     finished = 0
@@ -230,9 +243,7 @@ def _subjects_in_order(spec: _SubjectSpec, cells: list[tuple[str, str]], generic
             yield Progress(finished / len(cells), f"{finished} of {len(cells)} subjects")
     finally:
         pool.shutdown(wait=True, cancel_futures=True)
-    for part in done:
-        results.extend(part)
-    return results
+    return done
 
 
 def generate_database(n_subjects: int = DEFAULT_SUBJECTS, seed: int = DEFAULT_SEED,
@@ -288,14 +299,9 @@ def default_database_job() -> Job[Path]:
     elif target.is_dir() and any(target.iterdir()):
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
-    generating = generate_database_job(DEFAULT_SUBJECTS, DEFAULT_SEED)
-    while True:
-        try:
-            report = next(generating)
-        except StopIteration as stop:
-            database = stop.value
-            break
-        yield Progress(0.95 * report.fraction, f"preparing the demo database (first use): {report.message}")
+    database = yield from scaled(generate_database_job(DEFAULT_SUBJECTS, DEFAULT_SEED, workers=os.cpu_count() or 1),
+                                 0.0, 0.95,
+                                 "preparing the demo database (first use): ")
     yield Progress(0.95, "preparing the demo database (first use): saving")
     staging = Path(tempfile.mkdtemp(prefix=".default-v1-", dir=target.parent))
     try:

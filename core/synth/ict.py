@@ -40,7 +40,7 @@ from scipy.sparse.csgraph import dijkstra
 from core.database import POSTURES, FaceDatabase
 from core.errors import OmoteError
 from core.io import read_obj_polygons, read_obj_positions, triangulate_polygon_list
-from core.progress import Progress, run
+from core.progress import Progress, run, scaled
 from core.template import FeatureLine, Template
 
 FACE_VERTEX_COUNT = 9409  # vertices 0..9408 are the face region
@@ -574,14 +574,7 @@ def import_ict(
     if not 0.0 <= float(style_correlation) <= 1.0:
         raise OmoteError(f"--style-correlation must lie in [0, 1], got {style_correlation}")
     if model is None:
-        reading = read_ict_model(path)
-        while True:
-            try:
-                report = next(reading)
-            except StopIteration as stop:
-                model = stop.value
-                break
-            yield Progress(0.6 * report.fraction, report.message)
+        model = yield from scaled(read_ict_model(path), 0.0, 0.6)
     for line in model.warnings():
         yield Progress(0.6, f"warning: {line}")
     yield Progress(0.62, "building the ICT template")

@@ -22,6 +22,7 @@ from PySide6.QtWidgets import (
     QHeaderView,
     QLabel,
     QLineEdit,
+    QProgressBar,
     QRadioButton,
     QSpinBox,
     QSplitter,
@@ -75,6 +76,7 @@ class DatabasePanel(Panel):
         doc.selection_changed.connect(self._on_selection_changed)
         doc.input_changed.connect(self._update_highlights)
         doc.estimate_changed.connect(self._update_highlights)
+        doc.database_loading_changed.connect(self._on_database_loading_changed)
         self._on_database_changed()
 
     # -- construction --------------------------------------------------------------------------------------------
@@ -85,6 +87,13 @@ class DatabasePanel(Panel):
         self.summary.setWordWrap(True)
         self.summary.setObjectName("database_summary")
         layout.addWidget(self.summary)
+        # a database being opened or prepared (the demo's first use): its progress here, where the user looks
+        self.loading_bar = QProgressBar()
+        self.loading_bar.setObjectName("database_loading_bar")
+        self.loading_bar.setRange(0, 1000)
+        self.loading_bar.setTextVisible(False)
+        self.loading_bar.setVisible(False)
+        layout.addWidget(self.loading_bar)
 
         self.filter_edit = QLineEdit()
         self.filter_edit.setPlaceholderText("Filter subjects (id, sex, group, age)…")
@@ -225,6 +234,16 @@ class DatabasePanel(Panel):
 
     # -- Document -> widgets ------------------------------------------------------------------------------------
 
+    def _on_database_loading_changed(self) -> None:
+        report = self.document.database_loading
+        self.loading_bar.setVisible(report is not None)
+        if report is not None:
+            self.loading_bar.setValue(int(round(1000 * min(max(report.fraction, 0.0), 1.0))))
+            message = report.message[:1].upper() + report.message[1:] if report.message else "Opening a database"
+            self.summary.setText(f"{message}…")
+        elif self.document.database is None:
+            self.summary.setText("No database open. File > Open Database…, or File > Open Demo Database.")
+
     def _on_database_changed(self) -> None:
         database = self.document.database
         self.table.selectionModel().blockSignals(True)
@@ -235,7 +254,7 @@ class DatabasePanel(Panel):
         self.scatter.set_highlights(None)
         self._update_variance(None)
         if database is None:
-            self.summary.setText("No database open. File > Open Database…, or File > Open Demo Database.")
+            self._on_database_loading_changed()
             self.table.selectionModel().blockSignals(False)
             self.mesh_view.clear("click a point to see that face")
             self._fill_shapes_combo()

@@ -77,7 +77,7 @@ from core.errors import OmoteError
 from core.fit_quality import EXCLUSION_REASONS, MEASURED, face_triangles, flipped_faces, scan_distances
 from core.fitting import UNIT_TO_MM, FitOptions, FitResult, fit_job
 from core.mesh import Mesh, vertex_normals
-from core.progress import Progress
+from core.progress import Progress, scaled
 from core.template import load_template
 from gui.panels import Panel, register_panel
 from gui.views.mesh_view import FACE_COLOUR, MeshView, _faces_for_vtk
@@ -211,17 +211,6 @@ class PriorRequest:
     prior: object | None = None
 
 
-def _progress_between(job, start: float, stop: float):
-    """Run a sub-generator, mapping its progress fractions into [start, stop] (previews kept)."""
-    try:
-        report = next(job)
-        while True:
-            yield Progress(start + (stop - start) * report.fraction, report.message, report.preview)
-            report = next(job)
-    except StopIteration as finished:
-        return finished.value
-
-
 def resolve_prior_job(request: PriorRequest, template):
     """Worker job: the ShapePrior `request` means, or None (building one from a database takes seconds)."""
     from core.assist import resolve_shape_prior_job
@@ -260,7 +249,7 @@ def fit_review_job(scan: Mesh, template, landmarks: dict, lines: dict, options: 
 
     prior = yield from prior_stage()
     start = 0.25 if building else 0.0
-    result = yield from _progress_between(fit_job(scan, template, landmarks, lines, options, prior), start, 0.97)
+    result = yield from scaled(fit_job(scan, template, landmarks, lines, options, prior), start, 0.97)
     yield Progress(0.98, "measuring residuals")
     residual, excluded = scan_residuals(scan, result)
     shown = display_of(scan).vertex_values(residual)  # the heat map is drawn on the scan's display mesh

@@ -87,6 +87,28 @@ def test_database_is_deterministic_by_seed():
         assert info["sex"] in face.SEXES and info["group"] in face.GROUPS and 18 <= info["age"] <= 60
 
 
+def test_worker_processes_give_the_same_database_and_stop_when_the_job_is_closed():
+    serial = generate.generate_database(4, seed=7)
+    job = generate.generate_database_job(4, seed=7, workers=2)
+    reports = []
+    try:
+        while True:
+            reports.append(next(job))
+    except StopIteration as stop:
+        parallel = stop.value
+    assert np.array_equal(serial.shapes, parallel.shapes)
+    assert serial.metadata == parallel.metadata and serial.subject_ids == parallel.subject_ids
+    assert [r.fraction for r in reports][-1] == 1.0 and "of 4 subjects" in reports[-1].message
+    # a cancelled job (the GUI closes the generator) ends its worker processes and returns
+    job = generate.generate_database_job(6, seed=7, workers=2)
+    while "of 6 subjects" not in next(job).message:
+        pass
+    job.close()
+    import multiprocessing
+
+    assert not multiprocessing.active_children()
+
+
 def test_postures_are_plausible(generic):
     database = generate.generate_database(4, seed=2)
     template = generic.template

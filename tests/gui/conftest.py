@@ -7,6 +7,8 @@ skipped with the reason below rather than failing or silently switching to the o
 from __future__ import annotations
 
 import os
+import sys
+import types
 
 import numpy as np
 import pytest
@@ -70,6 +72,20 @@ def make_database(n_subjects: int = 14, seed: int = 0, template: Template | None
             postures.append(posture)
     return FaceDatabase(template, np.array(shapes, dtype=np.float32), subjects, postures, metadata,
                         {"source": "tests/gui/conftest.py", "seed": seed})
+
+
+def use_fake_demo_generator(monkeypatch, database_folder, job=None) -> None:
+    """Stand in for core.synth.generate: its default_database_job returns `database_folder` (the real generator
+    is slow the first time and is tested with core); `job`, a generator function, replaces that job."""
+    from core.progress import Progress
+
+    def default_database_job():
+        yield Progress(0.0, "checking the demo database")
+        return database_folder
+
+    module = types.ModuleType("core.synth.generate")
+    module.default_database_job = job or default_database_job
+    monkeypatch.setitem(sys.modules, "core.synth.generate", module)
 
 
 @pytest.fixture(scope="session")

@@ -5,10 +5,8 @@ from __future__ import annotations
 
 import argparse
 import logging
-import sys
 import threading
 import time
-import types
 
 import numpy as np
 import pytest
@@ -20,7 +18,7 @@ from gui.commands import SetModelParams, SetSelection
 from gui.document import ModelParams
 from gui.panels import WORKFLOW
 from gui.workers import active_jobs, run_job
-from tests.gui.conftest import wait_idle
+from tests.gui.conftest import use_fake_demo_generator, wait_idle
 
 
 def _image_array(path) -> np.ndarray:
@@ -33,11 +31,7 @@ def _image_array(path) -> np.ndarray:
 
 @pytest.fixture
 def fake_demo_generator(monkeypatch, database_folder):
-    """core.synth.generate.ensure_default_database, pointed at the small test database (the real generator is
-    slow the first time and is tested with core)."""
-    module = types.ModuleType("core.synth.generate")
-    module.ensure_default_database = lambda: database_folder
-    monkeypatch.setitem(sys.modules, "core.synth.generate", module)
+    use_fake_demo_generator(monkeypatch, database_folder)
     return database_folder
 
 
@@ -56,6 +50,62 @@ def test_demo_opens_and_its_screenshot_is_not_blank(qtbot, tmp_path, fake_demo_g
     assert skin.sum() > 5000
     # the scatter shows coloured points on its dark background
     assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 500
+
+
+def test_demo_shows_its_first_use_preparation_from_the_first_paint(qtbot, tmp_path, monkeypatch, capsys,
+                                                                   database_folder):
+    """The first `omote demo` generates the database: the Database panel says so, with the generator's progress, from
+    the first paint on (not "No database open"), and the status bar's job can cancel it."""
+    from PySide6.QtCore import QTimer
+    from PySide6.QtWidgets import QApplication
+
+    from gui.app import run_app
+
+    go_on = threading.Event()
+    seen = {}
+
+    def slow_first_use():
+        yield Progress(0.0, "checking the demo database")
+        yield Progress(0.4, "preparing the demo database (first use): 75 of 187 subjects")
+        go_on.wait(60)
+        return database_folder
+
+    use_fake_demo_generator(monkeypatch, database_folder, slow_first_use)
+    monkeypatch.setenv("OMOTE_STARTUP_PROBE", "1")
+
+    def look() -> None:
+        windows = [w for w in QApplication.topLevelWidgets() if w.objectName() == "omote_main_window"]
+        if windows and not go_on.is_set():
+            panel = windows[0].panels["database"]
+            if "75 of 187" in panel.summary.text():
+                seen["summary"] = panel.summary.text()
+                seen["bar"] = (panel.loading_bar.isVisible(), panel.loading_bar.value())
+                go_on.set()
+                return
+        QTimer.singleShot(20, look)
+
+    QTimer.singleShot(0, look)
+    code = run_app(argparse.Namespace(command="demo", screenshot=tmp_path / "demo.png", size="1200x800"))
+    assert code == 0
+    assert seen["summary"] == "Preparing the demo database (first use): 75 of 187 subjects…"
+    assert seen["bar"] == (True, 360)  # 0.4 of the preparation, which is 0.9 of opening the demo
+    events = {}
+    for line in capsys.readouterr().out.splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[0] == "omote-startup":
+            events[parts[1]] = float(parts[2])
+    # the first painted window already showed the preparation (the probe reports it in the same turn)
+    assert events["preparing"] - events["first_paint"] < 0.5
+
+
+def test_a_failed_database_opening_clears_the_preparation(qtbot, main_window, tmp_path):
+    panel = main_window.panels["database"]
+    main_window.open_database(tmp_path / "no-such-database")
+    assert panel.loading_bar.isVisible() and "Opening database no-such-database" in panel.summary.text()
+    qtbot.waitUntil(lambda: not main_window.is_busy(), timeout=30_000)
+    assert main_window.document.database_loading is None
+    assert not panel.loading_bar.isVisible()
+    assert panel.summary.text().startswith("No database open")
 
 
 def test_panels_are_docked_in_workflow_order_and_menus_lead_somewhere(main_window):

@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 import sys
 import time
-import types
 from collections import Counter
 
 import numpy as np
@@ -22,6 +21,7 @@ from PySide6.QtWidgets import (QAbstractSlider, QAbstractSpinBox, QCheckBox, QCo
                                QDoubleSpinBox, QFileDialog, QMessageBox, QRadioButton, QScrollBar, QSpinBox)
 
 from gui.workers import active_jobs
+from tests.gui.conftest import use_fake_demo_generator
 
 ACTIONS = int(os.environ.get("OMOTE_MONKEY_ACTIONS", "500"))
 SEED = int(os.environ.get("OMOTE_MONKEY_SEED", "0"))
@@ -43,9 +43,7 @@ def no_modal_dialogs(monkeypatch, database_folder):
     from PySide6.QtWidgets import QApplication
 
     monkeypatch.setattr(QApplication, "aboutQt", staticmethod(lambda *a, **k: None))
-    module = types.ModuleType("core.synth.generate")
-    module.ensure_default_database = lambda: database_folder
-    monkeypatch.setitem(sys.modules, "core.synth.generate", module)
+    use_fake_demo_generator(monkeypatch, database_folder)
 
 
 def _menu_actions(window):
