@@ -10,16 +10,20 @@ On disk a database is a folder::
 
 Shapes are float32 millimetres. ``FaceDatabase.load`` memory-maps ``shapes.npy``, so opening 1683 shapes of 10k
 vertices costs a JSON parse and a header read.
+
+Hostile folders and manifests: subject ids become file names (``db export``), so they are checked against a safe
+character set (:func:`check_name`) wherever a database is made, opened or imported; ``shapes.npy`` must be a regular
+file whose header declares exactly the float32 array its size holds; a database or export folder is written beside its
+target and swapped into place (:func:`core.safefile.atomic_folder`), so a killed run leaves the old folder or nothing.
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
-import os
-import shutil
-import tempfile
+import re
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import DatabaseError, OmoteError
+from core.jsonfile import parse_json, read_json
+from core.safefile import atomic_folder, check_regular_file, read_text, resolve_inside
 from core.template import Template
 
 DATABASE_FORMAT = "omote-database"
@@ -45,12 +51,38 @@ POSTURE_LABELS = {
     "closed_smile": "closed-mouth smile",
 }
 METADATA_FIELDS = ("sex", "group", "age", "notes")
+MANIFEST_COLUMNS = ("subject", "posture", "file")
+
+SAFE_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+"""The characters of a subject id (and of any name that becomes part of a file name)."""
+NAME_LIMIT = 128
 
 
 def check_posture(name: str) -> str:
     if name not in POSTURES:
         raise DatabaseError(f"unknown posture {name!r}; postures are {', '.join(POSTURES)}")
     return name
+
+
+def check_name(name, what: str = "subject id", error: type[Exception] = DatabaseError) -> str:
+    """`name` if it is safe as part of a file name: letters, digits, ``.``, ``_`` and ``-``, starting with a letter or
+    digit, no ``..``, at most :data:`NAME_LIMIT` characters; `error` otherwise."""
+    if not isinstance(name, str) or len(name) > NAME_LIMIT or not SAFE_NAME.fullmatch(name) or ".." in name:
+        shown = repr(name) if not isinstance(name, str) or len(name) <= 60 else repr(name[:60] + "...")
+        raise error(f"{what} {shown} is not allowed: use letters, digits, '.', '_' and '-', starting with a letter "
+                    f"or digit, without '..', at most {NAME_LIMIT} characters")
+    return name
+
+
+def group_label(meta: dict) -> str:
+    """The group a subject is listed under (``<group>/<sex>``, ``?`` for a missing value): the one definition used
+    by :meth:`FaceDatabase.summary` (``db info``) and matched by :meth:`FaceDatabase.select` (``db model --group``)."""
+    return f"{meta.get('group', '?')}/{meta.get('sex', '?')}"
+
+
+def in_group(meta: dict, group: str) -> bool:
+    """Whether a subject's metadata is in `group`: its listed label (:func:`group_label`) or its ``group`` value."""
+    return group == group_label(meta) or group == meta.get("group")
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,11 +123,17 @@ class FaceDatabase:
             )
         for posture in postures:
             check_posture(posture)
+        for subject in dict.fromkeys(subjects):
+            check_name(subject)
         seen: set[tuple[str, str]] = set()
         for subject, posture in zip(subjects, postures):
             if (subject, posture) in seen:
                 raise DatabaseError(f"subject {subject!r} has posture {posture!r} twice")
             seen.add((subject, posture))
+        for subject, meta in self.metadata.items():
+            if not isinstance(meta, dict):
+                raise DatabaseError(f"the metadata of subject {subject!r} must be a mapping, not "
+                                    f"{type(meta).__name__}")
         metadata = {s: dict(self.metadata.get(s, {})) for s in dict.fromkeys(subjects)}
         unknown = set(self.metadata) - set(metadata)
         if unknown:
@@ -157,7 +195,11 @@ class FaceDatabase:
         exclude_subjects: Iterable[str] = (),
         group: str | None = None,
     ) -> np.ndarray:
-        """Indices of the shapes matching every given condition (all shapes when none is given)."""
+        """Indices of the shapes matching every given condition (all shapes when none is given).
+
+        group : a label as :meth:`summary` lists it (``asian/male``) or a ``group`` value (``asian``), see
+            :func:`in_group`.
+        """
         keep = np.ones(self.n_shapes, dtype=bool)
         if subjects is not None:
             wanted = set(subjects)
@@ -169,7 +211,8 @@ class FaceDatabase:
         if excluded:
             keep &= np.array([s not in excluded for s in self.subjects])
         if group is not None:
-            keep &= np.array([self.metadata[s].get("group") == group for s in self.subjects])
+            members = {s for s, meta in self.metadata.items() if in_group(meta, group)}
+            keep &= np.array([s in members for s in self.subjects], dtype=bool)
         return np.flatnonzero(keep)
 
     def subset(self, indices: Sequence[int] | np.ndarray) -> "FaceDatabase":
@@ -190,7 +233,7 @@ class FaceDatabase:
         counts = {p: int(sum(1 for q in self.postures if q == p)) for p in self.posture_names}
         groups: dict[str, int] = {}
         for meta in self.metadata.values():
-            key = f"{meta.get('group', '?')}/{meta.get('sex', '?')}"
+            key = group_label(meta)
             groups[key] = groups.get(key, 0) + 1
         low = np.asarray(self.shapes.min(axis=(0, 1)), dtype=float)
         high = np.asarray(self.shapes.max(axis=(0, 1)), dtype=float)
@@ -210,13 +253,12 @@ class FaceDatabase:
     # -- persistence -----------------------------------------------------------------------------------------------
 
     def save(self, folder: str | Path) -> Path:
-        """Write the database folder atomically: into a sibling temporary folder, then renamed into place."""
+        """Write the database folder atomically (:func:`core.safefile.atomic_folder`): into a staging folder beside
+        it, then swapped into place, so an existing database is replaced with no moment where nothing is at the path
+        and a killed save leaves the old one; staging left by killed saves is removed."""
         folder = Path(folder)
-        if folder.exists() and not (folder / "database.json").is_file() and any(folder.iterdir()):
-            raise DatabaseError(f"{folder} exists and is not an Omote database; refusing to overwrite it")
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-        try:
+        _refuse_foreign_folder(folder, "database.json", "an Omote database")
+        with atomic_folder(folder) as staging:
             np.save(staging / "shapes.npy", np.ascontiguousarray(self.shapes, dtype=np.float32))
             self.template.save(staging / "template")
             spec = {
@@ -231,16 +273,6 @@ class FaceDatabase:
                 "provenance": self.provenance,
             }
             (staging / "database.json").write_text(json.dumps(spec, indent=1, default=_json_default))
-            if folder.exists():
-                retired = Path(tempfile.mkdtemp(prefix=f".{folder.name}.old.", dir=folder.parent))
-                os.replace(folder, retired / folder.name)
-                os.replace(staging, folder)
-                shutil.rmtree(retired, ignore_errors=True)
-            else:
-                os.replace(staging, folder)
-        except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)
-            raise
         return folder
 
     @classmethod
@@ -248,12 +280,9 @@ class FaceDatabase:
         """Open a database folder; `shapes` is memory-mapped read-only unless ``mmap=False``."""
         folder = Path(folder)
         spec_path = folder / "database.json"
-        if not spec_path.is_file():
+        if not spec_path.exists():
             raise DatabaseError(f"{folder}: not an Omote database (no database.json)")
-        try:
-            spec = json.loads(spec_path.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-            raise DatabaseError(f"{spec_path}: unreadable ({error})") from None
+        spec = read_json(spec_path, "database file", DatabaseError)
         if not isinstance(spec, dict) or spec.get("format") != DATABASE_FORMAT:
             raise DatabaseError(f"{spec_path}: not an Omote database (format must be {DATABASE_FORMAT!r})")
         if spec.get("version") != DATABASE_VERSION:
@@ -265,25 +294,59 @@ class FaceDatabase:
             entries = spec["shapes"]
             subjects = [str(e["subject"]) for e in entries]
             postures = [str(e["posture"]) for e in entries]
-            metadata = {str(k): dict(v) for k, v in spec.get("subjects", {}).items()}
+            metadata = spec.get("subjects", {})
+            if not isinstance(metadata, dict):
+                raise TypeError(f"subjects must be a mapping, not {type(metadata).__name__}")
         except (KeyError, TypeError, ValueError, AttributeError) as error:
             raise DatabaseError(f"{spec_path}: malformed shape list ({error})") from None
-        try:
-            shapes = np.load(folder / "shapes.npy", mmap_mode="r" if mmap else None, allow_pickle=False)
-        except (OSError, ValueError, EOFError) as error:
-            raise DatabaseError(f"{folder / 'shapes.npy'}: unreadable ({error})") from None
-        if shapes.ndim != 3 or shapes.shape[0] != len(entries) or shapes.shape[2] != 3:
-            raise DatabaseError(
-                f"{folder / 'shapes.npy'}: shape {shapes.shape} does not match the {len(entries)} shapes listed "
-                "in database.json"
-            )
-        if shapes.dtype != np.float32:
-            raise DatabaseError(f"{folder / 'shapes.npy'}: dtype {shapes.dtype}, expected float32")
+        for subject in dict.fromkeys(subjects):
+            check_name(subject, f"{spec_path}: subject id")
         try:
             template = Template.load(folder / "template")
         except OmoteError as error:
             raise DatabaseError(f"{folder}: its template is unusable: {error}") from None
+        shapes = _open_shapes(folder / "shapes.npy", (len(entries), template.n_vertices, 3), mmap)
         return cls(template, shapes, subjects, postures, metadata, spec.get("provenance", {}))
+
+
+def _refuse_foreign_folder(folder: Path, marker: str, what: str) -> None:
+    """Refuse to replace `folder` as a whole unless it is missing, empty, or `what` (holds `marker`)."""
+    if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
+        raise DatabaseError(f"{folder} exists and is not a folder; refusing to replace it")
+    if folder.exists() and not (folder / marker).is_file() and any(folder.iterdir()):
+        raise DatabaseError(f"{folder} exists and is not {what}; refusing to replace it")
+
+
+def _open_shapes(path: Path, expected: tuple[int, int, int], mmap: bool) -> np.ndarray:
+    """The (M, N, 3) float32 array of ``shapes.npy``: a regular file whose header declares `expected` and whose size
+    holds exactly that many values, checked before anything is loaded or mapped (a FIFO, a device or a header
+    declaring 1e13 values is refused at once)."""
+    size = check_regular_file(path, "shapes file", None, DatabaseError)
+    try:
+        with open(path, "rb") as stream:
+            version = np.lib.format.read_magic(stream)
+            if version == (1, 0):
+                shape, fortran_order, dtype = np.lib.format.read_array_header_1_0(stream)
+            elif version in ((2, 0), (3, 0)):
+                shape, fortran_order, dtype = np.lib.format.read_array_header_2_0(stream)
+            else:
+                raise ValueError(f"unsupported .npy version {version}")
+            offset = stream.tell()
+    except (OSError, ValueError, EOFError, SyntaxError) as error:
+        raise DatabaseError(f"{path}: unreadable ({error})") from None
+    if dtype != np.dtype("<f4") or fortran_order:
+        raise DatabaseError(f"{path}: dtype {dtype}{' (Fortran order)' if fortran_order else ''}, expected "
+                            "little-endian float32 in C order")
+    if tuple(shape) != expected:
+        raise DatabaseError(f"{path}: shape {tuple(shape)} does not match the {expected[0]} shapes of "
+                            f"{expected[1]} vertices listed in database.json")
+    needed = offset + math.prod(expected) * 4
+    if size != needed:
+        raise DatabaseError(f"{path}: {size:,} bytes, but its header declares {needed:,} (truncated or padded)")
+    try:
+        return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as error:
+        raise DatabaseError(f"{path}: unreadable ({error})") from None
 
 
 def _json_default(value):
@@ -316,19 +379,32 @@ def align_subjects(database: FaceDatabase, reference: np.ndarray | None = None) 
     vertices) over the template's ``rigid`` region (all vertices when the template defines none) is computed once and
     applied to all of that subject's postures.
     """
-    template = database.template
-    region = template.regions.get("rigid", np.arange(template.n_vertices))
-    reference = template.vertices if reference is None else np.asarray(reference, dtype=np.float64)
-    shapes = np.array(database.shapes, dtype=np.float64)
-    for subject in database.subject_ids:
-        rows = database.select(subjects=[subject])
-        neutral = database.index(subject, "neutral")
-        rotation, translation = rigid_transform(shapes[neutral][region], reference[region])
-        shapes[rows] = shapes[rows] @ rotation.T + translation
+    shapes = np.array(database.shapes, dtype=np.float32)  # the one copy; aligned in place, a shape at a time
+    _align_in_place(shapes, database.subjects, database.postures, database.template, reference)
     return FaceDatabase(
-        template, shapes.astype(np.float32), database.subjects, database.postures, database.metadata,
+        database.template, shapes, database.subjects, database.postures, database.metadata,
         {**database.provenance, "aligned": "rigid"},
     )
+
+
+def _align_in_place(shapes: np.ndarray, subjects: Sequence[str], postures: Sequence[str], template: Template,
+                    reference: np.ndarray | None = None) -> None:
+    """:func:`align_subjects` on a (M, N, 3) float32 array, in place; only one shape is float64 at a time."""
+    region = template.regions.get("rigid", np.arange(template.n_vertices))
+    reference = template.vertices if reference is None else np.asarray(reference, dtype=np.float64)
+    rows_of: dict[str, list[int]] = {}
+    neutral_of: dict[str, int] = {}
+    for row, (subject, posture) in enumerate(zip(subjects, postures)):
+        rows_of.setdefault(subject, []).append(row)
+        if posture == "neutral":
+            neutral_of[subject] = row
+    for subject, rows in rows_of.items():
+        if subject not in neutral_of:
+            raise DatabaseError(f"subject {subject!r} has no 'neutral' shape")
+        neutral = np.asarray(shapes[neutral_of[subject]], dtype=np.float64)
+        rotation, translation = rigid_transform(neutral[region], reference[region])
+        for row in rows:
+            shapes[row] = np.asarray(shapes[row], dtype=np.float64) @ rotation.T + translation
 
 
 def add_subject(database: FaceDatabase, subject: str, shapes_by_posture: dict[str, np.ndarray],
@@ -398,40 +474,93 @@ class ManifestRow:
 def read_manifest(path: str | Path) -> list[ManifestRow]:
     """Parse a CSV manifest with columns ``subject,posture,file`` plus any metadata columns.
 
-    `file` is relative to the manifest's folder. Row numbers are file line numbers (the header is line 1).
+    `file` is relative to the manifest's folder. Row numbers are file line numbers (the header is line 1; a row
+    whose quoted cell holds a newline is numbered by its first line). Metadata cells are decoded as
+    :func:`export_database` encodes them (:func:`_decode_cell`). A FIFO, a device, a file over
+    :data:`core.safefile.TEXT_FILE_LIMIT`, a repeated column or an oversized cell is refused with one line.
     """
     path = Path(path)
+    text = read_text(path, "manifest", error=DatabaseError)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    number = 1
     try:
-        text = path.read_text(encoding="utf-8-sig")
-    except FileNotFoundError:
-        raise DatabaseError(f"{path}: no such manifest") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise DatabaseError(f"{path}: unreadable manifest ({error})") from None
-    reader = csv.DictReader(text.splitlines())
-    columns = [c.strip() for c in (reader.fieldnames or [])]
-    missing = [c for c in ("subject", "posture", "file") if c not in columns]
-    if missing:
-        raise DatabaseError(f"{path}: the manifest needs columns subject, posture, file; missing {', '.join(missing)}")
-    rows = []
-    for number, record in enumerate(reader, start=2):
-        record = {(k or "").strip(): (v or "").strip() if isinstance(v, str) else v for k, v in record.items()}
-        if not any(record.values()):
-            continue
-        if not all(isinstance(record.get(c), str) and record[c] for c in ("subject", "posture", "file")):
-            raise DatabaseError(f"{path}:{number}: the row needs a subject, a posture and a file")
-        meta = {k: _metadata_value(k, v) for k, v in record.items() if k not in ("subject", "posture", "file") and k}
-        rows.append(ManifestRow(number, record["subject"], record["posture"], path.parent / record["file"], meta))
+        header = [_unescape(cell.strip()) for cell in next(reader, [])]
+        repeated = sorted({c for c in header if c and header.count(c) > 1})
+        if repeated:
+            raise DatabaseError(f"{path}:1: the manifest names column(s) {', '.join(map(repr, repeated))} more than "
+                                "once")
+        missing = [c for c in MANIFEST_COLUMNS if c not in header]
+        if missing:
+            raise DatabaseError(f"{path}: the manifest needs columns subject, posture, file; missing "
+                                f"{', '.join(missing)}")
+        rows = []
+        number = reader.line_num + 1
+        for cells in reader:
+            cells = [cell.strip() for cell in cells]
+            extra = [cell for cell in cells[len(header):] if cell]
+            if extra:
+                raise DatabaseError(f"{path}:{number}: the row has {len(cells)} cells but the header names "
+                                    f"{len(header)} columns")
+            record = {name: cell for name, cell in zip(header, cells) if name}
+            line, number = number, reader.line_num + 1
+            if not any(record.values()):
+                continue
+            if not all(record.get(c) for c in MANIFEST_COLUMNS):
+                raise DatabaseError(f"{path}:{line}: the row needs a subject, a posture and a file")
+            meta = {k: _decode_cell(k, v) for k, v in record.items() if k not in MANIFEST_COLUMNS}
+            rows.append(ManifestRow(line, record["subject"], record["posture"], path.parent / record["file"], meta))
+    except csv.Error as error:
+        raise DatabaseError(f"{path}:{number}: not a readable manifest ({error})") from None
     if not rows:
         raise DatabaseError(f"{path}: the manifest lists no shapes")
     return rows
+
+
+_ESCAPE = "'"
+_ESCAPED_STARTS = ("=", "+", "-", "@", "\t", "\r", _ESCAPE, "{", "[")
+"""A text cell starting with one of these is written with a leading ``'``: formula characters (``=``, ``+``, ``-``,
+``@``, tab, carriage return) so that a spreadsheet shows it as text, ``{`` and ``[`` so that it is not read back as a
+JSON-encoded value, and ``'`` itself so that the escape round-trips."""
+
+
+def _encode_cell(value) -> str:
+    """A metadata value as a manifest cell: text escaped (:data:`_ESCAPED_STARTS`), mappings and lists as JSON,
+    numbers as written, nothing for None and NaN. :func:`_decode_cell` reverses it."""
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return ""
+    if isinstance(value, str):
+        return _ESCAPE + value if value.startswith(_ESCAPED_STARTS) else value
+    if isinstance(value, (dict, list, tuple)):
+        return json.dumps(value, default=_json_default, separators=(",", ":"))
+    return str(value)
+
+
+def _unescape(text: str) -> str:
+    return text[1:] if text.startswith(_ESCAPE) else text
+
+
+def _decode_cell(key: str, text: str):
+    """A manifest cell back as a metadata value (:func:`_encode_cell`): ``'`` + text is that text; a JSON object
+    or array is decoded (kept as text when it is not valid JSON); ``age`` is a number when it reads as one."""
+    if text.startswith(_ESCAPE):
+        return _unescape(text)
+    if text.startswith(("{", "[")):
+        try:
+            value = parse_json(text, "", "metadata cell", DatabaseError)
+        except DatabaseError:
+            return text
+        return value if isinstance(value, (dict, list)) else text
+    return _metadata_value(key, text)
 
 
 def _metadata_value(key: str, value):
     if key == "age" and value not in ("", None):
         try:
             age = float(value)
+            if not math.isfinite(age):
+                return value
             return int(age) if age.is_integer() else age
-        except ValueError:
+        except (ValueError, OverflowError):
             return value
     return value
 
@@ -444,7 +573,11 @@ def import_manifest(
     """Build a database from a manifest; a generator yielding Progress, returning a FaceDatabase.
 
     Every mesh must have the same vertex count and triangles; the first row's mesh is the topology (or `template`'s
-    when given, else the ``template/`` folder beside the manifest when there is one). Every bad row is collected and reported together in one DatabaseError, and nothing is returned.
+    when given, else the ``template/`` folder beside the manifest when there is one). Every bad row is collected and
+    reported together in one DatabaseError, and nothing is returned.
+
+    The shapes are streamed into one preallocated (M, N, 3) float32 array, a mesh at a time, and aligned there in
+    place: memory is about the size of the result, however many rows name the same mesh.
     """
     from core.io import read_mesh
     from core.progress import Progress
@@ -457,38 +590,46 @@ def import_manifest(
         template = Template.load(beside)
     problems: list[str] = []
     seen: dict[tuple[str, str], int] = {}
-    shapes: list[np.ndarray | None] = []
+    shapes: np.ndarray | None = None
     faces = None if template is None else template.faces
     n_vertices = None if template is None else template.n_vertices
     first_vertices = None
+    last_read: tuple[tuple, object] | None = None  # rows naming the same unchanged file read it once
     for k, row in enumerate(rows):
         yield Progress(0.9 * k / len(rows), f"reading {row.file.name}")
-        shape = None
-        if not row.subject:
-            problems.append(f"row {row.line}: empty subject")
+        try:
+            check_name(row.subject, "subject id")
+        except DatabaseError as error:
+            problems.append(f"row {row.line}: {error}")
         if row.posture not in POSTURES:
             problems.append(f"row {row.line}: unknown posture {row.posture!r} (postures are {', '.join(POSTURES)})")
         key = (row.subject, row.posture)
         if key in seen:
             problems.append(f"row {row.line}: duplicate subject+posture {row.subject}/{row.posture} (first on row {seen[key]})")
         seen.setdefault(key, row.line)
-        if not row.file.is_file():
+        if not row.file.exists():
             problems.append(f"row {row.line}: missing file {row.file}")
+            continue
+        try:
+            check_regular_file(row.file, "mesh file", None, DatabaseError)
+            info = row.file.stat()
+            identity = (str(row.file.resolve()), info.st_mtime_ns, info.st_size)
+            if last_read is None or last_read[0] != identity:
+                last_read = (identity, read_mesh(row.file, weld=False))  # the template's vertex ids, seams or not
+            mesh = last_read[1]
+        except OmoteError as error:
+            problems.append(f"row {row.line}: {error}")
+            continue
+        if faces is None:
+            faces, n_vertices, first_vertices = mesh.faces, mesh.n_vertices, mesh.vertices
+        if mesh.n_vertices != n_vertices:
+            problems.append(f"row {row.line}: {row.file.name} has {mesh.n_vertices} vertices, expected {n_vertices}")
+        elif not np.array_equal(mesh.faces, faces):
+            problems.append(f"row {row.line}: {row.file.name} has different triangles from the topology")
         else:
-            try:
-                mesh = read_mesh(row.file, weld=False)  # the template's vertex ids, seams or not
-            except OmoteError as error:
-                problems.append(f"row {row.line}: {error}")
-            else:
-                if faces is None:
-                    faces, n_vertices, first_vertices = mesh.faces, mesh.n_vertices, mesh.vertices
-                if mesh.n_vertices != n_vertices:
-                    problems.append(f"row {row.line}: {row.file.name} has {mesh.n_vertices} vertices, expected {n_vertices}")
-                elif not np.array_equal(mesh.faces, faces):
-                    problems.append(f"row {row.line}: {row.file.name} has different triangles from the topology")
-                else:
-                    shape = mesh.vertices
-        shapes.append(shape)
+            if shapes is None:
+                shapes = np.zeros((len(rows), n_vertices, 3), dtype=np.float32)
+            shapes[k] = mesh.vertices
     subjects = {row.subject for row in rows}
     for subject in sorted(subjects):
         if (subject, "neutral") not in seen:
@@ -508,17 +649,14 @@ def import_manifest(
     if template is None:
         template = Template(name=f"{Path(manifest).stem}-topology", vertices=first_vertices, faces=faces,
                             description=f"topology of the first mesh in {Path(manifest).name}")
-    database = FaceDatabase(
-        template,
-        np.stack(shapes).astype(np.float32),
-        [row.subject for row in rows],
-        [row.posture for row in rows],
-        metadata,
-        {"source": "manifest", "manifest": str(Path(manifest).name)},
-    )
+    subject_column = [row.subject for row in rows]
+    posture_column = [row.posture for row in rows]
+    provenance = {"source": "manifest", "manifest": str(Path(manifest).name)}
     if align == "rigid":
         yield Progress(0.95, "removing head pose")
-        database = align_subjects(database)
+        _align_in_place(shapes, subject_column, posture_column, template)
+        provenance["aligned"] = "rigid"
+    database = FaceDatabase(template, shapes, subject_column, posture_column, metadata, provenance)
     yield Progress(1.0, "done")
     return database
 
@@ -526,28 +664,33 @@ def import_manifest(
 def export_database(database: FaceDatabase, folder: str | Path, mesh_format: str = "ply") -> Path:
     """Write every shape as a mesh plus ``manifest.csv`` so that `import_manifest` rebuilds the database.
 
-    The template goes into ``template/`` beside the manifest; `import_manifest` picks it up from there.
+    The template goes into ``template/`` beside the manifest; `import_manifest` picks it up from there. The folder
+    is written atomically (:func:`core.safefile.atomic_folder`): a failed or killed export leaves the folder as it
+    was (or nothing), never a part that re-imports as a smaller database. An existing `folder` is replaced only
+    when it is empty or an earlier export (holds ``manifest.csv``). Every file written is checked to lie inside
+    `folder`. Metadata cells are encoded by :func:`_encode_cell` (formula characters escaped, mappings and lists as
+    JSON), so that the round trip keeps them as they were.
     """
     from core.io import write_mesh
     from core.mesh import Mesh
 
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    database.template.save(folder / "template")
+    _refuse_foreign_folder(folder, "manifest.csv", "an Omote export (no manifest.csv)")
     present = {k for meta in database.metadata.values() for k in meta}
+    clashing = sorted(present & set(MANIFEST_COLUMNS))
+    if clashing:
+        raise DatabaseError(f"metadata field(s) {', '.join(map(repr, clashing))} clash with the manifest's own "
+                            "columns; rename them before exporting")
     keys = [k for k in METADATA_FIELDS if k in present] + sorted(present - set(METADATA_FIELDS))
-    with open(folder / "manifest.csv", "w", newline="", encoding="utf-8") as stream:
-        writer = csv.writer(stream)
-        writer.writerow(["subject", "posture", "file", *keys])
-        for i, (subject, posture) in enumerate(zip(database.subjects, database.postures)):
-            name = f"{subject}_{posture}.{mesh_format}"
-            write_mesh(folder / name, Mesh(np.asarray(database.shapes[i], dtype=np.float64), database.faces))
-            meta = database.metadata[subject]
-            writer.writerow([subject, posture, name, *[_csv_value(meta.get(k)) for k in keys]])
+    with atomic_folder(folder) as staging:
+        database.template.save(staging / "template")
+        with open(staging / "manifest.csv", "w", newline="", encoding="utf-8") as stream:
+            writer = csv.writer(stream)
+            writer.writerow(["subject", "posture", "file", *(_encode_cell(k) for k in keys)])
+            for i, (subject, posture) in enumerate(zip(database.subjects, database.postures)):
+                name = f"{check_name(subject)}_{check_posture(posture)}.{mesh_format}"
+                target = resolve_inside(staging, name, "exported mesh", DatabaseError)
+                write_mesh(target, Mesh(np.asarray(database.shapes[i], dtype=np.float64), database.faces))
+                meta = database.metadata[subject]
+                writer.writerow([subject, posture, name, *[_encode_cell(meta.get(k)) for k in keys]])
     return folder
-
-
-def _csv_value(value) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return ""
-    return str(value)

@@ -10,14 +10,15 @@ Coordinate frame: millimetres, x to the subject's left, y up, z out of the face.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from core.errors import TemplateError
+from core.jsonfile import read_json, write_json_atomic
 from core.mesh import Mesh
+from core.safefile import resolve_inside
 
 TEMPLATE_FORMAT = "omote-template"
 TEMPLATE_VERSION = 1
@@ -201,28 +202,32 @@ class Template:
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         write_mesh(folder / "template.ply", self.mesh)
-        (folder / "template.json").write_text(json.dumps(self.to_json(), separators=(",", ":")))
+        write_json_atomic(folder / "template.json", self.to_json(), indent=None)
         return folder
 
     @classmethod
     def load(cls, folder: str | Path) -> "Template":
-        """Read a template folder (or its ``template.json``), validating everything."""
+        """Read a template folder (or its ``template.json``), validating everything.
+
+        The ``mesh`` named in ``template.json`` must lie inside the template's folder (an absolute path or one that
+        climbs out with ``..`` is refused, :func:`core.safefile.resolve_inside`)."""
         from core.io import read_mesh
 
         path = Path(folder)
         json_path = path if path.suffix == ".json" else path / "template.json"
         if not json_path.is_file():
             raise TemplateError(f"{path}: no template.json found")
-        try:
-            spec = json.loads(json_path.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
-            raise TemplateError(f"{json_path}: not a readable template file ({error})") from None
+        spec = read_json(json_path, "template file", TemplateError)
         if not isinstance(spec, dict) or spec.get("format") != TEMPLATE_FORMAT:
             raise TemplateError(f"{json_path}: not an Omote template (format must be {TEMPLATE_FORMAT!r})")
         if spec.get("version") != TEMPLATE_VERSION:
             raise TemplateError(f"{json_path}: template version {spec.get('version')!r} is not supported "
                                 f"(this Omote reads version {TEMPLATE_VERSION})")
-        mesh = read_mesh(json_path.parent / spec.get("mesh", "template.ply"), weld=False)  # its own vertex ids
+        mesh_name = spec.get("mesh", "template.ply")
+        if not isinstance(mesh_name, str):
+            raise TemplateError(f"{json_path}: the template mesh must be a file name, not {mesh_name!r}")
+        mesh_path = resolve_inside(json_path.parent, mesh_name, f"{json_path}: template mesh", TemplateError)
+        mesh = read_mesh(mesh_path, weld=False)  # its own vertex ids
         try:
             lines = {
                 name: FeatureLine(tuple(entry["vertices"]), bool(entry.get("closed", False)), int(entry.get("samples", 0)))

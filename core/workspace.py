@@ -19,6 +19,12 @@ autosave is newer than the saved state, ``recovery_state()`` returns that autosa
 
 A file that is not SQLite, or SQLite written by something else, or a newer schema, raises WorkspaceError with a
 message that says which.
+
+A damaged index opens as far as it is intact: a row whose JSON is corrupt (or nested too deeply) or whose file path
+leads outside the workspace folder is left out of the listings and reported by :meth:`Workspace.damaged`; a table
+that was dropped is recreated empty on open (and reported); any other SQLite failure is a WorkspaceError. Stored
+paths are resolved inside the workspace folder (:func:`core.safefile.resolve_inside`), so no row reads or removes a
+file outside it.
 """
 
 from __future__ import annotations
@@ -36,6 +42,8 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import OmoteError
+from core.jsonfile import parse_json
+from core.safefile import resolve_inside
 
 WORKSPACE_FILE = "workspace.sqlite"
 APPLICATION_ID = 0x4F4D5457  # "OMTW"
@@ -77,6 +85,10 @@ CREATE TABLE state (
 );
 CREATE TABLE sessions (id INTEGER PRIMARY KEY, pid INTEGER NOT NULL, started REAL NOT NULL, ended REAL);
 """
+
+
+_TABLES = {statement.split()[2]: statement.strip() for statement in _SCHEMA.split(";") if statement.strip()}
+"""Table name -> its CREATE TABLE statement."""
 
 
 class WorkspaceError(OmoteError):
@@ -131,6 +143,7 @@ class Workspace:
         self.previous_session_crashed = previous_session_crashed
         self._depth = 0
         self._pending_files: list[Path] = []
+        self._damaged: dict[tuple[str, int | str], str] = {}
         self._session = self._start_session()
 
     # -- opening -------------------------------------------------------------------------------------------------
@@ -197,13 +210,21 @@ class Workspace:
                                      f"({SCHEMA_VERSION}); update Omote")
             if version < 1:
                 raise WorkspaceError(f"{path}: workspace schema version {version} is not supported")
-            last = connection.execute("SELECT ended FROM sessions ORDER BY id DESC LIMIT 1").fetchone()
-            connection.execute("PRAGMA journal_mode = WAL")
+            try:
+                recreated = _recreate_missing_tables(connection)
+                last = connection.execute("SELECT ended FROM sessions ORDER BY id DESC LIMIT 1").fetchone()
+                connection.execute("PRAGMA journal_mode = WAL")
+            except sqlite3.DatabaseError as error:
+                raise WorkspaceError(f"{path}: the workspace index is damaged ({error})") from None
         except BaseException:
             connection.close()
             raise
         crashed = last is not None and last[0] is None
-        return cls(folder, connection, previous_session_crashed=crashed)
+        workspace = cls(folder, connection, previous_session_crashed=crashed)
+        for table in recreated:
+            workspace._damaged[("table", table)] = (f"{path}: table {table!r} was missing; recreated empty (what it "
+                                                    "held is lost)")
+        return workspace
 
     @classmethod
     def open_or_create(cls, folder: str | Path) -> "Workspace":
@@ -258,13 +279,15 @@ class Workspace:
         self._depth += 1
         try:
             yield self._db
-        except BaseException:
+        except BaseException as problem:
             self._depth -= 1
             if outer:
                 self._db.execute("ROLLBACK")
                 for file in self._pending_files:
                     file.unlink(missing_ok=True)
                 self._pending_files = []
+            if isinstance(problem, sqlite3.DatabaseError):
+                raise WorkspaceError(f"{self.path}: the workspace index is damaged ({problem})") from None
             raise
         else:
             self._depth -= 1
@@ -288,8 +311,48 @@ class Workspace:
     def _next_id(self, table: str) -> int:
         return int(self._db.execute(f"SELECT COALESCE(MAX(id), 0) + 1 FROM {table}").fetchone()[0])
 
-    def resolve(self, relative: str | None) -> Path | None:
-        return None if relative is None else self.folder / relative
+    def resolve(self, relative: str | None, what: str = "stored file") -> Path | None:
+        """A stored path resolved inside the workspace folder; WorkspaceError if it is absolute or leads out."""
+        if relative is None:
+            return None
+        return resolve_inside(self.folder, relative, f"{self.path}: {what}", WorkspaceError)
+
+    def _rows(self, query: str, parameters: tuple = ()) -> list[tuple]:
+        """All rows of a read; a damaged index (a dropped table or column) is a WorkspaceError."""
+        if self._db is None:
+            raise WorkspaceError(f"{self.folder}: the workspace is closed")
+        try:
+            return self._db.execute(query, parameters).fetchall()
+        except sqlite3.DatabaseError as error:
+            raise WorkspaceError(f"{self.path}: the workspace index is damaged ({error})") from None
+
+    def _json(self, text, what: str):
+        if not isinstance(text, str):
+            raise WorkspaceError(f"{self.path}: not a readable {what} (stored as {type(text).__name__}, not text)")
+        return parse_json(text, f"{self.path}: ", what, WorkspaceError)
+
+    def _intact(self, kind: str, row_id: int, build):
+        """`build()`, or None with the reason recorded in :meth:`damaged` when the row is corrupt."""
+        try:
+            record = build()
+        except WorkspaceError as error:
+            self._damaged[(kind, row_id)] = f"{kind} {row_id}: {error}"
+            return None
+        self._damaged.pop((kind, row_id), None)
+        return record
+
+    def damaged(self) -> list[str]:
+        """What could not be read, one line each: rows left out of the listings and tables recreated on open
+        (rows are found by the listings: call :meth:`scans`, :meth:`fits` ... first, or :meth:`check`)."""
+        return list(self._damaged.values())
+
+    def check(self) -> list[str]:
+        """Read every row once and return :meth:`damaged`."""
+        for scan in self.scans():
+            self.cleaned_scans(scan.id)
+        self.fits()
+        self.estimates()
+        return self.damaged()
 
     # -- scans ---------------------------------------------------------------------------------------------------
 
@@ -308,26 +371,40 @@ class Workspace:
         return scan_id
 
     def scans(self) -> list[Scan]:
-        rows = self._db.execute("SELECT id, name, subject, posture, source, mesh_file, n_vertices, n_faces, metadata "
-                                "FROM scans ORDER BY id").fetchall()
-        return [Scan(r[0], r[1], r[2], r[3], r[4], self.folder / r[5], r[6], r[7], json.loads(r[8])) for r in rows]
+        """The intact scans; a corrupt row is left out and reported by :meth:`damaged`."""
+        rows = self._rows("SELECT id, name, subject, posture, source, mesh_file, n_vertices, n_faces, metadata "
+                          "FROM scans ORDER BY id")
+        records = (self._intact("scan", r[0], lambda r=r: Scan(
+            r[0], r[1], r[2], r[3], r[4], self.resolve(r[5], "scan mesh file"), r[6], r[7],
+            self._json(r[8], "scan metadata"))) for r in rows)
+        return [record for record in records if record is not None]
 
     def scan(self, scan_id: int) -> Scan:
         for scan in self.scans():
             if scan.id == scan_id:
                 return scan
+        if ("scan", scan_id) in self._damaged:
+            raise WorkspaceError(self._damaged[("scan", scan_id)])
         raise WorkspaceError(f"no scan {scan_id} in workspace {self.name}")
 
     def remove_scan(self, scan_id: int) -> None:
-        """Remove a scan and everything derived from it (cleaned scans, annotations, fits) with their files."""
-        files = [r[0] for r in self._db.execute(
+        """Remove a scan and everything derived from it (cleaned scans, annotations, fits) with their files.
+
+        Only files inside the workspace folder are removed: a row naming a path outside it removes no file."""
+        files = [r[0] for r in self._rows(
             "SELECT mesh_file FROM scans WHERE id = ? UNION ALL SELECT mesh_file FROM cleaned_scans WHERE scan_id = ? "
             "UNION ALL SELECT mesh_file FROM fits WHERE scan_id = ?", (scan_id, scan_id, scan_id))]
         with self.transaction() as db:
             if db.execute("DELETE FROM scans WHERE id = ?", (scan_id,)).rowcount == 0:
                 raise WorkspaceError(f"no scan {scan_id} in workspace {self.name}")
+        self._damaged.pop(("scan", scan_id), None)
         for relative in files:
-            (self.folder / relative).unlink(missing_ok=True)
+            try:
+                path = self.resolve(relative)
+            except WorkspaceError:
+                continue
+            if path.is_file() or path.is_symlink():
+                path.unlink(missing_ok=True)
 
     def add_cleaned_scan(self, scan_id: int, mesh, steps: list | None = None) -> int:
         with self.transaction() as db:
@@ -340,9 +417,10 @@ class Workspace:
         return cleaned_id
 
     def cleaned_scans(self, scan_id: int) -> list[tuple[int, Path, list]]:
-        rows = self._db.execute("SELECT id, mesh_file, steps FROM cleaned_scans WHERE scan_id = ? ORDER BY id",
-                                (scan_id,)).fetchall()
-        return [(r[0], self.folder / r[1], json.loads(r[2])) for r in rows]
+        rows = self._rows("SELECT id, mesh_file, steps FROM cleaned_scans WHERE scan_id = ? ORDER BY id", (scan_id,))
+        records = (self._intact("cleaned scan", r[0], lambda r=r: (
+            r[0], self.resolve(r[1], "cleaned scan mesh file"), self._json(r[2], "cleaning steps"))) for r in rows)
+        return [record for record in records if record is not None]
 
     # -- annotations -------------------------------------------------------------------------------------------
 
@@ -355,9 +433,8 @@ class Workspace:
                        (scan_id, cleaned_id, _dump(content), time.time()))
 
     def annotation(self, scan_id: int, cleaned_id: int | None = None) -> dict | None:
-        row = self._db.execute("SELECT content FROM annotations WHERE scan_id = ? AND cleaned_id IS ?",
-                               (scan_id, cleaned_id)).fetchone()
-        return None if row is None else json.loads(row[0])
+        rows = self._rows("SELECT content FROM annotations WHERE scan_id = ? AND cleaned_id IS ?", (scan_id, cleaned_id))
+        return None if not rows else self._json(rows[0][0], f"annotation of scan {scan_id}")
 
     # -- fits and their QA verdicts ----------------------------------------------------------------------------
 
@@ -383,10 +460,12 @@ class Workspace:
 
     def fits(self, scan_id: int | None = None) -> list[Fit]:
         query = "SELECT id, scan_id, template, mesh_file, parameters, qa_verdict, qa_notes, qa_metrics FROM fits"
-        rows = self._db.execute(query + (" WHERE scan_id = ?" if scan_id is not None else "") + " ORDER BY id",
-                                (() if scan_id is None else (scan_id,))).fetchall()
-        return [Fit(r[0], r[1], r[2], self.folder / r[3], json.loads(r[4]), r[5], r[6], json.loads(r[7]))
-                for r in rows]
+        rows = self._rows(query + (" WHERE scan_id = ?" if scan_id is not None else "") + " ORDER BY id",
+                          (() if scan_id is None else (scan_id,)))
+        records = (self._intact("fit", r[0], lambda r=r: Fit(
+            r[0], r[1], r[2], self.resolve(r[3], "fit mesh file"), self._json(r[4], "fit parameters"), r[5], r[6],
+            self._json(r[7], "fit QA metrics"))) for r in rows)
+        return [record for record in records if record is not None]
 
     # -- database in use ---------------------------------------------------------------------------------------
 
@@ -398,8 +477,8 @@ class Workspace:
                            (str(Path(path)), _dump(summary or {}), time.time()))
 
     def database_path(self) -> Path | None:
-        row = self._db.execute("SELECT path FROM database_in_use").fetchone()
-        return None if row is None else Path(row[0])
+        rows = self._rows("SELECT path FROM database_in_use")
+        return None if not rows else Path(rows[0][0])
 
     # -- estimation results ------------------------------------------------------------------------------------
 
@@ -423,13 +502,16 @@ class Workspace:
         return estimate_id
 
     def estimates(self) -> list[EstimateRecord]:
-        rows = self._db.execute("SELECT id, input, parameters, summary, shapes_file, created FROM estimates "
-                                "ORDER BY id").fetchall()
-        return [EstimateRecord(r[0], r[1], json.loads(r[2]), json.loads(r[3]), self.resolve(r[4]), r[5])
-                for r in rows]
+        rows = self._rows("SELECT id, input, parameters, summary, shapes_file, created FROM estimates ORDER BY id")
+        records = (self._intact("estimate", r[0], lambda r=r: EstimateRecord(
+            r[0], r[1], self._json(r[2], "estimate parameters"), self._json(r[3], "estimate summary"),
+            self.resolve(r[4], "estimate shapes file"), r[5])) for r in rows)
+        return [record for record in records if record is not None]
 
     def estimate_shapes(self, estimate_id: int) -> dict[str, np.ndarray]:
         record = next((e for e in self.estimates() if e.id == estimate_id), None)
+        if record is None and ("estimate", estimate_id) in self._damaged:
+            raise WorkspaceError(self._damaged[("estimate", estimate_id)])
         if record is None:
             raise WorkspaceError(f"no estimate {estimate_id} in workspace {self.name}")
         if record.shapes_file is None:
@@ -461,19 +543,16 @@ class Workspace:
         return self._state("autosave")
 
     def _state(self, kind: str) -> dict | None:
-        row = self._db.execute("SELECT content FROM state WHERE kind = ?", (kind,)).fetchone()
-        if row is None:
+        rows = self._rows("SELECT content FROM state WHERE kind = ?", (kind,))
+        if not rows:
             return None
-        try:
-            return json.loads(row[0])
-        except json.JSONDecodeError as error:
-            raise WorkspaceError(f"{self.path}: the stored {kind} state is corrupt ({error})") from None
+        return self._json(rows[0][0], f"stored {kind} state")
 
     def recovery_state(self) -> dict | None:
         """The autosave to restore after a crash: only when the last session did not end and it is newer."""
         if not self.previous_session_crashed:
             return None
-        rows = dict(self._db.execute("SELECT kind, written FROM state").fetchall())
+        rows = dict(self._rows("SELECT kind, written FROM state"))
         if "autosave" not in rows or rows["autosave"] < rows.get("saved", float("-inf")):
             return None
         return self.autosaved_state()
@@ -481,6 +560,15 @@ class Workspace:
     def discard_autosave(self) -> None:
         with self.transaction() as db:
             db.execute("DELETE FROM state WHERE kind = 'autosave'")
+
+
+def _recreate_missing_tables(connection: sqlite3.Connection) -> list[str]:
+    """Create the schema's tables that are missing (dropped); their names."""
+    present = {r[0] for r in connection.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    missing = [name for name in _TABLES if name not in present]
+    for name in missing:
+        connection.execute(_TABLES[name])
+    return missing
 
 
 def _connect(path: Path, wal: bool = True) -> sqlite3.Connection:

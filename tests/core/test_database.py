@@ -82,7 +82,7 @@ def test_load_errors(tmp_path):
     with pytest.raises(DatabaseError, match="version 99"):
         FaceDatabase.load(tmp_path / "db")
     spec_path.write_text("{broken")
-    with pytest.raises(DatabaseError, match="unreadable"):
+    with pytest.raises(DatabaseError, match="not a readable database file"):
         FaceDatabase.load(tmp_path / "db")
     random_database().save(tmp_path / "db2")
     np.save(tmp_path / "db2" / "shapes.npy", np.zeros((3, 30, 3), np.float32))
