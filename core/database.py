@@ -32,7 +32,7 @@ import numpy as np
 
 from core.errors import DatabaseError, OmoteError
 from core.jsonfile import parse_json, read_json
-from core.safefile import atomic_folder, check_regular_file, read_text, resolve_inside
+from core.safefile import TEXT_FILE_LIMIT, atomic_folder, check_regular_file, read_text, resolve_inside
 from core.template import Template
 
 DATABASE_FORMAT = "omote-database"
@@ -480,7 +480,8 @@ def read_manifest(path: str | Path) -> list[ManifestRow]:
     :data:`core.safefile.TEXT_FILE_LIMIT`, a repeated column or an oversized cell is refused with one line.
     """
     path = Path(path)
-    text = read_text(path, "manifest", error=DatabaseError)
+    size = check_regular_file(path, "manifest", TEXT_FILE_LIMIT, DatabaseError)
+    text = read_text(path, "manifest", size, DatabaseError)  # a buffer of the file's size, not of the limit
     reader = csv.reader(io.StringIO(text, newline=""))
     number = 1
     try:
