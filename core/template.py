@@ -10,15 +10,16 @@ Coordinate frame: millimetres, x to the subject's left, y up, z out of the face.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from core.errors import TemplateError
-from core.jsonfile import read_json, write_json_atomic
+from core.jsonfile import read_json
 from core.mesh import Mesh
-from core.safefile import resolve_inside
+from core.safefile import atomic_file, resolve_inside
 
 TEMPLATE_FORMAT = "omote-template"
 TEMPLATE_VERSION = 1
@@ -202,7 +203,8 @@ class Template:
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
         write_mesh(folder / "template.ply", self.mesh)
-        write_json_atomic(folder / "template.json", self.to_json(), indent=None)
+        with atomic_file(folder / "template.json") as staging:  # compact, byte for byte as the shipped template's
+            staging.write_text(json.dumps(self.to_json(), separators=(",", ":")))
         return folder
 
     @classmethod
