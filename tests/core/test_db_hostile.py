@@ -142,6 +142,10 @@ def test_fifo_and_device_manifests_are_refused_at_once(tmp_path):
             read_manifest(tmp_path / "fifo.csv")
         with pytest.raises(DatabaseError, match="not a regular file"):
             read_manifest("/dev/zero")
+        (tmp_path / "m.csv").write_text("subject,posture,file\nA,neutral,fifo.ply\nB,neutral,/dev/zero\n")
+        os.mkfifo(tmp_path / "fifo.ply")
+        with pytest.raises(DatabaseError, match="row 2: .*fifo.ply: not a regular file.*row 3: /dev/zero: not a reg"):
+            run(import_manifest(tmp_path / "m.csv"))
 
 
 def test_fifo_device_and_lying_shapes_npy_are_refused_before_loading(tmp_path):
@@ -199,6 +203,31 @@ def test_a_failed_export_leaves_the_old_folder_or_nothing(tmp_path, monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         export_database(database, tmp_path / "out")
     assert run(import_manifest(tmp_path / "out" / "manifest.csv", align="none")).n_shapes == 3  # the old export
+
+
+def test_a_sigkilled_export_leaves_nothing_that_imports_and_its_staging_goes_next_time(tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    random_database(n_subjects=150).save(tmp_path / "db")
+    root = Path(__file__).resolve().parents[2]
+    command = [sys.executable, "-m", "core.cli", "db", "export", str(tmp_path / "db"), "--out", str(tmp_path / "out")]
+    child = subprocess.Popen(command, cwd=root, env={**os.environ, "PYTHONPATH": str(root)},
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and child.poll() is None:
+        if any(p.name.startswith(".out.omote-staging-") and len(list(p.iterdir())) > 20 for p in tmp_path.iterdir()):
+            child.kill()
+            break
+        time.sleep(0.005)
+    child.wait()
+    if child.returncode == 0:
+        pytest.skip("the export finished before it could be killed")
+    assert not (tmp_path / "out").exists(), "a killed export left a partial folder"
+    assert [p for p in tmp_path.iterdir() if p.name.startswith(".out.omote-staging-")], "nothing was staged"
+    export_database(random_database(n_subjects=2), tmp_path / "out")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["db", "out"]
 
 
 def test_staging_left_by_a_killed_run_is_removed_on_the_next_write(tmp_path):
