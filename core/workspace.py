@@ -312,10 +312,12 @@ class Workspace:
         return int(self._db.execute(f"SELECT COALESCE(MAX(id), 0) + 1 FROM {table}").fetchone()[0])
 
     def resolve(self, relative: str | None, what: str = "stored file") -> Path | None:
-        """A stored path resolved inside the workspace folder; WorkspaceError if it is absolute or leads out."""
+        """A stored path under the workspace folder (as ``folder / relative``, the folder as it was opened);
+        WorkspaceError if it is absolute or leads out of the folder (by ``..`` or a symbolic link)."""
         if relative is None:
             return None
-        return resolve_inside(self.folder, relative, f"{self.path}: {what}", WorkspaceError)
+        resolve_inside(self.folder, relative, f"{self.path}: {what}", WorkspaceError)
+        return self.folder / relative
 
     def _rows(self, query: str, parameters: tuple = ()) -> list[tuple]:
         """All rows of a read; a damaged index (a dropped table or column) is a WorkspaceError."""
