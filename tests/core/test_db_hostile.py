@@ -60,22 +60,24 @@ def test_workspace_rows_naming_files_outside_are_refused_and_never_removed(tmp_p
     victim = tmp_path / "victim.ply"
     victim.write_text("keep me")
     with Workspace.create(tmp_path / "ws") as workspace:
-        ids = [workspace.add_scan(name, _mesh()) for name in ("absolute", "climbing", "intact")]
+        ids = [workspace.add_scan(name, _mesh()) for name in ("absolute", "climbing", "linked", "intact")]
+    (tmp_path / "ws" / "meshes" / "link.ply").symlink_to(victim)
     with sqlite3.connect(tmp_path / "ws" / "workspace.sqlite") as connection:
         connection.execute("UPDATE scans SET mesh_file = ? WHERE id = ?", (str(victim), ids[0]))
         connection.execute("UPDATE scans SET mesh_file = '../victim.ply' WHERE id = ?", (ids[1],))
+        connection.execute("UPDATE scans SET mesh_file = 'meshes/link.ply' WHERE id = ?", (ids[2],))
     with Workspace.open(tmp_path / "ws") as workspace:
         assert [scan.name for scan in workspace.scans()] == ["intact"]
         damaged = " | ".join(workspace.damaged())
-        assert "absolute path" in damaged and "leads outside" in damaged
+        assert damaged.count("absolute path") == 1 and damaged.count("leads outside") == 2
         with pytest.raises(WorkspaceError, match="absolute path"):
             workspace.scan(ids[0])
-        workspace.remove_scan(ids[0])
-        workspace.remove_scan(ids[1])
+        for scan_id in ids[:3]:
+            workspace.remove_scan(scan_id)
         assert victim.read_text() == "keep me"
         assert workspace.damaged() == []
-        workspace.remove_scan(ids[2])  # an intact scan's file inside the workspace is still removed
-        assert not (tmp_path / "ws" / "meshes" / "scans" / f"{ids[2]}.ply").exists()
+        workspace.remove_scan(ids[3])  # an intact scan's file inside the workspace is still removed
+        assert not (tmp_path / "ws" / "meshes" / "scans" / f"{ids[3]}.ply").exists()
 
 
 def test_template_mesh_outside_its_folder_is_refused(tmp_path):
