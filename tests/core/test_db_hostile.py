@@ -207,6 +207,15 @@ def test_a_failed_export_leaves_the_old_folder_or_nothing(tmp_path, monkeypatch)
     assert run(import_manifest(tmp_path / "out" / "manifest.csv", align="none")).n_shapes == 3  # the old export
 
 
+def _files_being_exported(folder: Path) -> int:
+    count = 0
+    for entry in folder.iterdir():
+        if entry.name == "out" or entry.name.startswith(".out.omote-staging-"):
+            with contextlib.suppress(OSError):  # renamed or removed meanwhile
+                count += len(os.listdir(entry))
+    return count
+
+
 def test_a_sigkilled_export_leaves_nothing_that_imports_and_its_staging_goes_next_time(tmp_path):
     import subprocess
     import sys
@@ -219,7 +228,7 @@ def test_a_sigkilled_export_leaves_nothing_that_imports_and_its_staging_goes_nex
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and child.poll() is None:
-        if any(p.name.startswith(".out.omote-staging-") and len(list(p.iterdir())) > 20 for p in tmp_path.iterdir()):
+        if _files_being_exported(tmp_path) > 20:
             child.kill()
             break
         time.sleep(0.005)
@@ -252,9 +261,19 @@ def test_replacing_a_database_always_leaves_one_at_the_path(tmp_path, monkeypatc
         real_replace(source, target, *args, **kwargs)
         seen.append((tmp_path / "db" / "database.json").is_file())
 
+    import core.safefile
+
+    real_exchange = core.safefile._exchange
+
+    def checked_exchange(a, b):
+        swapped = real_exchange(a, b)
+        seen.append((tmp_path / "db" / "database.json").is_file())
+        return swapped
+
     monkeypatch.setattr(os, "replace", checked_replace)
+    monkeypatch.setattr(core.safefile, "_exchange", checked_exchange)
     random_database(n_subjects=2).save(tmp_path / "db")
-    assert all(seen), "there was a moment with no database at the path"
+    assert seen and all(seen), "there was a moment with no database at the path"
     assert FaceDatabase.load(tmp_path / "db").n_shapes == 6
 
 
