@@ -82,10 +82,11 @@ def check_regular_file(path: str | Path, what: str, max_bytes: int | None = TEXT
 def read_bytes(path: str | Path, what: str, max_bytes: int | None = TEXT_FILE_LIMIT,
                error: type[Exception] = OmoteError) -> bytes:
     """The whole content of a regular file of at most `max_bytes` (checked before and while reading)."""
-    check_regular_file(path, what, max_bytes, error)
+    size = check_regular_file(path, what, max_bytes, error)
     try:
         with open(path, "rb") as stream:
-            data = stream.read() if max_bytes is None else stream.read(max_bytes + 1)
+            # a buffer of the file's own size (one more byte tells a file that grew past the limit meanwhile)
+            data = stream.read() if max_bytes is None else stream.read(min(size, max_bytes) + 1)
     except OSError as problem:
         raise error(f"{path}: not a readable {what} ({problem.strerror or problem})") from None
     if max_bytes is not None and len(data) > max_bytes:

@@ -303,17 +303,7 @@ def default_database_job() -> Job[Path]:
                                  0.0, 0.95,
                                  "preparing the demo database (first use): ")
     yield Progress(0.95, "preparing the demo database (first use): saving")
-    staging = Path(tempfile.mkdtemp(prefix=".default-v1-", dir=target.parent))
-    try:
-        database.save(staging)
-        try:
-            os.replace(staging, target)
-        except OSError:
-            if not target.exists():
-                raise
-    finally:
-        if staging.exists():
-            shutil.rmtree(staging, ignore_errors=True)
+    database.save(target)  # atomic: a killed first use leaves no half database (its staging goes next time)
     yield Progress(1.0, "demo database ready")
     return target
 

@@ -232,7 +232,7 @@ def test_default_database_cache(tmp_path, monkeypatch):
     stamp = (path / "database.json").stat().st_mtime_ns
     assert generate.ensure_default_database() == path
     assert (path / "database.json").stat().st_mtime_ns == stamp
-    assert not [p for p in path.parent.iterdir() if p.name.startswith(".default-v1-")]
+    assert not [p for p in path.parent.iterdir() if p.name.startswith(".")]  # no staging left
 
 
 def test_default_database_cache_on_an_older_template_is_replaced(tmp_path, monkeypatch):
