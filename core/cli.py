@@ -148,8 +148,9 @@ def _add_db(subparsers) -> None:
 
     p = commands.add_parser("export", help="write every shape as a mesh plus manifest.csv (re-importable)")
     p.add_argument("database", type=Path)
-    p.add_argument("--out", type=Path, required=True, help="folder to write the meshes, manifest.csv and template/ "
-                                                           "into")
+    p.add_argument("--out", type=Path, required=True, help="folder for the meshes, manifest.csv and template/, "
+                                                           "written as a whole (an existing folder must be empty or "
+                                                           "an earlier export, which is replaced)")
     p.add_argument("--format", default="ply", help="mesh file format: ply, obj, stl, off, vtk or vtp (default ply)")
     p.set_defaults(handler=_db_export)
 
@@ -167,28 +168,16 @@ def _add_db(subparsers) -> None:
 
 
 def _check_database_out(out: Path) -> None:
-    """Before any work: `out` can take a database (new, empty, or a database to replace), and the staging folders
-    that killed runs left beside it are removed."""
+    """Before any work: `out` can take a database (new, empty, or a database to replace, as FaceDatabase.save
+    requires), and the staging folders that killed runs left beside it are removed."""
+    from core.database import _refuse_foreign_folder
     from core.jsonfile import check_writable
     from core.safefile import remove_stale_staging
 
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"{out}: exists and is not a folder; give a folder for the database")
-    if out.is_dir() and not (out / "database.json").is_file() and any(out.iterdir()):
-        raise UsageError(f"{out}: exists and is not an Omote database; refusing to replace it")
+    _refuse_foreign_folder(out, "database.json", "an Omote database")
     if not out.exists():
         check_writable(out, "database folder", UsageError)
     remove_stale_staging(out.parent)
-
-
-def _save_database(database, out: Path) -> None:
-    """`database` saved at `out` through a staging folder beside it (core.safefile.atomic_folder): a killed run
-    leaves only that staging folder, which the next run removes."""
-    from core.safefile import atomic_folder
-
-    _check_database_out(out)
-    with atomic_folder(out) as staging:
-        database.save(staging)
 
 
 def _missing_subcommand(parser) -> int:
@@ -202,14 +191,14 @@ def _db_import(args) -> int:
     _check_database_out(args.out)
     template = load_template(args.template) if args.template else None
     database = _run_job(import_manifest(args.manifest, align=args.align, template=template))
-    _save_database(database, args.out)
+    database.save(args.out)
     print(f"wrote {args.out}: {database.n_shapes} shapes of {len(database.subject_ids)} subjects, "
           f"{database.n_vertices} vertices")
     return 0
 
 
 def _db_export(args) -> int:
-    from core.database import FaceDatabase, export_database
+    from core.database import FaceDatabase, _refuse_foreign_folder, export_database
     from core.io import WRITE_SUFFIXES
     from core.jsonfile import check_writable
 
@@ -218,9 +207,9 @@ def _db_export(args) -> int:
     if suffix not in WRITE_SUFFIXES:
         raise UsageError(f"db export: --format {args.format!r} is not a writable mesh format; writable: "
                          f"{', '.join(s.lstrip('.') for s in WRITE_SUFFIXES)}")
-    if args.out.exists() and not args.out.is_dir():
-        raise UsageError(f"db export: --out {args.out} exists and is not a folder")
-    check_writable(args.out / "manifest.csv", "export folder", UsageError)
+    _refuse_foreign_folder(args.out, "manifest.csv", "an Omote export (no manifest.csv)")
+    if not args.out.exists():
+        check_writable(args.out, "export folder", UsageError)
     database = FaceDatabase.load(args.database)
     export_database(database, args.out, suffix.lstrip("."))
     print(f"wrote {database.n_shapes} meshes and manifest.csv to {args.out}")
@@ -325,7 +314,7 @@ def _import_ict(args) -> int:
     database = _run_job(import_ict(args.path, args.subjects, args.seed, args.style_correlation))
     for line in database.provenance.get("warnings", []):
         print(f"omote: warning: {line}", file=sys.stderr)
-    _save_database(database, args.out)
+    database.save(args.out)
     cached = install_ict_template(database.template)
     print(f"wrote {args.out}: {database.n_shapes} shapes of {len(database.subject_ids)} subjects, "
           f"{database.n_vertices} vertices; template 'ict' cached in {cached}")
@@ -609,7 +598,7 @@ def _synth(args) -> int:
     if args.style_noise is not None:
         options["style_noise"] = args.style_noise
     database = _run_job(generate.generate_database_job(args.subjects, args.seed, **options))
-    _save_database(database, args.out)
+    database.save(args.out)
     print(f"wrote {len(database.subject_ids)} subjects x {len(database.posture_names)} postures "
           f"({database.n_vertices} vertices) to {args.out}")
     return 0

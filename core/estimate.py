@@ -285,22 +285,14 @@ def estimate_expressions(
 
 def check_estimate_folder(folder: str | Path) -> Path:
     """`folder` if :func:`write_estimate` may write it: new, empty, or an earlier estimate folder (it holds
-    estimate.json); EstimationError otherwise (a file, or a folder of something else, which would be replaced)."""
+    estimate.json); an OmoteError otherwise (a file, or a folder of something else, which would be replaced)."""
+    from core.database import _refuse_foreign_folder
     from core.jsonfile import check_writable
 
     folder = Path(folder)
-    if not folder.is_dir():
+    _refuse_foreign_folder(folder, ESTIMATE_FILE, f"an estimate folder (no {ESTIMATE_FILE} in it)")
+    if not folder.exists():
         check_writable(folder, "folder for the estimate", EstimationError)
-    if folder.exists() or folder.is_symlink():
-        if not folder.is_dir():
-            raise EstimationError(f"{folder}: exists and is not a folder; give a folder for the estimate")
-        try:
-            holds = {entry.name for entry in folder.iterdir()}
-        except OSError as error:
-            raise EstimationError(f"{folder}: not readable ({error.strerror or error})") from None
-        if holds and ESTIMATE_FILE not in holds:
-            raise EstimationError(f"{folder}: exists and is not an estimate folder (no {ESTIMATE_FILE}); it would be "
-                                  "replaced as a whole, so give a new or empty folder")
     return folder
 
 

@@ -9,10 +9,8 @@ from __future__ import annotations
 
 import argparse
 import collections
-import contextlib
 import json
 import os
-import signal
 import subprocess
 import sys
 import warnings
@@ -26,6 +24,7 @@ from core.io import write_mesh
 from core.mesh import Mesh
 from core.template import load_template
 from tests.core.helpers import grid_template, random_database
+from tests.core.test_db_hostile import answers_within as _alarm  # fails a blocked read instead of hanging
 
 REPO = Path(__file__).resolve().parents[2]
 DEEP = "[" * 100_000 + "]" * 100_000
@@ -33,24 +32,9 @@ HUGE_INT = "1" + "0" * 5000
 PIPELINE_HEAD = '{"format": "omote-cleanup-pipeline", "version": 1, "steps": [{"step": "isotropic_remesh", '
 
 
-@contextlib.contextmanager
-def _alarm(seconds: int = 60):
-    """Fail (instead of hanging) when the block takes longer than `seconds`: a FIFO read would block for ever."""
-    def _timeout(signum, frame):
-        raise TimeoutError(f"no answer within {seconds} s (a blocking read?)")
-
-    previous = signal.signal(signal.SIGALRM, _timeout)
-    signal.alarm(seconds)
-    try:
-        yield
-    finally:
-        signal.alarm(0)
-        signal.signal(signal.SIGALRM, previous)
-
-
 def _run(argv: list[str], capsys) -> tuple[int, str, str]:
     capsys.readouterr()
-    with _alarm(), warnings.catch_warnings(record=True) as caught:
+    with _alarm(60), warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         code = cli.main([str(a) for a in argv])
     out, err = capsys.readouterr()
