@@ -222,6 +222,24 @@ def test_unexpected_exception_is_one_line_with_a_log(monkeypatch, capsys, tmp_pa
     assert "Traceback" in text and "float division by zero" in text and "handler" in text
 
 
+def test_unwritable_log_still_gives_one_line(monkeypatch, capsys, tmp_path):
+    (tmp_path / "a_file").write_text("x")
+    monkeypatch.setenv("OMOTE_CACHE_DIR", str(tmp_path / "a_file" / "cache"))
+    args = cli.build_parser().parse_args(["db", "info", "x"])
+    args.handler = _failing_handler(KeyError("x"))
+    monkeypatch.setattr(cli, "parse", lambda argv: args)
+    code, _, err = _run(["db", "info", "x"], capsys)
+    _one_error_line(code, err, "bug, no log", 1, "no log could be written")
+
+
+def test_interrupt_is_one_line(monkeypatch, capsys):
+    args = cli.build_parser().parse_args(["db", "info", "x"])
+    args.handler = _failing_handler(KeyboardInterrupt())
+    monkeypatch.setattr(cli, "parse", lambda argv: args)
+    code, _, err = _run(["db", "info", "x"], capsys)
+    assert code == 130 and err == "omote: interrupted\n"
+
+
 @pytest.mark.parametrize("exception, says", [
     (MemoryError(), "not enough memory"),
     (RecursionError("maximum recursion depth exceeded"), "nested too deeply"),
