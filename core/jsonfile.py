@@ -1,5 +1,6 @@
-"""Reading a JSON file with one clear error line for a missing, unreadable or malformed file, and writing JSON that
-is JSON (no NaN or Infinity) (no Qt)."""
+"""JSON files (no Qt): reading one with one clear error line for a missing, unreadable or malformed file
+(:func:`read_json`), writing JSON that is JSON, NaN and infinities as null (:func:`dumps`, :func:`write_json_atomic`),
+and checking before the work that an output file can be written where it is asked for (:func:`check_writable`)."""
 
 from __future__ import annotations
 
