@@ -249,6 +249,7 @@ def _check_inputs(scan: Mesh, template: Template, landmarks: dict, lines: dict, 
                                f"{points.shape}")
         checked_lines[name] = points
     _check_spread(checked_landmarks, checked_lines)
+    _check_near_scan(scan, checked_landmarks, checked_lines)
     if len(checked_landmarks) < 3:
         raise FittingError(f"a fit needs at least 3 landmarks to fix pose and scale, got {len(checked_landmarks)}"
                            + (f" ({', '.join(checked_landmarks)})" if checked_landmarks else ""))
@@ -282,14 +283,41 @@ def _coordinates(value, what: str, expected: str) -> np.ndarray:
 
 
 def _check_spread(landmarks: dict[str, np.ndarray], lines: dict[str, np.ndarray]) -> None:
-    """FittingError when the annotated points span nothing (all at one point): no pose or scale can be fixed."""
+    """FittingError when the annotated points span nothing (all at one point: no pose or scale can be fixed), or a
+    feature line has no length (nothing to follow), relative to the annotation's size."""
     points = [p[None] for p in landmarks.values()] + list(lines.values())
     if not points:
         return
     stacked = np.concatenate(points)
-    if len(stacked) > 1 and np.ptp(stacked, axis=0).max() <= 0.0:
+    size = float(np.ptp(stacked, axis=0).max())
+    if len(stacked) > 1 and size <= 0.0:
         raise FittingError(f"the {len(stacked)} annotated points all lie at one point; they cannot fix the pose and "
                            "scale of the fit")
+    if len(landmarks) >= 3:
+        positions = np.array(list(landmarks.values()))
+        spread = float(np.ptp(positions, axis=0).max())
+        if spread <= 0.0 or np.linalg.matrix_rank(positions - positions.mean(axis=0), tol=1e-6 * spread) < 2:
+            raise FittingError(f"the {len(landmarks)} annotated landmarks lie on one line or at one point; they "
+                               "cannot fix the pose of the fit")
+    for name, line in lines.items():
+        length = float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
+        if length <= 1e-9 * size:
+            raise FittingError(f"feature line {name!r} has no length (its {len(line)} points are at one place); "
+                               "annotate it along the feature or leave it out")
+
+
+def _check_near_scan(scan: Mesh, landmarks: dict[str, np.ndarray], lines: dict[str, np.ndarray]) -> None:
+    """FittingError when an annotated point lies farther from the scan's bounding box than the box's own diagonal:
+    the annotation is not in this scan's coordinates (another scan, or another unit), and fitting to it would
+    only stretch the template (or exhaust memory) without meaning."""
+    low, high = scan.vertices.min(axis=0), scan.vertices.max(axis=0)
+    diagonal = float(np.linalg.norm(high - low))
+    for what, points in [(f"landmark {n!r}", p[None]) for n, p in landmarks.items()] + \
+            [(f"feature line {n!r}", p) for n, p in lines.items()]:
+        gap = np.linalg.norm(np.maximum(low - points, 0.0) + np.maximum(points - high, 0.0), axis=1).max()
+        if gap > diagonal:
+            raise FittingError(f"{what} lies {gap:.4g} away from the scan (whose size is {diagonal:.4g}): the "
+                               "annotation is not in this scan's coordinates (another scan, or another unit?)")
 
 
 def resample_polyline(points: np.ndarray, count: int, closed: bool = False) -> np.ndarray:

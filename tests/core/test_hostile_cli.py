@@ -89,9 +89,15 @@ def hostile(tmp_path_factory) -> dict[str, Path]:
         "times_1e300": {name: [c * 1e300 for c in p] for name, p in positions.items()},
         "big_int": {name: [10**400, 0, 0] for name in names},
         "one_point": {name: [1.0, 2.0, 3.0] for name in names},
+        "collinear": {name: [float(k), 2.0 * k, 0.0] for k, name in enumerate(names)},
+        "far_off_the_scan": {**positions, names[0]: [5e5, 0.0, 0.0]},
     }.items():
         f[f"partial_{key}"] = root / f"partial_{key}.json"
         f[f"partial_{key}"].write_text(json.dumps({"landmarks": landmarks}))
+    for key, lines in {"line_at_one_place": {"mouth": [[5.0, 5.0, 0.0]] * 3},
+                       "line_far_off": {"jaw": [[1e8, 0.0, 0.0], [1e8, 1.0, 0.0]]}}.items():
+        f[f"partial_{key}"] = root / f"partial_{key}.json"
+        f[f"partial_{key}"].write_text(json.dumps({"landmarks": positions, "lines": lines}))
     scan_mesh = Mesh(template.vertices, template.faces)
     point = {"face": 0, "barycentric": [1, 0, 0], "position": [0, 0, 0]}
     base = {"format": "omote-annotation", "version": 1, "template": "default",
@@ -147,7 +153,8 @@ def _hostile_cases(f: dict[str, Path]) -> list[tuple[str, list, str | None]]:
         cases.append((f"annotation {key}", fit + [f[f"annotation_{key}"]], f"annotation_{key}.json"))
     for key, says in (("strings", "landmark"), ("text", "landmark"), ("nested", "landmark"), ("ragged", "landmark"),
                       ("nan", "NaN"), ("times_1e300", "beyond any scan"), ("big_int", "landmark"),
-                      ("one_point", "one point")):
+                      ("one_point", "one point"), ("collinear", "on one line"), ("far_off_the_scan", "another unit"),
+                      ("line_at_one_place", "has no length"), ("line_far_off", "another unit")):
         cases.append((f"fit --partial {key}", fit + [f[f"partial_{key}"], "--partial"], says))
     return cases
 
