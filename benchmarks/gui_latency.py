@@ -21,6 +21,14 @@ startup: fresh `omote demo --size 1600x1000` processes (python -m gui.launch) wi
          panels       every panel is built (the other docks and tabs exist),
          model        the demo database is open and its PCA model built (the scatter is filled).
        A separate QSettings folder (XDG_CONFIG_HOME) keeps the runs from the user's saved layout.
+first-use: the same, each run on an empty user cache (OMOTE_CACHE_DIR), so the demo database is generated: times to
+         first_paint  as above,
+         preparing    the painted window shows the database's preparation (the Database panel's message and
+                      progress bar; an Omote that shows nothing until the database is open never reports it),
+         model        the demo database is generated, open and modelled: the window is usable.
+       `--root DIR` runs another checkout of Omote (an older commit, for before/after) with this script.
+
+    xvfb-run -a -s "-screen 0 1600x1200x24" python benchmarks/gui_latency.py --only first-use --first-use-runs 2
 """
 
 from __future__ import annotations
@@ -211,17 +219,50 @@ def startup(runs: int) -> None:
     print(_load())
 
 
+def first_use(runs: int, root: Path) -> None:
+    """`omote demo` on an empty cache (see the module docstring)."""
+    config = tempfile.mkdtemp(prefix="omote-bench-config-")
+    command = [sys.executable, "-m", "gui.launch", "demo", "--size", "1600x1000"]
+    commit = subprocess.run(["git", "-C", str(root), "log", "-1", "--format=%h %s"], capture_output=True,
+                            text=True).stdout.strip()
+    print(f"first use of the demo from an empty cache: {root} ({commit[:70]})")
+    print(_load())
+    for run in range(runs):
+        cache = tempfile.mkdtemp(prefix="omote-bench-cache-")
+        env = dict(os.environ, OMOTE_STARTUP_PROBE="exit", XDG_CONFIG_HOME=config, OMOTE_CACHE_DIR=cache,
+                   PYTHONPATH=str(root))
+        started = time.time()
+        process = subprocess.run(command, cwd=root, env=env, capture_output=True, text=True, timeout=900)
+        seen = {}
+        for line in process.stdout.splitlines():
+            parts = line.split()
+            if len(parts) == 3 and parts[0] == "omote-startup":
+                seen[parts[1]] = float(parts[2]) - started
+        if "model" not in seen:
+            print(f"  run {run} failed (exit {process.returncode}; saw {sorted(seen)}):", process.stderr[-2000:])
+            return
+        shown = {event: (f"{seen[event]:.1f} s" if event in seen else "never") for event in
+                 ("first_paint", "preparing", "model")}
+        print(f"  run {run}: first paint {shown['first_paint']}, preparation shown {shown['preparing']}, "
+              f"usable (database generated, model built) {shown['model']}")
+    print(_load())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=200)
     parser.add_argument("--startup-runs", type=int, default=5)
-    parser.add_argument("--only", choices=("interaction", "startup"), help="run only one of the two parts")
+    parser.add_argument("--first-use-runs", type=int, default=1)
+    parser.add_argument("--root", type=Path, default=ROOT, help="the Omote checkout to run (first-use)")
+    parser.add_argument("--only", choices=("interaction", "startup", "first-use"), help="run only one part")
     args = parser.parse_args()
-    if args.only != "startup":
+    if args.only in (None, "interaction"):
         interaction_latency(args.points, args.repeats)
-    if args.only != "interaction":
+    if args.only in (None, "startup"):
         startup(args.startup_runs)
+    if args.only in (None, "first-use"):
+        first_use(args.first_use_runs, args.root.resolve())
 
 
 if __name__ == "__main__":

@@ -167,7 +167,10 @@ def default_shape_prior_job(template: Template) -> Generator[Progress, None, Sha
     folder = default_database_path()
     if not (folder / "database.json").is_file():
         return None
-    stamp = f"{folder} ({(folder / 'shapes.npy').stat().st_mtime_ns})"
+    import time
+
+    made = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime((folder / "shapes.npy").stat().st_mtime))
+    stamp = f"{folder} (generated {made})"  # names the prior for people, and tells a regenerated database
     if path.is_file():
         try:
             prior = ShapePrior.load(path)
@@ -592,9 +595,18 @@ def _annotate_command(args) -> int:
     unknown = [n for n in landmarks if n not in template.landmarks]
     if unknown:
         raise AnnotationError(f"{args.landmarks}: {', '.join(unknown)}: not landmarks of template {template.name!r}")
+    missing = [n for n in PRIMARY_LANDMARKS if n not in landmarks]
+    if args.no_detect and missing:
+        raise AnnotationError(f"{args.landmarks}: missing the landmarks {', '.join(missing)}")
     scan = read_mesh(args.scan)
     if scan.is_point_cloud:
         raise AnnotationError(f"{args.scan}: a point cloud; annotation needs a surface")
+    if landmarks:
+        from core.meshstats import points_off_surface
+
+        off = points_off_surface(scan, landmarks, guess_unit(scan).unit)
+        if off:
+            raise AnnotationError(f"{args.landmarks}: the landmarks do not belong on {args.scan}: {off}")
     prior, used = _run_job(shape_prior_from_option(args.model, template))  # named in the summary on stdout
     detection, unit_note = None, None
     if not args.no_detect:
@@ -606,9 +618,6 @@ def _annotate_command(args) -> int:
             print(f"omote: warning: {unit_note}", file=sys.stderr)
         annotation = _run_job(propose_from_detection_job(scan, template, detection, landmarks, model=prior))
     else:
-        missing = [n for n in PRIMARY_LANDMARKS if n not in landmarks]
-        if missing:
-            raise AnnotationError(f"{args.landmarks}: missing the landmarks {', '.join(missing)}")
         annotation = _run_job(propose_annotation(scan, template, landmarks, model=prior))
     import dataclasses
 

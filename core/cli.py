@@ -259,7 +259,8 @@ def _add_synth_scan(subparsers) -> None:
     p.add_argument("--template", default="default", help="template of --mesh: name or folder (default: default)")
     p.add_argument("--out", type=Path, required=True, help="scan mesh file to write (.ply)")
     p.add_argument("--truth", type=Path, required=True, help="truth JSON to write")
-    p.add_argument("--unit", choices=("mm", "cm", "m"), default="mm", help="the scan's unit (default mm)")
+    p.add_argument("--unit", choices=("mm", "cm", "m"),
+                   help="the scan's unit (default: from the seed: 0, 1, 2, 3, ... give mm, cm, m, mm, ...)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--clean", action="store_true", help="no noise, spikes, dropout holes or extra pieces")
     p.set_defaults(handler=_synth_scan)
@@ -267,7 +268,7 @@ def _add_synth_scan(subparsers) -> None:
 
 def _synth_scan(args) -> int:
     from core.io import read_mesh, write_mesh
-    from core.synth.scan import synthesize_scan, write_scan_truth
+    from core.synth.scan import synthesize_scan, unit_for_seed, write_scan_truth
     from core.template import load_template
 
     if args.db is not None:
@@ -280,10 +281,12 @@ def _synth_scan(args) -> int:
     else:
         template = load_template(args.template)
         vertices = template.check_shape(read_mesh(args.mesh, weld=False).vertices, str(args.mesh))
-    scan = synthesize_scan(vertices, template, seed=args.seed, unit=args.unit, clean=args.clean)
+    unit = args.unit or unit_for_seed(args.seed)
+    scan = synthesize_scan(vertices, template, seed=args.seed, unit=unit, clean=args.clean)
     write_mesh(args.out, scan.mesh)
     write_scan_truth(args.truth, scan)
-    print(f"wrote {args.out}: {scan.mesh.n_vertices} vertices, {scan.mesh.n_faces} triangles ({args.unit}, "
+    print(f"wrote {args.out}: {scan.mesh.n_vertices} vertices, {scan.mesh.n_faces} triangles ({unit}"
+          f"{'' if args.unit else ', from the seed'}, "
           f"pitch {scan.pixel_pitch_mm:.2f} mm); truth in {args.truth}")
     return 0
 
@@ -377,6 +380,11 @@ def _clean(args) -> int:
     print(f"unit: {unit} ({'given' if args.unit != 'auto' else 'guessed'}; {guess.reason})")
     if landmarks is not None:
         landmarks = {name: position * UNIT_SCALES[unit] for name, position in landmarks.items()}
+        from core.meshstats import points_off_surface
+
+        off = points_off_surface(mesh, landmarks, "mm")
+        if off:
+            raise UsageError(f"{args.landmarks}: the landmarks do not belong on {args.scan}: {off}")
     for warning in mesh.metadata.get("warnings", []):
         print(f"warning: {warning}")
     measured = _run_job(run_pipeline_measured(mesh, pipeline, landmarks))

@@ -92,6 +92,7 @@ from core.alignment import SurfaceIndex, ThinPlateWarp, apply_similarity, closes
 from core.errors import OmoteError
 from core.fit_quality import fit_quality, flipped_faces, opening_rims, template_openings
 from core.mesh import Mesh, vertex_normals
+from core.meshstats import points_off_surface
 from core.progress import Job, Progress, run, scaled
 from core.template import CLOSED_FEATURE_LINES, PRIMARY_LANDMARKS, Template, checked_openings
 
@@ -218,6 +219,10 @@ class FitResult:
 # -- inputs ----------------------------------------------------------------------------------------------------------
 
 
+_ANNOTATE_HINT = ("; `omote annotate SCAN --out ANNOTATION.json` proposes every landmark and line (or annotate in the "
+                  "app), or fit with --partial to use only what is annotated")
+
+
 def _check_inputs(scan: Mesh, template: Template, landmarks: dict, lines: dict, options: FitOptions):
     if not isinstance(scan, Mesh) or scan.n_faces == 0:
         raise FittingError("the scan must be a triangle mesh (a point cloud needs surface reconstruction first)")
@@ -231,10 +236,10 @@ def _check_inputs(scan: Mesh, template: Template, landmarks: dict, lines: dict, 
                            f"(it has {', '.join(template.feature_lines)})")
     missing = [name for name in options.required_landmarks if name not in landmarks]
     if missing:
-        raise FittingError(f"the annotation is missing required landmark(s): {', '.join(missing)}")
+        raise FittingError(f"the annotation is missing required landmark(s): {', '.join(missing)}{_ANNOTATE_HINT}")
     missing = [name for name in options.required_lines if name not in lines]
     if missing:
-        raise FittingError(f"the annotation is missing required feature line(s): {', '.join(missing)}")
+        raise FittingError(f"the annotation is missing required feature line(s): {', '.join(missing)}{_ANNOTATE_HINT}")
     checked_landmarks = {}
     for name, position in landmarks.items():
         position = np.asarray(position, dtype=np.float64)
@@ -254,7 +259,24 @@ def _check_inputs(scan: Mesh, template: Template, landmarks: dict, lines: dict, 
     source = template.vertices[ids]
     if np.linalg.matrix_rank(source - source.mean(axis=0), tol=1.0) < 2:
         raise FittingError(f"landmarks {', '.join(checked_landmarks)} lie on one line: pose is not fixed")
+    from core.io import guess_unit
+
+    off = points_off_surface(scan, checked_landmarks, options.unit or guess_unit(scan).unit)
+    if off:
+        raise FittingError(f"the landmarks do not belong on this scan: {off}")
     return checked_landmarks, checked_lines
+
+
+def _refuse_a_degenerate_fit(vertices: np.ndarray, template: Template, relative_size: float) -> None:
+    """A fit with NaN coordinates, or shrunk or blown up far from the size its landmarks gave, is an error: it is
+    never returned, so never written or approved."""
+    if not np.isfinite(vertices).all() or not np.isfinite(relative_size):
+        raise FittingError("the fit failed: it has non-finite coordinates (check the landmarks' unit and positions)")
+    size = float(np.linalg.norm(np.ptp(vertices, axis=0)))
+    expected = float(np.linalg.norm(np.ptp(template.vertices, axis=0))) * relative_size
+    if not 0.5 * expected <= size <= 2.0 * expected:
+        raise FittingError(f"the fit failed: it is {size:.3g} mm across where its landmarks make the face "
+                           f"{expected:.3g} mm (collapsed or torn; check the landmarks' unit and positions)")
 
 
 def resample_polyline(points: np.ndarray, count: int, closed: bool = False) -> np.ndarray:
@@ -925,6 +947,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
             f"{options.prior_max_flipped}); this fit is without it")
         without.report["shape_prior_residual_mm"] = prior_residual
         return without
+    _refuse_a_degenerate_fit(current, template, relative_size)
     yield Progress(1.0, "fitted", preview(current))
     return FitResult(template, current, scan_to_template, unit, relative_size, on_scan, uv,
                      scan.texture if uv is not None else None, report, timings)

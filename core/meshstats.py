@@ -130,3 +130,55 @@ def format_stats(columns: dict[str, MeshStats]) -> str:
     widths = [max(len(row[i]) for row in table) for i in range(len(table[0]))]
     return "\n".join("  ".join(cell.ljust(w) if i == 0 else cell.rjust(w) for i, (cell, w) in enumerate(zip(row, widths)))
                      for row in table)
+
+
+_UNIT_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}  # millimetres per unit (as core.io.UNIT_SCALES)
+
+
+def points_off_surface(mesh: Mesh, points: dict, unit: str | None = None) -> str | None:
+    """Why named points (landmarks, in the mesh's frame and unit) do not belong on this surface, or None.
+
+    A user's landmarks lie on the scan (a few millimetres off at most) and several of them span a face (the outer
+    eye corners alone are ~90 mm apart). When most of them lie more than 10 mm from the surface, or three or more
+    lie within 10 mm, or within 5% of the scan's size, of one another, they are in another unit, pose or scan: fitting them anyway gives a collapsed
+    or absurd fit. Tried first: the points scaled by a power of ten (a truth file in cm given with a scan in mm);
+    the message then names the units. `unit` is the mesh's (mm, cm or m; default: mm).
+
+    points : name -> (3,) float.
+    """
+    names = list(points)
+    if len(names) == 0 or mesh.n_vertices == 0:
+        return None
+    from scipy.spatial import cKDTree
+
+    unit = unit if unit in _UNIT_MM else "mm"
+    mm = _UNIT_MM[unit]  # millimetres per scan unit
+    xyz = np.asarray([points[n] for n in names], dtype=np.float64)
+    tree = cKDTree(mesh.vertices)
+    low, high = np.percentile(mesh.vertices, [2, 98], axis=0)
+    least_spread = max(10.0, 0.05 * float(np.linalg.norm(high - low)) * mm)  # mm
+
+    def problem(candidate: np.ndarray) -> tuple[float, float]:
+        gap = float(np.median(tree.query(candidate)[0])) * mm
+        spread = float(np.linalg.norm(np.ptp(candidate, axis=0))) * mm if len(candidate) >= 3 else np.inf
+        return gap, spread
+
+    def fits(gap: float, spread: float) -> bool:
+        return gap <= 10.0 and spread >= least_spread
+
+    gap, spread = problem(xyz)
+    if fits(gap, spread):
+        return None
+    listed = f"{len(names)} points ({', '.join(names[:3])}{', ...' if len(names) > 3 else ''})"
+    if spread < least_spread:
+        where = f"{listed} lie within {spread / mm:.3g} {unit} of one another, not across a face"
+    else:
+        where = f"{listed} lie {gap / mm:.3g} {unit} from the scan's surface (median)"
+    for factor in (10.0, 0.1, 100.0, 0.01, 1000.0, 0.001):
+        if fits(*problem(xyz * factor)):
+            theirs = [u for u, per in _UNIT_MM.items() if np.isclose(per, mm * factor)]
+            if theirs:
+                return (f"{where}: they look like {theirs[0]} while the scan is in {unit} (times {factor:g} they lie "
+                        "on it); give them in the scan's unit")
+            return f"{where}: times {factor:g} they would lie on it (another unit?); give them in the scan's unit"
+    return f"{where}: they are not in this scan's frame and unit (another scan, pose or unit?)"

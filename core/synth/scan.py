@@ -348,6 +348,12 @@ def random_pose(generator: np.random.Generator, max_rotation_deg: float, max_tra
     return rotation, translation
 
 
+def unit_for_seed(seed: int) -> str:
+    """The unit of a simulated scan whose unit is not given: seeds 0, 1, 2, 3, ... give mm, cm, m, mm, ... (the
+    pose and noise stay random by seed), so a few seeds try every unit."""
+    return tuple(UNIT_SCALE)[int(seed) % len(UNIT_SCALE)]
+
+
 def pose_matrix(rotation: np.ndarray, translation_mm: np.ndarray, unit: str) -> np.ndarray:
     """(4, 4) map from template-frame mm to scan coordinates in `unit`."""
     scale = UNIT_SCALE[unit]

@@ -661,6 +661,7 @@ class FitPanel(Panel):
     def _on_input_changed(self, *_args) -> None:
         current = self.current_input()
         self._input_scan = None if current is None else current[0]
+        self._drop_a_fit_of_another_scan()
         if current is not None:
             scan, _, name = current
             subject, posture = guess_subject_posture(name)
@@ -673,6 +674,21 @@ class FitPanel(Panel):
             self.subject_edit.setText(subject)
             self.posture_combo.setCurrentIndex(max(0, self.posture_combo.findData(posture)))
         self._update_input_label()
+
+    def _drop_a_fit_of_another_scan(self) -> bool:
+        """A fit, its verdict and its subject belong to the scan they were made on: when the input is another scan
+        (a new import), the shown fit is dropped, so it can never be approved or stored under that scan."""
+        review = self.review
+        if review is None or review.scan is self._input_scan:
+            return False
+        self.review, self.fit_id = None, None
+        self._remove_fit_actor()
+        self.qa_label.setVisible(False)
+        self.verdict_label.setText("")
+        self.summary_label.setText(f"The fit of {self._scan_name} was closed: the input is another scan now "
+                                   "(fit it to review its own fit).")
+        self._update_buttons()
+        return True
 
     def _update_input_label(self) -> None:
         current = self.current_input()
@@ -726,6 +742,7 @@ class FitPanel(Panel):
             return
         self.review, self.fit_id = None, None
         self._scan_name = name
+        self._input_scan = scan  # the fit belongs to this scan (see _drop_a_fit_of_another_scan)
         self.preview_count = 0
         self.last_error = None
         self._remove_fit_actor()  # first: the camera is framed on what is shown
@@ -744,7 +761,8 @@ class FitPanel(Panel):
                 self._database_prior = (request.database, review.prior)  # the next fit need not build it again
             self._preview_timer.stop()
             self._pending_preview = None
-            self._show_review()
+            if not self._drop_a_fit_of_another_scan():  # the input changed while it ran: not this scan's fit
+                self._show_review()
 
         def failed(error) -> None:
             self.last_error = str(error)

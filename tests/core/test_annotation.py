@@ -357,3 +357,40 @@ def test_closed_openings_persist_through_edits_and_files(annotated, scan, templa
         Annotation.from_json({**spec, "closed_openings": "mouth"}, template, scan.mesh)
     with pytest.raises(AnnotationError, match="closed openings"):
         annotated.with_closed("nostril")
+
+
+def test_the_demo_prior_is_named_by_its_folder_and_date_and_rebuilt_when_the_database_changes(tmp_path, monkeypatch):
+    """`--model auto` printed `demo database <path> (1797511919753799326)`: a number nobody can read."""
+    import re
+
+    from core.assist import shape_prior_from_option
+    from core.progress import run
+    from core.synth import generate
+
+    monkeypatch.setenv("OMOTE_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(generate, "DEFAULT_SUBJECTS", 2)
+    folder = generate.ensure_default_database()
+    template = load_template()
+    prior, used = run(shape_prior_from_option("auto", template))
+    assert prior is not None
+    assert re.fullmatch(rf"demo database {re.escape(str(folder))} \(generated \d{{4}}-\d\d-\d\d \d\d:\d\d:\d\d\)", used)
+    assert run(shape_prior_from_option("auto", template))[1] == used  # the cached prior, the same name
+
+
+def test_cli_annotate_refuses_landmarks_of_a_scan_in_another_unit(scan, template, tmp_path, capsys):
+    """A truth file of the cm scan given with the same scan cleaned to mm put all 14 landmarks at one point and was
+    reported ready to fit; now it is one error line naming the unit mismatch, and nothing is written."""
+    from core.cli import main
+    from core.io import write_mesh
+    from core.mesh import Mesh
+
+    assert scan.unit == "cm"
+    write_scan_truth(tmp_path / "truth_cm.json", scan)
+    in_mm = Mesh(scan.mesh.vertices * 10.0, scan.mesh.faces)
+    write_mesh(tmp_path / "scan_mm.ply", in_mm)
+    code = main(["annotate", str(tmp_path / "scan_mm.ply"), "--landmarks", str(tmp_path / "truth_cm.json"),
+                 "--no-detect", "--out", str(tmp_path / "a.json")])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "they look like cm while the scan is in mm" in err
+    assert not (tmp_path / "a.json").exists()

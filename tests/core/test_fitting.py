@@ -185,6 +185,39 @@ def test_missing_required_feature_line_names_it(template, clean_scan):
             FitOptions(required_landmarks=(), required_lines=()))
 
 
+def test_missing_lines_point_to_omote_annotate(template, clean_scan):
+    landmarks, lines = annotation(clean_scan, template)
+    for name in ("eye_left", "eye_right", "mouth"):
+        del lines[name]
+    with pytest.raises(FittingError, match=r"eye_left, eye_right, mouth; `omote annotate SCAN --out"):
+        fit(clean_scan.mesh, template, landmarks, lines)
+
+
+@pytest.mark.parametrize("factor, named", [(10.0, "look like mm while the scan is in cm"),
+                                           (0.1, "look like m while the scan is in cm"),
+                                           (0.0, "within 0 cm of one another")])
+def test_landmarks_in_another_unit_or_at_one_point_are_refused_before_fitting(template, clean_scan, factor, named):
+    """A truth file from a scan in another unit (or landmarks all at one point) made a fit collapsed to a point
+    with NaN distances after minutes; now it is an error at once, naming the likely unit mismatch."""
+    landmarks, lines = annotation(clean_scan, template)
+    centre = np.mean(list(landmarks.values()), axis=0) if factor == 0.0 else 0.0
+    moved = {name: centre + factor * np.asarray(p) for name, p in landmarks.items()}
+    with pytest.raises(FittingError, match=named):
+        fit(clean_scan.mesh, template, moved, {})
+
+
+def test_a_degenerate_fit_is_never_returned(template):
+    from core.fitting import _refuse_a_degenerate_fit
+
+    _refuse_a_degenerate_fit(template.vertices * 1.1, template, 1.0)
+    with pytest.raises(FittingError, match="collapsed"):
+        _refuse_a_degenerate_fit(template.vertices * 0.01, template, 1.0)
+    broken = template.vertices.copy()
+    broken[5] = np.nan
+    with pytest.raises(FittingError, match="non-finite"):
+        _refuse_a_degenerate_fit(broken, template, 1.0)
+
+
 def test_non_human_partial_annotation_still_fits(template):
     """A statue or doll: 4 landmarks and 2 lines that exist, nothing required."""
     scan = subject_scan(template, 7, "cm")

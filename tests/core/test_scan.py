@@ -222,6 +222,20 @@ def test_cli_scans_a_template_mesh(tmp_path, face, capsys):
     assert "--subject" in capsys.readouterr().err
 
 
+def test_synth_scan_without_unit_takes_every_unit_over_a_few_seeds(tmp_path, face, capsys):
+    face.save(tmp_path / "template")
+    write_mesh(tmp_path / "face.ply", face.mesh)
+    units = []
+    for seed in (0, 1, 2):
+        truth = tmp_path / f"truth{seed}.json"
+        assert main(["synth-scan", "--mesh", str(tmp_path / "face.ply"), "--template", str(tmp_path / "template"),
+                     "--out", str(tmp_path / f"scan{seed}.ply"), "--truth", str(truth), "--seed", str(seed),
+                     "--clean"]) == 0
+        units.append(read_scan_truth(truth).unit)
+        assert f"({units[-1]}, from the seed" in capsys.readouterr().out
+    assert units == ["mm", "cm", "m"]
+
+
 @pytest.mark.skipif(not (ict_dir() / "FaceXModel" / "generic_neutral_mesh.obj").is_file(),
                     reason=f"ICT-FaceKit data not found at {ict_dir()} (set OMOTE_ICT_DIR)")
 def test_scan_of_an_ict_face_in_metres():

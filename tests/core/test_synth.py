@@ -7,6 +7,7 @@ import pytest
 
 from core.database import POSTURES, FaceDatabase
 from core.errors import OmoteError
+from core.progress import run
 from core.synth import face, generate
 from core.synth.generic_mesh import default_generic_mesh
 from core.synth.postures import MIN_LIP_GAP, PostureStyle, deform
@@ -89,13 +90,8 @@ def test_database_is_deterministic_by_seed():
 
 def test_worker_processes_give_the_same_database_and_stop_when_the_job_is_closed():
     serial = generate.generate_database(4, seed=7)
-    job = generate.generate_database_job(4, seed=7, workers=2)
     reports = []
-    try:
-        while True:
-            reports.append(next(job))
-    except StopIteration as stop:
-        parallel = stop.value
+    parallel = run(generate.generate_database_job(4, seed=7, workers=2), reports.append)
     assert np.array_equal(serial.shapes, parallel.shapes)
     assert serial.metadata == parallel.metadata and serial.subject_ids == parallel.subject_ids
     assert [r.fraction for r in reports][-1] == 1.0 and "of 4 subjects" in reports[-1].message
@@ -211,13 +207,8 @@ def test_bad_parameters_are_clear_errors():
 
 
 def test_job_yields_progress():
-    job = generate.generate_database_job(2, seed=0, postures=("neutral",))
     reports = []
-    try:
-        while True:
-            reports.append(next(job))
-    except StopIteration as stop:
-        database = stop.value
+    database = run(generate.generate_database_job(2, seed=0, postures=("neutral",)), reports.append)
     assert reports[-1].fraction == 1.0 and len(reports) == 3
     assert database.shapes.shape[0] == 2
 

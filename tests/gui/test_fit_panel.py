@@ -171,6 +171,31 @@ def test_fit_preview_cancel_result_approve_reopen_estimate_database(qtbot, main_
     assert "no approved fits" in panel.last_error
 
 
+def test_a_fit_is_never_approved_under_another_scan(qtbot, main_window, simulated, tmp_path):
+    """Fit scan A, import scan B: A's fit is no longer shown or approvable (it was approved as fit 1 of scan A with
+    B's subject); A's fit, approved before B came, is stored with A's own scan and subject."""
+    scan, template = simulated
+    window = main_window
+    assert window.save_workspace_as(tmp_path / "ws")
+    panel = _annotated(qtbot, window, scan, template, name="F101_neutral.ply")
+    with qtbot.waitSignal(panel.fit_finished, timeout=120_000) as blocker:
+        panel.run_fit()
+    assert blocker.args == ["result"], panel.last_error
+    assert panel.approve_button.isEnabled()
+    fit_id = panel.set_verdict("accepted", "A, approved on A")
+    other = synthesize_scan(template.vertices, template, seed=5, clean=True, options=ScanOptions(target_vertices=20_000))
+    window.panels["annotate"].open_scan(other.mesh, "M202_open_smile.ply")
+    qtbot.waitUntil(lambda: panel.subject_edit.text() == "M202", timeout=30_000)
+    assert panel.review is None and not panel.approve_button.isEnabled() and not panel.reject_button.isEnabled()
+    assert "fit" not in panel.plotter.actors and "was closed" in panel.summary_label.text()
+    assert panel.set_verdict("accepted") is None and "run a fit first" in panel.last_error
+    workspace = window.document.workspace or window.workspace
+    stored = next(f for f in workspace.fits() if f.id == fit_id)
+    assert stored.qa_verdict == "accepted" and len(workspace.fits()) == 1
+    assert stored.parameters["subject"] == "F101" and stored.parameters["scan_name"] == "F101_neutral.ply"
+    assert workspace.scan(stored.scan_id).name == "F101_neutral.ply"
+
+
 def test_fit_without_annotation_is_a_clear_error(qtbot, main_window):
     panel = main_window.panels["fit"]
     panel.run_fit()
