@@ -806,6 +806,11 @@ def run(args: argparse.Namespace, desktop: Callable[[argparse.Namespace], int] |
     return int(args.handler(args) or 0)
 
 
+EXIT_INTERNAL_ERROR = 1
+EXIT_USER_ERROR = 2
+EXIT_CLOSED_PIPE = 141  # 128 + SIGPIPE, as a shell reports a command killed by a closed pipe
+
+
 def main(argv: Sequence[str] | None = None, desktop: Callable[[argparse.Namespace], int] | None = None) -> int:
     """Entry point of `omote`; returns the exit code.
 
@@ -843,11 +848,6 @@ def main(argv: Sequence[str] | None = None, desktop: Callable[[argparse.Namespac
         detail = " ".join(str(error).split())[:300]
         where = f"the traceback is in {log}" if log is not None else "no log could be written"
         return _error_line(f"internal error ({type(error).__name__}: {detail}); {where}", EXIT_INTERNAL_ERROR)
-
-
-EXIT_INTERNAL_ERROR = 1
-EXIT_USER_ERROR = 2
-EXIT_CLOSED_PIPE = 141  # 128 + SIGPIPE, as a shell reports a command killed by a closed pipe
 
 
 def _error_line(message: str, code: int) -> int:
