@@ -197,7 +197,8 @@ def test_missing_lines_point_to_omote_annotate(template, clean_scan):
 
 
 @pytest.mark.parametrize("factor, named", [(10.0, "look like mm while the scan is in cm"),
-                                           (0.1, "look like m while the scan is in cm"),
+                                           (0.01, "look like m while the scan is in cm"),
+                                           (0.1, "times 10 they would lie on it"),
                                            (0.0, "within 0 cm of one another")])
 def test_landmarks_in_another_unit_or_at_one_point_are_refused_before_fitting(template, clean_scan, factor, named):
     """A truth file from a scan in another unit (or landmarks all at one point) made a fit collapsed to a point
@@ -206,7 +207,7 @@ def test_landmarks_in_another_unit_or_at_one_point_are_refused_before_fitting(te
     centre = np.mean(list(landmarks.values()), axis=0) if factor == 0.0 else 0.0
     moved = {name: centre + factor * np.asarray(p) for name, p in landmarks.items()}
     with pytest.raises(FittingError, match=named):
-        fit(clean_scan.mesh, template, moved, {})
+        fit(clean_scan.mesh, template, moved, {}, FitOptions(required_lines=()))
 
 
 def test_a_degenerate_fit_is_never_returned(template):
