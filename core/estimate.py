@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.database import POSTURES, FaceDatabase, check_posture
+from core.database import POSTURES, FaceDatabase, check_posture, in_group
 from core.errors import EstimationError, OmoteError
 from core.pca import ShapeModel, ShapeSet
 
@@ -205,7 +205,7 @@ class ExpressionEstimator:
         for subject in self.database.subject_ids:
             if subject in self.excluded:
                 continue
-            if group is not None and self.database.metadata[subject].get("group") != group:
+            if group is not None and not in_group(self.database.metadata[subject], group):
                 continue
             if all((subject, p) in self._row_of for p in ("neutral", *postures)):
                 subjects.append(subject)

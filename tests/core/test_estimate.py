@@ -106,6 +106,11 @@ def test_mahalanobis_and_group(database):
     assert second.distance == pytest.approx(expected)
     grouped = estimator.estimate(neutral, n_neighbours=2, group="white", weights="uniform")
     assert all(database.metadata[n.subject]["group"] == "white" for n in grouped.neighbours)
+    # a group as `db info` lists it (group/sex) selects the same way as `db model --group`
+    label = next(f"white/{m['sex']}" for m in database.metadata.values() if m.get("group") == "white")
+    listed = estimator.estimate(neutral, n_neighbours=1, group=label, weights="uniform")
+    assert all(f"{database.metadata[n.subject]['group']}/{database.metadata[n.subject]['sex']}" == label
+               for n in listed.neighbours)
 
 
 def test_edge_cases_give_clear_errors(database):
