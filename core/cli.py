@@ -170,11 +170,12 @@ def _add_db(subparsers) -> None:
 def _check_database_out(out: Path) -> None:
     """Before any work: `out` can take a database (new, empty, or a database to replace, as FaceDatabase.save
     requires), and the staging folders that killed runs left beside it are removed."""
-    from core.database import _refuse_foreign_folder
+    from core.database import DatabaseError
+    from core.safefile import refuse_foreign_folder
     from core.jsonfile import check_writable
     from core.safefile import remove_stale_staging
 
-    _refuse_foreign_folder(out, "database.json", "an Omote database")
+    refuse_foreign_folder(out, "database.json", "an Omote database", DatabaseError)
     if not out.exists():
         check_writable(out, "database folder", UsageError)
     remove_stale_staging(out.parent)
@@ -198,7 +199,8 @@ def _db_import(args) -> int:
 
 
 def _db_export(args) -> int:
-    from core.database import FaceDatabase, _refuse_foreign_folder, export_database
+    from core.database import DatabaseError, FaceDatabase, export_database
+    from core.safefile import refuse_foreign_folder
     from core.io import WRITE_SUFFIXES
     from core.jsonfile import check_writable
 
@@ -207,7 +209,7 @@ def _db_export(args) -> int:
     if suffix not in WRITE_SUFFIXES:
         raise UsageError(f"db export: --format {args.format!r} is not a writable mesh format; writable: "
                          f"{', '.join(s.lstrip('.') for s in WRITE_SUFFIXES)}")
-    _refuse_foreign_folder(args.out, "manifest.csv", "an Omote export (no manifest.csv)")
+    refuse_foreign_folder(args.out, "manifest.csv", "an Omote export (no manifest.csv)", DatabaseError)
     if not args.out.exists():
         check_writable(args.out, "export folder", UsageError)
     database = FaceDatabase.load(args.database)

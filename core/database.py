@@ -32,7 +32,8 @@ import numpy as np
 
 from core.errors import DatabaseError, OmoteError
 from core.jsonfile import parse_json, read_json
-from core.safefile import TEXT_FILE_LIMIT, atomic_folder, check_regular_file, read_text, resolve_inside
+from core.safefile import (TEXT_FILE_LIMIT, atomic_folder, check_regular_file, read_text, refuse_foreign_folder,
+                           resolve_inside)
 from core.template import Template
 
 DATABASE_FORMAT = "omote-database"
@@ -257,7 +258,7 @@ class FaceDatabase:
         it, then swapped into place, so an existing database is replaced with no moment where nothing is at the path
         and a killed save leaves the old one; staging left by killed saves is removed."""
         folder = Path(folder)
-        _refuse_foreign_folder(folder, "database.json", "an Omote database")
+        refuse_foreign_folder(folder, "database.json", "an Omote database", DatabaseError)
         with atomic_folder(folder) as staging:
             np.save(staging / "shapes.npy", np.ascontiguousarray(self.shapes, dtype=np.float32))
             self.template.save(staging / "template")
@@ -307,14 +308,6 @@ class FaceDatabase:
             raise DatabaseError(f"{folder}: its template is unusable: {error}") from None
         shapes = _open_shapes(folder / "shapes.npy", (len(entries), template.n_vertices, 3), mmap)
         return cls(template, shapes, subjects, postures, metadata, spec.get("provenance", {}))
-
-
-def _refuse_foreign_folder(folder: Path, marker: str, what: str) -> None:
-    """Refuse to replace `folder` as a whole unless it is missing, empty, or `what` (holds `marker`)."""
-    if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
-        raise DatabaseError(f"{folder} exists and is not a folder; refusing to replace it")
-    if folder.exists() and not (folder / marker).is_file() and any(folder.iterdir()):
-        raise DatabaseError(f"{folder} exists and is not {what}; refusing to replace it")
 
 
 def _open_shapes(path: Path, expected: tuple[int, int, int], mmap: bool) -> np.ndarray:
@@ -676,7 +669,7 @@ def export_database(database: FaceDatabase, folder: str | Path, mesh_format: str
     from core.mesh import Mesh
 
     folder = Path(folder)
-    _refuse_foreign_folder(folder, "manifest.csv", "an Omote export (no manifest.csv)")
+    refuse_foreign_folder(folder, "manifest.csv", "an Omote export (no manifest.csv)", DatabaseError)
     present = {k for meta in database.metadata.values() for k in meta}
     clashing = sorted(present & set(MANIFEST_COLUMNS))
     if clashing:

@@ -286,11 +286,11 @@ def estimate_expressions(
 def check_estimate_folder(folder: str | Path) -> Path:
     """`folder` if :func:`write_estimate` may write it: new, empty, or an earlier estimate folder (it holds
     estimate.json); an OmoteError otherwise (a file, or a folder of something else, which would be replaced)."""
-    from core.database import _refuse_foreign_folder
+    from core.safefile import refuse_foreign_folder
     from core.jsonfile import check_writable
 
     folder = Path(folder)
-    _refuse_foreign_folder(folder, ESTIMATE_FILE, f"an estimate folder (no {ESTIMATE_FILE} in it)")
+    refuse_foreign_folder(folder, ESTIMATE_FILE, f"an estimate folder (no {ESTIMATE_FILE} in it)", EstimationError)
     if not folder.exists():
         check_writable(folder, "folder for the estimate", EstimationError)
     return folder

@@ -184,6 +184,16 @@ def atomic_folder(target: str | Path) -> Iterator[Path]:
             _remove(staging)
 
 
+def refuse_foreign_folder(folder: str | Path, marker: str, what: str, error: type[Exception] = OmoteError) -> None:
+    """Before replacing `folder` as a whole (:func:`atomic_folder`): refuse unless it is missing, empty, or `what`
+    (it holds the file `marker`), so an output never replaces a folder of something else."""
+    folder = Path(folder)
+    if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
+        raise error(f"{folder} exists and is not a folder; refusing to replace it")
+    if folder.exists() and not (folder / marker).is_file() and any(folder.iterdir()):
+        raise error(f"{folder} exists and is not {what}; refusing to replace it")
+
+
 def _writer_alive(name: str) -> bool:
     tail = name.split(STAGING_MARK, 1)[1]
     pid_text = tail.split("-", 1)[0]
