@@ -61,7 +61,7 @@ from core.alignment import SurfaceIndex, closest_points_on_mesh
 from core.errors import AnnotationError, OmoteError
 from core.jsonfile import read_json
 from core.mesh import Mesh
-from core.safefile import read_text
+from core.safefile import read_text, write_text_atomic
 from core.template import CLOSED_FEATURE_LINES, FEATURE_LINE_NAMES, LANDMARK_NAMES, Template, checked_openings
 
 ANNOTATION_FORMAT = "omote-annotation"
@@ -437,7 +437,7 @@ def scan_hash(mesh: Mesh) -> str:
 def save_annotation(path: str | Path, annotation: Annotation) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(annotation.to_json()))
+    write_text_atomic(path, json.dumps(annotation.to_json()))
     return path
 
 
@@ -833,7 +833,7 @@ def export_pp(path: str | Path, annotation: Annotation, scan_file: str = "") -> 
         ElementTree.SubElement(root, "point", x=x, y=y, z=z, name=name, active="1")
     ElementTree.indent(root)
     path = Path(path)
-    path.write_text("<!DOCTYPE PickedPoints>\n" + ElementTree.tostring(root, encoding="unicode") + "\n")
+    write_text_atomic(path, "<!DOCTYPE PickedPoints>\n" + ElementTree.tostring(root, encoding="unicode") + "\n")
     return path
 
 
@@ -886,7 +886,7 @@ def export_slicer(path: str | Path, annotation: Annotation) -> Path:
                         "controlPoints": [_slicer_point(k, f"{name}:{k}", p.position)
                                           for k, p in enumerate(line.control_points)]})
     path = Path(path)
-    path.write_text(json.dumps({"@schema": SLICER_SCHEMA, "markups": markups}, indent=1))
+    write_text_atomic(path, json.dumps({"@schema": SLICER_SCHEMA, "markups": markups}, indent=1))
     return path
 
 

@@ -29,6 +29,7 @@ from core.jsonfile import read_json
 from core.mesh import Mesh, unique_rows, weld_seams  # noqa: F401 (unique_rows: also imported from here)
 from core.meshstats import boundary_loop_labels, edge_face_counts, face_components
 from core.progress import Job, Progress, run
+from core.safefile import write_text_atomic
 
 PIPELINE_FORMAT = "omote-cleanup-pipeline"
 PIPELINE_VERSION = 1
@@ -733,7 +734,7 @@ class Pipeline:
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
-        path.write_text(json.dumps(self.to_json(), indent=2) + "\n")
+        write_text_atomic(path, json.dumps(self.to_json(), indent=2) + "\n")
         return path
 
     @classmethod

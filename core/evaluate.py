@@ -39,6 +39,7 @@ from core.errors import OmoteError
 from core.estimate import PAPER_WEIGHTS, nearest_neighbours, neighbour_weights
 from core.pca import ShapeSet
 from core.progress import Progress
+from core.safefile import write_text_atomic
 
 
 class EvaluationError(OmoteError):
@@ -494,8 +495,8 @@ def write_report(report: EvaluationReport, folder, database: FaceDatabase) -> li
     mean_shape = np.asarray(database.shapes[neutrals], dtype=np.float64).mean(axis=0)
     faces = database.faces
     written = []
-    (folder / "report.json").write_text(json.dumps(report.to_json(), indent=1))
-    (folder / "report.md").write_text(report_markdown(report))
+    write_text_atomic(folder / "report.json", json.dumps(report.to_json(), indent=1))
+    write_text_atomic(folder / "report.md", report_markdown(report))
     written += [folder / "report.json", folder / "report.md"]
 
     postures = report.settings["postures"]

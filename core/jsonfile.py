@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import OmoteError
-from core.safefile import TEXT_FILE_LIMIT, atomic_file, read_text
+from core.safefile import TEXT_FILE_LIMIT, read_text, write_text_atomic
 
 
 def read_json(path: str | Path, what: str, error: type[Exception] = OmoteError,
@@ -83,7 +83,4 @@ def check_writable(path: str | Path, what: str, error: type[Exception] = OmoteEr
 
 def write_json_atomic(path: str | Path, value, indent: int | None = 1) -> Path:
     """Write `value` as JSON beside `path` and rename it into place (a crash never leaves half a file)."""
-    path = Path(path)
-    with atomic_file(path) as staging:
-        staging.write_text(dumps(value, indent=indent), encoding="utf-8")
-    return path
+    return write_text_atomic(path, dumps(value, indent=indent))

@@ -138,6 +138,15 @@ def atomic_file(target: str | Path) -> Iterator[Path]:
             _remove(staging)
 
 
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write UTF-8 `text` beside `path` and rename it into place (:func:`atomic_file`): a crash never leaves half a
+    file, a failure leaves the old one."""
+    path = Path(path)
+    with atomic_file(path) as staging:
+        staging.write_text(text, encoding="utf-8")
+    return path
+
+
 def _exchange(a: Path, b: Path) -> bool:
     """Swap two existing paths in one step (Linux renameat2 RENAME_EXCHANGE); False where that is not available."""
     try:

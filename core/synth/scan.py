@@ -38,6 +38,7 @@ import numpy as np
 from core.errors import OmoteError
 from core.jsonfile import read_json
 from core.mesh import Mesh
+from core.safefile import write_text_atomic
 from core.template import Template
 
 UNIT_SCALE = {"mm": 1.0, "cm": 0.1, "m": 0.001}  # scan coordinate = UNIT_SCALE[unit] * millimetres
@@ -486,7 +487,7 @@ def write_scan_truth(path: str | Path, scan: SimulatedScan) -> Path:
     """Write the truth JSON of `scan` to `path`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(truth_json(scan)))
+    write_text_atomic(path, json.dumps(truth_json(scan)))
     return path
 
 
