@@ -342,12 +342,12 @@ class _Renderer:
         self.plotter.add_light(light)
         self.textured = textured
 
-    def render(self, position, focal_point, up) -> View:
+    def render(self, position, focal_point, up, view_angle_deg: float = VIEW_ANGLE_DEG) -> View:
         camera = self.plotter.camera
         camera.position = tuple(position)
         camera.focal_point = tuple(focal_point)
         camera.up = tuple(up)
-        camera.view_angle = VIEW_ANGLE_DEG
+        camera.view_angle = view_angle_deg
         self.plotter.renderer.ResetCameraClippingRange()
         window = self.plotter.render_window
         with quiet_native_stderr():
@@ -369,7 +369,7 @@ class _Renderer:
         depth = 2.0 * near * far / ((far + near) - ndc * (far - near))
         depth[z >= 1.0] = np.nan
         return View(np.asarray(image)[..., :3].copy(), np.asarray(position, float), np.asarray(focal_point, float),
-                    np.asarray(up, float), VIEW_ANGLE_DEG, None, depth)
+                    np.asarray(up, float), view_angle_deg, None, depth)
 
     def close(self) -> None:
         with quiet_native_stderr():

@@ -1,0 +1,551 @@
+"""From a photograph to a 3D neutral face (the template's topology), textured from the photograph.
+
+:func:`photo_job` (a generator yielding Progress, returning a :class:`PhotoFit`; :func:`fit_photo` runs it):
+
+1. **Detect.** MediaPipe's Face Landmarker (the shipped model, :class:`core.landmarks.FaceLandmarker`) finds the
+   faces; the largest is used (a warning says so when there are several).
+2. **Correspond.** :func:`correspondence` turns the one table of :mod:`core.landmarks` into 2D targets on template
+   points: each of the 14 landmarks is a template vertex; each MediaPipe point of a feature-line contour is the
+   point of the template's line at the same arc-length fraction between the landmarks both lie on (a point on a
+   template edge: the model is linear, so an interpolated vertex is as good as a vertex).
+3. **Fit.** A pinhole camera (focal length in pixels, principal point at the image centre, rotation and
+   translation from the model's frame: millimetres, x to the subject's left, y up, z out of the face) and the
+   coefficients b of the neutral shape model minimise
+
+       sum_points w_j |project(mean_j + U_j^T b) - u_j|^2 / sigma^2  +  prior_weight * sum_k b_k^2 / variance_k
+       (+ ((log f - log f0) / FOCAL_LOG_SIGMA)^2 when the focal length is refined),
+
+   sigma = :data:`NOISE_OF_EYE_SPAN` times the detected outer eye-corner distance in pixels. The pose alone is
+   solved first (mean shape; scipy's least_squares over rotation vector and translation), then pose, focal length
+   and coefficients together, then a few alternations of a linear regularised least-squares for b on the
+   projection linearised at the current shape and a pose refit. The focal length comes from EXIF
+   (``FocalLengthIn35mmFilm``, :func:`read_photo`) and is kept; without it a :data:`DEFAULT_FOV_DEG` field of view
+   (over the image's diagonal) starts and the fit refines it. MediaPipe's relative depth is not used.
+4. **Texture.** :func:`vertex_colours`: each vertex the camera sees (front-facing, not behind nearer surface in a
+   coarse depth buffer) takes the photograph's colour, weighted by how frontally it is seen; the hidden side is
+   filled from its mirror vertex (the template's ``symmetry``), blended by those weights.
+
+Errors (:class:`PhotoError`): no face; a face turned more than :data:`MAX_YAW_DEG` from the camera.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Generator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from core.errors import OmoteError
+from core.progress import Progress
+
+DEFAULT_FOV_DEG = 50.0  # over the image diagonal, when EXIF gives no focal length
+FOCAL_LOG_SIGMA = 0.35  # prior on the refined focal length: log-normal around the default
+NOISE_OF_EYE_SPAN = 0.02  # a detected point's error, as a fraction of the outer eye-corner distance
+PRIOR_WEIGHT = 1.0
+LINE_WEIGHTS = {"jaw": 0.5, "midline": 0.5, "brow_left": 0.7, "brow_right": 0.7}  # others 1
+MAX_YAW_DEG = 45.0
+DEFAULT_COMPONENTS = 30
+FULL_FRAME_DIAGONAL_MM = 43.27  # of a 36 x 24 mm film frame: what FocalLengthIn35mmFilm refers to
+
+
+class PhotoError(OmoteError):
+    """A photograph from which no face can be fitted (no face, a face turned too far, an unreadable image)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """A pinhole camera: ``pixel = focal_px * (x, y) / z + principal`` of ``(x, y, z) = rotation @ p + translation``
+    (camera frame: x right, y down, z forward, as OpenCV's; p in the model's frame, millimetres).
+
+    focal_source : 'exif', or 'default' (a DEFAULT_FOV_DEG start refined by the fit)."""
+
+    focal_px: float
+    principal: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    focal_source: str = "default"
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """(n, 2) pixel positions of (n, 3) model-frame points."""
+        camera = np.asarray(points, dtype=np.float64) @ self.rotation.T + self.translation
+        return self.focal_px * camera[:, :2] / camera[:, 2:3] + self.principal
+
+    @property
+    def yaw_deg(self) -> float:
+        """How far the face (its +z) is turned from the camera about the vertical, degrees (+: to its left)."""
+        normal = self.rotation[:, 2]
+        return float(np.degrees(np.arctan2(normal[0], -normal[2])))
+
+    def to_json(self) -> dict:
+        return {"focal_px": float(self.focal_px), "principal_px": [float(x) for x in self.principal],
+                "rotation": self.rotation.tolist(), "translation_mm": [float(x) for x in self.translation],
+                "focal_source": self.focal_source, "yaw_deg": self.yaw_deg,
+                "convention": "pixel = focal_px * (x, y) / z + principal; (x, y, z) = rotation @ p + translation; "
+                              "camera x right, y down, z forward; p in the model frame (mm)"}
+
+
+@dataclass(frozen=True, eq=False)
+class PhotoFit:
+    """What :func:`photo_job` returns.
+
+    neutral : (N, 3) float, the fitted neutral face in the template's topology and the model's frame (mm).
+    coefficients : (k,) float, the shape model's coefficients.
+    camera : the fitted :class:`Camera`.
+    reprojection_px : (mean, p95) distance between the fitted face's projected points and the detected ones.
+    landmarks_px : (478, 2) float, MediaPipe's points on the photograph (the face used).
+    colours : (N, 3) uint8 per-vertex colours from the photograph (None before texturing).
+    warnings : sentences for the user (several faces: the largest was used).
+    """
+
+    neutral: np.ndarray
+    coefficients: np.ndarray
+    camera: Camera
+    reprojection_px: tuple[float, float]
+    landmarks_px: np.ndarray
+    colours: np.ndarray | None = None
+    warnings: tuple[str, ...] = ()
+    n_faces: int = 1
+    timings: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "camera": self.camera.to_json(),
+            "coefficients": [float(x) for x in self.coefficients],
+            "reprojection_error_px": {"mean": self.reprojection_px[0], "p95": self.reprojection_px[1]},
+            "mediapipe_points_px": self.landmarks_px.round(3).tolist(),
+            "faces_found": self.n_faces,
+            "warnings": list(self.warnings),
+            "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
+        }
+
+
+# -- the photograph ------------------------------------------------------------------------------------------------
+
+
+def read_photo(path: str | Path) -> tuple[np.ndarray, float | None]:
+    """The photograph at `path` as (h, w, 3) uint8 RGB (EXIF orientation applied) and its focal length in pixels
+    from EXIF ``FocalLengthIn35mmFilm`` (None when absent)."""
+    try:
+        from PIL import Image, ImageOps, UnidentifiedImageError
+    except ImportError:  # pragma: no cover - a declared dependency
+        raise PhotoError("reading photographs needs Pillow") from None
+    try:
+        with Image.open(path) as opened:
+            focal_35 = _exif_focal_35mm(opened)
+            image = ImageOps.exif_transpose(opened).convert("RGB")
+    except (UnidentifiedImageError, OSError, ValueError) as error:
+        raise PhotoError(f"{path}: not a readable image ({error})") from None
+    pixels = np.asarray(image, dtype=np.uint8)
+    focal = None
+    if focal_35:
+        height, width = pixels.shape[:2]
+        focal = float(focal_35) * float(np.hypot(width, height)) / FULL_FRAME_DIAGONAL_MM
+    return pixels, focal
+
+
+def _exif_focal_35mm(image) -> float | None:
+    try:
+        exif = image.getexif()
+        value = exif.get_ifd(0x8769).get(0xA405) or exif.get(0xA405)  # Exif IFD: FocalLengthIn35mmFilm
+    except (AttributeError, KeyError, ValueError, TypeError):
+        return None
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return None
+    return value if np.isfinite(value) and value > 0 else None
+
+
+def default_focal_px(width: int, height: int) -> float:
+    """The focal length (pixels) of a DEFAULT_FOV_DEG field of view over the image's diagonal."""
+    return float(np.hypot(width, height) / 2.0 / np.tan(np.radians(DEFAULT_FOV_DEG) / 2.0))
+
+
+def detect_faces(image: np.ndarray, max_faces: int = 4) -> list[np.ndarray]:
+    """MediaPipe's faces in an (h, w, 3) uint8 RGB image: (478, 3) arrays (pixels; z MediaPipe's), largest first."""
+    from core.landmarks import FaceLandmarker, _largest
+
+    with FaceLandmarker(num_faces=max_faces) as landmarker:
+        faces = landmarker.detect(image)
+    ordered = []
+    while faces:
+        largest = _largest(faces)
+        ordered.append(largest)
+        faces = [f for f in faces if f is not largest]
+    return ordered
+
+
+# -- MediaPipe points -> template points ---------------------------------------------------------------------------
+
+
+def table_points() -> np.ndarray:
+    """The MediaPipe indices the fit uses: every point of the table in :mod:`core.landmarks` (the 14 landmarks'
+    points and every feature line's contour points, brows' upper and lower rows both), sorted."""
+    from core.landmarks import LANDMARK_POINTS, LINE_POINTS
+
+    ids = {i for spec in LANDMARK_POINTS.values() for i in spec}
+    for specs in LINE_POINTS.values():
+        for spec in specs:
+            ids.update(int(i) for i in np.atleast_1d(spec))
+    return np.array(sorted(ids), dtype=np.int64)
+
+
+def _line_of_point() -> dict[int, str]:
+    from core.landmarks import LANDMARK_POINTS, LINE_POINTS
+
+    names = {}
+    for name, specs in LINE_POINTS.items():
+        for spec in specs:
+            for i in np.atleast_1d(spec):
+                names.setdefault(int(i), name)
+    for name, spec in LANDMARK_POINTS.items():
+        for i in spec:
+            names[int(i)] = name
+    return names
+
+
+@dataclass(frozen=True, eq=False)
+class Correspondence:
+    """Where MediaPipe's points lie on the template: point j of :attr:`ids` is the template point
+    ``sum_c barycentric[j, c] * x[vertices[j, c]]`` of any shape x in the template's topology.
+
+    ids : (p,) int MediaPipe indices; vertices : (p, 3) int template vertices; barycentric : (p, 3) float;
+    weights : (p,) float, each point's weight in the fit; names : the line or landmark each point belongs to.
+    """
+
+    ids: np.ndarray
+    vertices: np.ndarray
+    barycentric: np.ndarray
+    weights: np.ndarray
+    names: tuple[str, ...]
+
+    def points(self, shape: np.ndarray) -> np.ndarray:
+        """(..., p, 3) the template points of `shape` (..., N, 3) (a shape, or components (k, N, 3))."""
+        corners = np.take(shape, self.vertices.reshape(-1), axis=-2)
+        corners = corners.reshape(corners.shape[:-2] + self.vertices.shape + (3,))
+        return np.einsum("...pcj,pc->...pj", corners, self.barycentric)
+
+
+_CALIBRATIONS: dict = {}
+
+
+def correspondence(model, template) -> Correspondence:
+    """The template points of the table's MediaPipe points (:func:`table_points`), found once per model.
+
+    The table names which MediaPipe points are which landmark or feature line; where on the template each one lies
+    is measured with MediaPipe itself: the model's mean face is rendered from the front
+    (:func:`core.landmarks.detect_landmarks`), its detected points cast onto the surface and expressed as
+    barycentric points of the template's triangles. (The template's named landmarks differ from MediaPipe's
+    definitions of the same points by a few millimetres, and its jaw line is not the face outline MediaPipe
+    follows; measured this way every point means what MediaPipe means by it.) Cached per model.
+    """
+    import hashlib
+
+    key = (hashlib.sha1(np.ascontiguousarray(model.mean, dtype=np.float64).tobytes()).hexdigest(),
+           hashlib.sha1(np.ascontiguousarray(template.faces).tobytes()).hexdigest())
+    cached = _CALIBRATIONS.get(key)
+    if cached is not None:
+        return cached
+    from core.alignment import closest_points_on_mesh
+    from core.landmarks import DetectionError, detect_landmarks
+    from core.mesh import Mesh
+
+    mean = Mesh(model.mean.reshape(-1, 3), template.faces)
+    try:
+        with _quiet():
+            detection = detect_landmarks(mean, yaws_deg=(0.0,))
+    except DetectionError as error:
+        raise PhotoError(f"MediaPipe finds no face on the shape model's mean face ({error}); the model cannot "
+                         "be fitted to photographs") from None
+    ids = table_points()
+    ids = ids[np.isfinite(detection.points[ids]).all(axis=1)]
+    _, faces, bary, _ = closest_points_on_mesh(mean, detection.points[ids])
+    names_of = _line_of_point()
+    names = tuple(names_of[int(i)] for i in ids)
+    weights = np.array([LINE_WEIGHTS.get(name, 1.0) for name in names])
+    result = Correspondence(ids, template.faces[faces], bary, weights, names)
+    _CALIBRATIONS.clear()
+    _CALIBRATIONS[key] = result
+    return result
+
+
+def _quiet():
+    from core.landmarks import quiet_native_stderr
+
+    return quiet_native_stderr()
+
+
+# -- the fit -------------------------------------------------------------------------------------------------------
+
+_FACE_TO_CAMERA = np.diag([1.0, -1.0, -1.0])  # a frontal camera: image x = face x, image y = -face y, forward = -z
+
+
+def _rotation(vector: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(vector).as_matrix() @ _FACE_TO_CAMERA
+
+
+def _project(points: np.ndarray, rotation: np.ndarray, translation: np.ndarray, focal: float,
+             principal: np.ndarray) -> np.ndarray:
+    camera = points @ rotation.T + translation
+    depth = np.maximum(camera[:, 2:3], 1e-6)
+    return focal * camera[:, :2] / depth + principal
+
+
+def fit_camera_and_shape(model, corr: Correspondence, pixels: np.ndarray, image_size: tuple[int, int],
+                         focal_px: float | None = None,
+                         n_components: int | None = None, prior_weight: float = PRIOR_WEIGHT,
+                         rounds: int = 3):
+    """Fit the camera and the shape coefficients to the correspondence's 2D targets (see the module docstring).
+
+    model : a :class:`core.pca.ShapeModel` of neutral faces. image_size : (width, height) in pixels.
+    focal_px : a known focal length (kept), or None (a default, refined).
+    Returns (coefficients (k,), Camera).
+    """
+    from scipy.optimize import least_squares
+
+    width, height = image_size
+    principal = np.array([width / 2.0, height / 2.0])
+    k = model.n_components if n_components is None else int(min(n_components, model.n_components))
+    mean = corr.points(model.mean.reshape(-1, 3))  # (p, 3)
+    basis = corr.points(model.components[:k].reshape(k, -1, 3))  # (k, p, 3)
+    inverse_sd = 1.0 / np.sqrt(np.asarray(model.variances[:k], dtype=np.float64))
+    targets = np.asarray(pixels, dtype=np.float64)[corr.ids, :2]
+    span = _eye_span(np.asarray(pixels, dtype=np.float64)[:, :2])
+    scale = np.sqrt(corr.weights)[:, None] / (NOISE_OF_EYE_SPAN * span)
+    known = focal_px is not None
+    focal0 = float(focal_px) if known else default_focal_px(width, height)
+    # start: frontal, at the distance where the model's eye span has the detected size, centred on the targets
+    model_span = _eye_span(corr.points(model.mean.reshape(-1, 3)), corr.ids)
+    distance = focal0 * model_span / span
+    centre = mean.mean(axis=0) @ _FACE_TO_CAMERA.T
+    translation0 = np.append((targets.mean(axis=0) - principal) * distance / focal0, distance) - centre
+    root_prior = np.sqrt(prior_weight)
+
+    def shape_points(b):
+        return mean + np.tensordot(b, basis, axes=1)
+
+    def residuals(params, with_shape, with_focal):
+        rotation = _rotation(params[:3])
+        focal = focal0 * np.exp(params[6]) if with_focal else focal0
+        b = params[7:] if with_shape else np.zeros(k)
+        out = [((_project(shape_points(b), rotation, params[3:6], focal, principal) - targets) * scale).ravel()]
+        if with_shape:
+            out.append(root_prior * b * inverse_sd)
+        if with_focal:
+            out.append(np.array([params[6] / FOCAL_LOG_SIGMA]))
+        return np.concatenate(out)
+
+    params = np.concatenate([np.zeros(3), translation0, [0.0], np.zeros(k)])
+    pose = least_squares(lambda p: residuals(np.concatenate([p, params[6:]]), False, False), params[:6],
+                         x_scale=np.r_[0.1, 0.1, 0.1, 10.0, 10.0, 50.0], method="lm")
+    params[:6] = pose.x
+    free = ~np.zeros(len(params), dtype=bool)
+    free[6] = not known
+
+    def joint(p):
+        full = params.copy()
+        full[free] = p
+        return residuals(full, True, not known)
+
+    for _ in range(rounds):
+        solution = least_squares(joint, params[free], method="trf", x_scale="jac", max_nfev=200)
+        params[free] = solution.x
+        if solution.status > 0 and solution.nfev < 5:
+            break
+    rotation = _rotation(params[:3])
+    focal = focal0 * np.exp(params[6]) if not known else focal0
+    camera = Camera(float(focal), principal, rotation, params[3:6].copy(), "exif" if known else "default")
+    return params[7:].copy(), camera
+
+
+def _eye_span(points: np.ndarray, ids: np.ndarray | None = None) -> float:
+    """The outer eye-corner distance (MediaPipe points 33 and 263) of (478, d) points, or of points `ids`."""
+    if ids is not None:
+        where = {int(i): k for k, i in enumerate(ids)}
+        right, left = points[where[33]], points[where[263]]
+    else:
+        right, left = points[33], points[263]
+    return max(float(np.linalg.norm(left - right)), 1e-6)
+
+
+# -- texture -------------------------------------------------------------------------------------------------------
+
+
+def vertex_colours(image: np.ndarray, vertices: np.ndarray, faces: np.ndarray, camera: Camera,
+                   symmetry: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) uint8 per-vertex colours of a fitted face from the photograph.
+
+    A vertex is seen when it faces the camera and no nearer part of the face covers it (a depth buffer of the
+    projected vertices at about a fortieth of the face's size); its weight is its facing cosine (0 below 0.15,
+    1 above 0.55). The colour is the photograph's (bilinear) blended with its mirror vertex's by those weights, so
+    the hidden side takes the seen side's colour; what neither sees takes the mean colour of the seen skin.
+    """
+    from core.mesh import vertex_normals
+
+    height, width = image.shape[:2]
+    pixels = camera.project(vertices)
+    camera_points = vertices @ camera.rotation.T + camera.translation
+    normals = vertex_normals(vertices, faces) @ camera.rotation.T
+    towards = -camera_points / np.linalg.norm(camera_points, axis=1, keepdims=True)
+    cosine = np.einsum("ij,ij->i", normals, towards)
+    inside = (pixels[:, 0] >= 0) & (pixels[:, 0] <= width - 1) & (pixels[:, 1] >= 0) & (pixels[:, 1] <= height - 1)
+    cell = max(float(np.ptp(pixels[:, 0])) / 40.0, 1.0)
+    keys = np.floor(pixels / cell).astype(np.int64)
+    depth = camera_points[:, 2]
+    key = (keys[:, 0] - keys[:, 0].min()) * (keys[:, 1].max() - keys[:, 1].min() + 1) + keys[:, 1] - keys[:, 1].min()
+    front = np.full(key.max() + 1, np.inf)
+    np.minimum.at(front, key[cosine > 0], depth[cosine > 0])
+    tolerance = 0.05 * float(np.ptp(vertices[:, 0]))  # a twentieth of the face's width, in mm
+    visible = inside & (cosine > 0) & (depth <= front[key] + tolerance)
+    weight = np.where(visible, np.clip((cosine - 0.15) / 0.4, 0.0, 1.0), 0.0)
+    sampled = _bilinear(image, np.clip(pixels, 0, [width - 1, height - 1]))
+    if symmetry is None:
+        symmetry = np.arange(len(vertices))
+    mirror_weight = weight[symmetry]
+    total = weight + mirror_weight
+    seen = weight > 0
+    fallback = sampled[seen].mean(axis=0) if seen.any() else np.full(3, 128.0)
+    blended = np.where((total > 0)[:, None],
+                       (weight[:, None] * sampled + mirror_weight[:, None] * sampled[symmetry])
+                       / np.maximum(total, 1e-12)[:, None], fallback)
+    # where a vertex sees itself well, keep its own colour (the mirror only fills what is poorly seen)
+    own = np.clip(weight * 2.0, 0.0, 1.0)[:, None]
+    colours = own * sampled + (1.0 - own) * blended
+    return np.clip(np.round(colours), 0, 255).astype(np.uint8)
+
+
+def _bilinear(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """(n, 3) float colours at (n, 2) sub-pixel positions (x right, y down; pixel centres at integers)."""
+    height, width = image.shape[:2]
+    x, y = pixels[:, 0], pixels[:, 1]
+    x0 = np.clip(np.floor(x).astype(np.int64), 0, width - 2)
+    y0 = np.clip(np.floor(y).astype(np.int64), 0, height - 2)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    rgb = image[..., :3].astype(np.float64)
+    return ((1 - fx) * (1 - fy) * rgb[y0, x0] + fx * (1 - fy) * rgb[y0, x0 + 1]
+            + (1 - fx) * fy * rgb[y0 + 1, x0] + fx * fy * rgb[y0 + 1, x0 + 1])
+
+
+# -- the job -------------------------------------------------------------------------------------------------------
+
+
+def neutral_model(source, n_components: int | float | None = DEFAULT_COMPONENTS):
+    """(ShapeModel of neutral faces, template) from a FaceDatabase (PCA of its neutrals) or (ShapeModel, template)."""
+    from core.database import FaceDatabase
+    from core.pca import ShapeModel
+
+    if isinstance(source, FaceDatabase):
+        rows = source.select(postures=("neutral",))
+        if len(rows) < 2:
+            raise PhotoError("the database needs at least 2 neutral faces to fit a photograph")
+        shapes = np.asarray(source.shapes[rows], dtype=np.float64)
+        if isinstance(n_components, (int, np.integer)) and not isinstance(n_components, bool):
+            n_components = int(min(n_components, len(rows) - 1))  # at most what the neutrals span
+        return ShapeModel.from_shapes(shapes, n_components), source.template
+    model, template = source
+    if not isinstance(model, ShapeModel):
+        raise PhotoError("photo_job needs a FaceDatabase or a (ShapeModel, Template) pair")
+    return (model if n_components is None else model.truncated(n_components)), template
+
+
+def photo_job(image: np.ndarray, source, focal_px: float | None = None,
+              n_components: int | float | None = DEFAULT_COMPONENTS, texture: bool = True,
+              prior_weight: float = PRIOR_WEIGHT) -> Generator[Progress, None, PhotoFit]:
+    """Fit a neutral face to a photograph (see the module docstring).
+
+    image : (h, w, 3) uint8 RGB, not modified.
+    source : a :class:`core.database.FaceDatabase` (its neutrals' PCA is the model) or (ShapeModel, Template).
+    focal_px : the focal length in pixels when known (EXIF, :func:`read_photo`); else a default, refined.
+    n_components : components of the neutral model (count or variance fraction).
+    texture : also compute the per-vertex colours.
+
+    Raises PhotoError: no face found; the face turned more than MAX_YAW_DEG.
+    """
+    import time
+
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] < 3 or image.dtype != np.uint8:
+        raise PhotoError(f"a photograph must be an (h, w, 3) uint8 RGB image, got {image.shape} {image.dtype}")
+    timings = {}
+    clock = time.perf_counter()
+    yield Progress(0.0, "building the neutral shape model")
+    model, template = neutral_model(source, n_components)
+    timings["model"] = time.perf_counter() - clock
+    yield Progress(0.1, "detecting the face")
+    clock = time.perf_counter()
+    faces = detect_faces(image)
+    timings["detect"] = time.perf_counter() - clock
+    if not faces:
+        raise PhotoError("no face was found in the photograph; use a photograph of one face seen from the front, "
+                         "well lit, its eyes and mouth visible")
+    warnings = []
+    if len(faces) > 1:
+        warnings.append(f"{len(faces)} faces were found in the photograph; the largest was used")
+    points = faces[0]
+    _check_turn(points)
+    yield Progress(0.3, "fitting the camera and the face")
+    clock = time.perf_counter()
+    corr = correspondence(model, template)
+    height, width = image.shape[:2]
+    coefficients, camera = fit_camera_and_shape(model, corr, points, (width, height), focal_px, None, prior_weight)
+    timings["fit"] = time.perf_counter() - clock
+    if abs(camera.yaw_deg) > MAX_YAW_DEG:
+        raise PhotoError(f"the face is turned {abs(camera.yaw_deg):.0f} degrees from the camera (at most "
+                         f"{MAX_YAW_DEG:.0f}); use a photograph taken from the front")
+    neutral = model.instance(coefficients)
+    fitted = corr.points(neutral)
+    errors = np.linalg.norm(camera.project(fitted) - points[corr.ids, :2], axis=1)
+    colours = None
+    if texture:
+        yield Progress(0.85, "texturing the face from the photograph")
+        clock = time.perf_counter()
+        colours = vertex_colours(image, neutral, template.faces, camera, template.symmetry)
+        timings["texture"] = time.perf_counter() - clock
+    yield Progress(1.0, "face fitted to the photograph")
+    return PhotoFit(neutral, coefficients, camera, (float(errors.mean()), float(np.percentile(errors, 95))),
+                    points[:, :2].copy(), colours, tuple(warnings), len(faces), timings)
+
+
+def _check_turn(points: np.ndarray) -> None:
+    """PhotoError when the detected face is turned too far: the nose tip outside the middle of the eye corners."""
+    right, left, nose = points[33, :2], points[263, :2], points[4, :2]
+    across = left - right
+    span = float(np.linalg.norm(across))
+    if span <= 0:
+        raise PhotoError("the detected eye corners coincide; use a photograph taken from the front")
+    where = float((nose - right) @ across) / span ** 2  # 0.5 frontal, towards 0 or 1 as the face turns
+    if not 0.12 < where < 0.88:
+        raise PhotoError("the face is turned too far from the camera (its nose tip lies beside an eye); use a "
+                         "photograph taken from the front (within about 45 degrees)")
+
+
+def fit_photo(image: np.ndarray, source, **options) -> PhotoFit:
+    """:func:`photo_job` run to the end."""
+    from core.progress import run
+
+    return run(photo_job(image, source, **options))
+
+
+def render_photo(mesh, yaw_deg: float = 0.0, view_angle_deg: float = 30.0, fill: float = 0.75):
+    """A synthetic photograph of a face mesh in the template's frame (mm, z out of the face): VTK off-screen,
+    skin-shaded (or textured), a square :data:`core.landmarks.VIEW_SIZE` image, the camera turned `yaw_deg` about
+    the vertical (+: towards the subject's left) with a vertical field of view `view_angle_deg`; the face's height
+    fills `fill` of the image. Returns (image (h, w, 3) uint8, focal length in pixels). For tests and benchmarks."""
+    from core.landmarks import VIEW_SIZE, _Renderer
+
+    vertices = mesh.vertices
+    centre = np.array([0.0, float(np.median(vertices[:, 1])), float(np.percentile(vertices[:, 2], 90))])
+    height = float(np.ptp(vertices[:, 1]))
+    distance = 0.5 * height / fill / np.tan(np.radians(view_angle_deg) / 2.0)
+    yaw = np.radians(yaw_deg)
+    position = centre + distance * np.array([np.sin(yaw), 0.0, np.cos(yaw)])
+    renderer = _Renderer(mesh)
+    try:
+        view = renderer.render(position, centre, np.array([0.0, 1.0, 0.0]), view_angle_deg)
+    finally:
+        renderer.close()
+    focal = VIEW_SIZE / 2.0 / np.tan(np.radians(view_angle_deg) / 2.0)
+    return view.image, float(focal)
