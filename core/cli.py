@@ -649,6 +649,7 @@ def _fit(args) -> int:
 
 from core.assist import add_annotate_command as _add_annotate  # noqa: E402
 from core.landmarks import add_landmarks_command as _add_landmarks  # noqa: E402
+from core.photo import add_photo_command as _add_photo  # noqa: E402
 
 COMMANDS: list[Callable] = [
     _add_demo,
@@ -664,6 +665,7 @@ COMMANDS: list[Callable] = [
     _add_db,
     _add_estimate,
     _add_evaluate,
+    _add_photo,
 ]
 
 

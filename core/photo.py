@@ -42,8 +42,11 @@ from core.progress import Progress
 DEFAULT_FOV_DEG = 50.0  # over the image diagonal, when EXIF gives no focal length
 FOCAL_LOG_SIGMA = 0.35  # prior on the refined focal length: log-normal around the default
 NOISE_OF_EYE_SPAN = 0.02  # a detected point's error, as a fraction of the outer eye-corner distance
-PRIOR_WEIGHT = 1.0
-LINE_WEIGHTS = {"jaw": 0.5, "midline": 0.5, "brow_left": 0.7, "brow_right": 0.7}  # others 1
+PRIOR_WEIGHT = 6.0  # measured (benchmarks/photo.py): MediaPipe's errors on a face are correlated, not independent
+# per-line weights (others 1). The brows and the face outline are left out: on the benchmark's rendered faces
+# MediaPipe places them 8-12 px (3-4 mm) from where it places them on the model's mean face, and fitting them made
+# the neutral worse than the mean face.
+LINE_WEIGHTS = {"jaw": 0.0, "brow_left": 0.0, "brow_right": 0.0}
 MAX_YAW_DEG = 45.0
 DEFAULT_COMPONENTS = 30
 FULL_FRAME_DIAGONAL_MM = 43.27  # of a 36 x 24 mm film frame: what FocalLengthIn35mmFilm refers to
@@ -264,7 +267,9 @@ def correspondence(model, template) -> Correspondence:
     names_of = _line_of_point()
     names = tuple(names_of[int(i)] for i in ids)
     weights = np.array([LINE_WEIGHTS.get(name, 1.0) for name in names])
-    result = Correspondence(ids, template.faces[faces], bary, weights, names)
+    used = weights > 0
+    result = Correspondence(ids[used], template.faces[faces][used], bary[used], weights[used],
+                            tuple(np.array(names)[used]))
     _CALIBRATIONS.clear()
     _CALIBRATIONS[key] = result
     return result
@@ -549,3 +554,65 @@ def render_photo(mesh, yaw_deg: float = 0.0, view_angle_deg: float = 30.0, fill:
         renderer.close()
     focal = VIEW_SIZE / 2.0 / np.tan(np.radians(view_angle_deg) / 2.0)
     return view.image, float(focal)
+
+
+# -- omote photo (registered in core.cli.COMMANDS) -----------------------------------------------------------------
+
+
+def add_photo_command(subparsers) -> None:
+    p = subparsers.add_parser("photo", help="a 3D face and its eight expressions from a photograph")
+    p.add_argument("image", type=Path, help="photograph (JPEG, PNG, ...) of one face seen from the front")
+    p.add_argument("--out", type=Path, required=True,
+                   help="folder to write (replaced as a whole): neutral.ply, <posture>.ply (coloured from the "
+                        "photograph) and photo.json (landmarks, camera, coefficients, errors)")
+    p.add_argument("--db", type=Path, help="face database folder (default: the demo database)")
+    p.add_argument("--components", type=int, default=DEFAULT_COMPONENTS,
+                   help=f"components of the neutral shape model fitted to the photograph (default {DEFAULT_COMPONENTS})")
+    p.add_argument("--keep-detail", action="store_true",
+                   help="estimate the postures as the fitted neutral plus the estimated change")
+    p.set_defaults(handler=_photo_command)
+
+
+def _photo_command(args) -> int:
+    import json
+
+    from core.cli import _run_job
+    from core.database import FaceDatabase
+    from core.estimate import ExpressionEstimator
+    from core.io import write_mesh
+    from core.mesh import Mesh
+    from core.safefile import atomic_folder
+
+    if args.components < 1:
+        raise PhotoError(f"--components must be at least 1, got {args.components}")
+    if args.out.exists() and not args.out.is_dir():
+        raise PhotoError(f"{args.out}: not a folder")
+    image, focal = read_photo(args.image)
+    if args.db is None:
+        from core.synth.generate import default_database_job
+
+        folder = _run_job(default_database_job())
+    else:
+        folder = args.db
+    database = FaceDatabase.load(folder)
+    fit = _run_job(photo_job(image, database, focal_px=focal, n_components=args.components))
+    postures = [p for p in database.posture_names if p != "neutral"]
+    estimate = ExpressionEstimator(database).estimate(fit.neutral, keep_detail=args.keep_detail) if postures else None
+    faces = database.faces
+    with atomic_folder(args.out) as staging:
+        write_mesh(staging / "neutral.ply", Mesh(fit.neutral, faces, colors=fit.colours))
+        for posture in (estimate.postures if estimate else ()):
+            write_mesh(staging / f"{posture}.ply", Mesh(estimate.shapes[posture], faces, colors=fit.colours))
+        summary = {"image": str(args.image), "database": str(folder), "image_size_px": list(image.shape[1::-1]),
+                   "n_components": int(len(fit.coefficients)), **fit.to_json()}
+        if estimate is not None:
+            summary["estimate"] = estimate.summary()
+        (staging / "photo.json").write_text(json.dumps(summary, indent=1))
+    for warning in fit.warnings:
+        import sys
+
+        print(f"omote: warning: {warning}", file=sys.stderr)
+    print(f"wrote {args.out}: neutral + {len(estimate.postures) if estimate else 0} postures; reprojection error "
+          f"mean {fit.reprojection_px[0]:.1f} px, p95 {fit.reprojection_px[1]:.1f} px; focal length "
+          f"{fit.camera.focal_px:.0f} px ({fit.camera.focal_source}); yaw {fit.camera.yaw_deg:.0f} degrees")
+    return 0
