@@ -1,0 +1,125 @@
+"""From a photograph to a neutral face (core.photo, `omote photo`): synthetic photographs rendered from generated
+faces whose 3D truth is known. Every threshold was measured first (see each comment)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from core.alignment import apply_similarity, similarity_transform
+from core.mesh import Mesh
+from core.photo import PhotoError, fit_photo, neutral_model, read_photo, render_photo
+from core.synth.generate import generate_database
+
+pytest.importorskip("mediapipe")
+
+
+@pytest.fixture(scope="module")
+def training():
+    return generate_database(20, seed=0, postures=("neutral",))
+
+
+@pytest.fixture(scope="module")
+def truth(training):
+    held_out = generate_database(1, seed=1, postures=("neutral",))
+    return held_out.shape(held_out.subject_ids[0])
+
+
+@pytest.fixture(scope="module")
+def photograph(training, truth):
+    return render_photo(Mesh(truth, training.template.faces), 0.0, 30.0)
+
+
+def face_error(fitted, truth, template) -> float:
+    face = template.region("face")
+    scale, rotation, translation = similarity_transform(fitted[face], truth[face])
+    return float(np.linalg.norm(apply_similarity(fitted[face], scale, rotation, translation) - truth[face],
+                                axis=1).mean())
+
+
+def test_a_photograph_gives_a_neutral_closer_than_the_mean_face(training, truth, photograph):
+    image, focal = photograph
+    before = image.copy()
+    fit = fit_photo(image, training)
+    template = training.template
+    model, _ = neutral_model(training)
+    fitted = face_error(fit.neutral, truth, template)
+    mean = face_error(model.mean.reshape(-1, 3), truth, template)
+    # measured: 1.77 mm against the mean face's 2.44 mm (this seed)
+    assert fitted < 0.85 * mean
+    assert np.array_equal(image, before)
+    assert fit.neutral.shape == (template.n_vertices, 3)
+    assert fit.reprojection_px[0] < 4.0 and fit.reprojection_px[1] < 10.0  # measured 2.3 / 5.0 px
+    assert abs(fit.camera.yaw_deg) < 5.0
+    assert 0.6 * focal < fit.camera.focal_px < 1.6 * focal and fit.camera.focal_source == "default"
+    assert fit.colours.shape == (template.n_vertices, 3) and fit.colours.dtype == np.uint8
+    # skin colour over the face (a few vertices over the rendered eye and mouth holes sample the black background)
+    brightness = fit.colours[template.region("face")].max(axis=1)
+    assert np.median(brightness) > 100 and (brightness > 20).mean() > 0.95
+    assert fit.warnings == () and fit.n_faces == 1
+
+
+def test_a_blank_image_is_the_no_face_error(training):
+    with pytest.raises(PhotoError, match="no face was found"):
+        fit_photo(np.full((320, 320, 3), 128, dtype=np.uint8), training)
+
+
+def test_two_faces_the_largest_is_used_and_said(training, photograph):
+    image, _ = photograph
+    from PIL import Image
+
+    small = np.asarray(Image.fromarray(image).resize((320, 320)))
+    pair = np.zeros((640, 960, 3), dtype=np.uint8)
+    pair[:, :640] = image
+    pair[160:480, 640:] = small
+    fit = fit_photo(pair, training, texture=False)
+    assert fit.n_faces == 2
+    assert any("largest" in warning for warning in fit.warnings)
+    assert fit.landmarks_px[:, 0].max() < 640  # the large face, on the left
+
+
+def test_a_face_turned_too_far_is_an_error(training, truth):
+    image, _ = render_photo(Mesh(truth, training.template.faces), 70.0, 30.0)
+    with pytest.raises(PhotoError, match="no face was found|turned"):
+        fit_photo(image, training, texture=False)
+
+
+def test_exif_focal_length_is_used(tmp_path, training, photograph):
+    from PIL import Image
+
+    image, _ = photograph
+    exif = Image.Exif()
+    exif.get_ifd(0x8769)[0xA405] = 85  # FocalLengthIn35mmFilm
+    path = tmp_path / "face.jpg"
+    Image.fromarray(image).save(path, exif=exif, quality=95)
+    pixels, focal = read_photo(path)
+    assert pixels.shape == image.shape
+    assert focal == pytest.approx(85 * np.hypot(640, 640) / 43.27)
+    fit = fit_photo(pixels, training, focal_px=focal, texture=False)
+    assert fit.camera.focal_source == "exif" and fit.camera.focal_px == pytest.approx(focal)
+    Image.fromarray(image).save(tmp_path / "plain.png")
+    assert read_photo(tmp_path / "plain.png")[1] is None
+
+
+def test_cli_writes_the_folder(tmp_path, photograph, capsys):
+    from PIL import Image
+
+    from core.cli import main
+
+    database = generate_database(8, seed=2)
+    database.save(tmp_path / "db")
+    Image.fromarray(photograph[0]).save(tmp_path / "face.png")
+    out = tmp_path / "out"
+    assert main(["photo", str(tmp_path / "face.png"), "--out", str(out), "--db", str(tmp_path / "db"),
+                 "--keep-detail"]) == 0
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(["neutral.ply", "photo.json"] + [f"{p}.ply" for p in database.posture_names
+                                                            if p != "neutral"])
+    summary = json.loads((out / "photo.json").read_text())
+    assert len(summary["mediapipe_points_px"]) == 478 and summary["camera"]["focal_source"] == "default"
+    assert summary["estimate"]["keep_detail"] is True
+    assert main(["photo", str(tmp_path / "nothing.png"), "--out", str(out), "--db", str(tmp_path / "db")]) == 2
+    assert "omote: error:" in capsys.readouterr().err
+    assert (out / "photo.json").is_file()  # a failed run leaves the folder as it was
