@@ -562,10 +562,10 @@ def render_photo(mesh, yaw_deg: float = 0.0, view_angle_deg: float = 30.0, fill:
 def add_photo_command(subparsers) -> None:
     p = subparsers.add_parser("photo", help="a 3D face and its eight expressions from a photograph")
     p.add_argument("image", type=Path, help="photograph (JPEG, PNG, ...) of one face seen from the front")
+    p.add_argument("--db", type=Path, help="face database folder (default: the demo database)")
     p.add_argument("--out", type=Path, required=True,
                    help="folder to write (replaced as a whole): neutral.ply, <posture>.ply (coloured from the "
                         "photograph) and photo.json (landmarks, camera, coefficients, errors)")
-    p.add_argument("--db", type=Path, help="face database folder (default: the demo database)")
     p.add_argument("--components", type=int, default=DEFAULT_COMPONENTS,
                    help=f"components of the neutral shape model fitted to the photograph (default {DEFAULT_COMPONENTS})")
     p.add_argument("--keep-detail", action="store_true",

@@ -1,0 +1,95 @@
+"""Photograph -> neutral face (core.photo) on faces whose 3D truth is known, against the no-fit baseline.
+
+Held-out generated faces (another seed than the model's database) are rendered off-screen with skin-like shading
+(core.photo.render_photo: VTK, 640 x 640) at yaw 0 and +/-20 degrees and two focal lengths (vertical fields of view
+20 and 45 degrees); photo_job fits the neutral model (PCA of the database's neutrals) with the default focal
+length start (no EXIF). The fitted neutral is compared with the truth after a similarity alignment (Procrustes
+with scale) over the template's face region: mean and p95 per-vertex error, against the model's mean face (the
+no-fit baseline) aligned the same way; the ratio is fit / mean face. Time per photograph: detection + fit +
+texture (the model's one-off calibration detection is timed apart).
+
+Targets (issue 18): frontal held-out generated faces <= 2.0 mm mean; at least 40% better than the mean face at
+every pose; under 5 s per photograph.
+
+    python benchmarks/photo.py [--subjects 60] [--faces 6] [--components 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from core.alignment import apply_similarity, similarity_transform
+from core.mesh import Mesh
+from core.photo import correspondence, neutral_model, photo_job, render_photo
+from core.progress import run
+from core.synth.generate import generate_database
+
+YAWS = (0.0, 20.0, -20.0)
+VIEW_ANGLES = (20.0, 45.0)
+
+
+def face_errors(fitted: np.ndarray, truth: np.ndarray, face: np.ndarray) -> np.ndarray:
+    scale, rotation, translation = similarity_transform(fitted[face], truth[face])
+    return np.linalg.norm(apply_similarity(fitted[face], scale, rotation, translation) - truth[face], axis=1)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--subjects", type=int, default=60, help="subjects of the model's database (seed 0)")
+    parser.add_argument("--faces", type=int, default=6, help="held-out faces (seed 1)")
+    parser.add_argument("--components", type=int, default=30)
+    args = parser.parse_args()
+
+    database = generate_database(args.subjects, seed=0, postures=("neutral",))
+    held_out = generate_database(args.faces, seed=1, postures=("neutral",))
+    template = database.template
+    face = template.region("face")
+    model, _ = neutral_model(database, args.components)
+    clock = time.perf_counter()
+    correspondence(model, template)  # the one-off calibration on the model's mean face (cached)
+    calibration = time.perf_counter() - clock
+    mean_face = model.mean.reshape(-1, 3)
+    rows = {}
+    for subject in held_out.subject_ids:
+        truth = held_out.shape(subject)
+        baseline = face_errors(mean_face, truth, face)
+        for view_angle in VIEW_ANGLES:
+            for yaw in YAWS:
+                image, _ = render_photo(Mesh(truth, template.faces), yaw, view_angle)
+                clock = time.perf_counter()
+                try:
+                    fit = run(photo_job(image, (model, template), n_components=None))
+                except Exception as error:  # noqa: BLE001 - a failed photograph is a row of the table
+                    rows.setdefault((yaw, view_angle), []).append((None, baseline, time.perf_counter() - clock))
+                    print(f"{subject} yaw {yaw:+.0f} fov {view_angle:.0f}: {error}")
+                    continue
+                seconds = time.perf_counter() - clock
+                rows.setdefault((yaw, view_angle), []).append((face_errors(fit.neutral, truth, face), baseline,
+                                                               seconds))
+    print(f"model: {args.subjects} generated subjects (seed 0), {model.n_components} components; held-out faces: "
+          f"{args.faces} (seed 1); calibration on the mean face {calibration:.1f} s (once per model)")
+    print(f"{'yaw':>5} {'fov':>4} {'fitted':>6} | {'fit mean':>8} {'fit p95':>8} | {'mean-face':>9} {'p95':>6} | "
+          f"{'ratio':>5} {'better':>6} | {'s/photo':>7}")
+    pooled = []
+    for (yaw, view_angle), entries in sorted(rows.items(), key=lambda item: (item[0][1], abs(item[0][0]), item[0][0])):
+        fitted = [e for e in entries if e[0] is not None]
+        fit_mean = np.mean([e[0].mean() for e in fitted]) if fitted else np.nan
+        fit_p95 = np.mean([np.percentile(e[0], 95) for e in fitted]) if fitted else np.nan
+        base_mean = np.mean([e[1].mean() for e in fitted]) if fitted else np.nan
+        base_p95 = np.mean([np.percentile(e[1], 95) for e in fitted]) if fitted else np.nan
+        seconds = np.mean([e[2] for e in entries])
+        ratio = fit_mean / base_mean
+        pooled.append((yaw, fit_mean, base_mean, seconds))
+        print(f"{yaw:+5.0f} {view_angle:4.0f} {len(fitted):>3}/{len(entries):<2} | {fit_mean:8.2f} {fit_p95:8.2f} | "
+              f"{base_mean:9.2f} {base_p95:6.2f} | {ratio:5.2f} {100 * (1 - ratio):5.0f}% | {seconds:7.2f}")
+    frontal = [p for p in pooled if p[0] == 0.0]
+    print(f"targets: frontal mean {np.mean([p[1] for p in frontal]):.2f} mm (<= 2.0); worst pose "
+          f"{100 * (1 - max(p[1] / p[2] for p in pooled)):.0f}% better than the mean face (>= 40%); "
+          f"{max(p[3] for p in pooled):.2f} s per photograph at most (< 5)")
+
+
+if __name__ == "__main__":
+    main()
