@@ -534,6 +534,23 @@ def fit_photo(image: np.ndarray, source, **options) -> PhotoFit:
     return run(photo_job(image, source, **options))
 
 
+def photo_postures(database, fit: PhotoFit, keep_detail: bool = False, n_components: int | float | None = 50):
+    """The fitted neutral and its estimated postures (:class:`core.estimate.ExpressionEstimator` over `database`)
+    as meshes coloured with the neutral's photograph colours: posture -> Mesh ("neutral" first), and the
+    :class:`core.estimate.Estimate` (None when the database has only neutral faces)."""
+    from core.estimate import ExpressionEstimator
+    from core.mesh import Mesh
+
+    faces = database.faces
+    meshes = {"neutral": Mesh(fit.neutral, faces, colors=fit.colours)}
+    if not any(p != "neutral" for p in database.posture_names):
+        return meshes, None
+    estimate = ExpressionEstimator(database, n_components).estimate(fit.neutral, keep_detail=keep_detail)
+    for posture in estimate.postures:
+        meshes[posture] = Mesh(estimate.shapes[posture], faces, colors=fit.colours)
+    return meshes, estimate
+
+
 def render_photo(mesh, yaw_deg: float = 0.0, view_angle_deg: float = 30.0, fill: float = 0.75):
     """A synthetic photograph of a face mesh in the template's frame (mm, z out of the face): VTK off-screen,
     skin-shaded (or textured), a square :data:`core.landmarks.VIEW_SIZE` image, the camera turned `yaw_deg` about
@@ -576,11 +593,11 @@ def add_photo_command(subparsers) -> None:
 def _photo_command(args) -> int:
     import json
 
+    import sys
+
     from core.cli import _run_job
     from core.database import FaceDatabase
-    from core.estimate import ExpressionEstimator
     from core.io import write_mesh
-    from core.mesh import Mesh
     from core.safefile import atomic_folder
 
     if args.components < 1:
@@ -596,23 +613,18 @@ def _photo_command(args) -> int:
         folder = args.db
     database = FaceDatabase.load(folder)
     fit = _run_job(photo_job(image, database, focal_px=focal, n_components=args.components))
-    postures = [p for p in database.posture_names if p != "neutral"]
-    estimate = ExpressionEstimator(database).estimate(fit.neutral, keep_detail=args.keep_detail) if postures else None
-    faces = database.faces
+    meshes, estimate = photo_postures(database, fit, args.keep_detail)
     with atomic_folder(args.out) as staging:
-        write_mesh(staging / "neutral.ply", Mesh(fit.neutral, faces, colors=fit.colours))
-        for posture in (estimate.postures if estimate else ()):
-            write_mesh(staging / f"{posture}.ply", Mesh(estimate.shapes[posture], faces, colors=fit.colours))
+        for posture, mesh in meshes.items():
+            write_mesh(staging / f"{posture}.ply", mesh)
         summary = {"image": str(args.image), "database": str(folder), "image_size_px": list(image.shape[1::-1]),
                    "n_components": int(len(fit.coefficients)), **fit.to_json()}
         if estimate is not None:
             summary["estimate"] = estimate.summary()
         (staging / "photo.json").write_text(json.dumps(summary, indent=1))
     for warning in fit.warnings:
-        import sys
-
         print(f"omote: warning: {warning}", file=sys.stderr)
-    print(f"wrote {args.out}: neutral + {len(estimate.postures) if estimate else 0} postures; reprojection error "
+    print(f"wrote {args.out}: neutral + {len(meshes) - 1} postures; reprojection error "
           f"mean {fit.reprojection_px[0]:.1f} px, p95 {fit.reprojection_px[1]:.1f} px; focal length "
           f"{fit.camera.focal_px:.0f} px ({fit.camera.focal_source}); yaw {fit.camera.yaw_deg:.0f} degrees")
     return 0
