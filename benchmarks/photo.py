@@ -11,7 +11,7 @@ texture (the model's one-off calibration detection is timed apart).
 Targets (issue 18): frontal held-out generated faces <= 2.0 mm mean; at least 40% better than the mean face at
 every pose; under 5 s per photograph.
 
-    python benchmarks/photo.py [--subjects 60] [--faces 6] [--components 30]
+    python benchmarks/photo.py [--subjects 60] [--faces 6] [--components 30] [--ict ../shared/data/ict-facekit]
 """
 
 from __future__ import annotations
@@ -36,18 +36,11 @@ def face_errors(fitted: np.ndarray, truth: np.ndarray, face: np.ndarray) -> np.n
     return np.linalg.norm(apply_similarity(fitted[face], scale, rotation, translation) - truth[face], axis=1)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--subjects", type=int, default=60, help="subjects of the model's database (seed 0)")
-    parser.add_argument("--faces", type=int, default=6, help="held-out faces (seed 1)")
-    parser.add_argument("--components", type=int, default=30)
-    args = parser.parse_args()
-
-    database = generate_database(args.subjects, seed=0, postures=("neutral",))
-    held_out = generate_database(args.faces, seed=1, postures=("neutral",))
+def measure(database, held_out, components: int, label: str) -> None:
+    """Fit every held-out neutral at every pose and focal length; print the table against the mean face."""
     template = database.template
     face = template.region("face")
-    model, _ = neutral_model(database, args.components)
+    model, _ = neutral_model(database, components)
     clock = time.perf_counter()
     correspondence(model, template)  # the one-off calibration on the model's mean face (cached)
     calibration = time.perf_counter() - clock
@@ -69,8 +62,8 @@ def main() -> None:
                 seconds = time.perf_counter() - clock
                 rows.setdefault((yaw, view_angle), []).append((face_errors(fit.neutral, truth, face), baseline,
                                                                seconds))
-    print(f"model: {args.subjects} generated subjects (seed 0), {model.n_components} components; held-out faces: "
-          f"{args.faces} (seed 1); calibration on the mean face {calibration:.1f} s (once per model)")
+    print(f"\n{label}: {model.n_components} components; {len(held_out.subject_ids)} held-out faces; calibration "
+          f"on the mean face {calibration:.1f} s (once per model)")
     print(f"{'yaw':>5} {'fov':>4} {'fitted':>6} | {'fit mean':>8} {'fit p95':>8} | {'mean-face':>9} {'p95':>6} | "
           f"{'ratio':>5} {'better':>6} | {'s/photo':>7}")
     pooled = []
@@ -89,6 +82,27 @@ def main() -> None:
     print(f"targets: frontal mean {np.mean([p[1] for p in frontal]):.2f} mm (<= 2.0); worst pose "
           f"{100 * (1 - max(p[1] / p[2] for p in pooled)):.0f}% better than the mean face (>= 40%); "
           f"{max(p[3] for p in pooled):.2f} s per photograph at most (< 5)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--subjects", type=int, default=60,
+                        help="subjects of the model's database (seed 0; 187 is the demo database)")
+    parser.add_argument("--faces", type=int, default=6, help="held-out faces (seed 1)")
+    parser.add_argument("--components", type=int, default=30)
+    parser.add_argument("--ict", metavar="DIR", help="also ICT-FaceKit identities (prior: 40 of seed 0, held-out "
+                                                     "--faces of seed 1), e.g. ../shared/data/ict-facekit")
+    args = parser.parse_args()
+
+    database = generate_database(args.subjects, seed=0, postures=("neutral",))
+    held_out = generate_database(args.faces, seed=1, postures=("neutral",))
+    measure(database, held_out, args.components, f"generated faces: model of {args.subjects} subjects (seed 0)")
+    if args.ict:
+        from core.synth.ict import import_ict_database
+
+        prior = import_ict_database(args.ict, 40, seed=0)
+        held_out = import_ict_database(args.ict, args.faces, seed=1)
+        measure(prior, held_out, args.components, "ICT-FaceKit identities: prior of 40 ICT identities (seed 0)")
 
 
 if __name__ == "__main__":

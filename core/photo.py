@@ -4,10 +4,11 @@
 
 1. **Detect.** MediaPipe's Face Landmarker (the shipped model, :class:`core.landmarks.FaceLandmarker`) finds the
    faces; the largest is used (a warning says so when there are several).
-2. **Correspond.** :func:`correspondence` turns the one table of :mod:`core.landmarks` into 2D targets on template
-   points: each of the 14 landmarks is a template vertex; each MediaPipe point of a feature-line contour is the
-   point of the template's line at the same arc-length fraction between the landmarks both lie on (a point on a
-   template edge: the model is linear, so an interpolated vertex is as good as a vertex).
+2. **Correspond.** The table of :mod:`core.landmarks` (MediaPipe indices of the template's 14 landmarks and 11
+   feature lines) says which MediaPipe points are used; where on the template each lies is measured once per
+   shape model by MediaPipe itself on the model's rendered mean face (:func:`correspondence`), as barycentric
+   points of template triangles (the model is linear, so such a point is as good as a vertex). The brows and the
+   face outline are left out (:data:`LINE_WEIGHTS`).
 3. **Fit.** A pinhole camera (focal length in pixels, principal point at the image centre, rotation and
    translation from the model's frame: millimetres, x to the subject's left, y up, z out of the face) and the
    coefficients b of the neutral shape model minimise
@@ -16,9 +17,9 @@
        (+ ((log f - log f0) / FOCAL_LOG_SIGMA)^2 when the focal length is refined),
 
    sigma = :data:`NOISE_OF_EYE_SPAN` times the detected outer eye-corner distance in pixels. The pose alone is
-   solved first (mean shape; scipy's least_squares over rotation vector and translation), then pose, focal length
-   and coefficients together, then a few alternations of a linear regularised least-squares for b on the
-   projection linearised at the current shape and a pose refit. The focal length comes from EXIF
+   solved first (the mean shape; scipy's least_squares over rotation vector and translation, Levenberg-Marquardt),
+   then pose, focal length and coefficients together (a trust-region least_squares, restarted up to three times
+   until it stops moving). The focal length comes from EXIF
    (``FocalLengthIn35mmFilm``, :func:`read_photo`) and is kept; without it a :data:`DEFAULT_FOV_DEG` field of view
    (over the image's diagonal) starts and the fit refines it. MediaPipe's relative depth is not used.
 4. **Texture.** :func:`vertex_colours`: each vertex the camera sees (front-facing, not behind nearer surface in a
@@ -49,6 +50,7 @@ PRIOR_WEIGHT = 6.0  # measured (benchmarks/photo.py): MediaPipe's errors on a fa
 LINE_WEIGHTS = {"jaw": 0.0, "brow_left": 0.0, "brow_right": 0.0}
 MAX_YAW_DEG = 45.0
 DEFAULT_COMPONENTS = 30
+FILL_WEIGHT = 0.1  # texture: the mean skin colour's weight where neither a vertex nor its mirror is seen well
 FULL_FRAME_DIAGONAL_MM = 43.27  # of a 36 x 24 mm film frame: what FocalLengthIn35mmFilm refers to
 
 
@@ -380,13 +382,16 @@ def _eye_span(points: np.ndarray, ids: np.ndarray | None = None) -> float:
 
 
 def vertex_colours(image: np.ndarray, vertices: np.ndarray, faces: np.ndarray, camera: Camera,
-                   symmetry: np.ndarray | None = None) -> np.ndarray:
+                   symmetry: np.ndarray | None = None, face_points: np.ndarray | None = None) -> np.ndarray:
     """(N, 3) uint8 per-vertex colours of a fitted face from the photograph.
 
     A vertex is seen when it faces the camera and no nearer part of the face covers it (a depth buffer of the
-    projected vertices at about a fortieth of the face's size); its weight is its facing cosine (0 below 0.15,
-    1 above 0.55). The colour is the photograph's (bilinear) blended with its mirror vertex's by those weights, so
-    the hidden side takes the seen side's colour; what neither sees takes the mean colour of the seen skin.
+    projected vertices at about a fortieth of the face's size) and, with `face_points` ((k, 2) pixels: MediaPipe's
+    points of the face), projects inside their convex hull (a fitted cheek wider than the face in the photograph
+    would take the background); its weight is its facing cosine (0 below 0.3, 1 above 0.7: grazing views are dark
+    and smeared). The colour is the photograph's (bilinear) blended with its mirror vertex's by those weights, so
+    the hidden side takes the seen side's colour, and with the mean colour of the seen skin at weight
+    :data:`FILL_WEIGHT`, which is what neither side sees well takes.
     """
     from core.mesh import vertex_normals
 
@@ -405,7 +410,11 @@ def vertex_colours(image: np.ndarray, vertices: np.ndarray, faces: np.ndarray, c
     np.minimum.at(front, key[cosine > 0], depth[cosine > 0])
     tolerance = 0.05 * float(np.ptp(vertices[:, 0]))  # a twentieth of the face's width, in mm
     visible = inside & (cosine > 0) & (depth <= front[key] + tolerance)
-    weight = np.where(visible, np.clip((cosine - 0.15) / 0.4, 0.0, 1.0), 0.0)
+    if face_points is not None:
+        from scipy.spatial import Delaunay
+
+        visible &= Delaunay(np.asarray(face_points, dtype=np.float64)[:, :2]).find_simplex(pixels) >= 0
+    weight = np.where(visible, np.clip((cosine - 0.3) / 0.4, 0.0, 1.0), 0.0)
     sampled = _bilinear(image, np.clip(pixels, 0, [width - 1, height - 1]))
     if symmetry is None:
         symmetry = np.arange(len(vertices))
@@ -413,9 +422,8 @@ def vertex_colours(image: np.ndarray, vertices: np.ndarray, faces: np.ndarray, c
     total = weight + mirror_weight
     seen = weight > 0
     fallback = sampled[seen].mean(axis=0) if seen.any() else np.full(3, 128.0)
-    blended = np.where((total > 0)[:, None],
-                       (weight[:, None] * sampled + mirror_weight[:, None] * sampled[symmetry])
-                       / np.maximum(total, 1e-12)[:, None], fallback)
+    blended = ((weight[:, None] * sampled + mirror_weight[:, None] * sampled[symmetry] + FILL_WEIGHT * fallback)
+               / (total + FILL_WEIGHT)[:, None])
     # where a vertex sees itself well, keep its own colour (the mirror only fills what is poorly seen)
     own = np.clip(weight * 2.0, 0.0, 1.0)[:, None]
     colours = own * sampled + (1.0 - own) * blended
@@ -507,7 +515,7 @@ def photo_job(image: np.ndarray, source, focal_px: float | None = None,
     if texture:
         yield Progress(0.85, "texturing the face from the photograph")
         clock = time.perf_counter()
-        colours = vertex_colours(image, neutral, template.faces, camera, template.symmetry)
+        colours = vertex_colours(image, neutral, template.faces, camera, template.symmetry, points[:, :2])
         timings["texture"] = time.perf_counter() - clock
     yield Progress(1.0, "face fitted to the photograph")
     return PhotoFit(neutral, coefficients, camera, (float(errors.mean()), float(np.percentile(errors, 95))),
