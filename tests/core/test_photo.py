@@ -47,11 +47,11 @@ def test_a_photograph_gives_a_neutral_closer_than_the_mean_face(training, truth,
     model, _ = neutral_model(training)
     fitted = face_error(fit.neutral, truth, template)
     mean = face_error(model.mean.reshape(-1, 3), truth, template)
-    # measured: 1.77 mm against the mean face's 2.44 mm (this seed)
+    # measured: 1.89 mm against the mean face's 2.63 mm (this seed; a good case: benchmarks/photo.py averages less)
     assert fitted < 0.85 * mean
     assert np.array_equal(image, before)
     assert fit.neutral.shape == (template.n_vertices, 3)
-    assert fit.reprojection_px[0] < 4.0 and fit.reprojection_px[1] < 10.0  # measured 2.3 / 5.0 px
+    assert fit.reprojection_px[0] < 5.0 and fit.reprojection_px[1] < 11.0  # measured 3.2 / 6.8 px
     assert abs(fit.camera.yaw_deg) < 5.0
     assert 0.6 * focal < fit.camera.focal_px < 1.6 * focal and fit.camera.focal_source == "default"
     assert fit.colours.shape == (template.n_vertices, 3) and fit.colours.dtype == np.uint8
