@@ -143,6 +143,10 @@ def _cases(f: dict[str, Path]) -> dict[str, list[tuple[list[str], str | None]]]:
                      (["annotate", p["grid_mesh"], "--no-detect", "--out", out + ".json"], "--landmarks"),
                      (["annotate", p["grid_mesh"], "--landmarks", p["nan_landmarks"], "--out", out + ".json"],
                       "nan.json")],
+        "photo": [(["photo", p["missing"], "--out", out, "--db", p["db"]], "no_such_file"),
+                  (["photo", p["garbage_ply"], "--out", out, "--db", p["db"]], "garbage.ply"),
+                  (["photo", p["missing"], "--out", out, "--components", "0"], "--components"),
+                  (["photo", p["missing"], "--out", str(f["a_file"])], "not a folder")],
         "landmarks": [(["landmarks", p["missing"], "--out", out + ".json"], "no_such_file"),
                       (["landmarks", p["grid_mesh"], "--out", out + ".json"], "by hand"),
                       (["landmarks", p["grid_mesh"], "--out", out + ".json", "--views", str(f["a_file"])],
@@ -221,7 +225,7 @@ def _check_one_line(code: int, err: str, expected: str | None, argv: list[str]) 
 
 @pytest.mark.parametrize("command", sorted(["", "demo", "synth", "template", "import-ict", "synth-scan", "mesh",
                                             "clean", "landmarks", "annotate", "fit", "db", "estimate",
-                                            "evaluate"]))
+                                            "evaluate", "photo"]))
 def test_bad_input_is_one_line_exit_2(command, files, capsys):
     failures = []
     for argv, expected in _cases(files)[command]:
