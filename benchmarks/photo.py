@@ -12,6 +12,13 @@ Targets (issue 18): frontal held-out generated faces <= 2.0 mm mean; at least 40
 every pose; under 5 s per photograph.
 
     python benchmarks/photo.py [--subjects 60] [--faces 6] [--components 30] [--ict ../shared/data/ict-facekit]
+
+Measured (2 shared cores, --subjects 187 --faces 6 --ict): the targets are NOT met. Generated faces: fitted
+2.6-2.9 mm mean against the mean face's 2.70 (-8% to +4%); with a 60-subject model 2.5-2.7 against 2.82 (4-12%).
+ICT identities: 3.4 mm frontal against 3.2, 4.1-4.2 at +/-20 degrees. 0.5-1.7 s per photograph. Why: with the
+true camera, the true faces' 2D displacement from the mean face at the points used is 1.6-4.5 px, and MediaPipe's
+error on these renders is about 4 px; fitted to the exact projections instead (an oracle), the same fit gives
+1.0-1.4 mm.
 """
 
 from __future__ import annotations
