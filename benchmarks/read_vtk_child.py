@@ -1,5 +1,5 @@
-"""The cost of reading VTK formats in a child process (core/io.py): read_mesh on a 100k-face .vtp against the same
-read in this process (core.io._read_with_vtk_here, which a broken file can abort).
+"""The cost of reading VTK formats in a child process (core/io/vtk.py): read_mesh on a 100k-face .vtp against the same
+read in this process (core.io.vtk.read_with_vtk_here, which a broken file can abort).
 
     python benchmarks/read_vtk_child.py [--faces 100000] [--repeat 5]
 
@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 import pyvista as pv  # noqa: E402
 
 from core import io  # noqa: E402
+from core.io import vtk  # noqa: E402
 
 
 def main() -> int:
@@ -44,7 +45,7 @@ def main() -> int:
             io.read_mesh(path)
             child.append(time.perf_counter() - started)
             started = time.perf_counter()
-            io._read_with_vtk_here(path, io.DEFAULT_LIMITS)
+            vtk.read_with_vtk_here(path, io.DEFAULT_LIMITS)
             here.append(time.perf_counter() - started)
     c, h = statistics.median(child), statistics.median(here)
     print(f"{path.name}: {mesh.n_faces} faces, {size} bytes")

@@ -130,6 +130,7 @@ def test_vtk_reader_child_limits(tmp_path):
     import signal
 
     from core import io
+    from core.io import vtk
     from core.errors import MeshError
     from core.mesh import Mesh
 
@@ -137,7 +138,7 @@ def test_vtk_reader_child_limits(tmp_path):
     with pytest.raises(MeshError, match=r"took over 0.0001 s and was stopped"):
         io.read_mesh(path, limits=io.ReadLimits(vtk_timeout_s=0.0001))
     assert io.read_mesh(path).n_faces == 2
-    os.kill(io._VTK_SERVER._process.pid, signal.SIGKILL)
-    io._VTK_SERVER._process.wait()
+    os.kill(vtk._VTK_SERVER._process.pid, signal.SIGKILL)
+    vtk._VTK_SERVER._process.wait()
     mesh = io.read_mesh(path)
     assert mesh.n_faces == 2 and np.allclose(mesh.vertices[3], [1, 1, 0])

@@ -1,8 +1,8 @@
-"""The VTK reading server of :mod:`core.io`: ``python -m core.io_child REPLY_FD``.
+"""The VTK reading server of :mod:`core.io`: ``python -m core.io.vtk_server REPLY_FD``.
 
-Started once per process by ``core.io._VtkServer`` (a fresh interpreter: nothing of the caller's state, Qt or
+Started once per process by ``core.io.vtk._VtkServer`` (a fresh interpreter: nothing of the caller's state, Qt or
 threads, is inherited). It imports pyvista once, then for each request line on stdin
-(``{"path", "out", "limits"}``, JSON) forks a child that reads the file with VTK (``core.io._vtk_child``: it sets
+(``{"path", "out", "limits"}``, JSON) forks a child that reads the file with VTK (``core.io.vtk.vtk_child``: it sets
 its own time and address-space limits and writes the arrays to ``out``), waits for it at most ``limits
 ["vtk_timeout_s"]`` seconds (killing it after that) and answers one JSON line on REPLY_FD: ``{"exit": code}``,
 ``{"signal": number}`` or ``{"timeout": true}``. A crash of VTK kills only that child. The server ends when its
@@ -43,18 +43,18 @@ def main() -> int:
     import numpy  # noqa: F401
     import pyvista  # noqa: F401
 
-    from core import io
+    from core.io import vtk
 
     replies.write(json.dumps({"ready": True}) + "\n")
     for line in sys.stdin:
         request = json.loads(line)
-        limits = io.ReadLimits(**request["limits"])
+        limits = vtk.ReadLimits(**request["limits"])
         pid = os.fork()
         if pid == 0:  # the reading child
             code = 0
             try:
-                io._vtk_child(request["path"], limits, request["out"])
-            except BaseException:  # noqa: BLE001 - _vtk_child stores every exception; this is e.g. a failed write
+                vtk.vtk_child(request["path"], limits, request["out"])
+            except BaseException:  # noqa: BLE001 - vtk_child stores every exception; this is e.g. a failed write
                 code = 3
             finally:
                 os._exit(code)

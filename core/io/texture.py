@@ -1,0 +1,38 @@
+"""Texture images beside a mesh file: reading (with a clear error) and writing."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from core.errors import MeshError
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def load_texture(path: Path, image_path: Path) -> np.ndarray:
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(image_path) as image:
+            image = image.convert("RGBA" if image.mode in ("RGBA", "LA", "P") and "A" in image.getbands() else "RGB")
+            return np.asarray(image, dtype=np.uint8)
+    except (OSError, UnidentifiedImageError) as error:
+        raise MeshError(f"{path}: texture image {image_path} is not readable ({error})") from None
+
+
+def texture_or_warning(path: Path, image_path: Path, warnings: list[str]) -> np.ndarray | None:
+    if image_path.is_file():
+        return load_texture(path, image_path)
+    warnings.append(f"texture image {image_path} not found; the mesh is read without its texture")
+    return None
+
+
+
+def save_texture(path: Path, texture: np.ndarray) -> None:
+    from PIL import Image
+
+    Image.fromarray(texture).save(path)
+

@@ -1,0 +1,53 @@
+"""Units: a guess of a face scan's unit from its size, and the conversion to millimetres."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.errors import MeshError
+from core.mesh import Mesh
+
+
+UNIT_SCALES = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+FACE_SIZE_MM = (120.0, 250.0)  # a face / head is this wide or tall
+_TYPICAL_FACE_MM = 180.0
+
+
+@dataclass(frozen=True)
+class UnitGuess:
+    """unit: 'mm', 'cm' or 'm'; scale_to_mm: multiply coordinates by this; reason: one sentence for the user;
+    confident: whether the size in the guessed unit is a plausible face/head size."""
+
+    unit: str
+    scale_to_mm: float
+    reason: str
+    confident: bool
+
+
+def guess_unit(mesh: Mesh) -> UnitGuess:
+    """Guess the unit of `mesh` from its largest bounding-box side, assuming it is a face or a head.
+
+    A face is about 120-250 mm across (a head with shoulders up to ~600 mm); the unit whose reading of the largest
+    side is nearest (on a log scale) to 180 mm wins. Not confident when that reading is outside 50-700 mm.
+    """
+    low, high = mesh.bounds()
+    extent = float((high - low).max())
+    if extent <= 0:
+        return UnitGuess("mm", 1.0, "the mesh has no extent; assuming millimetres", False)
+    unit = min(UNIT_SCALES, key=lambda u: abs(np.log(extent * UNIT_SCALES[u] / _TYPICAL_FACE_MM)))
+    size_mm = extent * UNIT_SCALES[unit]
+    confident = 50.0 <= size_mm <= 700.0
+    reason = (f"largest extent {extent:.4g} file units = {size_mm:.0f} mm if the file is in {unit}; a face is about "
+              f"{FACE_SIZE_MM[0]:.0f}-{FACE_SIZE_MM[1]:.0f} mm across" + ("" if confident else " (unsure: not face-sized in any unit)"))
+    return UnitGuess(unit, UNIT_SCALES[unit], reason, confident)
+
+
+def to_millimetres(mesh: Mesh, unit: str) -> Mesh:
+    """`mesh` with coordinates converted from `unit` ('mm', 'cm' or 'm') to millimetres."""
+    if unit not in UNIT_SCALES:
+        raise MeshError(f"unknown unit {unit!r}; use one of {', '.join(UNIT_SCALES)}")
+    return mesh.with_vertices(mesh.vertices * UNIT_SCALES[unit])
+
+
