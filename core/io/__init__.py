@@ -45,7 +45,7 @@ import os
 from pathlib import Path
 
 from core.errors import MeshError
-from core.io.limits import DEFAULT_LIMITS, ReadLimits, check_counts
+from core.io.limits import DEFAULT_LIMITS, ReadLimits, check_counts, check_mesh_file
 from core.io.obj import read_obj, read_obj_polygons, read_obj_positions, write_obj
 from core.io.ply import read_ply, write_ply
 from core.io.polygons import triangulate_corners, triangulate_polygon_list, triangulate_polygons
@@ -89,19 +89,12 @@ def read_mesh(path: str | Path, *, allow_point_cloud: bool = False, limits: Read
     Mesh with ``metadata["source"]`` (the path) and possibly ``metadata["warnings"]`` (list of str).
     """
     path = Path(path)
-    if not path.is_file():
-        raise MeshError(f"{path}: no such file")
     suffix = path.suffix.lower()
     if suffix not in READ_SUFFIXES:
+        if not path.exists():
+            raise MeshError(f"{path}: no such file")
         raise MeshError(f"{path}: unknown mesh format {suffix or '(no suffix)'!r}; readable: {', '.join(READ_SUFFIXES)}")
-    size = path.stat().st_size
-    if size == 0:
-        raise MeshError(f"{path}: the file is empty")
-    if size > limits.max_bytes:
-        raise MeshError(
-            f"{path}: the file is {size / 1024**3:.1f} GB, over the {limits.max_bytes / 1024**3:.1f} GB limit; "
-            "decimate it first (e.g. MeshLab's quadric edge collapse) or raise the limit"
-        )
+    check_mesh_file(path, limits)
     reader = {".ply": read_ply, ".obj": read_obj, ".stl": read_stl, ".off": read_off, ".coff": read_off}.get(
         suffix, read_with_vtk
     )

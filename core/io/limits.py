@@ -1,12 +1,22 @@
-"""Size limits of the mesh readers and the checks every reader makes before it allocates (no Qt)."""
+"""Size limits of the mesh readers and the checks every reader makes before it allocates (no Qt).
+
+Every reader opens its file through :func:`read_mesh_bytes` or :func:`mesh_lines` (a regular file within
+``ReadLimits.max_bytes``, never a FIFO or a device; lines of at most ``ReadLimits.max_line_bytes``), checks the counts
+it will allocate with :func:`check_counts` (triangles after fan triangulation, not polygons) and turns the numbers
+it parses into ints with :func:`parse_count` / :func:`integral_indices` (no OverflowError, no silent truncation).
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO, Iterator
+
+import numpy as np
 
 from core.errors import MeshError
 from core.mesh import Mesh
+from core.safefile import check_regular_file, read_bytes
 
 
 @dataclass(frozen=True)
@@ -18,10 +28,80 @@ class ReadLimits:
     max_vertices: int = 20_000_000
     vtk_timeout_s: float = 300.0  # wall time of the child process that reads a VTK-read format
     vtk_memory_bytes: int = 16 * 1024**3  # its address-space limit (capped at the physical memory)
+    max_line_bytes: int = 16 * 1024**2  # the longest line of a text format (an OBJ face of ~2 million corners)
 
 
 DEFAULT_LIMITS = ReadLimits()
 
+
+def check_mesh_file(path: Path, limits: ReadLimits) -> int:
+    """The size of the mesh file at `path`; MeshError unless it is a non-empty regular file within the limit."""
+    size = check_regular_file(path, "mesh file", None, MeshError)
+    if size == 0:
+        raise MeshError(f"{path}: the file is empty")
+    if size > limits.max_bytes:
+        raise MeshError(
+            f"{path}: the file is {size / 1024**3:.1f} GB, over the {limits.max_bytes / 1024**3:.1f} GB limit; "
+            "decimate it first (e.g. MeshLab's quadric edge collapse) or raise the limit"
+        )
+    return size
+
+
+def read_mesh_bytes(path: Path, limits: ReadLimits) -> bytes:
+    """The whole mesh file (a regular file of at most ``limits.max_bytes``)."""
+    check_mesh_file(path, limits)
+    return read_bytes(path, "mesh file", limits.max_bytes, MeshError)
+
+
+def read_head(path: Path, limits: ReadLimits, size: int) -> bytes:
+    """The first `size` bytes of the mesh file (a regular file, checked first)."""
+    check_mesh_file(path, limits)
+    with open(path, "rb") as stream:
+        return stream.read(size)
+
+
+def mesh_lines(stream: BinaryIO, path: Path, limits: ReadLimits) -> Iterator[tuple[int, bytes]]:
+    """(line number from 1, line) of a text mesh file, each line read with a bound: a line over
+    ``limits.max_line_bytes`` is a MeshError before it is held whole."""
+    number = 0
+    while True:
+        line = stream.readline(limits.max_line_bytes + 1)
+        if not line:
+            return
+        number += 1
+        if len(line) > limits.max_line_bytes:
+            raise MeshError(f"{path}: line {number} is longer than {limits.max_line_bytes:,} bytes (the limit "
+                            "ReadLimits.max_line_bytes); the file is broken or not a text mesh file")
+        yield number, line
+
+
+def parse_count(path: Path, text: str | bytes, what: str) -> int:
+    """A non-negative integer count or index written as `text`; MeshError for anything else (1e20, 1.5, nan, -3)."""
+    try:
+        value = int(text)
+    except (ValueError, TypeError):
+        raise MeshError(f"{path}: {what} {text[:40]!r} is not a whole number") from None
+    if value < 0:
+        raise MeshError(f"{path}: {what} {value} is negative")
+    return value
+
+
+_INDEX_LIMIT = 2**62
+
+
+def integral_indices(path: Path, values: np.ndarray, what: str) -> np.ndarray:
+    """`values` (float, as parsed from text) as int64 when every one is a whole number in range; else MeshError
+    (a float index such as 2.5 is refused, never truncated)."""
+    values = np.asarray(values)
+    if values.dtype.kind in "iu":
+        return values.astype(np.int64)
+    with np.errstate(invalid="ignore"):
+        whole = np.isfinite(values) & (np.abs(values) < _INDEX_LIMIT)
+        whole &= values == np.round(values)
+    if not whole.all():
+        bad = values.reshape(-1)[int(np.flatnonzero(~whole.reshape(-1))[0])]
+        raise MeshError(f"{path}: {what} {bad!r} is not a whole number")
+    return values.astype(np.int64)
 
 
 def build_mesh(path: Path, vertices, faces, **attributes) -> Mesh:
@@ -33,11 +113,12 @@ def build_mesh(path: Path, vertices, faces, **attributes) -> Mesh:
 
 
 def check_counts(path: Path, limits: ReadLimits, n_vertices: int, n_faces: int) -> None:
+    """MeshError unless `n_vertices` and `n_faces` (triangles, after fan triangulation) are within the limits."""
     if n_vertices < 0 or n_faces < 0:
         raise MeshError(f"{path}: negative element count in the header")
     if n_faces > limits.max_faces or n_vertices > limits.max_vertices:
         raise MeshError(
-            f"{path}: {n_vertices} vertices / {n_faces} faces is over the limit "
+            f"{path}: {n_vertices} vertices / {n_faces} triangles is over the limit "
             f"({limits.max_vertices} / {limits.max_faces}); decimate the scan first or raise the limit"
         )
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import MeshError
-from core.io.limits import ReadLimits, build_mesh, check_counts
+from core.io.limits import ReadLimits, build_mesh, check_counts, integral_indices, read_head, read_mesh_bytes
 from core.io.polygons import triangulate_polygons
 from core.io.texture import save_texture, texture_or_warning
 from core.mesh import Mesh
@@ -65,6 +65,8 @@ def _parse_ply_header(path: Path, head: bytes) -> tuple[str, list[_PlyElement], 
                 if not elements:
                     raise ValueError("property before any element")
                 if words[1] == "list":
+                    if _PLY_TYPES[words[2]][0] == "f":
+                        raise ValueError(f"a list's count type must be an integer type, not {words[2]}")
                     elements[-1].properties.append(_PlyProperty(words[4], _PLY_TYPES[words[3]], _PLY_TYPES[words[2]]))
                 else:
                     elements[-1].properties.append(_PlyProperty(words[2], _PLY_TYPES[words[1]]))
@@ -78,10 +80,14 @@ def _parse_ply_header(path: Path, head: bytes) -> tuple[str, list[_PlyElement], 
 
 
 def read_ply(path: Path, limits: ReadLimits) -> Mesh:
-    with open(path, "rb") as stream:
-        head = stream.read(65536)
+    head = read_head(path, limits, 65536)
     fmt, elements, comments, body_start = _parse_ply_header(path, head)
     counts = {element.name: element.count for element in elements}
+    for element in elements:
+        for p in element.properties:
+            if element.name == "face" and p.name in ("vertex_indices", "vertex_index") and p.type[0] == "f":
+                raise MeshError(f"{path}: PLY face property {p.name!r} is of a float type; vertex indices must be "
+                                "integers")
     check_counts(path, limits, counts.get("vertex", 0), counts.get("face", 0))
     file_size = path.stat().st_size
     for element in elements:
@@ -97,12 +103,12 @@ def read_ply(path: Path, limits: ReadLimits) -> Mesh:
         if body_start + needed > file_size:
             raise MeshError(f"{path}: PLY file is truncated: the header declares {needed} bytes of data, "
                             f"the file holds {file_size - body_start}")
-    raw = path.read_bytes()
+    raw = read_mesh_bytes(path, limits)
     if fmt == "ascii":
         blocks = _read_ply_ascii_body(path, raw[body_start:], elements)
     else:
         blocks = _read_ply_binary_body(path, raw, body_start, elements, ">" if fmt == "binary_big_endian" else "<")
-    return _ply_mesh(path, elements, blocks, comments)
+    return _ply_mesh(path, limits, blocks, comments)
 
 
 def _fixed_layout(element: _PlyElement, list_lengths: list[int], order: str) -> np.dtype:
@@ -239,7 +245,8 @@ def _read_ply_ascii_body(path: Path, body: bytes, elements: list[_PlyElement]) -
                     columns[p.name] = table[:, column]
                     column += 1
         if table is not None:
-            blocks[element.name] = {name: values.astype(np.dtype(_prop(element, name).type)) for name, values in columns.items()}
+            blocks[element.name] = {name: _typed(path, element, _prop(element, name), values)
+                                    for name, values in columns.items()}
             start = end
             continue
         values: dict[str, list] = {p.name: [] for p in element.properties}
@@ -265,6 +272,20 @@ def _read_ply_ascii_body(path: Path, body: bytes, elements: list[_PlyElement]) -
     return blocks
 
 
+def _typed(path: Path, element: _PlyElement, prop: _PlyProperty, values: np.ndarray) -> np.ndarray:
+    """ASCII values (parsed as float64) in the property's type: integers must be whole and in range (never
+    truncated or wrapped)."""
+    kind = np.dtype(prop.type)
+    if kind.kind not in "iu":
+        return values.astype(kind)
+    whole = integral_indices(path, values, f"PLY element {element.name!r} property {prop.name!r} value")
+    info = np.iinfo(kind)
+    if whole.size and (whole.min() < info.min or whole.max() > info.max):
+        raise MeshError(f"{path}: PLY element {element.name!r} property {prop.name!r} holds a value out of the "
+                        f"range of its type {kind.name}")
+    return whole.astype(kind)
+
+
 def _prop(element: _PlyElement, name: str) -> _PlyProperty:
     return next(p for p in element.properties if p.name == name)
 
@@ -281,7 +302,7 @@ def _list_to_blocks(values) -> list[tuple[np.ndarray, np.ndarray]]:
     return groups
 
 
-def _ply_mesh(path: Path, elements: list[_PlyElement], blocks: dict, comments: list[str]) -> Mesh:
+def _ply_mesh(path: Path, limits: ReadLimits, blocks: dict, comments: list[str]) -> Mesh:
     if "vertex" not in blocks:
         raise MeshError(f"{path}: PLY file has no vertex element")
     vertex = blocks["vertex"]
@@ -311,6 +332,9 @@ def _ply_mesh(path: Path, elements: list[_PlyElement], blocks: dict, comments: l
         for _, polygon in groups:
             if polygon.shape[1] < 3:
                 raise MeshError(f"{path}: a PLY face has {polygon.shape[1]} vertices; a face needs at least 3")
+        # max_faces holds for the triangles the polygons become (a 255-gon is 253 of them), checked before
+        # triangulating
+        check_counts(path, limits, len(vertices), sum(len(ids) * (b.shape[1] - 2) for ids, b in groups))
         order = np.concatenate([ids for ids, _ in groups]) if groups else np.zeros(0, np.int64)
         if len(groups) > 1:  # keep the file's face order for polygons of mixed sizes
             fan_counts = np.concatenate([np.full(len(ids), b.shape[1] - 2) for ids, b in groups])
@@ -343,7 +367,7 @@ def _ply_mesh(path: Path, elements: list[_PlyElement], blocks: dict, comments: l
     texture = None
     texture_name = next((c.split(None, 1)[1] for c in comments if c.lower().startswith("texturefile") and len(c.split()) > 1), None)
     if texture_name and (uv is not None or corner_uv is not None):
-        texture = texture_or_warning(path, path.parent / texture_name, warnings)
+        texture = texture_or_warning(path, texture_name, warnings)
         metadata["texture_file"] = texture_name
     if warnings:
         metadata["warnings"] = warnings

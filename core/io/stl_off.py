@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import MeshError
-from core.io.limits import ReadLimits, build_mesh, check_counts
+from core.io.limits import ReadLimits, build_mesh, check_counts, parse_count, read_mesh_bytes
 from core.io.polygons import triangulate_corners
 from core.mesh import Mesh
 
@@ -21,7 +21,7 @@ def _weld(soup: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def read_stl(path: Path, limits: ReadLimits) -> Mesh:
-    raw = path.read_bytes()
+    raw = read_mesh_bytes(path, limits)
     if len(raw) >= 84:
         n = struct.unpack_from("<I", raw, 80)[0]
         if len(raw) == 84 + 50 * n:
@@ -30,24 +30,42 @@ def read_stl(path: Path, limits: ReadLimits) -> Mesh:
                                     count=n, offset=84)
             soup = records["corners"].reshape(-1, 3).astype(np.float64)
             return _stl_mesh(path, soup)
-    head = raw[:5].lower()
-    if head == b"solid":
-        text = raw.decode("ascii", errors="replace")
-        numbers = re.findall(r"vertex\s+(\S+)\s+(\S+)\s+(\S+)", text)
-        if not numbers:
-            raise MeshError(f"{path}: ASCII STL file has no vertices")
-        if len(numbers) % 3:
-            raise MeshError(f"{path}: ASCII STL file is truncated ({len(numbers)} vertices is not a multiple of 3)")
-        try:
-            soup = np.array(numbers, dtype=np.float64)
-        except ValueError:
-            raise MeshError(f"{path}: ASCII STL file holds a vertex that is not a number") from None
-        return _stl_mesh(path, soup)
+    if raw[:5].lower() == b"solid":
+        return _stl_mesh(path, _ascii_stl_corners(path, raw, limits))
     if len(raw) >= 84:
         n = struct.unpack_from("<I", raw, 80)[0]
         raise MeshError(f"{path}: binary STL file is truncated or padded: it declares {n} triangles "
                         f"({84 + 50 * n} bytes), the file has {len(raw)} bytes")
     raise MeshError(f"{path}: not an STL file (too short for binary STL, no 'solid' keyword)")
+
+
+_STL_VERTEX = re.compile(rb"vertex\s+(\S+)\s+(\S+)\s+(\S+)")
+_STL_CHUNK = 65536
+
+
+def _ascii_stl_corners(path: Path, raw: bytes, limits: ReadLimits) -> np.ndarray:
+    """(3k, 3) float corners of an ASCII STL file; the count is checked against the limits before the corners are
+    parsed, which happens in chunks into one array (no list of every number)."""
+    declared = raw.count(b"vertex")  # at least the number of corners
+    check_counts(path, limits, declared, declared // 3)
+    soup = np.empty((declared, 3), np.float64)
+    count, chunk = 0, []
+    try:
+        for match in _STL_VERTEX.finditer(raw):
+            chunk.append(match.groups())
+            if len(chunk) == _STL_CHUNK:
+                soup[count: count + len(chunk)] = np.array(chunk, dtype=np.float64)
+                count, chunk = count + len(chunk), []
+        if chunk:
+            soup[count: count + len(chunk)] = np.array(chunk, dtype=np.float64)
+            count += len(chunk)
+    except ValueError:
+        raise MeshError(f"{path}: ASCII STL file holds a vertex that is not a number") from None
+    if not count:
+        raise MeshError(f"{path}: ASCII STL file has no vertices")
+    if count % 3:
+        raise MeshError(f"{path}: ASCII STL file is truncated ({count} vertices is not a multiple of 3)")
+    return soup[:count]
 
 
 def _stl_mesh(path: Path, soup: np.ndarray) -> Mesh:
@@ -70,7 +88,7 @@ def write_stl(path: Path, mesh: Mesh) -> None:
 
 
 def read_off(path: Path, limits: ReadLimits) -> Mesh:
-    text = path.read_bytes().decode("ascii", errors="replace")
+    text = read_mesh_bytes(path, limits).decode("ascii", errors="replace")
     lines = [line.split("#", 1)[0].strip() for line in text.splitlines()]
     lines = [line for line in lines if line]
     if not lines or not lines[0].upper().endswith("OFF") or len(lines[0]) > 5:
@@ -78,28 +96,36 @@ def read_off(path: Path, limits: ReadLimits) -> Mesh:
     keyword = lines[0].upper()
     if keyword not in ("OFF", "COFF"):
         raise MeshError(f"{path}: OFF variant {lines[0]!r} is not readable (OFF and COFF are)")
-    try:
-        n_v, n_f = (int(w) for w in lines[1].split()[:2])
-    except (IndexError, ValueError):
-        raise MeshError(f"{path}: OFF counts line must hold the vertex and face counts") from None
+    words = lines[1].split() if len(lines) > 1 else []
+    if len(words) < 2:
+        raise MeshError(f"{path}: OFF counts line must hold the vertex and face counts")
+    n_v, n_f = parse_count(path, words[0], "OFF vertex count"), parse_count(path, words[1], "OFF face count")
     check_counts(path, limits, n_v, n_f)
     if 2 + n_v + n_f > len(lines):
         raise MeshError(f"{path}: OFF file is truncated: it declares {n_v} vertices and {n_f} faces "
                         f"but has only {len(lines) - 2} data lines")
     width = 7 if keyword == "COFF" else 3
+    polygons = [line.split() for line in lines[2 + n_v: 2 + n_v + n_f]]
+    sizes = np.array([parse_count(path, words[0], f"OFF face {i} corner count") for i, words in enumerate(polygons)],
+                     dtype=object)
+    if len(sizes) and sizes.min() < 3:
+        raise MeshError(f"{path}: malformed OFF data (face {int(np.flatnonzero(sizes < 3)[0])} has fewer than 3 "
+                        "corners)")
+    check_counts(path, limits, n_v, int(sum(sizes)) - 2 * len(sizes))  # triangles, before they are made
+    sizes = sizes.astype(np.int64)
     try:
         table = np.array([line.split()[:width] for line in lines[2: 2 + n_v]], dtype=np.float64)
         if table.shape != (n_v, width):
             raise ValueError(f"each vertex line needs {width} numbers")
-        polygons = [line.split() for line in lines[2 + n_v: 2 + n_v + n_f]]
-        sizes = np.array([int(words[0]) for words in polygons], dtype=np.int64)
-        if np.any(sizes < 3):
-            raise ValueError(f"face {int(np.flatnonzero(sizes < 3)[0])} has fewer than 3 corners")
         if any(len(words) < 1 + k for words, k in zip(polygons, sizes)):
             raise ValueError("a face line has fewer indices than its corner count")
-        corner_v = np.array([int(i) for words, k in zip(polygons, sizes) for i in words[1: 1 + k]], dtype=np.int64)
+        corner_v = np.array([parse_count(path, i, "OFF vertex index") for words, k in zip(polygons, sizes)
+                             for i in words[1: 1 + k]], dtype=object)
     except ValueError as error:
         raise MeshError(f"{path}: malformed OFF data ({error})") from None
+    if corner_v.size and corner_v.max() >= n_v:
+        raise MeshError(f"{path}: a face refers to vertex {corner_v.max()}, outside [0, {n_v - 1}]")
+    corner_v = corner_v.astype(np.int64)
     vertices = table[:, :3]
     colors = None
     if keyword == "COFF":

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import MeshError
+from core.safefile import resolve_inside
 
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -23,16 +24,22 @@ def load_texture(path: Path, image_path: Path) -> np.ndarray:
         raise MeshError(f"{path}: texture image {image_path} is not readable ({error})") from None
 
 
-def texture_or_warning(path: Path, image_path: Path, warnings: list[str]) -> np.ndarray | None:
+def texture_or_warning(path: Path, name: str, warnings: list[str]) -> np.ndarray | None:
+    """The texture image `name` (as written in the mesh file `path`), or None and a warning when it is missing or
+    lies outside the mesh file's folder (a mesh file never reaches outside its folder)."""
+    try:
+        image_path = resolve_inside(path.parent, name, "texture image", MeshError)
+    except MeshError as refused:
+        warnings.append(f"{refused}; the mesh is read without its texture")
+        return None
     if image_path.is_file():
         return load_texture(path, image_path)
     warnings.append(f"texture image {image_path} not found; the mesh is read without its texture")
     return None
 
 
-
 def save_texture(path: Path, texture: np.ndarray) -> None:
     from PIL import Image
 
-    Image.fromarray(texture).save(path)
+    Image.fromarray(texture).save(path, format="PNG")
 

@@ -101,7 +101,7 @@ def read_with_vtk(path: Path, limits: ReadLimits) -> Mesh:
     """Read a VTK-read format in a child process (see the module docstring): a VTK crash becomes a MeshError."""
     suffix = path.suffix.lower()
     if suffix in (".gltf", ".glb"):
-        check_gltf_file(path)
+        check_gltf_file(path, limits)
     if suffix == ".vtk":
         _check_legacy_vtk_header(path)
     handle, out = tempfile.mkstemp(prefix="omote_vtk_", suffix=".npz")

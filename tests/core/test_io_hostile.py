@@ -1,0 +1,180 @@
+"""Hostile mesh files (issue 15): files that reach outside their folder, counts that would allocate without bound,
+numbers that overflow or are not whole, files that are not regular files. Each gives one clear MeshError (or, for
+an optional texture, a warning), never another exception, a hang or a huge allocation."""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import time
+
+import numpy as np
+import pytest
+
+from core.errors import MeshError
+from core.io import ReadLimits, read_mesh
+
+SQUARE = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\n"
+
+
+def _ply(path, header: list[str], body: bytes):
+    path.write_bytes(("\n".join(["ply", *header, "end_header"]) + "\n").encode() + body)
+    return path
+
+
+def _triangle_gltf(uri: str) -> dict:
+    return {"asset": {"version": "2.0"}, "buffers": [{"uri": uri, "byteLength": 36}],
+            "bufferViews": [{"buffer": 0, "byteLength": 36}],
+            "accessors": [{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3"}],
+            "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}], "nodes": [{"mesh": 0}],
+            "scenes": [{"nodes": [0]}], "scene": 0}
+
+
+# -- files that reach outside their folder ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("uri", ["/etc/passwd", "../outside.bin", "sub/../../outside.bin", "%2E%2E/outside.bin"])
+def test_gltf_buffer_outside_its_folder_is_refused(tmp_path, uri):
+    (tmp_path / "outside.bin").write_bytes(np.zeros(9, "<f4").tobytes())
+    folder = tmp_path / "scan"
+    (folder / "sub").mkdir(parents=True)
+    path = folder / "scan.gltf"
+    path.write_text(json.dumps(_triangle_gltf(uri)))
+    with pytest.raises(MeshError, match=r"scan.gltf: glTF buffer file .*(absolute path|leads outside)"):
+        read_mesh(path)
+
+
+def test_glb_with_an_external_buffer_outside_its_folder_is_refused(tmp_path):
+    chunk = json.dumps(_triangle_gltf("../../etc/passwd")).encode()
+    chunk += b" " * (-len(chunk) % 4)
+    body = struct.pack("<II", len(chunk), 0x4E4F534A) + chunk
+    path = tmp_path / "scan.glb"
+    path.write_bytes(struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body)
+    with pytest.raises(MeshError, match="glTF buffer file .* leads outside"):
+        read_mesh(path)
+
+
+def test_gltf_buffer_inside_its_folder_is_read(tmp_path):
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "triangle.bin").write_bytes(np.array([0, 0, 0, 1, 0, 0, 0, 1, 0], "<f4").tobytes())
+    path = tmp_path / "scan.gltf"
+    path.write_text(json.dumps(_triangle_gltf("sub/triangle.bin")))
+    mesh = read_mesh(path)
+    assert mesh.n_vertices == 3 and mesh.n_faces == 1
+
+
+@pytest.mark.parametrize("text", ["[" * 200_000 + "]" * 200_000, '{"asset": ' + "9" * 5000 + "}"],
+                         ids=["deep", "5000 digits"])
+def test_gltf_json_too_deep_or_with_a_huge_number_is_one_error(tmp_path, text):
+    path = tmp_path / "deep.gltf"
+    path.write_text(text)
+    with pytest.raises(MeshError, match=r"deep.gltf: not a readable glTF file"):
+        read_mesh(path)
+
+
+def test_texture_and_material_library_outside_the_folder_are_not_read(tmp_path):
+    from PIL import Image
+
+    Image.fromarray(np.zeros((4, 4, 3), np.uint8)).save(tmp_path / "secret.png")
+    (tmp_path / "secret.mtl").write_text("newmtl m\nmap_Kd scan.png\n")
+    folder = tmp_path / "scan"
+    folder.mkdir()
+    (folder / "scan.mtl").write_text("newmtl m\nmap_Kd ../secret.png\n")
+    uv = "vt 0 0\nvt 1 0\nvt 1 1\n"
+    (folder / "a.obj").write_text(f"mtllib scan.mtl\n{SQUARE}{uv}usemtl m\nf 1/1 2/2 3/3\n")
+    (folder / "b.obj").write_text(f"mtllib {tmp_path / 'secret.mtl'}\n{SQUARE}{uv}usemtl m\nf 1/1 2/2 3/3\n")
+    for name, what in (("a.obj", "texture image '../secret.png' leads outside"),
+                       ("b.obj", "material library .* is an absolute path")):
+        mesh = read_mesh(folder / name)
+        assert mesh.texture is None and mesh.n_faces == 1
+        assert any(__import__("re").search(what, w) for w in mesh.metadata["warnings"]), mesh.metadata["warnings"]
+
+
+# -- limits on what will be allocated --------------------------------------------------------------------------------
+
+
+def test_ply_polygons_count_as_their_triangles(tmp_path):
+    """max_faces holds for the triangles after fan triangulation: ten 255-gons are 2530 triangles."""
+    header = ["format binary_little_endian 1.0", "element vertex 255", "property float x", "property float y",
+              "property float z", "element face 10", "property list uchar int vertex_indices"]
+    vertices = np.zeros((255, 3), "<f4").tobytes()
+    faces = b"".join(struct.pack("<B", 255) + np.arange(255, dtype="<i4").tobytes() for _ in range(10))
+    path = _ply(tmp_path / "gons.ply", header, vertices + faces)
+    with pytest.raises(MeshError, match="gons.ply: 255 vertices / 2530 triangles is over the limit"):
+        read_mesh(path, limits=ReadLimits(max_faces=1000))
+    assert read_mesh(path, limits=ReadLimits(max_faces=3000)).n_faces == 2530
+    ascii_header = [h.replace("binary_little_endian", "ascii") for h in header]
+    body = "0 0 0\n" * 255 + ("255 " + " ".join(map(str, range(255))) + "\n") * 10
+    path = _ply(tmp_path / "gons_ascii.ply", ascii_header, body.encode())
+    with pytest.raises(MeshError, match="2530 triangles is over the limit"):
+        read_mesh(path, limits=ReadLimits(max_faces=1000))
+
+
+def test_ascii_stl_count_is_checked_before_parsing(tmp_path):
+    facet = "facet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nvertex 0 1 0\nendloop\nendfacet\n"
+    path = tmp_path / "many.stl"
+    path.write_text("solid many\n" + facet * 50 + "endsolid many\n")
+    with pytest.raises(MeshError, match="many.stl: 150 vertices / 50 triangles is over the limit"):
+        read_mesh(path, limits=ReadLimits(max_faces=10))
+    assert read_mesh(path).n_faces == 50
+
+
+def test_obj_face_line_is_bounded(tmp_path):
+    """One huge face line is refused by its length before it is split, and by its triangles before they are stored."""
+    path = tmp_path / "line.obj"
+    path.write_text(SQUARE + "f " + " ".join(["1", "2", "3", "4"] * 5000) + "\n")
+    with pytest.raises(MeshError, match="line.obj: line 5 is longer than 10,000 bytes"):
+        read_mesh(path, limits=ReadLimits(max_line_bytes=10_000))
+    with pytest.raises(MeshError, match="line.obj: 4 vertices / 19998 triangles is over the limit"):
+        read_mesh(path, limits=ReadLimits(max_faces=1000))
+
+
+@pytest.mark.parametrize("content, message", [
+    ("OFF\n100000000000000000000 1 0\n", "over the limit"),
+    ("OFF\n1e20 1 0\n", "OFF vertex count '1e20' is not a whole number"),
+    ("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 100000000000000000000\n", "refers to vertex 100000000000000000000"),
+    ("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n100000000000000000000 0 1 2\n", "over the limit"),
+    ("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 1e20\n", "OFF vertex index '1e20' is not a whole number"),
+])
+def test_off_huge_counts_and_indices_are_clear_errors(tmp_path, content, message):
+    path = tmp_path / "huge.off"
+    path.write_text(content)
+    with pytest.raises(MeshError, match=message):
+        read_mesh(path)
+
+
+def test_ply_list_count_of_a_float_type_is_refused(tmp_path):
+    header = ["format binary_little_endian 1.0", "element vertex 3", "property float x", "property float y",
+              "property float z", "element face 1", "property list float int vertex_indices"]
+    body = np.zeros(9, "<f4").tobytes() + struct.pack("<f", float("nan")) + np.arange(3, dtype="<i4").tobytes()
+    with pytest.raises(MeshError, match="nan.ply: bad PLY header line .*count type must be an integer type"):
+        read_mesh(_ply(tmp_path / "nan.ply", header, body))
+
+
+@pytest.mark.parametrize("index_type, face", [("int", "3 0 1.5 2"), ("float", "3 0 1 2"), ("int", "3 0 1 nan")])
+def test_ascii_ply_float_face_indices_are_refused_not_truncated(tmp_path, index_type, face):
+    header = ["format ascii 1.0", "element vertex 3", "property float x", "property float y", "property float z",
+              "element face 1", f"property list uchar {index_type} vertex_indices"]
+    path = _ply(tmp_path / "float.ply", header, f"0 0 0\n1 0 0\n0 1 0\n{face}\n".encode())
+    with pytest.raises(MeshError, match="float.ply: .*(not a whole number|float type|not a number)"):
+        read_mesh(path)
+
+
+# -- what is not a regular file --------------------------------------------------------------------------------------
+
+
+def test_a_fifo_and_a_device_are_refused_at_once(tmp_path):
+    fifo = tmp_path / "scan.ply"
+    os.mkfifo(fifo)
+    zero = tmp_path / "zero.obj"
+    zero.symlink_to("/dev/zero")
+    started = time.monotonic()
+    for path in (fifo, zero):
+        with pytest.raises(MeshError, match="not a regular file"):
+            read_mesh(path)
+    folder = tmp_path / "folder.stl"
+    folder.mkdir()
+    with pytest.raises(MeshError, match="is a folder"):
+        read_mesh(folder)
+    assert time.monotonic() - started < 2.0
