@@ -41,6 +41,7 @@ a face, :func:`to_millimetres` converts, :func:`rough_face_pose` brings a face r
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -55,6 +56,7 @@ from core.io.stl_off import read_off, read_stl, write_off, write_stl
 from core.io.units import FACE_SIZE_MM, UNIT_SCALES, UnitGuess, guess_unit, to_millimetres
 from core.io.vtk import read_with_vtk, write_with_vtk
 from core.mesh import Mesh, weld_seams
+from core.safefile import atomic_file, remove_stale_staging
 
 __all__ = [
     "DEFAULT_LIMITS", "FACE_SIZE_MM", "READ_SUFFIXES", "UNIT_SCALES", "WRITE_SUFFIXES", "ReadLimits", "UnitGuess",
@@ -118,13 +120,25 @@ def write_mesh(path: str | Path, mesh: Mesh) -> Path:
     """Write `mesh` in the format its suffix names (see :data:`WRITE_SUFFIXES`); returns the path written.
 
     OBJ also writes ``<stem>.mtl`` and ``<stem>.png`` beside it when the mesh has a texture (PLY, VTK and VTP the
-    ``.png``): :func:`written_paths`.
+    ``.png``): :func:`written_paths`. Every file is written beside its target under a hidden staging name and
+    renamed into place when all are complete (:func:`core.safefile.atomic_file`): a failed or killed write leaves
+    no new, empty or truncated file at the targets (a killed one's staging is removed by the next write there).
     """
     path = Path(path)
     check_output_path(path)
     writers = {".ply": write_ply, ".obj": write_obj, ".stl": write_stl, ".off": write_off,
                ".vtk": write_with_vtk, ".vtp": write_with_vtk}
-    writers[path.suffix.lower()](path, mesh)
+    remove_stale_staging(path.parent)
+    with contextlib.ExitStack() as outputs:
+        staging: dict[Path, Path] = {}
+
+        def staged(target: Path) -> Path:
+            if target not in staging:
+                staging[target] = outputs.enter_context(atomic_file(target))
+            return staging[target]
+
+        staged(path)  # staged first, so renamed into place last: after its texture and material files
+        writers[path.suffix.lower()](path, mesh, staged)
     return path
 
 

@@ -11,7 +11,7 @@ from core.errors import MeshError
 from core.io.limits import (DEFAULT_LIMITS, ReadLimits, build_mesh, check_counts, check_mesh_file, mesh_lines,
                             read_mesh_bytes)
 from core.io.polygons import triangulate_corners
-from core.io.texture import save_texture, texture_or_warning
+from core.io.texture import Staged, as_is, save_texture, texture_or_warning
 from core.mesh import Mesh, unique_rows
 from core.safefile import TEXT_FILE_LIMIT, read_bytes, resolve_inside
 
@@ -143,12 +143,12 @@ def _obj_texture(path: Path, mtllibs: list[str], materials: list[str], warnings:
     return texture_or_warning(path, maps[used[0]], warnings)
 
 
-def write_obj(path: Path, mesh: Mesh) -> None:
+def write_obj(path: Path, mesh: Mesh, staged: Staged = as_is) -> None:
     lines = ["# written by Omote"]
     if mesh.texture is not None and mesh.uv is not None:
         mtl_path, png_path = path.with_suffix(".mtl"), path.with_suffix(".png")
-        mtl_path.write_text(f"newmtl scan\nKa 1 1 1\nKd 1 1 1\nmap_Kd {png_path.name}\n")
-        save_texture(png_path, mesh.texture)
+        staged(mtl_path).write_text(f"newmtl scan\nKa 1 1 1\nKd 1 1 1\nmap_Kd {png_path.name}\n")
+        save_texture(staged(png_path), mesh.texture)
         lines += [f"mtllib {mtl_path.name}", "usemtl scan"]
     if mesh.colors is not None:
         table = np.concatenate([mesh.vertices, mesh.colors[:, :3] / 255.0], axis=1)
@@ -166,7 +166,7 @@ def write_obj(path: Path, mesh: Mesh) -> None:
         lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in one.tolist()]
     else:
         lines += [f"f {a} {b} {c}" for a, b, c in one.tolist()]
-    path.write_text("\n".join(lines) + "\n")
+    staged(path).write_text("\n".join(lines) + "\n")
 
 
 

@@ -11,7 +11,7 @@ import numpy as np
 from core.errors import MeshError
 from core.io.limits import ReadLimits, build_mesh, check_counts, integral_indices, read_head, read_mesh_bytes
 from core.io.polygons import triangulate_polygons
-from core.io.texture import save_texture, texture_or_warning
+from core.io.texture import Staged, as_is, save_texture, texture_or_warning
 from core.mesh import Mesh
 
 
@@ -374,7 +374,7 @@ def _ply_mesh(path: Path, limits: ReadLimits, blocks: dict, comments: list[str])
     return build_mesh(path, vertices, faces, uv=uv, colors=colors, texture=texture, metadata=metadata, wedge_uv=corner_uv)
 
 
-def write_ply(path: Path, mesh: Mesh) -> None:
+def write_ply(path: Path, mesh: Mesh, staged: Staged = as_is) -> None:
     n, m = mesh.n_vertices, mesh.n_faces
     fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
     header = ["ply", "format binary_little_endian 1.0", "comment written by Omote"]
@@ -410,11 +410,11 @@ def write_ply(path: Path, mesh: Mesh) -> None:
     if mesh.wedge_uv is not None:
         face_block["uv_count"] = 6
         face_block["uv"] = mesh.wedge_uv.reshape(m, 6)
-    with open(path, "wb") as stream:
+    with open(staged(path), "wb") as stream:
         stream.write(("\n".join(header) + "\n").encode("ascii"))
         stream.write(vertex_block.tobytes())
         stream.write(face_block.tobytes())
     if texture_path is not None:
-        save_texture(texture_path, mesh.texture)
+        save_texture(staged(texture_path), mesh.texture)
 
 

@@ -11,6 +11,7 @@ import numpy as np
 from core.errors import MeshError
 from core.io.limits import ReadLimits, build_mesh, check_counts, parse_count, read_mesh_bytes
 from core.io.polygons import triangulate_corners
+from core.io.texture import Staged, as_is
 from core.mesh import Mesh
 
 
@@ -76,11 +77,11 @@ def _stl_mesh(path: Path, soup: np.ndarray) -> Mesh:
     return build_mesh(path, vertices, faces)
 
 
-def write_stl(path: Path, mesh: Mesh) -> None:
+def write_stl(path: Path, mesh: Mesh, staged: Staged = as_is) -> None:
     records = np.zeros(mesh.n_faces, dtype=[("normal", "<f4", (3,)), ("corners", "<f4", (3, 3)), ("attr", "<u2")])
     records["normal"] = mesh.face_normals()
     records["corners"] = mesh.vertices[mesh.faces]
-    with open(path, "wb") as stream:
+    with open(staged(path), "wb") as stream:
         stream.write(b"binary STL written by Omote".ljust(80, b" "))
         stream.write(struct.pack("<I", mesh.n_faces))
         stream.write(records.tobytes())
@@ -141,7 +142,7 @@ def read_off(path: Path, limits: ReadLimits) -> Mesh:
     return build_mesh(path, vertices, faces, colors=colors)
 
 
-def write_off(path: Path, mesh: Mesh) -> None:
+def write_off(path: Path, mesh: Mesh, staged: Staged = as_is) -> None:
     lines = ["COFF" if mesh.colors is not None else "OFF", f"{mesh.n_vertices} {mesh.n_faces} 0"]
     if mesh.colors is not None:
         rgba = mesh.colors if mesh.colors.shape[1] == 4 else np.c_[mesh.colors, np.full(mesh.n_vertices, 255, np.uint8)]
@@ -150,6 +151,6 @@ def write_off(path: Path, mesh: Mesh) -> None:
     else:
         lines += [f"{x:.17g} {y:.17g} {z:.17g}" for x, y, z in mesh.vertices.tolist()]
     lines += [f"3 {a} {b} {c}" for a, b, c in mesh.faces.tolist()]
-    path.write_text("\n".join(lines) + "\n")
+    staged(path).write_text("\n".join(lines) + "\n")
 
 

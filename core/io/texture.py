@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -11,6 +12,15 @@ from core.safefile import resolve_inside
 
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+Staged = Callable[[Path], Path]
+"""Where a writer writes the file it means to put at a path (:func:`core.io.write_mesh` stages every output)."""
+
+
+def as_is(target: Path) -> Path:
+    """Write `target` itself (a writer called directly, not through :func:`core.io.write_mesh`)."""
+    return target
 
 
 def load_texture(path: Path, image_path: Path) -> np.ndarray:

@@ -23,7 +23,7 @@ import numpy as np
 from core.errors import MeshError
 from core.io.gltf import check_gltf_file
 from core.io.limits import ReadLimits, build_mesh, check_counts
-from core.io.texture import IMAGE_SUFFIXES, load_texture, save_texture
+from core.io.texture import IMAGE_SUFFIXES, Staged, as_is, load_texture, save_texture
 from core.mesh import Mesh
 
 
@@ -271,7 +271,7 @@ def _read_vrml(path: Path):
     return pieces[0] if len(pieces) == 1 else pv.merge(pieces)
 
 
-def write_with_vtk(path: Path, mesh: Mesh) -> None:
+def write_with_vtk(path: Path, mesh: Mesh, staged: Staged = as_is) -> None:
     import pyvista as pv
 
     mesh, _ = mesh.split_at_seams()  # VTK's texture coordinates are per point
@@ -280,8 +280,18 @@ def write_with_vtk(path: Path, mesh: Mesh) -> None:
         surface.active_texture_coordinates = np.array(mesh.uv)
     if mesh.colors is not None:
         surface.point_data["RGBA" if mesh.colors.shape[1] == 4 else "RGB"] = np.array(mesh.colors)
-    surface.save(str(path), binary=True)
+    out = staged(path)
+    if out == path:
+        surface.save(str(path), binary=True)
+    else:  # VTK chooses the format by the suffix: write beside the staging path under it, then move it there
+        named = out.with_name(out.name + path.suffix)
+        try:
+            surface.save(str(named), binary=True)
+            os.replace(named, out)
+        finally:
+            if named.exists():
+                named.unlink()
     if mesh.texture is not None and mesh.uv is not None:
-        save_texture(path.with_suffix(".png"), mesh.texture)
+        save_texture(staged(path.with_suffix(".png")), mesh.texture)
 
 

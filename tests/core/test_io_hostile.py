@@ -178,3 +178,69 @@ def test_a_fifo_and_a_device_are_refused_at_once(tmp_path):
     with pytest.raises(MeshError, match="is a folder"):
         read_mesh(folder)
     assert time.monotonic() - started < 2.0
+
+
+# -- outputs are atomic ----------------------------------------------------------------------------------------------
+
+
+def _square_mesh(texture: bool = False):
+    from core.mesh import Mesh
+
+    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float) if texture else None
+    image = np.zeros((4, 4, 3), np.uint8) if texture else None
+    return Mesh([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]], uv=uv, texture=image)
+
+
+def test_a_killed_write_leaves_no_partial_mesh_and_its_staging_is_removed_later(tmp_path):
+    """The writer is killed (SIGKILL) half way through writing the file: nothing is at the target; the next write in
+    that folder removes the dead writer's staging file."""
+    import subprocess
+    import sys
+
+    from core.io import write_mesh
+
+    target = tmp_path / "scan.obj"
+    script = (
+        "import os, signal, pathlib\n"
+        "from core.mesh import Mesh\n"
+        "from core.io import write_mesh\n"
+        "def half(self, text, *a, **k):\n"
+        "    open(self, 'w').write(text[: len(text) // 2])\n"
+        "    os.kill(os.getpid(), signal.SIGKILL)\n"
+        "pathlib.Path.write_text = half\n"
+        f"write_mesh({str(target)!r}, Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]]))\n"
+    )
+    process = subprocess.run([sys.executable, "-c", script], env={**os.environ, "PYTHONPATH": os.getcwd()},
+                             capture_output=True, timeout=60)
+    assert process.returncode == -9, process.stderr.decode()[-2000:]
+    assert not target.exists()
+    assert len(list(tmp_path.iterdir())) == 1  # the dead writer's staging file
+    write_mesh(tmp_path / "other.ply", _square_mesh())
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["other.ply"]
+
+
+def test_a_failed_write_leaves_nothing_new_and_the_old_file_as_it_was(tmp_path, monkeypatch):
+    from core.io import ply, write_mesh
+
+    old = write_mesh(tmp_path / "scan.ply", _square_mesh())
+    before = old.read_bytes()
+
+    def broken(path, texture):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ply, "save_texture", broken)
+    for name in ("scan.ply", "new.ply"):
+        with pytest.raises(OSError, match="disk full"):
+            write_mesh(tmp_path / name, _square_mesh(texture=True))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scan.ply"]
+    assert old.read_bytes() == before
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".obj", ".stl", ".off", ".vtp", ".vtk"])
+def test_write_mesh_leaves_only_its_outputs(tmp_path, suffix):
+    from core.io import write_mesh, written_paths
+
+    mesh = _square_mesh(texture=suffix != ".stl" and suffix != ".off")
+    path = write_mesh(tmp_path / f"scan{suffix}", mesh)
+    assert sorted(tmp_path.iterdir()) == sorted(written_paths(path, mesh.texture is not None))
+    assert read_mesh(path).n_faces == 2
