@@ -118,7 +118,7 @@ def check_counts(path: Path, limits: ReadLimits, n_vertices: int, n_faces: int) 
         raise MeshError(f"{path}: negative element count in the header")
     if n_faces > limits.max_faces or n_vertices > limits.max_vertices:
         raise MeshError(
-            f"{path}: {n_vertices} vertices / {n_faces} triangles is over the limit "
+            f"{path}: {n_vertices} vertices / {n_faces} faces (triangles) is over the limit "
             f"({limits.max_vertices} / {limits.max_faces}); decimate the scan first or raise the limit"
         )
 

@@ -269,10 +269,10 @@ def test_size_guard_refuses_large_files(tmp_path, scan):
     write_mesh(tmp_path / "scan.ply", scan)
     with pytest.raises(MeshError, match="over the 0.0 GB limit; decimate"):
         read_mesh(tmp_path / "scan.ply", limits=ReadLimits(max_bytes=1000))
-    with pytest.raises(MeshError, match="triangles is over the limit"):
+    with pytest.raises(MeshError, match=r"faces \(triangles\) is over the limit"):
         read_mesh(tmp_path / "scan.ply", limits=ReadLimits(max_faces=100))
     write_mesh(tmp_path / "scan.obj", scan)
-    with pytest.raises(MeshError, match="triangles is over the limit"):
+    with pytest.raises(MeshError, match=r"faces \(triangles\) is over the limit"):
         read_mesh(tmp_path / "scan.obj", limits=ReadLimits(max_faces=100))
 
 

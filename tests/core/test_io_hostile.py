@@ -101,13 +101,13 @@ def test_ply_polygons_count_as_their_triangles(tmp_path):
     vertices = np.zeros((255, 3), "<f4").tobytes()
     faces = b"".join(struct.pack("<B", 255) + np.arange(255, dtype="<i4").tobytes() for _ in range(10))
     path = _ply(tmp_path / "gons.ply", header, vertices + faces)
-    with pytest.raises(MeshError, match="gons.ply: 255 vertices / 2530 triangles is over the limit"):
+    with pytest.raises(MeshError, match=r"gons.ply: 255 vertices / 2530 faces \(triangles\) is over the limit"):
         read_mesh(path, limits=ReadLimits(max_faces=1000))
     assert read_mesh(path, limits=ReadLimits(max_faces=3000)).n_faces == 2530
     ascii_header = [h.replace("binary_little_endian", "ascii") for h in header]
     body = "0 0 0\n" * 255 + ("255 " + " ".join(map(str, range(255))) + "\n") * 10
     path = _ply(tmp_path / "gons_ascii.ply", ascii_header, body.encode())
-    with pytest.raises(MeshError, match="2530 triangles is over the limit"):
+    with pytest.raises(MeshError, match=r"2530 faces \(triangles\) is over the limit"):
         read_mesh(path, limits=ReadLimits(max_faces=1000))
 
 
@@ -115,7 +115,7 @@ def test_ascii_stl_count_is_checked_before_parsing(tmp_path):
     facet = "facet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nvertex 0 1 0\nendloop\nendfacet\n"
     path = tmp_path / "many.stl"
     path.write_text("solid many\n" + facet * 50 + "endsolid many\n")
-    with pytest.raises(MeshError, match="many.stl: 150 vertices / 50 triangles is over the limit"):
+    with pytest.raises(MeshError, match=r"many.stl: 150 vertices / 50 faces \(triangles\) is over the limit"):
         read_mesh(path, limits=ReadLimits(max_faces=10))
     assert read_mesh(path).n_faces == 50
 
@@ -126,7 +126,7 @@ def test_obj_face_line_is_bounded(tmp_path):
     path.write_text(SQUARE + "f " + " ".join(["1", "2", "3", "4"] * 5000) + "\n")
     with pytest.raises(MeshError, match="line.obj: line 5 is longer than 10,000 bytes"):
         read_mesh(path, limits=ReadLimits(max_line_bytes=10_000))
-    with pytest.raises(MeshError, match="line.obj: 4 vertices / 19998 triangles is over the limit"):
+    with pytest.raises(MeshError, match=r"line.obj: 4 vertices / 19998 faces \(triangles\) is over the limit"):
         read_mesh(path, limits=ReadLimits(max_faces=1000))
 
 
