@@ -45,6 +45,8 @@ import contextlib
 import os
 from pathlib import Path
 
+import numpy as np
+
 from core.errors import MeshError
 from core.io.limits import DEFAULT_LIMITS, ReadLimits, check_counts, check_mesh_file
 from core.io.obj import read_obj, read_obj_polygons, read_obj_positions, write_obj
@@ -100,7 +102,8 @@ def read_mesh(path: str | Path, *, allow_point_cloud: bool = False, limits: Read
     reader = {".ply": read_ply, ".obj": read_obj, ".stl": read_stl, ".off": read_off, ".coff": read_off}.get(
         suffix, read_with_vtk
     )
-    mesh = reader(path, limits)
+    with np.errstate(all="ignore"):  # a broken file's NaN or overflow is checked, not printed as a warning
+        mesh = reader(path, limits)
     if mesh.uv is not None and weld:
         mesh = weld_seams(mesh)
         mesh.metadata["uv_seam_vertices"] = (0 if mesh.wedge_uv is None

@@ -43,7 +43,7 @@ class _VtkServer:
         try:
             self._process = subprocess.Popen([sys.executable, "-m", "core.io.vtk_server", str(write_fd)],
                                              stdin=subprocess.PIPE, pass_fds=(write_fd,), env=env,
-                                             stdout=subprocess.DEVNULL, text=True)
+                                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, text=True)
         finally:
             os.close(write_fd)
         self._replies = os.fdopen(read_fd, "r")
@@ -108,9 +108,10 @@ def read_with_vtk(path: Path, limits: ReadLimits) -> Mesh:
     os.close(handle)
     try:
         status = _VTK_SERVER.read(path.resolve(), limits, out)
+        said = _vtk_said(out + ".log")
         if status.get("timeout"):
             raise MeshError(f"VTK could not read {path}: the reader took over {limits.vtk_timeout_s:g} s and was "
-                            "stopped (a broken file, or raise ReadLimits.vtk_timeout_s)")
+                            f"stopped (a broken file, or raise ReadLimits.vtk_timeout_s){said}")
         if status.get("signal") or status.get("exit"):
             if status.get("signal"):
                 number = int(status["signal"])
@@ -122,29 +123,62 @@ def read_with_vtk(path: Path, limits: ReadLimits) -> Mesh:
             else:
                 what = f"the reader process failed (exit status {status['exit']})"
             raise MeshError(f"VTK could not read {path}: {what}; the file is broken, truncated, too large for the "
-                            f"{limits.vtk_memory_bytes / 1024**3:.0f} GB memory limit or not a {suffix} file")
+                            f"{limits.vtk_memory_bytes / 1024**3:.0f} GB memory limit or not a {suffix} file{said}")
         try:
             with np.load(out, allow_pickle=False) as stored:
                 arrays = {name: stored[name] for name in stored.files}
         except (OSError, ValueError, EOFError) as error:
             raise MeshError(f"VTK could not read {path}: the reader process gave no result ({error})") from None
     finally:
-        try:
-            os.unlink(out)
-        except OSError:
-            pass
+        for name in (out, out + ".log"):
+            try:
+                os.unlink(name)
+            except OSError:
+                pass
     if "error" in arrays:
-        raise MeshError(str(arrays["error"]))
+        raise MeshError(str(arrays["error"]) + said)
     if "bug" in arrays:  # not the file's fault: keep it visible as a bug, with the child's traceback
         raise RuntimeError(f"reading {path} with VTK failed in the reader process:\n{arrays['bug']}")
     return Mesh(arrays["vertices"], arrays["faces"], uv=arrays.get("uv"), colors=arrays.get("colors"),
                 texture=arrays.get("texture"), metadata=json.loads(str(arrays["metadata"])))
 
 
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+_LOG_TAIL_BYTES = 8192
+
+
+def _vtk_said(log: str) -> str:
+    """`` (VTK: <its last error line>)`` from the reading child's captured output, or ''.
+
+    VTK's readers print coloured log lines (about 30 for a broken .vtp); the child's stdout and stderr go to `log`,
+    never to the terminal, and the error names only VTK's first complaint, on the same line."""
+    try:
+        with open(log, "rb") as stream:
+            stream.seek(0, os.SEEK_END)
+            stream.seek(max(0, stream.tell() - _LOG_TAIL_BYTES))
+            text = stream.read().decode("utf-8", errors="replace")
+    except OSError:
+        return ""
+    lines = [" ".join(_ANSI.sub("", line).split()) for line in text.splitlines()]
+    lines = [line for line in lines if line]
+    if not lines:
+        return ""
+    line = next((line.split("ERR| ", 1)[1] for line in lines if "ERR| " in line),
+                next((line.split(":", 2)[-1] for line in lines if line.startswith("ERROR:")), lines[-1]))
+    line = re.sub(r" \(0x[0-9a-fA-F]+\)", "", line)  # VTK's object addresses say nothing to a user
+    return f" (VTK: {line[:200]})"
+
+
 def vtk_child(path: str, limits: ReadLimits, out: str) -> None:
-    """Body of the VTK reading child: limits its time and address space, reads, writes the result to `out` (.npz)."""
+    """Body of the VTK reading child: limits its time and address space, sends its output (VTK's log) to
+    ``<out>.log``, reads, writes the result to `out` (.npz)."""
     import resource
     import traceback
+
+    log = os.open(out + ".log", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.dup2(log, 1)
+    os.dup2(log, 2)
+    os.close(log)
 
     memory = limits.vtk_memory_bytes
     physical = _physical_memory_bytes()
@@ -160,7 +194,8 @@ def vtk_child(path: str, limits: ReadLimits, out: str) -> None:
             except (ValueError, OSError):
                 pass
     try:
-        mesh = read_with_vtk_here(Path(path), limits)
+        with np.errstate(all="ignore"):
+            mesh = read_with_vtk_here(Path(path), limits)
         arrays = {"vertices": np.asarray(mesh.vertices), "faces": np.asarray(mesh.faces),
                   "metadata": np.array(json.dumps(mesh.metadata))}
         for name in ("uv", "colors", "texture"):

@@ -244,3 +244,44 @@ def test_write_mesh_leaves_only_its_outputs(tmp_path, suffix):
     path = write_mesh(tmp_path / f"scan{suffix}", mesh)
     assert sorted(tmp_path.iterdir()) == sorted(written_paths(path, mesh.texture is not None))
     assert read_mesh(path).n_faces == 2
+
+
+# -- noise -----------------------------------------------------------------------------------------------------------
+
+
+def test_broken_vtk_files_and_bad_numbers_print_nothing_but_the_error(tmp_path):
+    """VTK's log of a broken file stays in the reading child and numpy's RuntimeWarnings are not printed: a fresh
+    process reading broken files writes nothing on its stderr, and each error is one line."""
+    import subprocess
+    import sys
+
+    (tmp_path / "broken.vtp").write_text('<?xml version="1.0"?>\n<VTKFile type="PolyData" version="1.0">\n'
+                                         '<PolyData><Piece NumberOfPoints="3" NumberOfPolys="1"><Points>'
+                                         '<DataArray type="Float32" NumberOfComponents="3" format="ascii">0 0 0 1'
+                                         '</DataArray></Points></Piece></PolyData>\n')
+    (tmp_path / "broken.wrl").write_text("#VRML V2.0 utf8\nShape { geometry IndexedFaceSet { coord Coordinate { "
+                                         "point [ 0 0 0, 1 0 ] } coordIndex [ 0, 1, 2, -1 ] } }\n")
+    header = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n" \
+             "property float red\nproperty float green\nproperty float blue\nelement face 1\n" \
+             "property list uchar int vertex_indices\nend_header\n"
+    (tmp_path / "colours.ply").write_text(header + "0 0 0 nan 1e300 -1e300\n1 0 0 1 1 1\n0 1 0 1 1 1\n3 0 1 2\n")
+    script = (
+        "import sys\n"
+        "from core.errors import MeshError\n"
+        "from core.io import read_mesh\n"
+        "for name in sys.argv[1:]:\n"
+        "    try:\n"
+        "        read_mesh(name)\n"
+        "        print('read', name)\n"
+        "    except MeshError as error:\n"
+        "        print('error', error)\n"
+    )
+    names = [str(tmp_path / n) for n in ("broken.vtp", "broken.wrl", "colours.ply")]
+    process = subprocess.run([sys.executable, "-W", "default::RuntimeWarning", "-c", script, *names], capture_output=True, text=True,
+                             env={**os.environ, "PYTHONPATH": os.getcwd()}, timeout=120)
+    assert process.returncode == 0, process.stderr[-3000:]
+    assert process.stderr == ""
+    lines = process.stdout.splitlines()
+    assert len(lines) == 3 and lines[0].startswith("error") and lines[1].startswith("error"), lines
+    assert "(VTK: vtkXMLDataParser: Error parsing XML" in lines[0] and "\x1b" not in lines[0], lines[0]
+    assert lines[2].startswith("read"), lines[2]
