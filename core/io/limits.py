@@ -16,7 +16,7 @@ import numpy as np
 
 from core.errors import MeshError
 from core.mesh import Mesh
-from core.safefile import check_regular_file, read_bytes
+from core.safefile import check_regular_file
 
 
 @dataclass(frozen=True)
@@ -49,8 +49,16 @@ def check_mesh_file(path: Path, limits: ReadLimits) -> int:
 
 def read_mesh_bytes(path: Path, limits: ReadLimits) -> bytes:
     """The whole mesh file (a regular file of at most ``limits.max_bytes``)."""
-    check_mesh_file(path, limits)
-    return read_bytes(path, "mesh file", limits.max_bytes, MeshError)
+    size = check_mesh_file(path, limits)
+    try:
+        with open(path, "rb") as stream:
+            # read what the file holds (not a buffer of max_bytes), and at most one byte over the limit
+            data = stream.read(min(size, limits.max_bytes) + 1)
+    except OSError as problem:
+        raise MeshError(f"{path}: not a readable mesh file ({problem.strerror or problem})") from None
+    if len(data) > size:
+        raise MeshError(f"{path}: the file grew while it was read; read it again when it is complete")
+    return data
 
 
 def read_head(path: Path, limits: ReadLimits, size: int) -> bytes:
