@@ -9,7 +9,6 @@ eigenpairs are computed.
 
 from __future__ import annotations
 
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +17,7 @@ import scipy.linalg
 import scipy.sparse.linalg
 
 from core.errors import ModelError
+from core.npzfile import read_npz
 
 MODEL_FORMAT = "omote-shape-model"
 MODEL_VERSION = 1
@@ -184,23 +184,34 @@ class ShapeModel:
 
     @classmethod
     def load(cls, path: str | Path) -> "ShapeModel":
+        """The model saved at `path` by :meth:`save`; ModelError for anything else.
+
+        The archive's declared sizes and array headers are checked before anything is loaded
+        (:func:`core.npzfile.read_npz`): a zip bomb or a header declaring 10^13 values is an error line, not a
+        MemoryError."""
         path = Path(path)
+        arrays = read_npz(path, "model file", ModelError)
+        missing = [name for name in _MODEL_ARRAYS if name not in arrays]
+        if "format" in arrays and (arrays["format"].dtype.kind != "U" or str(arrays["format"]) != MODEL_FORMAT):
+            raise ModelError(f"{path}: not an Omote shape model")
+        if missing:
+            raise ModelError(f"{path}: not an Omote shape model (no {', '.join(missing)})")
+        for name in ("version", "total_variance", "n_samples"):
+            if arrays[name].shape != () or arrays[name].dtype.kind not in "iuf":
+                raise ModelError(f"{path}: unreadable model file ({name} is not a number)")
+        if arrays["version"] != MODEL_VERSION:
+            raise ModelError(f"{path}: model version {arrays['version']} is not supported")
+        for name in ("mean", "components", "variances"):
+            if arrays[name].dtype.kind not in "iuf":
+                raise ModelError(f"{path}: unreadable model file ({name} is not an array of numbers)")
         try:
-            with np.load(path, allow_pickle=False) as archive:
-                if str(archive["format"]) != MODEL_FORMAT:
-                    raise ModelError(f"{path}: not an Omote shape model")
-                if int(archive["version"]) != MODEL_VERSION:
-                    raise ModelError(f"{path}: model version {int(archive['version'])} is not supported")
-                return cls(
-                    archive["mean"], archive["components"], archive["variances"],
-                    float(archive["total_variance"]), int(archive["n_samples"]),
-                )
-        except ModelError:
-            raise
-        except FileNotFoundError:
-            raise ModelError(f"{path}: no such model file") from None
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as error:
+            return cls(arrays["mean"], arrays["components"], arrays["variances"],
+                       float(arrays["total_variance"]), int(arrays["n_samples"]))
+        except (ValueError, OverflowError) as error:
             raise ModelError(f"{path}: unreadable model file ({error})") from None
+
+
+_MODEL_ARRAYS = ("format", "version", "mean", "components", "variances", "total_variance", "n_samples")
 
 
 class ShapeSet:
