@@ -3,7 +3,8 @@
     python benchmarks/fuzz_readers.py --examples 300 [--only vtk] [--out /tmp/fuzz_failures]
 
 Prints, per target, the number of cases, how many were read, refused with an OmoteError, or failed (another
-exception, a crash of the reading process, a hang over 5 s), the slowest case and the reading process's peak RSS.
+exception, a crash of the reading process, a hang: 5 s of CPU time), the slowest case and the reading process's
+peak RSS.
 Failing inputs are kept in --out for reproduction. Exit status 1 when anything failed.
 """
 

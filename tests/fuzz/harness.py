@@ -19,6 +19,7 @@ import shutil
 import struct
 import subprocess
 import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,6 +28,10 @@ from hypothesis import strategies as st
 
 REPO = Path(__file__).resolve().parents[2]
 CASE_TIMEOUT_S = 5.0
+"""A case hangs when the reading processes used this much CPU time on it (not wall time: a busy machine must not
+fail a case), or when they are stopped, or when they made no answer in WALL_FACTOR times as much wall time."""
+WALL_FACTOR = 20.0
+_POLL_S = 0.1
 
 
 # -- seeds ---------------------------------------------------------------------------------------------------------
@@ -355,14 +360,35 @@ class Worker:
             self.process.stdin.flush()
         except BrokenPipeError:
             return self._died()
-        reply = self._read(timeout)
-        if reply is None:
+        reply = self._wait_for_answer(timeout)
+        if reply.get("outcome") == "hang":
             self.stop()
-            return {"outcome": "hang", "message": f"no answer within {timeout} s"}
+            return reply
         if reply["outcome"] == "eof":
             return self._died()
         self.peak_rss_mb = max(self.peak_rss_mb, reply.get("maxrss_mb", 0.0))
         return reply
+
+    def _wait_for_answer(self, timeout: float) -> dict:
+        """The worker's answer, or ``{"outcome": "hang"}`` once the worker and its children (the VTK reading server
+        and its forked readers) used `timeout` seconds of CPU time on this case, are stopped, or gave no answer in
+        WALL_FACTOR * `timeout` seconds of wall time (blocked without using the CPU)."""
+        started = time.monotonic()
+        cpu_before, _ = _tree_cpu(self.process.pid)
+        while True:
+            reply = self._read(_POLL_S)
+            if reply is not None:
+                return reply
+            cpu, state = _tree_cpu(self.process.pid)
+            used = max(0.0, cpu - cpu_before) if cpu is not None else time.monotonic() - started
+            waited = time.monotonic() - started
+            if used > timeout:
+                return {"outcome": "hang", "message": f"no answer after {used:.1f} s of CPU time (limit {timeout} s)"}
+            if state in ("T", "t"):
+                return {"outcome": "hang", "message": f"the reader process is stopped (after {waited:.1f} s)"}
+            if waited > WALL_FACTOR * timeout:
+                return {"outcome": "hang", "message": f"no answer within {waited:.0f} s (blocked: {used:.1f} s of "
+                                                      "CPU time)"}
 
     def _died(self) -> dict:
         code = self.process.wait(timeout=10)
@@ -376,6 +402,40 @@ class Worker:
             self.process.wait(timeout=10)
             self.process = None
             self.restarts += 1
+
+
+def _tree_cpu(pid: int) -> tuple[float | None, str]:
+    """(CPU seconds used by `pid` and its live descendants, including their reaped children; `pid`'s state letter),
+    from /proc; (None, "") where /proc is not available."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    parents: dict[int, int] = {}
+    seconds: dict[int, float] = {}
+    state = ""
+    try:
+        entries = [entry for entry in os.listdir("/proc") if entry.isdigit()]
+    except OSError:
+        return None, ""
+    for entry in entries:
+        try:
+            with open(f"/proc/{entry}/stat") as stream:
+                text = stream.read()
+        except OSError:
+            continue
+        fields = text[text.rindex(")") + 2:].split()  # after "pid (name) ": state ppid ... utime stime cutime cstime
+        number = int(entry)
+        parents[number] = int(fields[1])
+        seconds[number] = sum(int(value) for value in fields[11:15]) / ticks
+        if number == pid:
+            state = fields[0]
+    if pid not in seconds:
+        return None, ""
+    tree, frontier = {pid}, [pid]
+    while frontier:
+        parent = frontier.pop()
+        children = [child for child, of in parents.items() if of == parent and child not in tree]
+        tree.update(children)
+        frontier.extend(children)
+    return sum(seconds[number] for number in tree), state
 
 
 def prepare_case(seeds: dict[str, Path], target: Target, member: str, content: bytes, folder: Path) -> Path:

@@ -1,5 +1,6 @@
 """Every reader fed broken inputs (hypothesis): the result is a valid object or an OmoteError, never another
-exception, a crash of the reading process, a hang over 5 s or an allocation past a 2 GB address-space cap.
+exception, a crash of the reading process, a hang (5 s of CPU time, harness.CASE_TIMEOUT_S: a busy machine does not
+make a case fail) or an allocation past a 2 GB address-space cap.
 
 Bounded for CI: OMOTE_FUZZ_EXAMPLES examples per target (default 30). benchmarks/fuzz_readers.py runs the same
 targets for longer.
@@ -91,6 +92,15 @@ def test_worker_sees_a_crash_and_a_hang(worker, tmp_path):
     worker.run("mesh", tmp_path / "missing.ply")  # restarted
     os.kill(worker.process.pid, signal.SIGSTOP)
     assert worker.run("mesh", tmp_path / "missing.ply", timeout=1.0)["outcome"] == "hang"
+
+
+def test_a_hang_is_measured_in_cpu_time_not_wall_time(worker):
+    """Under load a case may wait for the CPU: waiting is not a hang (it failed CI as "no answer within 5.0 s"),
+    spinning is."""
+    assert worker.run("sleep", "1.5", timeout=0.5)["outcome"] == "ok"
+    reply = worker.run("spin", "30", timeout=0.5)
+    assert reply["outcome"] == "hang" and "s of CPU time" in reply["message"], reply
+    assert worker.run("sleep", "0", timeout=0.5)["outcome"] == "ok"  # restarted
 
 
 def test_legacy_vtk_with_a_bad_version_line_is_refused(seeds, worker, tmp_path):

@@ -14,6 +14,7 @@ import json
 import os
 import resource
 import sys
+import time
 import traceback
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -89,7 +90,15 @@ def _readers():
         "model": model,
         "template": Template.load,
         "pipeline": Pipeline.load,
+        "sleep": lambda seconds: time.sleep(float(seconds)),  # the harness's own test: waiting is not a hang
+        "spin": _spin,  # ... spinning is
     }
+
+
+def _spin(seconds) -> None:
+    end = time.process_time() + float(seconds)
+    while time.process_time() < end:
+        pass
 
 
 def main() -> int:
