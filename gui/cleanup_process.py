@@ -7,20 +7,18 @@ calls are fine in a plain script or a plain thread. A gui.workers job drives the
 a generator yielding Progress, so the GUI keeps its progress bar and Cancel; Cancel kills the child (immediately,
 even inside a pymeshlab filter) and the next call starts a new one.
 
-This module imports no Qt and no VTK: the child (``spawn``) imports only it and core/.
+This module imports no Qt and no VTK: the child (``spawn``) imports only it and core/. Its life cycle (started on
+first use, again after Cancel killed it, stopped at exit) is core.child_process.LazyChild, as for core.io's VTK
+reading server.
 """
 
 from __future__ import annotations
 
-import atexit
-import threading
-
+from core.child_process import LazyChild
 from core.cleanup import Pipeline, run_pipeline
 from core.io import reconstruct_surface
 from core.progress import Progress
 
-_CHILD_LOCK = threading.Lock()
-_CHILD: dict = {}
 _CHILD_QUEUE = None  # in the child: where progress goes
 
 
@@ -63,30 +61,33 @@ def child_reconstruct(cloud_mm, depth: int):
     return reconstruct_surface(cloud_mm, depth=depth)
 
 
-def start_child() -> None:
-    """Start the cleanup process now (it takes a second or two to import), if it is not running."""
+def _start_pool():
+    """(pool of one spawned process, its progress queue)."""
     import multiprocessing
 
-    with _CHILD_LOCK:
-        if "pool" not in _CHILD:
-            context = multiprocessing.get_context("spawn")
-            _CHILD["queue"] = context.Queue()
-            _CHILD["pool"] = context.Pool(1, initializer=_child_init, initargs=(_CHILD["queue"],))
-            if not _CHILD.get("atexit"):
-                atexit.register(stop_child)  # before interpreter teardown, where Pool.__del__ would fail noisily
-                _CHILD["atexit"] = True
+    context = multiprocessing.get_context("spawn")
+    reports = context.Queue()
+    return context.Pool(1, initializer=_child_init, initargs=(reports,)), reports
+
+
+def _stop_pool(handle) -> None:
+    pool, reports = handle
+    pool.terminate()
+    pool.join()
+    reports.close()
+    reports.join_thread()
+
+
+_CHILD = LazyChild(_start_pool, _stop_pool)
+
+
+def start_child() -> None:
+    """Start the cleanup process now (it takes a second or two to import), if it is not running."""
+    _CHILD.get()
 
 
 def stop_child() -> None:
-    with _CHILD_LOCK:
-        pool = _CHILD.pop("pool", None)
-        reports = _CHILD.pop("queue", None)
-    if pool is not None:
-        pool.terminate()
-        pool.join()
-    if reports is not None:
-        reports.close()
-        reports.join_thread()
+    _CHILD.stop()
 
 
 def in_child(function, args: tuple, message: str, span: tuple[float, float] = (0.0, 0.85)):
@@ -96,8 +97,7 @@ def in_child(function, args: tuple, message: str, span: tuple[float, float] = (0
     """
     import queue as queues
 
-    start_child()
-    pool, reports = _CHILD["pool"], _CHILD["queue"]
+    pool, reports = _CHILD.get()
     while True:  # reports left by a killed run
         try:
             reports.get_nowait()

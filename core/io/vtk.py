@@ -13,13 +13,13 @@ import re
 import select
 import signal
 import subprocess
-import sys
 import tempfile
-import threading
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
+from core.child_process import LazyChild, fresh_interpreter
 from core.errors import MeshError
 from core.io.gltf import check_gltf_file
 from core.io.limits import ReadLimits, build_mesh, check_counts
@@ -28,63 +28,71 @@ from core.mesh import Mesh
 
 
 class _VtkServer:
-    """The process that forks one VTK reading child per file (core/io/vtk_server.py), started on first use."""
+    """The process that forks one VTK reading child per file (core/io/vtk_server.py), started on first use
+    (:class:`core.child_process.LazyChild`)."""
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._process: subprocess.Popen | None = None
-        self._replies = None
+        self._child = LazyChild(self._start, self._stop, alive=lambda handle: handle[0].poll() is None)
 
-    def _start(self) -> None:
+    @property
+    def pid(self) -> int | None:
+        """The server's process id while it runs."""
+        return None if self._child.handle is None else self._child.handle[0].pid
+
+    @staticmethod
+    def _start() -> tuple[subprocess.Popen, TextIO]:
         read_fd, write_fd = os.pipe()
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[2])
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         try:
-            self._process = subprocess.Popen([sys.executable, "-m", "core.io.vtk_server", str(write_fd)],
-                                             stdin=subprocess.PIPE, pass_fds=(write_fd,), env=env,
-                                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, text=True)
+            process = fresh_interpreter("core.io.vtk_server", str(write_fd), stdin=subprocess.PIPE, pass_fds=(write_fd,),
+                                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, text=True)
+        except BaseException:
+            os.close(read_fd)
+            raise
         finally:
             os.close(write_fd)
-        self._replies = os.fdopen(read_fd, "r")
-        if self._reply(120.0) != {"ready": True}:
-            self._stop()
+        handle = (process, os.fdopen(read_fd, "r"))
+        if _reply(handle[1], 120.0) != {"ready": True}:
+            _VtkServer._stop(handle)
             raise MeshError("VTK formats cannot be read: the VTK reading process did not start "
                             "(is pyvista installed?)")
+        return handle
 
-    def _reply(self, timeout_s: float) -> dict | None:
-        ready, _, _ = select.select([self._replies], [], [], timeout_s)
-        line = self._replies.readline() if ready else ""
-        return json.loads(line) if line else None
-
-    def _stop(self) -> None:
-        if self._process is not None:
-            self._process.kill()
-            self._process.wait()
-            self._replies.close()
-        self._process = self._replies = None
+    @staticmethod
+    def _stop(handle: tuple[subprocess.Popen, TextIO]) -> None:
+        process, replies = handle
+        process.kill()
+        process.wait()
+        for stream in (process.stdin, replies):
+            try:
+                stream.close()
+            except OSError:
+                pass
 
     def read(self, path: Path, limits: ReadLimits, out: str) -> dict:
         """{"exit": code} | {"signal": n} | {"timeout": True} of the child that read `path` into `out`."""
         request = json.dumps({"path": str(path), "out": out, "limits": dataclasses.asdict(limits)}) + "\n"
-        with self._lock:
+        with self._child.lock:
             for attempt in (0, 1):  # a server that died (killed from outside) is started again once
-                if self._process is None or self._process.poll() is not None:
-                    self._stop()
-                    self._start()
+                process, replies = self._child.get()
                 try:
-                    self._process.stdin.write(request)
-                    self._process.stdin.flush()
+                    process.stdin.write(request)
+                    process.stdin.flush()
                 except (BrokenPipeError, OSError):
-                    self._stop()
+                    self._child.stop()
                     continue
-                reply = self._reply(limits.vtk_timeout_s + 30.0)
+                reply = _reply(replies, limits.vtk_timeout_s + 30.0)
                 if reply is not None:
                     return reply
-                self._stop()
+                self._child.stop()
                 if attempt:
                     return {"timeout": True}
             return {"timeout": True}
+
+
+def _reply(replies: TextIO, timeout_s: float) -> dict | None:
+    ready, _, _ = select.select([replies], [], [], timeout_s)
+    line = replies.readline() if ready else ""
+    return json.loads(line) if line else None
 
 
 _VTK_SERVER = _VtkServer()

@@ -148,7 +148,7 @@ def test_vtk_reader_child_limits(tmp_path):
     with pytest.raises(MeshError, match=r"took over 0.0001 s and was stopped"):
         io.read_mesh(path, limits=io.ReadLimits(vtk_timeout_s=0.0001))
     assert io.read_mesh(path).n_faces == 2
-    os.kill(vtk._VTK_SERVER._process.pid, signal.SIGKILL)
-    vtk._VTK_SERVER._process.wait()
+    os.kill(vtk._VTK_SERVER.pid, signal.SIGKILL)
+    vtk._VTK_SERVER._child.handle[0].wait()
     mesh = io.read_mesh(path)
     assert mesh.n_faces == 2 and np.allclose(mesh.vertices[3], [1, 1, 0])
