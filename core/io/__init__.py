@@ -4,6 +4,18 @@ Entry points
 ------------
 ``read_mesh(path) -> Mesh`` and ``write_mesh(path, mesh) -> Path``.
 
+One module per format family: :mod:`core.io.ply`, :mod:`core.io.obj`, :mod:`core.io.stl_off`, :mod:`core.io.vtk`
+(with its reading server :mod:`core.io.vtk_server`) and :mod:`core.io.gltf` (the checks before VTK's glTF reader);
+shared :mod:`core.io.limits` (the size limits and the checks every reader makes before it allocates),
+:mod:`core.io.polygons` (fan triangulation), :mod:`core.io.texture`; and :mod:`core.io.units`, :mod:`core.io.pose`,
+:mod:`core.io.reconstruct`. Everything public is importable from ``core.io``.
+
+Hostile files: only regular files are read (a FIFO, /dev/zero or a folder is refused before a byte is read); every
+count a file declares is checked against :class:`ReadLimits` before anything is allocated from it (faces counted as
+the triangles they become); counts and indices must be whole numbers in range; a file names other files (a glTF
+buffer, an OBJ material library, a texture image) only inside its own folder. Outputs are written beside their
+targets and renamed into place (:func:`write_mesh`).
+
 Readable: ``.ply`` (ASCII, binary little/big endian; vertex colours; uv as s,t / u,v / texture_u,texture_v or a
 per-face ``texcoord`` list; ``comment TextureFile`` images), ``.obj`` (v/vt/f with negative indices, polygons,
 ``mtllib`` + ``map_Kd`` texture image, ``v x y z r g b`` colours), ``.stl`` (binary and ASCII; the triangle soup is
@@ -28,12 +40,13 @@ with a wall-time limit (``ReadLimits.vtk_timeout_s``) and an address-space limit
 (``ReadLimits.vtk_memory_bytes``, ``resource.setrlimit(RLIMIT_AS)`` in the child). The child writes the arrays
 (vertices, faces, uv, colours, texture, metadata) to a temporary ``.npz``; a crash, a timeout or a failed exit becomes
 a :class:`MeshError` ("VTK could not read <file>: the reader crashed (signal 6, SIGABRT)"). The children are forked
-by a small server, ``python -m core.io.vtk_server`` (core/io/vtk_server.py), started once on the first VTK read (~1 s): a fresh
-interpreter that imports pyvista, so nothing of the caller (Qt, its threads) is inherited and each read costs a
-fork, not an interpreter start with VTK imports (``benchmarks/read_vtk_child.py`` measures the overhead). Not
-``multiprocessing``: its spawn and forkserver children re-import the caller's ``__main__`` module (the GUI, a
-script). Reads are serialised (one server, one child at a time). The numpy readers (PLY,
-OBJ, STL, OFF) stay in-process: they are pure Python/numpy and raise ordinary exceptions.
+by a small server, ``python -m core.io.vtk_server``, started once on the first VTK read (~1 s,
+:class:`core.child_process.LazyChild`): a fresh interpreter that imports pyvista, so nothing of the caller (Qt, its
+threads) is inherited and each read costs a fork, not an interpreter start with VTK imports
+(``benchmarks/read_vtk_child.py`` measures the overhead). Not ``multiprocessing``: its spawn and forkserver children
+re-import the caller's ``__main__`` module (the GUI, a script). Reads are serialised (one server, one child at a
+time). VTK's log lines go to a file, not the terminal; the error line ends with VTK's first complaint. The numpy
+readers (PLY, OBJ, STL, OFF) stay in-process: they are pure Python/numpy and raise ordinary exceptions.
 
 Units and pose: everything inside Omote is millimetres. :func:`guess_unit` guesses the file's unit from the size of
 a face, :func:`to_millimetres` converts, :func:`rough_face_pose` brings a face roughly to the template frame.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -27,10 +28,13 @@ def load_texture(path: Path, image_path: Path) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(image_path) as image:
-            image = image.convert("RGBA" if image.mode in ("RGBA", "LA", "P") and "A" in image.getbands() else "RGB")
-            return np.asarray(image, dtype=np.uint8)
-    except (OSError, UnidentifiedImageError) as error:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)  # over twice that size is an error
+            with Image.open(image_path) as image:
+                image = image.convert("RGBA" if image.mode in ("RGBA", "LA", "P") and "A" in image.getbands()
+                                      else "RGB")
+                return np.asarray(image, dtype=np.uint8)
+    except (OSError, UnidentifiedImageError, Image.DecompressionBombError) as error:
         raise MeshError(f"{path}: texture image {image_path} is not readable ({error})") from None
 
 
