@@ -107,8 +107,8 @@ def integral_indices(path: Path, values: np.ndarray, what: str) -> np.ndarray:
         whole = np.isfinite(values) & (np.abs(values) < _INDEX_LIMIT)
         whole &= values == np.round(values)
     if not whole.all():
-        bad = values.reshape(-1)[int(np.flatnonzero(~whole.reshape(-1))[0])]
-        raise MeshError(f"{path}: {what} {bad!r} is not a whole number")
+        bad = float(values.reshape(-1)[int(np.flatnonzero(~whole.reshape(-1))[0])])
+        raise MeshError(f"{path}: {what} {bad:.17g} is not a whole number in range")
     return values.astype(np.int64)
 
 
