@@ -73,6 +73,29 @@ def check_npz(path: str | Path, what: str, error: type[Exception] = OmoteError,
     return declared
 
 
+def check_npy(path: str | Path, what: str, error: type[Exception] = OmoteError,
+              max_bytes: int = NPZ_LIMIT) -> tuple[tuple[int, ...], np.dtype]:
+    """(shape, dtype) of the ``.npy`` file at `path` from its header, checked against the file's size and
+    `max_bytes` before it is loaded (or memory-mapped): `error` for a FIFO, a header declaring more values than the
+    file holds, Python objects, or a broken header."""
+    path = Path(path)
+    size = check_regular_file(path, what, max_bytes, error)
+    try:
+        with open(path, "rb") as stream:
+            version = np.lib.format.read_magic(stream)
+            shape, _, dtype = _read_header(stream, version)
+            header_bytes = stream.tell()
+    except (OSError, ValueError, EOFError, OverflowError) as problem:
+        raise error(f"{path}: unreadable {what} ({type(problem).__name__}: {str(problem)[:200]})") from None
+    if dtype.hasobject:
+        raise error(f"{path}: unreadable {what} (it holds Python objects)")
+    values = math.prod(shape)
+    if values * dtype.itemsize > size - header_bytes:
+        raise error(f"{path}: unreadable {what} (its header declares {values:,} values of {dtype.itemsize} bytes, the "
+                    f"file holds {size - header_bytes:,} bytes)")
+    return tuple(shape), dtype
+
+
 def read_npz(path: str | Path, what: str, error: type[Exception] = OmoteError,
              max_bytes: int = NPZ_LIMIT) -> dict[str, np.ndarray]:
     """The arrays of the archive at `path` (name -> array), after :func:`check_npz`; never a MemoryError of a

@@ -96,3 +96,16 @@ def test_a_fifo_as_a_model_is_refused_at_once(tmp_path):
     with pytest.raises(ModelError, match="not a regular file"):
         ShapeModel.load(fifo)
     assert time.monotonic() - started < 1.0
+
+
+def test_a_npy_file_header_is_checked_against_the_file(tmp_path):
+    from core.npzfile import check_npy
+
+    good = tmp_path / "shapes.npy"
+    np.save(good, np.zeros((4, 5, 3), np.float32))
+    assert check_npy(good, "shapes file") == ((4, 5, 3), np.float32)
+    liar = tmp_path / "liar.npy"
+    liar.write_bytes(_npy_header((10**13, 3)) + b"\0" * 100)
+    with pytest.raises(OmoteError, match=r"liar.npy: unreadable shapes file \(its header declares "
+                                         r"30,000,000,000,000 values of 8 bytes, the file holds 100 bytes\)"):
+        check_npy(liar, "shapes file")
