@@ -243,7 +243,7 @@ def read_with_vtk_here(path: Path, limits: ReadLimits) -> Mesh:
         raise MeshError(f"{path}: the file has no vertices (empty, truncated or not a {suffix} file)")
     if not isinstance(dataset, pv.PolyData):
         dataset = dataset.extract_surface()
-    check_counts(path, limits, dataset.n_points, dataset.n_cells)
+    check_counts(path, limits, dataset.n_points, max(dataset.n_cells, _triangle_count(dataset)))
     surface = dataset.triangulate() if dataset.n_cells and not dataset.is_all_triangles else dataset
     vertices = np.asarray(surface.points, dtype=np.float64)
     if not np.isfinite(vertices).all():
@@ -270,6 +270,20 @@ def read_with_vtk_here(path: Path, limits: ReadLimits) -> Mesh:
             texture = load_texture(path, image)
             metadata["texture_file"] = image.name
     return build_mesh(path, vertices, faces, uv=uv, colors=colors, texture=texture, metadata=metadata)
+
+
+def _triangle_count(surface) -> int:
+    """The triangles `surface` (PolyData) becomes once triangulated: k - 2 per polygon or strip of k points, counted
+    from the cell offsets before anything is triangulated."""
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+
+    total = 0
+    for cells in (surface.GetPolys(), surface.GetStrips()):
+        if cells is None or not cells.GetNumberOfCells():
+            continue
+        sizes = np.diff(vtk_to_numpy(cells.GetOffsetsArray()).astype(np.int64))
+        total += int(np.clip(sizes - 2, 0, None).sum())
+    return total
 
 
 def _check_legacy_vtk_header(path: Path) -> None:

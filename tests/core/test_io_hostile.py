@@ -285,3 +285,15 @@ def test_broken_vtk_files_and_bad_numbers_print_nothing_but_the_error(tmp_path):
     assert len(lines) == 3 and lines[0].startswith("error") and lines[1].startswith("error"), lines
     assert "(VTK: vtkXMLDataParser: Error parsing XML" in lines[0] and "\x1b" not in lines[0], lines[0]
     assert lines[2].startswith("read"), lines[2]
+
+
+def test_vtk_polygons_count_as_their_triangles(tmp_path):
+    import pyvista as pv
+
+    polygon = np.c_[np.cos(np.linspace(0, 6, 200)), np.sin(np.linspace(0, 6, 200)), np.zeros(200)]
+    surface = pv.PolyData(polygon, faces=np.r_[200, np.arange(200)])
+    path = tmp_path / "gon.vtp"
+    surface.save(str(path))
+    with pytest.raises(MeshError, match=r"gon.vtp: 200 vertices / 198 faces \(triangles\) is over the limit"):
+        read_mesh(path, limits=ReadLimits(max_faces=100))
+    assert read_mesh(path).n_faces == 198
