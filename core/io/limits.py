@@ -1,7 +1,7 @@
 """Size limits of the mesh readers and the checks every reader makes before it allocates (no Qt).
 
-Every reader opens its file through :func:`read_mesh_bytes` or :func:`mesh_lines` (a regular file within
-``ReadLimits.max_bytes``, never a FIFO or a device; lines of at most ``ReadLimits.max_line_bytes``), checks the counts
+Every reader opens its file through :func:`read_mesh_bytes` (a regular file within ``ReadLimits.max_bytes``, never a
+FIFO or a device; text lines of at most ``ReadLimits.max_line_bytes``, :func:`check_line_length`), checks the counts
 it will allocate with :func:`check_counts` (triangles after fan triangulation, not polygons) and turns the numbers
 it parses into ints with :func:`parse_count` / :func:`integral_indices` (no OverflowError, no silent truncation).
 """
@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO, Iterator
 
 import numpy as np
 
@@ -68,19 +67,12 @@ def read_head(path: Path, limits: ReadLimits, size: int) -> bytes:
         return stream.read(size)
 
 
-def mesh_lines(stream: BinaryIO, path: Path, limits: ReadLimits) -> Iterator[tuple[int, bytes]]:
-    """(line number from 1, line) of a text mesh file, each line read with a bound: a line over
-    ``limits.max_line_bytes`` is a MeshError before it is held whole."""
-    number = 0
-    while True:
-        line = stream.readline(limits.max_line_bytes + 1)
-        if not line:
-            return
-        number += 1
-        if len(line) > limits.max_line_bytes:
-            raise MeshError(f"{path}: line {number} is longer than {limits.max_line_bytes:,} bytes (the limit "
-                            "ReadLimits.max_line_bytes); the file is broken or not a text mesh file")
-        yield number, line
+def check_line_length(path: Path, number: int, length: int, limits: ReadLimits) -> None:
+    """MeshError if line `number` of a text mesh file, `length` characters long, is over ``limits.max_line_bytes``
+    (checked before the line is split into words: one 100 MB face line would be millions of strings)."""
+    if length > limits.max_line_bytes:
+        raise MeshError(f"{path}: line {number} is longer than {limits.max_line_bytes:,} characters (the limit "
+                        "ReadLimits.max_line_bytes); the file is broken or not a text mesh file")
 
 
 def parse_count(path: Path, text: str | bytes, what: str) -> int:

@@ -8,8 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import MeshError
-from core.io.limits import (DEFAULT_LIMITS, ReadLimits, build_mesh, check_counts, check_mesh_file, mesh_lines,
-                            read_mesh_bytes)
+from core.io.limits import DEFAULT_LIMITS, ReadLimits, build_mesh, check_counts, check_line_length, read_mesh_bytes
 from core.io.polygons import triangulate_corners
 from core.io.texture import Staged, as_is, save_texture, texture_or_warning
 from core.mesh import Mesh, unique_rows
@@ -25,59 +24,59 @@ def read_obj(path: Path, limits: ReadLimits) -> Mesh:
     materials: list[str] = []
     mtllibs: list[str] = []
     n_v = n_vt = n_triangles = 0
-    check_mesh_file(path, limits)
-    with open(path, "rb") as stream:
-        for number, raw_line in mesh_lines(stream, path, limits):
-            line = raw_line.decode("utf-8", errors="replace")
-            words = line.split()
-            if not words or words[0].startswith("#"):
-                continue
-            key = words[0]
-            try:
-                if key == "v":
-                    if len(words) < 4:
-                        raise ValueError("a vertex needs x y z")
-                    positions.append(words[1:7] if len(words) >= 7 else words[1:4])
-                    n_v += 1
-                    if n_v > limits.max_vertices:
-                        check_counts(path, limits, n_v, n_triangles)
-                elif key == "vt":
-                    if len(words) < 3:
-                        raise ValueError("a texture coordinate needs u v")
-                    texcoords.append(words[1:3])
-                    n_vt += 1
-                    if n_vt > limits.max_vertices:
-                        raise MeshError(f"{path}: more than {limits.max_vertices} texture coordinates (over the "
-                                        "vertex limit); decimate the scan first or raise the limit")
-                elif key == "f":
-                    corners = words[1:]
-                    if len(corners) < 3:
-                        raise ValueError(f"a face needs at least 3 corners, this one has {len(corners)}")
-                    n_triangles += len(corners) - 2  # checked before the corners are stored
-                    if n_triangles > limits.max_faces:
-                        check_counts(path, limits, n_v, n_triangles)
-                    for corner in corners:
-                        parts = corner.split("/")
-                        v = int(parts[0])
-                        v = v - 1 if v > 0 else n_v + v if v < 0 else None
-                        if v is None or not 0 <= v < n_v:
-                            raise ValueError(f"vertex index {parts[0][:40]} refers to no vertex defined so far ({n_v})")
-                        corner_v.append(v)
-                        if len(parts) > 1 and parts[1]:
-                            t = int(parts[1])
-                            t = t - 1 if t > 0 else n_vt + t if t < 0 else None
-                            if t is None or not 0 <= t < n_vt:
-                                raise ValueError(f"texture index {parts[1][:40]} refers to no vt defined so far ({n_vt})")
-                            corner_t.append(t)
-                        else:
-                            corner_t.append(-1)
-                    polygon_sizes.append(len(corners))
-                elif key == "mtllib":
-                    mtllibs.append(line.split(None, 1)[1].strip())
-                elif key == "usemtl":
-                    materials.append(words[1] if len(words) > 1 else "")
-            except ValueError as error:
-                raise MeshError(f"{path}: line {number} {line.strip()[:60]!r}: {error}") from None
+    text = read_mesh_bytes(path, limits).decode("utf-8", errors="replace")
+    for number, line in enumerate(text.splitlines(), start=1):
+        if len(line) > limits.max_line_bytes:  # before the line is split into words
+            check_line_length(path, number, len(line), limits)
+        words = line.split()
+        if not words or words[0].startswith("#"):
+            continue
+        key = words[0]
+        try:
+            if key == "v":
+                if len(words) < 4:
+                    raise ValueError("a vertex needs x y z")
+                positions.append(words[1:7] if len(words) >= 7 else words[1:4])
+                n_v += 1
+                if n_v > limits.max_vertices:
+                    check_counts(path, limits, n_v, n_triangles)
+            elif key == "vt":
+                if len(words) < 3:
+                    raise ValueError("a texture coordinate needs u v")
+                texcoords.append(words[1:3])
+                n_vt += 1
+                if n_vt > limits.max_vertices:
+                    raise MeshError(f"{path}: more than {limits.max_vertices} texture coordinates (over the "
+                                    "vertex limit); decimate the scan first or raise the limit")
+            elif key == "f":
+                corners = words[1:]
+                if len(corners) < 3:
+                    raise ValueError(f"a face needs at least 3 corners, this one has {len(corners)}")
+                n_triangles += len(corners) - 2  # checked before the corners are stored
+                if n_triangles > limits.max_faces:
+                    check_counts(path, limits, n_v, n_triangles)
+                for corner in corners:
+                    parts = corner.split("/")
+                    v = int(parts[0])
+                    v = v - 1 if v > 0 else n_v + v if v < 0 else None
+                    if v is None or not 0 <= v < n_v:
+                        raise ValueError(f"vertex index {parts[0][:40]} refers to no vertex defined so far ({n_v})")
+                    corner_v.append(v)
+                    if len(parts) > 1 and parts[1]:
+                        t = int(parts[1])
+                        t = t - 1 if t > 0 else n_vt + t if t < 0 else None
+                        if t is None or not 0 <= t < n_vt:
+                            raise ValueError(f"texture index {parts[1][:40]} refers to no vt defined so far ({n_vt})")
+                        corner_t.append(t)
+                    else:
+                        corner_t.append(-1)
+                polygon_sizes.append(len(corners))
+            elif key == "mtllib":
+                mtllibs.append(line.split(None, 1)[1].strip())
+            elif key == "usemtl":
+                materials.append(words[1] if len(words) > 1 else "")
+        except ValueError as error:
+            raise MeshError(f"{path}: line {number} {line.strip()[:60]!r}: {error}") from None
     check_counts(path, limits, n_v, n_triangles)
     if n_v == 0:
         raise MeshError(f"{path}: the file has no vertices (no 'v' lines)")

@@ -107,26 +107,23 @@ def read_off(path: Path, limits: ReadLimits) -> Mesh:
                         f"but has only {len(lines) - 2} data lines")
     width = 7 if keyword == "COFF" else 3
     polygons = [line.split() for line in lines[2 + n_v: 2 + n_v + n_f]]
-    sizes = np.array([parse_count(path, words[0], f"OFF face {i} corner count") for i, words in enumerate(polygons)],
-                     dtype=object)
+    sizes = _whole_numbers(path, [words[0] for words in polygons], "OFF face corner count")
     if len(sizes) and sizes.min() < 3:
         raise MeshError(f"{path}: malformed OFF data (face {int(np.flatnonzero(sizes < 3)[0])} has fewer than 3 "
                         "corners)")
-    check_counts(path, limits, n_v, int(sum(sizes)) - 2 * len(sizes))  # triangles, before they are made
-    sizes = sizes.astype(np.int64)
+    check_counts(path, limits, n_v, int(sizes.sum()) - 2 * len(sizes))  # triangles, before they are made
     try:
         table = np.array([line.split()[:width] for line in lines[2: 2 + n_v]], dtype=np.float64)
         if table.shape != (n_v, width):
             raise ValueError(f"each vertex line needs {width} numbers")
-        if any(len(words) < 1 + k for words, k in zip(polygons, sizes)):
+        if any(len(words) < 1 + k for words, k in zip(polygons, sizes.tolist())):
             raise ValueError("a face line has fewer indices than its corner count")
-        corner_v = np.array([parse_count(path, i, "OFF vertex index") for words, k in zip(polygons, sizes)
-                             for i in words[1: 1 + k]], dtype=object)
     except ValueError as error:
         raise MeshError(f"{path}: malformed OFF data ({error})") from None
+    corner_v = _whole_numbers(path, [i for words, k in zip(polygons, sizes.tolist()) for i in words[1: 1 + k]],
+                              "OFF vertex index")
     if corner_v.size and corner_v.max() >= n_v:
         raise MeshError(f"{path}: a face refers to vertex {corner_v.max()}, outside [0, {n_v - 1}]")
-    corner_v = corner_v.astype(np.int64)
     vertices = table[:, :3]
     colors = None
     if keyword == "COFF":
@@ -140,6 +137,24 @@ def read_off(path: Path, limits: ReadLimits) -> Mesh:
         raise MeshError(f"{path}: a face refers to vertex {int(faces.max() if faces.max() >= n_v else faces.min())}, "
                         f"outside [0, {n_v - 1}]")
     return build_mesh(path, vertices, faces, colors=colors)
+
+
+_COUNT_LIMIT = 2**62
+
+
+def _whole_numbers(path: Path, words: list[str], what: str) -> np.ndarray:
+    """(n,) int64 of `words`, each a non-negative whole number below 2^62; else the MeshError of :func:`parse_count`
+    naming the first bad one (never an OverflowError)."""
+    try:
+        values = np.array(words, dtype=np.int64)
+        if not len(values) or (values.min() >= 0 and values.max() < _COUNT_LIMIT):
+            return values
+    except (ValueError, OverflowError):
+        pass
+    for word in words:  # the slow path only to name the bad word
+        if parse_count(path, word, what) >= _COUNT_LIMIT:
+            raise MeshError(f"{path}: {what} {word[:40]} is out of range")
+    raise MeshError(f"{path}: {what}s are not whole numbers")
 
 
 def write_off(path: Path, mesh: Mesh, staged: Staged = as_is) -> None:

@@ -124,7 +124,7 @@ def test_obj_face_line_is_bounded(tmp_path):
     """One huge face line is refused by its length before it is split, and by its triangles before they are stored."""
     path = tmp_path / "line.obj"
     path.write_text(SQUARE + "f " + " ".join(["1", "2", "3", "4"] * 5000) + "\n")
-    with pytest.raises(MeshError, match="line.obj: line 5 is longer than 10,000 bytes"):
+    with pytest.raises(MeshError, match="line.obj: line 5 is longer than 10,000 characters"):
         read_mesh(path, limits=ReadLimits(max_line_bytes=10_000))
     with pytest.raises(MeshError, match=r"line.obj: 4 vertices / 19998 faces \(triangles\) is over the limit"):
         read_mesh(path, limits=ReadLimits(max_faces=1000))
@@ -133,8 +133,8 @@ def test_obj_face_line_is_bounded(tmp_path):
 @pytest.mark.parametrize("content, message", [
     ("OFF\n100000000000000000000 1 0\n", "over the limit"),
     ("OFF\n1e20 1 0\n", "OFF vertex count '1e20' is not a whole number"),
-    ("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 100000000000000000000\n", "refers to vertex 100000000000000000000"),
-    ("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n100000000000000000000 0 1 2\n", "over the limit"),
+    ("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 100000000000000000000\n", "OFF vertex index 100000000000000000000 is out of range"),
+    ("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n100000000000000000000 0 1 2\n", "corner count 100000000000000000000 is out of range"),
     ("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 1e20\n", "OFF vertex index '1e20' is not a whole number"),
 ])
 def test_off_huge_counts_and_indices_are_clear_errors(tmp_path, content, message):
