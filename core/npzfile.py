@@ -11,6 +11,7 @@ past its declared size, so the declared sizes bound the memory used.
 from __future__ import annotations
 
 import math
+import tokenize
 import zipfile
 import zlib
 from pathlib import Path
@@ -22,6 +23,11 @@ from core.safefile import check_regular_file
 
 NPZ_LIMIT = 4 * 1024**3
 """The largest total uncompressed size of an archive's arrays, in bytes."""
+
+
+_BROKEN = (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, OSError, ValueError, EOFError, NotImplementedError,
+           OverflowError, RuntimeError, SyntaxError, tokenize.TokenError, MemoryError)
+"""What numpy and zipfile raise on a broken archive or header (a garbled .npy header reaches Python's tokenizer)."""
 
 
 def _read_header(member, version: tuple[int, int]):
@@ -67,8 +73,7 @@ def check_npz(path: str | Path, what: str, error: type[Exception] = OmoteError,
                                 f"values of {dtype.itemsize} bytes, its member holds "
                                 f"{max(info.file_size - header_bytes, 0):,} bytes)")
                 declared[info.filename[:-4]] = (tuple(shape), dtype)
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, OSError, ValueError, EOFError, NotImplementedError,
-            OverflowError, RuntimeError) as problem:
+    except _BROKEN as problem:
         raise error(f"{path}: unreadable {what} ({type(problem).__name__}: {str(problem)[:200]})") from None
     return declared
 
@@ -85,7 +90,7 @@ def check_npy(path: str | Path, what: str, error: type[Exception] = OmoteError,
             version = np.lib.format.read_magic(stream)
             shape, _, dtype = _read_header(stream, version)
             header_bytes = stream.tell()
-    except (OSError, ValueError, EOFError, OverflowError) as problem:
+    except _BROKEN as problem:
         raise error(f"{path}: unreadable {what} ({type(problem).__name__}: {str(problem)[:200]})") from None
     if dtype.hasobject:
         raise error(f"{path}: unreadable {what} (it holds Python objects)")
@@ -105,5 +110,5 @@ def read_npz(path: str | Path, what: str, error: type[Exception] = OmoteError,
     try:
         with np.load(path, allow_pickle=False) as archive:
             return {name: archive[name] for name in archive.files}
-    except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError) as problem:
+    except _BROKEN as problem:
         raise error(f"{path}: unreadable {what} ({type(problem).__name__}: {str(problem)[:200]})") from None

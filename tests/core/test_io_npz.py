@@ -109,3 +109,19 @@ def test_a_npy_file_header_is_checked_against_the_file(tmp_path):
     with pytest.raises(OmoteError, match=r"liar.npy: unreadable shapes file \(its header declares "
                                          r"30,000,000,000,000 values of 8 bytes, the file holds 100 bytes\)"):
         check_npy(liar, "shapes file")
+
+
+def test_a_garbled_npy_header_is_a_clear_error(tmp_path):
+    """Found by the fuzzer: numpy's header parser raises tokenize.TokenError (not a ValueError) on an unclosed '['."""
+    from core.npzfile import check_npy
+
+    stream = io.BytesIO()
+    np.save(stream, np.zeros((2, 3), np.float32))
+    content = stream.getvalue().replace(b"}", b"[", 1)
+    (tmp_path / "garbled.npy").write_bytes(content)
+    with pytest.raises(OmoteError, match=r"garbled.npy: unreadable shapes file \((TokenError|SyntaxError|ValueError)"):
+        check_npy(tmp_path / "garbled.npy", "shapes file")
+    path = _model(tmp_path)
+    _replace_member(path, "mean.npy", content)
+    with pytest.raises(ModelError, match="unreadable model file"):
+        ShapeModel.load(path)
