@@ -197,8 +197,16 @@ def _walk_binary_records(path: Path, raw: bytes, offset: int, element: _PlyEleme
     return {p.name: (values[p.name] if p.count_type else np.asarray(values[p.name])) for p in element.properties}, offset
 
 
+def _most_ascii_tokens(elements: list[_PlyElement]) -> int:
+    """The most numbers the declared elements can take (each list at its count type's largest length)."""
+    return sum(element.count * sum(1 if p.count_type is None else 1 + int(np.iinfo(p.count_type).max)
+                                   for p in element.properties) for element in elements)
+
+
 def _read_ply_ascii_body(path: Path, body: bytes, elements: list[_PlyElement]) -> dict:
-    tokens = body.split()
+    # split no further than the declared data can reach: what follows stays one string, not a token per number
+    most = _most_ascii_tokens(elements)
+    tokens = body.split(None, most) if most < len(body) else body.split()
     available = len(tokens)
     for element in elements:
         minimum = element.count * len(element.properties)

@@ -297,3 +297,20 @@ def test_vtk_polygons_count_as_their_triangles(tmp_path):
     with pytest.raises(MeshError, match=r"gon.vtp: 200 vertices / 198 faces \(triangles\) is over the limit"):
         read_mesh(path, limits=ReadLimits(max_faces=100))
     assert read_mesh(path).n_faces == 198
+
+
+def test_ascii_ply_splits_only_what_its_header_declares(tmp_path):
+    """Numbers after the declared data (a few MB of them) are not each made a string."""
+    import tracemalloc
+
+    header = ["format ascii 1.0", "element vertex 3", "property float x", "property float y", "property float z",
+              "element face 1", "property list uchar int vertex_indices"]
+    path = _ply(tmp_path / "tail.ply", header, b"0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n" + b"12345 " * 1_000_000)
+    tracemalloc.start()
+    try:
+        mesh = read_mesh(path)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert mesh.n_faces == 1
+    assert peak < 30 * 1024**2, peak  # the file twice (6 MB each); a string per number was over 50 MB more
