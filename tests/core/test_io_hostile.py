@@ -276,13 +276,17 @@ def test_broken_vtk_files_and_bad_numbers_print_nothing_but_the_error(tmp_path):
         "    except MeshError as error:\n"
         "        print('error', error)\n"
     )
-    names = [str(tmp_path / n) for n in ("broken.vtp", "broken.wrl", "colours.ply")]
+    (tmp_path / "broken.gltf").write_text(json.dumps({"asset": {"version": "2.0"}, "scene": 0,
+                                                      "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0}],
+                                                      "meshes": [{"primitives": [{"attributes": {"POSITION": 5}}]}]}))
+    names = [str(tmp_path / n) for n in ("broken.vtp", "broken.wrl", "colours.ply", "broken.gltf")]
     process = subprocess.run([sys.executable, "-W", "default::RuntimeWarning", "-c", script, *names], capture_output=True, text=True,
                              env={**os.environ, "PYTHONPATH": os.getcwd()}, timeout=120)
     assert process.returncode == 0, process.stderr[-3000:]
     assert process.stderr == ""
     lines = process.stdout.splitlines()
-    assert len(lines) == 3 and lines[0].startswith("error") and lines[1].startswith("error"), lines
+    assert len(lines) == 4 and lines[0].startswith("error") and lines[1].startswith("error"), lines
+    assert lines[3].startswith("error"), lines[3]
     assert "(VTK: vtkXMLDataParser: Error parsing XML" in lines[0] and "\x1b" not in lines[0], lines[0]
     assert lines[2].startswith("read"), lines[2]
 
