@@ -7,9 +7,9 @@ from pathlib import Path
 from urllib.parse import unquote
 
 from core.errors import MeshError
-from core.io.limits import ReadLimits, read_mesh_bytes
+from core.io.limits import ReadLimits, check_mesh_file, read_mesh_bytes
 from core.jsonfile import parse_json
-from core.safefile import resolve_inside
+from core.safefile import TEXT_FILE_LIMIT, resolve_inside
 
 
 _JSON_CHUNK = 0x4E4F534A
@@ -24,19 +24,21 @@ def check_gltf_file(path: Path, limits: ReadLimits) -> None:
     external ``uri`` must name a file inside the glTF file's folder (:func:`core.safefile.resolve_inside`): an
     absolute path or one that climbs out with ``..`` is refused.
     """
-    raw = read_mesh_bytes(path, limits)
-    if path.suffix.lower() == ".glb":
-        if len(raw) < 20 or raw[:4] != b"glTF":
-            raise MeshError(f"{path}: not a GLB file (no glTF magic)")
-        length = struct.unpack_from("<I", raw, 8)[0]
-        if length > len(raw):
-            raise MeshError(f"{path}: GLB file is truncated: it declares {length} bytes, the file has {len(raw)}")
-        chunk_length, chunk_type = struct.unpack_from("<II", raw, 12)
-        if chunk_type != _JSON_CHUNK or 20 + chunk_length > len(raw):
-            raise MeshError(f"{path}: not a GLB file (its first chunk is not a complete JSON chunk)")
-        text = raw[20: 20 + chunk_length]
+    if path.suffix.lower() == ".glb":  # only its JSON chunk is read here, not the binary one
+        size = check_mesh_file(path, limits)
+        with open(path, "rb") as stream:
+            head = stream.read(20)
+            if len(head) < 20 or head[:4] != b"glTF":
+                raise MeshError(f"{path}: not a GLB file (no glTF magic)")
+            length = struct.unpack_from("<I", head, 8)[0]
+            if length > size:
+                raise MeshError(f"{path}: GLB file is truncated: it declares {length} bytes, the file has {size}")
+            chunk_length, chunk_type = struct.unpack_from("<II", head, 12)
+            if chunk_type != _JSON_CHUNK or 20 + chunk_length > size or chunk_length > TEXT_FILE_LIMIT:
+                raise MeshError(f"{path}: not a GLB file (its first chunk is not a complete JSON chunk)")
+            text = stream.read(chunk_length)
     else:
-        text = raw
+        text = read_mesh_bytes(path, limits)
     try:
         decoded = text.decode("utf-8-sig")
     except UnicodeDecodeError as error:
