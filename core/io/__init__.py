@@ -144,7 +144,10 @@ def write_mesh(path: str | Path, mesh: Mesh) -> Path:
     check_output_path(path)
     writers = {".ply": write_ply, ".obj": write_obj, ".stl": write_stl, ".off": write_off,
                ".vtk": write_with_vtk, ".vtp": write_with_vtk}
-    remove_stale_staging(path.parent)
+    folder = path.parent.resolve()
+    if folder not in _CLEANED_FOLDERS:  # once per folder and process: an export writes thousands of meshes there
+        remove_stale_staging(folder)
+        _CLEANED_FOLDERS.add(folder)
     with contextlib.ExitStack() as outputs:
         staging: dict[Path, Path] = {}
 
@@ -156,6 +159,9 @@ def write_mesh(path: str | Path, mesh: Mesh) -> Path:
         staged(path)  # staged first, so renamed into place last: after its texture and material files
         writers[path.suffix.lower()](path, mesh, staged)
     return path
+
+
+_CLEANED_FOLDERS: set[Path] = set()
 
 
 def check_output_path(path: str | Path) -> None:
