@@ -50,3 +50,26 @@ def test_the_vtk_reading_server_uses_it(tmp_path):
     path = write_mesh(tmp_path / "t.vtp", Mesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]]))
     assert read_mesh(path).n_faces == 1
     assert isinstance(vtk._VTK_SERVER._child, LazyChild) and vtk._VTK_SERVER.pid is not None
+
+
+def test_the_desktop_apps_cleanup_process_uses_it():
+    """gui.cleanup_process (no Qt) on LazyChild: Cancel (closing the job) stops the child, the next job starts one."""
+    import time
+
+    from gui import cleanup_process
+
+    job = cleanup_process.in_child(time.sleep, (30,), "sleeping")
+    next(job)
+    first = cleanup_process._CHILD.handle
+    assert isinstance(cleanup_process._CHILD, LazyChild) and first is not None
+    job.close()  # Cancel
+    assert cleanup_process._CHILD.handle is None
+    job = cleanup_process.in_child(abs, (-3,), "abs")
+    while True:
+        try:
+            next(job)
+        except StopIteration as stop:
+            assert stop.value == 3
+            break
+    assert cleanup_process._CHILD.handle is not None and cleanup_process._CHILD.handle is not first
+    cleanup_process.stop_child()
