@@ -226,6 +226,9 @@ def _read_ply_ascii_body(path: Path, body: bytes, elements: list[_PlyElement]) -
             for p in element.properties:
                 if p.count_type:
                     lengths.append(int(tokens[position]))
+                    if lengths[-1] < 0:
+                        raise MeshError(f"{path}: PLY element {element.name!r} has a list of negative length "
+                                        f"{lengths[-1]}")
                     position += 1 + lengths[-1]
                 else:
                     position += 1

@@ -318,3 +318,12 @@ def test_ascii_ply_splits_only_what_its_header_declares(tmp_path):
         tracemalloc.stop()
     assert mesh.n_faces == 1
     assert peak < 30 * 1024**2, peak  # the file twice (6 MB each); a string per number was over 50 MB more
+
+
+def test_ascii_ply_list_of_negative_length_is_refused(tmp_path):
+    """Found by the fuzz campaign: a face list count of -2147483648 gave an IndexError."""
+    header = ["format ascii 1.0", "element vertex 1", "property float x", "property float y", "property float z",
+              "element face 2", "property list uchar int vertex_indices"]
+    path = _ply(tmp_path / "negative.ply", header, b"0 0 0\n-2147483648 0\n0\n")
+    with pytest.raises(MeshError, match="negative.ply: PLY element 'face' has a list of negative length"):
+        read_mesh(path, allow_point_cloud=True)
