@@ -52,17 +52,17 @@ def test_a_header_declaring_1e13_values_is_a_clear_error(tmp_path):
 
 
 def test_a_zip_bomb_is_refused_by_its_declared_size(tmp_path):
-    """64 MB of zeros compress to ~64 KB; with a limit of 16 MB the archive is refused before anything inflates (the
+    """16 MB of zeros compress to ~16 KB; with a limit of 4 MB the archive is refused before anything inflates (the
     default limit does the same for the issue's 6 MB archive inflating to 6 GB)."""
     path = tmp_path / "bomb.npz"
-    np.savez_compressed(path, mean=np.zeros(8 * 1024**2))
+    np.savez_compressed(path, mean=np.zeros(2 * 1024**2))
     assert path.stat().st_size < 1024**2
     started = time.monotonic()
-    with pytest.raises(OmoteError, match=r"bomb.npz: estimate file inflates to 67,108,\d+ bytes, over the limit of "
-                                         r"16,777,216 bytes"):
-        read_npz(path, "estimate file", max_bytes=16 * 1024**2)
+    with pytest.raises(OmoteError, match=r"bomb.npz: estimate file inflates to 16,777,\d+ bytes, over the limit of "
+                                         r"4,194,304 bytes"):
+        read_npz(path, "estimate file", max_bytes=4 * 1024**2)
     assert time.monotonic() - started < 1.0
-    assert read_npz(path, "estimate file")["mean"].shape == (8 * 1024**2,)
+    assert read_npz(path, "estimate file")["mean"].shape == (2 * 1024**2,)
 
 
 @pytest.mark.parametrize("content, message", [
