@@ -19,7 +19,6 @@ thin-plate-spline warp. No Qt; numpy and scipy only.
 from __future__ import annotations
 
 from collections.abc import Generator
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np

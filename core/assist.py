@@ -327,7 +327,7 @@ def propose_annotation(scan: Mesh, template: Template, landmarks: dict[str, np.n
         return apply_similarity(points, scale, rotation, translation)
 
     scan_normals = surface.face_normals @ rotation  # rotated into the template frame
-    full_surface, surface = surface, _FacePart(surface, [given[n].face for n in names])
+    surface = _FacePart(surface, [given[n].face for n in names])
     prior = yield from resolve_shape_prior_job(model, template)
     start_vertices = template.vertices
     gates, smoothings = GATES_MM, SMOOTHING

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.mesh import Mesh, unique_rows
-from core.progress import Job, Progress
+from core.progress import Job
 
 
 @dataclass(frozen=True, eq=False)

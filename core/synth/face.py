@@ -33,7 +33,7 @@ by the qualitative group and sex differences reported in that literature; they a
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np

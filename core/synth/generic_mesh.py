@@ -487,7 +487,6 @@ def _relax(frontal: np.ndarray, faces: np.ndarray, fixed: np.ndarray, mirror: np
         jx = (face.surface(moving + [eps, 0], a) - face.surface(moving - [eps, 0], a)) / (2 * eps)
         jy = (face.surface(moving + [0, eps], a) - face.surface(moving - [0, eps], a)) / (2 * eps)
         jacobian = np.stack([jx, jy], axis=2)  # (k, 3, 2)
-        update = np.linalg.lstsq if False else None
         jtj = np.einsum("kia,kib->kab", jacobian, jacobian)
         jtd = np.einsum("kia,ki->ka", jacobian, delta[left])
         move = np.linalg.solve(jtj, jtd[..., None])[..., 0] * step
