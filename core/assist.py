@@ -84,17 +84,17 @@ class ShapePrior:
 
     @classmethod
     def load(cls, path: str | Path) -> "ShapePrior":
+        from core.npzfile import read_npz
+
+        archive = read_npz(path, "prior file", ModelError)
         try:
-            with np.load(Path(path), allow_pickle=False) as archive:
-                if str(archive["format"]) != PRIOR_FORMAT:
-                    raise ModelError(f"{path}: not an Omote assisted-placement prior")
-                model = ShapeModel(archive["mean"], archive["components"], archive["variances"],
-                                   float(archive["total_variance"]), int(archive["n_samples"]))
-                return cls(model, np.array(archive["starts"]), str(archive["source"]))
-        except ModelError:
-            raise
-        except (OSError, ValueError, KeyError, EOFError) as error:
-            raise ModelError(f"{path}: unreadable prior file ({error})") from None
+            if str(archive["format"]) != PRIOR_FORMAT:
+                raise ModelError(f"{path}: not an Omote assisted-placement prior")
+            model = ShapeModel(archive["mean"], archive["components"], archive["variances"],
+                               float(archive["total_variance"]), int(archive["n_samples"]))
+            return cls(model, np.array(archive["starts"]), str(archive["source"]))
+        except (ValueError, KeyError, TypeError) as error:
+            raise ModelError(f"{path}: unreadable prior file ({type(error).__name__}: {error})") from None
 
 
 def shape_prior_job(database, n_components: int = PRIOR_COMPONENTS, exclude_subjects=(),

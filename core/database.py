@@ -313,29 +313,13 @@ class FaceDatabase:
 def _open_shapes(path: Path, expected: tuple[int, int, int], mmap: bool) -> np.ndarray:
     """The (M, N, 3) float32 array of ``shapes.npy``: a regular file whose header declares `expected` and whose size
     holds exactly that many values, checked before anything is loaded or mapped (a FIFO, a device or a header
-    declaring 1e13 values is refused at once)."""
-    size = check_regular_file(path, "shapes file", None, DatabaseError)
-    try:
-        with open(path, "rb") as stream:
-            version = np.lib.format.read_magic(stream)
-            if version == (1, 0):
-                shape, fortran_order, dtype = np.lib.format.read_array_header_1_0(stream)
-            elif version in ((2, 0), (3, 0)):
-                shape, fortran_order, dtype = np.lib.format.read_array_header_2_0(stream)
-            else:
-                raise ValueError(f"unsupported .npy version {version}")
-            offset = stream.tell()
-    except (OSError, ValueError, EOFError, SyntaxError) as error:
-        raise DatabaseError(f"{path}: unreadable ({error})") from None
-    if dtype != np.dtype("<f4") or fortran_order:
-        raise DatabaseError(f"{path}: dtype {dtype}{' (Fortran order)' if fortran_order else ''}, expected "
-                            "little-endian float32 in C order")
-    if tuple(shape) != expected:
-        raise DatabaseError(f"{path}: shape {tuple(shape)} does not match the {expected[0]} shapes of "
+    declaring 1e13 values is refused at once; :func:`core.npzfile.check_npy`)."""
+    from core.npzfile import check_npy
+
+    shape, _ = check_npy(path, "shapes file", DatabaseError, max_bytes=None, exact=True, dtype="<f4")
+    if shape != expected:
+        raise DatabaseError(f"{path}: shape {shape} does not match the {expected[0]} shapes of "
                             f"{expected[1]} vertices listed in database.json")
-    needed = offset + math.prod(expected) * 4
-    if size != needed:
-        raise DatabaseError(f"{path}: {size:,} bytes, but its header declares {needed:,} (truncated or padded)")
     try:
         return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
     except (OSError, ValueError, EOFError) as error:

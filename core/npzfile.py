@@ -79,26 +79,37 @@ def check_npz(path: str | Path, what: str, error: type[Exception] = OmoteError,
 
 
 def check_npy(path: str | Path, what: str, error: type[Exception] = OmoteError,
-              max_bytes: int = NPZ_LIMIT) -> tuple[tuple[int, ...], np.dtype]:
+              max_bytes: int | None = NPZ_LIMIT, exact: bool = False,
+              dtype: np.dtype | str | None = None) -> tuple[tuple[int, ...], np.dtype]:
     """(shape, dtype) of the ``.npy`` file at `path` from its header, checked against the file's size and
     `max_bytes` before it is loaded (or memory-mapped): `error` for a FIFO, a header declaring more values than the
-    file holds, Python objects, or a broken header."""
+    file holds, Python objects, or a broken header. `exact`: also the file holds no more than its header declares
+    (no padding, nothing appended) and is in C order, as a file to memory-map must be. `dtype`: the one dtype
+    accepted."""
     path = Path(path)
     size = check_regular_file(path, what, max_bytes, error)
     try:
         with open(path, "rb") as stream:
             version = np.lib.format.read_magic(stream)
-            shape, _, dtype = _read_header(stream, version)
+            shape, fortran_order, found = _read_header(stream, version)
             header_bytes = stream.tell()
     except _BROKEN as problem:
         raise error(f"{path}: unreadable {what} ({type(problem).__name__}: {str(problem)[:200]})") from None
-    if dtype.hasobject:
+    if found.hasobject:
         raise error(f"{path}: unreadable {what} (it holds Python objects)")
+    if dtype is not None and found != np.dtype(dtype):
+        raise error(f"{path}: {what} of dtype {found}, expected {np.dtype(dtype)}")
     values = math.prod(shape)
-    if values * dtype.itemsize > size - header_bytes:
-        raise error(f"{path}: unreadable {what} (its header declares {values:,} values of {dtype.itemsize} bytes, the "
-                    f"file holds {size - header_bytes:,} bytes)")
-    return tuple(shape), dtype
+    held = size - header_bytes
+    if values * found.itemsize > held:
+        raise error(f"{path}: unreadable {what} (its header declares {values:,} values of {found.itemsize} bytes, the "
+                    f"file holds {held:,} bytes)")
+    if exact and values * found.itemsize != held:
+        raise error(f"{path}: unreadable {what} ({held - values * found.itemsize:,} bytes after the {values:,} values "
+                    "its header declares: padded or appended to)")
+    if exact and fortran_order:
+        raise error(f"{path}: unreadable {what} (Fortran order; expected C order)")
+    return tuple(shape), found
 
 
 def read_npz(path: str | Path, what: str, error: type[Exception] = OmoteError,

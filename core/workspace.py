@@ -33,7 +33,6 @@ import json
 import os
 import sqlite3
 import time
-import zipfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -518,11 +517,9 @@ class Workspace:
             raise WorkspaceError(f"no estimate {estimate_id} in workspace {self.name}")
         if record.shapes_file is None:
             return {}
-        try:
-            with np.load(record.shapes_file, allow_pickle=False) as archive:
-                return {k: archive[k] for k in archive.files}
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
-            raise WorkspaceError(f"{record.shapes_file}: unreadable estimate shapes ({error})") from None
+        from core.npzfile import read_npz
+
+        return read_npz(record.shapes_file, "estimate shapes file", WorkspaceError)
 
     # -- application state, autosave, recovery -----------------------------------------------------------------
 

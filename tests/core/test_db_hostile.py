@@ -166,7 +166,7 @@ def test_fifo_device_and_lying_shapes_npy_are_refused_before_loading(tmp_path):
             FaceDatabase.load(tmp_path / "db", mmap=False)
     shapes_path.unlink()
     header = np.lib.format.header_data_from_array_1_0(np.zeros((1, 1, 1), np.float32))
-    for shape, expected in (((10**13, 30, 3), "does not match"), ((6, 30, 3), "truncated")):
+    for shape, expected in (((10**13, 30, 3), "declares 900,000,000,000,000 values"), ((6, 30, 3), "declares 540 values of 4 bytes, the file holds 64 bytes")):
         with open(shapes_path, "wb") as stream:
             np.lib.format.write_array_header_1_0(stream, {**header, "shape": shape})
             stream.write(b"\0" * 64)
@@ -174,7 +174,7 @@ def test_fifo_device_and_lying_shapes_npy_are_refused_before_loading(tmp_path):
             FaceDatabase.load(tmp_path / "db", mmap=False)
     with open(shapes_path, "wb") as stream:
         np.lib.format.write_array_header_1_0(stream, {**header, "shape": (6, 30, 3), "descr": "<f8"})
-    with pytest.raises(DatabaseError, match="expected little-endian float32"):
+    with pytest.raises(DatabaseError, match="of dtype float64, expected float32"):
         FaceDatabase.load(tmp_path / "db")
     shapes_path.write_bytes(original)
     assert FaceDatabase.load(tmp_path / "db").n_shapes == 6
