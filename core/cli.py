@@ -425,8 +425,9 @@ def _clean_outputs(args) -> Path:
         raise UsageError("clean: --out is required (or --in-place, or --write-default-pipeline)")
     out = args.scan if args.out is None else args.out
     check_output_path(out)
-    if not args.scan.is_file():
-        raise UsageError(f"clean: {args.scan}: no such file")
+    from core.safefile import check_regular_file
+
+    check_regular_file(args.scan, "mesh file", None, UsageError)  # a FIFO or device is named as such, at once
     if args.scan.suffix.lower() not in READ_SUFFIXES:
         raise UsageError(f"clean: {args.scan}: unknown mesh format {args.scan.suffix or '(no suffix)'!r}")
     inputs = [args.scan.resolve()] + [p.resolve() for p in args.scan.parent.glob(args.scan.stem + ".*")
