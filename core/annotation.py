@@ -803,13 +803,25 @@ def _split_names(named: list[tuple[str, np.ndarray]], template: Template, where:
     return landmarks, {n: [p for _, p in sorted(v, key=lambda item: item[0])] for n, v in lines.items()}
 
 
-def read_landmarks_json(path: str | Path) -> dict[str, np.ndarray]:
-    """``{"landmarks": {name: [x, y, z], ...}}`` (a simulated scan's truth file is one) -> name -> (3,)."""
+def read_landmarks_json(path: str | Path, unit: str | None = None) -> dict[str, np.ndarray]:
+    """``{"landmarks": {name: [x, y, z], ...}}`` (a simulated scan's truth file is one) -> name -> (3,).
+
+    unit : the unit of the scan the landmarks are for (mm, cm or m). When the file records its own ``"unit"`` (a
+        truth file does) and it differs, the positions are converted (a truth file of a scan in cm, used with that
+        scan cleaned to mm)."""
     path = Path(path)
     spec = read_json(path, "landmarks file", AnnotationError)
     if not isinstance(spec, dict) or not isinstance(spec.get("landmarks"), dict):
         raise AnnotationError(f'{path}: a landmarks file must hold {{"landmarks": {{name: [x, y, z], ...}}}}')
-    return {str(name): _position(value, str(path), name) for name, value in spec["landmarks"].items()}
+    landmarks = {str(name): _position(value, str(path), name) for name, value in spec["landmarks"].items()}
+    mm_per = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+    recorded = spec.get("unit")
+    if recorded is not None and recorded not in mm_per:
+        raise AnnotationError(f"{path}: unit {recorded!r} is not one of mm, cm, m")
+    if recorded is not None and unit in mm_per and recorded != unit:
+        factor = mm_per[recorded] / mm_per[unit]
+        landmarks = {name: position * factor for name, position in landmarks.items()}
+    return landmarks
 
 
 # -- MeshLab .pp -----------------------------------------------------------------------------------------------------

@@ -591,20 +591,21 @@ def _annotate_command(args) -> int:
     template = load_template(args.template)
     if args.no_detect and args.landmarks is None:
         raise AnnotationError("--no-detect needs --landmarks (the five landmarks at least)")
-    landmarks = read_landmarks_json(args.landmarks) if args.landmarks is not None else {}
+    scan = read_mesh(args.scan)
+    scan_unit = guess_unit(scan).unit  # the unit the scan file records (Omote writes it), else its size's
+    landmarks = read_landmarks_json(args.landmarks, scan_unit) if args.landmarks is not None else {}
     unknown = [n for n in landmarks if n not in template.landmarks]
     if unknown:
         raise AnnotationError(f"{args.landmarks}: {', '.join(unknown)}: not landmarks of template {template.name!r}")
     missing = [n for n in PRIMARY_LANDMARKS if n not in landmarks]
     if args.no_detect and missing:
         raise AnnotationError(f"{args.landmarks}: missing the landmarks {', '.join(missing)}")
-    scan = read_mesh(args.scan)
     if scan.is_point_cloud:
         raise AnnotationError(f"{args.scan}: a point cloud; annotation needs a surface")
     if landmarks:
         from core.meshstats import points_off_surface
 
-        off = points_off_surface(scan, landmarks, guess_unit(scan).unit)
+        off = points_off_surface(scan, landmarks, scan_unit)
         if off:
             raise AnnotationError(f"{args.landmarks}: the landmarks do not belong on {args.scan}: {off}")
     prior, used = _run_job(shape_prior_from_option(args.model, template))  # named in the summary on stdout

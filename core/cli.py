@@ -13,6 +13,7 @@ this module only describes those options so that ``omote --help`` lists them.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import warnings
 from collections.abc import Callable, Sequence
@@ -452,13 +453,13 @@ def _clean(args) -> int:
     out = _clean_outputs(args)
     pipeline = Pipeline.load(args.pipeline) if args.pipeline else default_pipeline()
     landmarks = None
+    mesh, unit, guess = _read_scan_in_mm(args.scan, args.unit, args.reconstruct)
+    how = "given" if args.unit != "auto" else ("recorded" if guess.recorded else "guessed")
+    print(f"unit: {unit} ({how}; {guess.reason})")
     if args.landmarks:
         from core.annotation import read_landmarks_json
 
-        landmarks = read_landmarks_json(args.landmarks)
-    mesh, unit, guess = _read_scan_in_mm(args.scan, args.unit, args.reconstruct)
-    print(f"unit: {unit} ({'given' if args.unit != 'auto' else 'guessed'}; {guess.reason})")
-    if landmarks is not None:
+        landmarks = read_landmarks_json(args.landmarks, unit)  # in the scan's unit (converted if it records another)
         landmarks = {name: position * UNIT_SCALES[unit] for name, position in landmarks.items()}
         from core.meshstats import points_off_surface
 
@@ -474,6 +475,7 @@ def _clean(args) -> int:
           f"{measured.total.mean_displacement_mm:.4f} mm); area removed {measured.total.area_removed_mm2:.1f} mm^2, "
           f"added {measured.total.area_added_mm2:.1f} mm^2")
     print(format_changes(measured))
+    cleaned = dataclasses.replace(cleaned, metadata={**cleaned.metadata, "unit": "mm"})  # recorded in the file
     write_mesh(out, cleaned)
     print(f"wrote {out} ({len(pipeline.steps)} steps: {', '.join(s.kind for s in pipeline.steps)})")
     return 0

@@ -380,6 +380,9 @@ def _ply_mesh(path: Path, limits: ReadLimits, blocks: dict, comments: list[str])
     if texture_name and (uv is not None or corner_uv is not None):
         texture = texture_or_warning(path, texture_name, warnings)
         metadata["texture_file"] = texture_name
+    unit = next((c.split()[1] for c in comments if len(c.split()) == 2 and c.split()[0].lower() == "unit"), None)
+    if unit in ("mm", "cm", "m"):
+        metadata["unit"] = unit  # the unit the writer recorded (Omote writes it)
     if warnings:
         metadata["warnings"] = warnings
     return build_mesh(path, vertices, faces, uv=uv, colors=colors, texture=texture, metadata=metadata, wedge_uv=corner_uv)
@@ -389,6 +392,8 @@ def write_ply(path: Path, mesh: Mesh, staged: Staged = as_is) -> None:
     n, m = mesh.n_vertices, mesh.n_faces
     fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
     header = ["ply", "format binary_little_endian 1.0", "comment written by Omote"]
+    if mesh.metadata.get("unit") in ("mm", "cm", "m"):  # read back by read_ply, used by guess_unit
+        header.append(f"comment unit {mesh.metadata['unit']}")
     texture_path = None
     if mesh.texture is not None and mesh.uv is not None:
         texture_path = path.with_suffix(".png")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -18,20 +18,26 @@ _TYPICAL_FACE_MM = 180.0
 @dataclass(frozen=True)
 class UnitGuess:
     """unit: 'mm', 'cm' or 'm'; scale_to_mm: multiply coordinates by this; reason: one sentence for the user;
-    confident: whether the size in the guessed unit is a plausible face/head size."""
+    confident: whether the size in the guessed unit is a plausible face/head size; recorded: the file records its
+    unit (then it is not a guess)."""
 
     unit: str
     scale_to_mm: float
     reason: str
     confident: bool
+    recorded: bool = False
 
 
 def guess_unit(mesh: Mesh) -> UnitGuess:
-    """Guess the unit of `mesh` from its largest bounding-box side, assuming it is a face or a head.
+    """Guess the unit of `mesh` from its largest bounding-box side, assuming it is a face or a head; the unit the
+    file records (``metadata["unit"]``, which Omote's PLY writer writes and reader reads) when it has one.
 
     A face is about 120-250 mm across (a head with shoulders up to ~600 mm); the unit whose reading of the largest
     side is nearest (on a log scale) to 180 mm wins. Not confident when that reading is outside 50-700 mm.
     """
+    recorded = mesh.metadata.get("unit")
+    if recorded in UNIT_SCALES:  # written by Omote (clean, fit, synth-scan): read back in it
+        return UnitGuess(recorded, UNIT_SCALES[recorded], f"the file records its unit, {recorded}", True, True)
     low, high = mesh.bounds()
     extent = float((high - low).max())
     if extent <= 0:
@@ -48,6 +54,6 @@ def to_millimetres(mesh: Mesh, unit: str) -> Mesh:
     """`mesh` with coordinates converted from `unit` ('mm', 'cm' or 'm') to millimetres."""
     if unit not in UNIT_SCALES:
         raise MeshError(f"unknown unit {unit!r}; use one of {', '.join(UNIT_SCALES)}")
-    return mesh.with_vertices(mesh.vertices * UNIT_SCALES[unit])
+    return replace(mesh.with_vertices(mesh.vertices * UNIT_SCALES[unit]), metadata={**mesh.metadata, "unit": "mm"})
 
 

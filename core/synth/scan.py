@@ -444,7 +444,7 @@ def synthesize_scan(
 
     truth = place(face)
     return SimulatedScan(
-        mesh=Mesh(place(positions), triangles),
+        mesh=Mesh(place(positions), triangles, metadata={"unit": unit}),  # recorded in the PLY it is written to
         truth_vertices=truth,
         landmarks={name: truth[vertex] for name, vertex in template.landmarks.items()},
         unit=unit,

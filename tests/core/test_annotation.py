@@ -378,14 +378,15 @@ def test_the_demo_prior_is_named_by_its_folder_and_date_and_rebuilt_when_the_dat
 
 
 def test_cli_annotate_refuses_landmarks_of_a_scan_in_another_unit(scan, template, tmp_path, capsys):
-    """A truth file of the cm scan given with the same scan cleaned to mm put all 14 landmarks at one point and was
-    reported ready to fit; now it is one error line naming the unit mismatch, and nothing is written."""
+    """Landmarks of the cm scan given with the same scan in mm put all 14 landmarks at one point and were reported
+    ready to fit; now it is one error line naming the unit mismatch, and nothing is written."""
     from core.cli import main
     from core.io import write_mesh
     from core.mesh import Mesh
 
     assert scan.unit == "cm"
-    write_scan_truth(tmp_path / "truth_cm.json", scan)
+    # landmarks in cm that do not say so (a truth file that records its unit is converted, see the next test)
+    (tmp_path / "truth_cm.json").write_text(json.dumps({"landmarks": {n: p.tolist() for n, p in scan.landmarks.items()}}))
     in_mm = Mesh(scan.mesh.vertices * 10.0, scan.mesh.faces)
     write_mesh(tmp_path / "scan_mm.ply", in_mm)
     code = main(["annotate", str(tmp_path / "scan_mm.ply"), "--landmarks", str(tmp_path / "truth_cm.json"),
@@ -394,3 +395,23 @@ def test_cli_annotate_refuses_landmarks_of_a_scan_in_another_unit(scan, template
     assert code == 2 and len(err.strip().splitlines()) == 1, err
     assert "they look like cm while the scan is in mm" in err
     assert not (tmp_path / "a.json").exists()
+
+
+def test_a_truth_file_in_cm_annotates_the_scan_cleaned_to_mm(scan, template, tmp_path, capsys):
+    """synth-scan (cm) -> clean (writes mm, and records it) -> annotate --landmarks truth.json: the truth's landmarks
+    are converted to the cleaned scan's unit (they were all put at one point before)."""
+    from core.cli import main
+    from core.io import read_mesh, write_mesh
+    from core.mesh import Mesh
+
+    write_mesh(tmp_path / "scan.ply", Mesh(scan.mesh.vertices, scan.mesh.faces, metadata={"unit": "cm"}))
+    write_scan_truth(tmp_path / "truth.json", scan)
+    assert main(["clean", str(tmp_path / "scan.ply"), "--out", str(tmp_path / "clean.ply")]) == 0
+    assert read_mesh(tmp_path / "clean.ply").metadata["unit"] == "mm"
+    capsys.readouterr()
+    assert main(["annotate", str(tmp_path / "clean.ply"), "--landmarks", str(tmp_path / "truth.json"),
+                 "--no-detect", "--out", str(tmp_path / "a.json")]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["ready_to_fit"] and summary["landmarks"] == len(template.landmarks)
+    annotation = json.loads((tmp_path / "a.json").read_text())
+    assert annotation["format"] == "omote-annotation"

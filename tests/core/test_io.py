@@ -381,3 +381,22 @@ def test_unit_guess_and_pose_on_synthetic_scans(unit):
     pose = rough_face_pose(scan_mm)
     angles = np.degrees(np.arccos(np.clip(np.diag(pose[:3, :3] @ rotation), -1, 1)))
     assert angles.max() < 20.0, angles
+
+
+def test_omote_ply_files_record_their_unit_and_are_read_back_in_it(tmp_path):
+    """`clean` guessed mm and `fit` cm for the same sculpture: files Omote writes record their unit, and every
+    command reads them back in it rather than guessing from the size."""
+    from core.io import guess_unit, to_millimetres
+
+    tiny = Mesh(np.array([[0, 0, 0], [0.2, 0, 0], [0, 0.2, 0]], float), np.array([[0, 1, 2]]),
+                metadata={"unit": "cm"})  # 2 mm across: its size alone says m
+    write_mesh(tmp_path / "a.ply", tiny)
+    back = read_mesh(tmp_path / "a.ply")
+    assert back.metadata["unit"] == "cm"
+    guess = guess_unit(back)
+    assert guess.unit == "cm" and guess.recorded and "records its unit" in guess.reason
+    assert guess_unit(Mesh(back.vertices, back.faces)).unit != "cm"  # without the record: a size guess
+    in_mm = to_millimetres(back, "cm")
+    assert in_mm.metadata["unit"] == "mm"
+    write_mesh(tmp_path / "b.ply", in_mm)
+    assert guess_unit(read_mesh(tmp_path / "b.ply")).unit == "mm"
