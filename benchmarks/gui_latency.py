@@ -19,7 +19,10 @@ startup: fresh `omote demo --size 1600x1000` processes (python -m gui.launch) wi
          first_paint  the main window's first paint has been flushed (it shows the Database panel and its view; the
                       database loads after it),
          panels       every panel is built (the other docks and tabs exist),
-         model        the demo database is open and its PCA model built (the scatter is filled).
+         model        the demo database is open and its PCA model built (the scatter is filled);
+       and the longest UI-thread stall of the whole start-up (target under 100 ms): the probe's heartbeat timer beats
+       every 10 ms, and a stall is a gap between beats beyond that (from the event loop's start until 0.5 s after
+       the model is built), printed with the event it followed (e.g. "after panels": while the model was built).
        A separate QSettings folder (XDG_CONFIG_HOME) keeps the runs from the user's saved layout.
 first-use: the same, each run on an empty user cache (OMOTE_CACHE_DIR), so the demo database is generated: times to
          first_paint  as above,
@@ -188,6 +191,7 @@ def startup(runs: int) -> None:
     print(f"demo database: {ensure_default_database()}")
     events = ("first_paint", "panels", "model")
     times: dict[str, list[float]] = {event: [] for event in events}
+    stalls: list[float] = []
     config = tempfile.mkdtemp(prefix="omote-bench-config-")
     env = dict(os.environ, OMOTE_STARTUP_PROBE="exit", XDG_CONFIG_HOME=config)
     command = [sys.executable, "-m", "gui.launch", "demo", "--size", "1600x1000"]
@@ -202,20 +206,32 @@ def startup(runs: int) -> None:
         except subprocess.TimeoutExpired:
             process.kill()
             out, err = process.communicate()
+        worst, longest = [], None
         for line in out.splitlines():
             parts = line.split()
             if len(parts) == 3 and parts[0] == "omote-startup":
                 seen[parts[1]] = (float(parts[2]) - started) * 1000
+            elif len(parts) == 4 and parts[0] == "omote-stall":
+                worst.append(f"{float(parts[1]):.0f} ms at {float(parts[2]) - started:.2f} s (after {parts[3]})")
+            elif len(parts) == 2 and parts[0] == "omote-stall-max":
+                longest = float(parts[1])
         if set(seen) != set(events):
             print(f"startup run {run} failed (exit {process.returncode}; saw {sorted(seen)}):", err[-2000:])
             return
         if run > 0:
             for event in events:
                 times[event].append(seen[event])
-        print(f"  run {run}{' (warm-up)' if run == 0 else ''}: " + "  ".join(f"{e} {seen[e] / 1000:.2f} s" for e in events))
+            if longest is not None:
+                stalls.append(longest)
+        print(f"  run {run}{' (warm-up)' if run == 0 else ''}: " + "  ".join(f"{e} {seen[e] / 1000:.2f} s" for e in events)
+              + (f"  longest UI stall {longest:.0f} ms" if longest is not None else "  (no stall report)"))
+        for line in worst[:5]:
+            print(f"      stall {line}")
     _stats("first_paint", times["first_paint"], 3000)
     _stats("panels", times["panels"])
     _stats("model", times["model"])
+    if stalls:
+        _stats("longest UI-thread stall", stalls, 100)
     print(_load())
 
 

@@ -14,7 +14,12 @@ shown; ``build_remaining_panels()`` builds the others one per event-loop turn af
 With ``OMOTE_STARTUP_PROBE=1`` the app prints ``omote-startup <event> <time.time()>`` on stdout for ``first_paint``
 (the window's first paint is flushed), ``preparing`` (a painted window shows a database being opened or prepared),
 ``panels`` (every panel built) and ``model`` (the PCA model is built);
-``OMOTE_STARTUP_PROBE=exit`` also quits once the model is ready (benchmarks/gui_latency.py).
+``OMOTE_STARTUP_PROBE=exit`` also quits once the model is ready (benchmarks/gui_latency.py). The probe also reports the UI
+thread's stalls (``omote-stall``, from a 10 ms heartbeat timer; see ``_install_startup_probe``).
+
+Panels never reach into the window: they read the Document and push commands; the window provides what they ask
+the Document for (``recovery_workspace_factory``, ``view_requested``, ``database_requested``). The jobs it runs
+are core.jobs generators.
 
 Workspaces (core.workspace): File > Save writes the Document's state into the workspace's SQLite index; an autosave
 timer writes a snapshot (into the open workspace, or into a recovery workspace in the user cache for untitled
@@ -46,7 +51,8 @@ from PySide6.QtWidgets import (
 )
 
 from core.errors import OmoteError
-from core.progress import Progress, scaled
+from core.jobs import build_model_job, demo_database_job, load_database_job, read_mesh_job
+from core.progress import Progress
 from gui.document import Document
 from gui.panels import WORKFLOW, panel_class, registered_panels
 from gui.workers import JobProgress, active_jobs, report_error, run_job, set_default_progress, shutdown
@@ -57,62 +63,9 @@ APP_NAME = "Omote"
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".vtk", ".vtp", ".gltf", ".glb", ".wrl")
 AUTOSAVE_INTERVAL_MS = 30_000
 MAX_RECENT = 8
-
-
-# -- jobs (plain generators; they run in workers and touch no widget) -------------------------------------------
-
-
-def load_database_job(path):
-    """Open a database folder and prepare its ShapeSet; returns (database, shape_set)."""
-    from core.database import FaceDatabase
-    from core.pca import ShapeSet
-
-    yield Progress(0.05, f"opening {Path(path).name}")
-    database = FaceDatabase.load(path)
-    yield Progress(0.2, f"preparing {database.n_shapes} shapes for PCA")
-    shape_set = ShapeSet(database.shapes)
-    yield Progress(1.0, "database ready")
-    return database, shape_set
-
-
-def demo_database_job():
-    """The default demo database (generated once, then cached) and its ShapeSet; returns (database, shape_set, path)."""
-    from core.database import FaceDatabase
-    from core.pca import ShapeSet
-
-    try:
-        from core.synth.generate import default_database_job
-    except ImportError as error:
-        raise OmoteError(f"the demo database generator is not available in this build ({error})") from None
-    yield Progress(0.0, "opening the demo database")
-    path = yield from scaled(default_database_job(), 0.0, 0.9)
-    yield Progress(0.9, "opening the demo database")
-    database = FaceDatabase.load(path)
-    yield Progress(0.95, f"preparing {database.n_shapes} shapes for PCA")
-    shape_set = ShapeSet(database.shapes)
-    yield Progress(1.0, "demo database ready")
-    return database, shape_set, path
-
-
-def build_model_job(shape_set, rows, n_components):
-    """The PCA model of `rows` and the coefficients of every shape in it; returns (model, rows, coefficients)."""
-    rows = np.asarray(rows)
-    if len(rows) < 2:
-        raise OmoteError(f"only {len(rows)} shape(s) match the selection; a model needs at least 2")
-    k = int(min(n_components, len(rows) - 1))
-    yield Progress(0.1, f"building a {k}-component model of {len(rows)} shapes")
-    model = shape_set.model(rows, k)
-    yield Progress(0.8, "projecting every shape")
-    coefficients = shape_set.matrix @ model.components.T + (shape_set.offset - model.mean) @ model.components.T
-    yield Progress(1.0, "model ready")
-    return model, rows, coefficients
-
-
-def read_mesh_job(path):
-    from core.io import read_mesh
-
-    yield Progress(0.1, f"reading {Path(path).name}")
-    return read_mesh(path, weld=False)  # a face in a template's topology: the file's vertex ids, seams or not
+HEARTBEAT_MS = 10  # the start-up probe's heartbeat (see _install_startup_probe)
+STALL_REPORT_MS = 20  # gaps between heartbeats longer than this are stalls of the UI thread
+STALL_SETTLE_MS = 500  # after the model: the views' redraw still counts
 
 
 # -- the main window ---------------------------------------------------------------------------------------------
@@ -136,10 +89,10 @@ class MainWindow(QMainWindow):
         self.persist = persist
         self.settings = settings if settings is not None else (QSettings() if persist else None)
         self.document = Document(self)
+        self.document.recovery_workspace_factory = self._recovery_workspace
         self.workspace = None  # core.workspace.Workspace
         self._recovery = None  # the untitled-work recovery workspace
         self.last_error: tuple[str, str] | None = None
-        self.model_error: str | None = None
         self._model_job = None
         self._database_job = None
         self._closing = False
@@ -172,6 +125,8 @@ class MainWindow(QMainWindow):
         doc.database_changed.connect(self._update_actions)
         doc.model_changed.connect(self._update_actions)
         doc.status_message.connect(lambda text: self.statusBar().showMessage(text, 5000))
+        doc.view_requested.connect(self.show_panel)
+        doc.database_requested.connect(self.open_database)
         doc.model_params_changed.connect(self.schedule_model)
         doc.shape_set_changed.connect(self.schedule_model)
         self._model_timer = QTimer(self, singleShot=True, interval=120)
@@ -285,6 +240,11 @@ class MainWindow(QMainWindow):
     def _build_undo_dock(self) -> None:
         self.undo_view = QUndoView(self.document.undo_stack)
         self.undo_view.setEmptyLabel("(opened)")
+        # whole entries ("approved fit 3: the chin is clipped, refit"), wrapped, never elided
+        self.undo_view.setWordWrap(True)
+        self.undo_view.setTextElideMode(Qt.TextElideMode.ElideNone)
+        self.undo_view.setResizeMode(QUndoView.ResizeMode.Adjust)
+        self.undo_view.setUniformItemSizes(False)
         self.undo_dock = QDockWidget("Undo history", self)
         self.undo_dock.setObjectName("undo_history_dock")
         self.undo_dock.setWidget(self.undo_view)
@@ -400,12 +360,22 @@ class MainWindow(QMainWindow):
 
     # -- title, actions ------------------------------------------------------------------------------------------
 
+    def window_title(self) -> str:
+        """"<workspace>[*] — <database> — Omote"; untitled work names its database instead ("Demo database[*] —
+        Omote"), and "Untitled" only when there is neither."""
+        from core.fit_review import database_identity
+
+        doc = self.document
+        database = ""
+        if doc.database is not None:
+            name, demo = database_identity(doc.database, doc.database_path)
+            database = "Demo database" if demo else ("Unsaved database" if doc.database_path is None else name)
+        if self.workspace is not None:
+            return f"{self.workspace.name}[*]" + (f" — {database}" if database else "") + f" — {APP_NAME}"
+        return f"{database or 'Untitled'}[*] — {APP_NAME}"
+
     def _update_title(self, *_args) -> None:
-        name = self.workspace.name if self.workspace is not None else "Untitled"
-        database = self.document.database_path.name if self.document.database_path else (
-            "demo" if self.document.database is not None else "")
-        suffix = f" — {database}" if database else ""
-        self.setWindowTitle(f"{name}[*]{suffix} — {APP_NAME}")
+        self.setWindowTitle(self.window_title())
         self.setWindowModified(self.document.modified)
 
     def _update_actions(self, *_args) -> None:
@@ -503,10 +473,7 @@ class MainWindow(QMainWindow):
         import core.io  # noqa: F401
         import core.pca  # noqa: F401
 
-        try:
-            import core.synth.generate  # noqa: F401
-        except ImportError:
-            pass  # the job reports it
+        import core.synth.generate  # noqa: F401
 
         self._start_database_job(demo_database_job, done, "opening the demo database")
 
@@ -551,14 +518,12 @@ class MainWindow(QMainWindow):
             if doc.shape_set is not shape_set or doc.model_params != params:
                 return  # stale: a newer build is scheduled
             model, model_rows, coefficients = result
-            self.model_error = None
             doc.set_model(model, model_rows, coefficients, params)
 
         def failed(error):
             if doc.model_params != params:
                 return
-            self.model_error = str(error)
-            doc.set_model(None)
+            doc.set_model(None, error=str(error))
             if isinstance(error, OmoteError):
                 doc.status_message.emit(f"no model: {error}")
             else:
@@ -1077,19 +1042,44 @@ def show_demo_view(window: MainWindow, view: str | None, colouring: str | None =
 
 
 def _install_startup_probe(window: MainWindow, exit_when_ready: bool) -> None:
-    """Print ``omote-startup <event> <time.time()>`` for first_paint, panels and model (OMOTE_STARTUP_PROBE)."""
-    reported = set()
+    """Print ``omote-startup <event> <time.time()>`` for first_paint, preparing, panels and model
+    (OMOTE_STARTUP_PROBE), and the UI thread's stalls: a heartbeat timer every :data:`HEARTBEAT_MS` notes each gap
+    between its beats longer than :data:`STALL_REPORT_MS`; once the model is built (and :data:`STALL_SETTLE_MS`
+    later, so the views' redraw is counted) the longest are printed as ``omote-stall <ms> <time.time() at its
+    end> <the last event before it>``, longest first, then ``omote-stall-max <ms>`` (0 when none)."""
+    reported: list[str] = []
+    stalls: list[tuple[float, float, str]] = []
+    last_beat = {"at": None}
 
     def report(event: str) -> None:
         if event not in reported:
-            reported.add(event)
+            reported.append(event)
             print(f"omote-startup {event} {time.time():.4f}", flush=True)
+
+    def beat() -> None:
+        now = time.perf_counter()
+        if last_beat["at"] is not None:
+            gap_ms = (now - last_beat["at"]) * 1000 - HEARTBEAT_MS
+            if gap_ms > STALL_REPORT_MS:
+                stalls.append((gap_ms, time.time(), reported[-1] if reported else "start"))
+        last_beat["at"] = now
+
+    heartbeat = QTimer(window, interval=HEARTBEAT_MS)
+    heartbeat.setTimerType(Qt.TimerType.PreciseTimer)
+    heartbeat.timeout.connect(beat)
+    heartbeat.start()
+
+    def report_stalls() -> None:
+        for gap_ms, at, after in sorted(stalls, reverse=True)[:8]:
+            print(f"omote-stall {gap_ms:.1f} {at:.4f} {after}", flush=True)
+        print(f"omote-stall-max {max((s[0] for s in stalls), default=0.0):.1f}", flush=True)
 
     def on_model() -> None:
         if window.document.model is not None and "model" not in reported:
             report("model")
+            QTimer.singleShot(STALL_SETTLE_MS, report_stalls)
             if exit_when_ready:
-                QTimer.singleShot(0, quit_)
+                QTimer.singleShot(STALL_SETTLE_MS + 50, quit_)
 
     def quit_() -> None:
         window._closing = True  # a measurement run: no "save changes?" question

@@ -184,3 +184,76 @@ class SetScanState(QUndoCommand):
 
     def undo(self) -> None:
         self.document.set_scan_state(self.before)
+
+
+# -- Annotate panel ----------------------------------------------------------------------------------------------
+
+
+class SetAnnotation(QUndoCommand):
+    """One annotation edit (add, insert, move -- a whole drag --, delete, propose, mirror, import) of the Document's
+    ``annotation``. Stores the annotated scan too: undone after another scan was opened, it brings its scan back.
+
+    selection : the panel's view state (an object with ``selected_point``), set to `selected` / its value before.
+    """
+
+    def __init__(self, document: Document, after, text: str, changed: str = "", selection=None,
+                 selected: int | None = None) -> None:
+        super().__init__(text)
+        self.document = document
+        self.scan, self.path = document.annotated_scan, document.annotated_scan_path
+        self.before = document.annotation
+        self.after = after
+        self.changed = changed
+        self.selection = selection
+        self.selected_before = getattr(selection, "selected_point", None)
+        self.selected_after = selected
+
+    def _apply(self, annotation, selected) -> None:
+        if self.selection is not None:
+            self.selection.selected_point = selected
+        if self.document.annotated_scan is not self.scan:
+            self.document.set_annotated_scan(self.scan, self.path, annotation)
+        else:
+            self.document.set_annotation(annotation, self.changed)
+
+    def redo(self) -> None:
+        self._apply(self.after, self.selected_after)
+
+    def undo(self) -> None:
+        self._apply(self.before, self.selected_before)
+
+
+# -- Fit panel ---------------------------------------------------------------------------------------------------
+
+VERDICT_LABELS = {"accepted": "approved", "rejected": "rejected", "unreviewed": "unreviewed",
+                  "needs_work": "needs work"}
+
+
+class SetFitVerdict(QUndoCommand):
+    """Approve / reject a fit stored in the workspace (``Workspace.set_fit_verdict``). Undo restores the verdict
+    and note it had before (a newly stored fit: "unreviewed"); the stored fit itself stays in the workspace.
+
+    Raises core.errors.OmoteError (from the workspace) when pushed for a fit the workspace does not hold.
+    """
+
+    def __init__(self, document: Document, workspace, fit_id: int, verdict: str, note: str = "") -> None:
+        label = VERDICT_LABELS.get(verdict, verdict)
+        super().__init__(f"{label} fit {fit_id}" + (f": {note}" if note else ""))
+        self.document = document
+        self.workspace = workspace
+        self.fit_id = fit_id
+        record = next((f for f in workspace.fits() if f.id == fit_id), None)
+        self.before = ("unreviewed", "") if record is None else (record.qa_verdict, record.qa_notes)
+        self.after = (verdict, note)
+
+    def _apply(self, value) -> None:
+        verdict, note = value
+        self.workspace.set_fit_verdict(self.fit_id, verdict, note)
+        self.document.fits_changed.emit()
+        self.document.status_message.emit(f"fit {self.fit_id} {VERDICT_LABELS.get(verdict, verdict)}")
+
+    def redo(self) -> None:
+        self._apply(self.after)
+
+    def undo(self) -> None:
+        self._apply(self.before)

@@ -23,12 +23,22 @@ Signals (past-tense snake_case):
     status_message(str)         a line for the status bar
     scan_changed(str)           the current scan (``scan_state``) changed; carries its scan_id ("" for none)
     workspace_changed()         another workspace (or none) is open (``document.workspace`` was assigned)
-    fits_changed()              fits or their QA verdicts in the workspace changed (the Fit panel emits it)
+    fits_changed()              fits or their QA verdicts in the workspace changed (gui.commands.SetFitVerdict)
+    annotated_scan_changed(str) another scan is being annotated (``annotated_scan``, its annotation restored)
+    annotation_changed(str)     the annotation changed; carries the changed line / landmark ("" for many)
+    view_requested(str)         a panel asks for a panel's view to be shown (the main window shows it)
+    database_requested(str)     a panel asks for a database folder to be (re)opened (the main window opens it)
+
+Workflow state shared by the panels lives here, never in a panel: the Scan panel's current scan (``scan_state``),
+the scan being annotated with its annotation (``annotated_scan``, ``annotation``: the Annotate panel edits it
+through gui.commands.SetAnnotation, the Fit panel fits it), the workspace (``workspace``, or for untitled work the
+recovery workspace the main window provides: ``workspace_or_recovery()``) and the model's build error.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +49,8 @@ from core.database import FaceDatabase, check_posture
 from core.errors import OmoteError
 from core.estimate import Estimate
 from core.pca import ShapeModel, ShapeSet
+
+log = logging.getLogger("omote.gui")
 
 SELECTION_KINDS = ("all", "posture", "group")
 
@@ -131,6 +143,7 @@ class _Derived:
     model_rows: np.ndarray | None = None
     model_coefficients: np.ndarray | None = None
     model_for: ModelParams | None = None
+    model_error: str | None = None
     estimate: Estimate | None = None
     extra: dict = field(default_factory=dict)
 
@@ -152,6 +165,10 @@ class Document(QObject):
     workspace_changed = Signal()
     fits_changed = Signal()
     database_loading_changed = Signal()
+    annotated_scan_changed = Signal(str)
+    annotation_changed = Signal(str)
+    view_requested = Signal(str)
+    database_requested = Signal(str)
 
     def __init__(self, parent: QObject | None = None) -> None:
         super().__init__(parent)
@@ -172,6 +189,14 @@ class Document(QObject):
         self.estimate_params = EstimateParams()
         self._workspace = None  # core.workspace.Workspace | None (see the workspace property)
         self.scan_state: ScanState | None = None  # Scan panel (see gui.commands.SetScanState)
+        # Annotate panel: the scan being annotated (core.mesh.Mesh; it follows scan_state once prepared, or is opened
+        # directly), the file it came from, and its core.annotation.Annotation (see set_annotated_scan)
+        self.annotated_scan = None
+        self.annotated_scan_path: str | None = None
+        self.annotation = None
+        # A callable returning the recovery workspace for untitled work (the main window's); see
+        # workspace_or_recovery
+        self.recovery_workspace_factory = None
         self._derived = _Derived()
         self._extra_modified = False  # changes outside the undo stack (e.g. a new database) not yet saved
 
@@ -189,6 +214,25 @@ class Document(QObject):
             return
         self._workspace = workspace
         self.workspace_changed.emit()
+
+    def workspace_or_recovery(self):
+        """Where work is written: the open workspace, else the recovery workspace for untitled work (made by
+        ``recovery_workspace_factory`` on first use); None when there is neither (or it cannot be opened)."""
+        if self._workspace is not None or self.recovery_workspace_factory is None:
+            return self._workspace
+        try:
+            return self.recovery_workspace_factory()
+        except OmoteError as error:
+            log.warning("no recovery workspace: %s", error)
+            return None
+
+    def request_view(self, key: str) -> None:
+        """Ask for panel `key`'s dock and view to be shown (panels never reach into the main window)."""
+        self.view_requested.emit(key)
+
+    def request_database(self, path: str | Path) -> None:
+        """Ask for the database folder `path` to be opened (again: a panel changed it on disk)."""
+        self.database_requested.emit(str(path))
 
     # -- derived state (read-only properties) ------------------------------------------------------------------
 
@@ -214,6 +258,11 @@ class Document(QObject):
     @property
     def model_built_for(self) -> ModelParams | None:
         return self._derived.model_for
+
+    @property
+    def model_error(self) -> str | None:
+        """Why there is no model (the last build failed), else None."""
+        return self._derived.model_error
 
     @property
     def estimate(self) -> Estimate | None:
@@ -272,8 +321,11 @@ class Document(QObject):
         self.shape_set_changed.emit()
 
     def set_model(self, model: ShapeModel | None, rows: np.ndarray | None = None,
-                  coefficients: np.ndarray | None = None, params: ModelParams | None = None) -> None:
-        """Hand in a built model (from a worker) with its rows and the coefficients of every shape."""
+                  coefficients: np.ndarray | None = None, params: ModelParams | None = None,
+                  error: str | None = None) -> None:
+        """Hand in a built model (from a worker) with its rows and the coefficients of every shape; or None with
+        the `error` that stopped its build."""
+        self._derived.model_error = None if model is not None else error
         self._derived.model = model
         self._derived.model_rows = None if rows is None else np.asarray(rows)
         self._derived.model_coefficients = coefficients
@@ -331,6 +383,22 @@ class Document(QObject):
             return
         self.scan_state = state
         self.scan_changed.emit(self.scan_id)
+
+    def set_annotated_scan(self, mesh, path: str | None = None, annotation=None) -> None:
+        """Annotate `mesh` (None: nothing), starting from `annotation` (restored from the workspace, or a new one).
+        Opening a scan, not an edit: not on the undo stack. Emits annotated_scan_changed then annotation_changed."""
+        self.annotated_scan = mesh
+        self.annotated_scan_path = None if path is None else str(path)
+        self.annotation = annotation
+        self.annotated_scan_changed.emit(self.annotated_scan_path or "")
+        self.annotation_changed.emit("")
+
+    def set_annotation(self, annotation, changed: str = "") -> None:
+        """The annotation of ``annotated_scan`` after an edit (gui.commands.SetAnnotation calls this)."""
+        if annotation is self.annotation:
+            return
+        self.annotation = annotation
+        self.annotation_changed.emit(changed)
 
     def set_estimate_params(self, params: EstimateParams) -> None:
         if params == self.estimate_params:

@@ -16,10 +16,12 @@ current line (within :data:`GRAB_PIXELS`) and dragging slides it over the surfac
 the whole drag is one undo step. Keys (on the view and the panel): N / P next / previous item, Delete or Backspace
 delete the selected (else the last) control point, M mirror; Ctrl+Z / Ctrl+Shift+Z undo / redo (main window).
 
-State and autosave: the annotation lives in :class:`AnnotationState` (an immutable core.annotation.Annotation plus
-the selection). Every edit is a :class:`SetAnnotation` command on the Document's undo stack (before/after values);
-after every change the annotation is written to the workspace (``Workspace.set_annotation``, one SQLite
-transaction) -- into the open workspace, or the main window's recovery workspace for untitled work. The scan is
+State and autosave: the scan being annotated and its annotation (an immutable core.annotation.Annotation) are the
+Document's (``annotated_scan``, ``annotation``, signal ``annotation_changed``); :class:`AnnotationState` holds only the
+panel's current item and control point. Every edit is a gui.commands.SetAnnotation command on the Document's undo
+stack (before/after values); after every change the annotation is written to the workspace (``Workspace.set_annotation``, one SQLite
+transaction) -- into the open workspace, or the recovery workspace for untitled work
+(``document.workspace_or_recovery()``). The scan is
 recorded in the workspace once (matched by its sha256), so reopening the workspace and the same scan restores the
 annotation exactly.
 
@@ -35,9 +37,9 @@ from pathlib import Path
 import numpy as np
 import pyvista as pv
 from PySide6.QtCore import QEvent, QObject, Qt, Signal
-from PySide6.QtGui import QBrush, QColor, QKeySequence, QShortcut, QUndoCommand
+from PySide6.QtGui import QBrush, QColor, QKeySequence, QShortcut
 from PySide6.QtWidgets import (
-    QFileDialog, QGridLayout, QHBoxLayout, QLabel, QPushButton, QSplitter, QTreeWidget, QTreeWidgetItem, QVBoxLayout,
+    QFileDialog, QGridLayout, QLabel, QPushButton, QSplitter, QTreeWidget, QTreeWidgetItem, QVBoxLayout,
     QWidget,
 )
 
@@ -48,6 +50,7 @@ from core.annotation import (
 )
 from core.errors import OmoteError
 from core.template import PRIMARY_LANDMARKS, load_template
+from gui.commands import SetAnnotation
 from gui.panels import Panel, register_panel
 from gui.views.mesh_view import FACE_COLOUR, MeshView
 from gui.views.scan_display import display_of, scan_polydata
@@ -65,21 +68,25 @@ FILE_FILTER = "Omote annotation (*.json);;MeshLab picked points (*.pp);;3D Slice
 
 
 class AnnotationState(QObject):
-    """The annotation being edited, and which item / control point is current. Views listen to the signals."""
+    """The Annotate panel's view state: which item / control point is current. The annotation itself is the
+    Document's (``document.annotation``); this forwards its changes (annotation_changed) to the panel's views."""
 
     annotation_changed = Signal(str)  # the name of the changed line/landmark ("" for many)
     current_changed = Signal(str)
 
-    def __init__(self, parent: QObject | None = None) -> None:
+    def __init__(self, document, parent: QObject | None = None) -> None:
         super().__init__(parent)
-        self.annotation: Annotation | None = None
+        self.document = document
         self.current: str = ""
         self.selected_point: int | None = None
+        document.annotation_changed.connect(self._on_annotation_changed)
 
-    def set_annotation(self, annotation: Annotation | None, changed: str = "") -> None:
-        if annotation is self.annotation:
-            return
-        self.annotation = annotation
+    @property
+    def annotation(self) -> Annotation | None:
+        return self.document.annotation
+
+    def _on_annotation_changed(self, changed: str) -> None:
+        annotation = self.document.annotation
         if self.selected_point is not None and annotation is not None and self.current in annotation.lines:
             if self.selected_point >= len(annotation.line(self.current)):
                 self.selected_point = None
@@ -93,29 +100,6 @@ class AnnotationState(QObject):
         self.current_changed.emit(name)
 
 
-class SetAnnotation(QUndoCommand):
-    """One annotation edit (add, insert, move -- a whole drag --, delete, propose, mirror, import)."""
-
-    def __init__(self, state: AnnotationState, after: Annotation, text: str, changed: str = "",
-                 selected: int | None = None) -> None:
-        super().__init__(text)
-        self.state = state
-        self.before = state.annotation
-        self.after = after
-        self.changed = changed
-        self.current = state.current
-        self.selected_before = state.selected_point
-        self.selected_after = selected
-
-    def redo(self) -> None:
-        self.state.selected_point = self.selected_after
-        self.state.set_annotation(self.after, self.changed)
-
-    def undo(self) -> None:
-        self.state.selected_point = self.selected_before
-        self.state.set_annotation(self.before, self.changed)
-
-
 @register_panel
 class AnnotatePanel(Panel):
     key = "annotate"
@@ -125,9 +109,7 @@ class AnnotatePanel(Panel):
     def __init__(self, document, main_window) -> None:
         super().__init__(document, main_window)
         self.template = load_template("default")
-        self.state = AnnotationState(self)
-        self.scan = None  # core.mesh.Mesh
-        self.scan_path: str | None = None
+        self.state = AnnotationState(document, self)
         self.detection = None  # the last Detect's core.landmarks.Detection
         self._detected_landmarks: dict = {}  # name -> position that Detect placed (re-detected by the next Detect)
         self._workspace_scan_id: int | None = None
@@ -152,8 +134,7 @@ class AnnotatePanel(Panel):
         self._build_view()
         self.state.annotation_changed.connect(self._on_annotation_changed)
         self.state.current_changed.connect(self._on_current_changed)
-        if hasattr(document, "scan_changed"):
-            document.scan_changed.connect(self._on_document_scan_changed)
+        document.scan_changed.connect(self._on_document_scan_changed)
         self.state.set_current(self._names[0])
         self._refresh_checklist()
 
@@ -237,6 +218,15 @@ class AnnotatePanel(Panel):
     def view(self) -> QWidget:
         return self._view
 
+    @property
+    def scan(self):
+        """The scan being annotated (the Document's ``annotated_scan``), or None."""
+        return self.document.annotated_scan
+
+    @property
+    def scan_path(self) -> str | None:
+        return self.document.annotated_scan_path
+
     def close_views(self) -> None:
         self.scan_view.close()
         self.guide_view.close()
@@ -244,10 +234,9 @@ class AnnotatePanel(Panel):
     # -- the scan ------------------------------------------------------------------------------------------------
 
     def _on_document_scan_changed(self, _scan_id: str = "") -> None:
-        mesh = getattr(self.document, "scan", None)
+        mesh = self.document.scan
         if mesh is not None and mesh is not self.scan:
-            state = getattr(self.document, "scan_state", None)
-            path = getattr(state, "path", None)
+            path = self.document.scan_state.path
             self.open_scan_in_background(mesh, None if path is None else str(path))
 
     def open_scan_in_background(self, mesh, path: str | None = None) -> None:
@@ -266,7 +255,7 @@ class AnnotatePanel(Panel):
             return digest
 
         def done(digest: str) -> None:
-            if getattr(self.document, "scan", None) is mesh:  # still the current scan
+            if self.document.scan is mesh:  # still the current scan
                 self.open_scan(mesh, path, digest, build_index=False)
 
         run_job(self, prepare, done, description="preparing the scan for annotation",
@@ -285,15 +274,13 @@ class AnnotatePanel(Panel):
     def open_scan(self, mesh, path: str | None = None, digest: str | None = None, build_index: bool = True) -> None:
         """Annotate `mesh`; its annotation is restored from the workspace when it has one. With `build_index`, the
         closest-point index is built now (else when the view needs it, in a worker)."""
-        self.scan = mesh
-        self.scan_path = path
         self.detection = None
         self._detected_landmarks = {}
         if build_index:
             surface_of(mesh)
         self._workspace_scan_id = None
         annotation = None
-        workspace = self._workspace()
+        workspace = self.document.workspace_or_recovery()
         digest = digest or scan_hash(mesh)
         if workspace is not None:
             try:
@@ -311,7 +298,8 @@ class AnnotatePanel(Panel):
         self._curve_cache.clear()
         self._display = display_of(mesh)  # made in the worker by open_scan_in_background (cached)
         self.state.selected_point = None
-        self.state.set_annotation(annotation)  # draws nothing yet: the scene still shows the previous scan
+        # draws nothing yet: the scene still shows the previous scan
+        self.document.set_annotated_scan(mesh, path, annotation)
         if self._view.isVisible():
             self._ensure_scene()
         name = Path(path).name if path else "scan"
@@ -365,19 +353,10 @@ class AnnotatePanel(Panel):
 
     # -- workspace autosave --------------------------------------------------------------------------------------
 
-    def _workspace(self):
-        workspace = getattr(self.document, "workspace", None) or getattr(self.main_window, "workspace", None)
-        if workspace is None and hasattr(self.main_window, "_recovery_workspace"):
-            try:
-                workspace = self.main_window._recovery_workspace()
-            except OmoteError as error:
-                log.warning("no workspace for annotation autosave: %s", error)
-        return workspace
-
     def autosave(self) -> bool:
         """Write the annotation into the workspace (one transaction). Called after every change."""
         annotation = self.state.annotation
-        workspace = self._workspace()
+        workspace = self.document.workspace_or_recovery()
         if annotation is None or workspace is None or self.scan is None:
             return False
         try:
@@ -403,7 +382,7 @@ class AnnotatePanel(Panel):
     def push(self, after: Annotation, text: str, changed: str = "", selected: int | None = None) -> None:
         if self.state.annotation is None or after == self.state.annotation:
             return
-        self.document.undo_stack.push(SetAnnotation(self.state, after, text, changed, selected))
+        self.document.undo_stack.push(SetAnnotation(self.document, after, text, changed, self.state, selected))
 
     def _is_line(self, name: str) -> bool:
         return name in self.template.feature_lines
@@ -684,17 +663,17 @@ class AnnotatePanel(Panel):
         name, index = self._drag["name"], self._drag["index"]
         self._drag["moved"] = True
         # a live preview, not an edit: the command is pushed once, at release
-        self.state.set_annotation(self.state.annotation.move_point(name, index, point), name)
+        self.document.set_annotation(self.state.annotation.move_point(name, index, point), name)
 
     def end_drag(self) -> None:
         drag, self._drag = self._drag, None
         if drag is None or not drag["moved"]:
             return
-        after = self.state.annotation
-        self.state.annotation = drag["start"]  # so the command records the state before the drag
+        after = self.document.annotation
+        self.document.annotation = drag["start"]  # silently: so the command records the state before the drag
         self.push(after, f"move point {drag['index']} of {drag['name']}", drag["name"], drag["index"])
-        if self.state.annotation is not after:  # nothing changed after all
-            self.state.set_annotation(after, drag["name"])
+        if self.document.annotation is not after:  # nothing changed after all
+            self.document.set_annotation(after, drag["name"])
 
     def eventFilter(self, watched, event) -> bool:  # noqa: N802 - Qt API
         kind = event.type()

@@ -336,7 +336,7 @@ class DatabasePanel(Panel):
         if model is None:
             self._point_rows = np.zeros(0, dtype=int)
             self.scatter.set_points(np.zeros((0, 2)), [], [])
-            error = getattr(self.main_window, "model_error", None)
+            error = doc.model_error
             self.model_label.setText(f"no model: {error}" if error and doc.database is not None else "")
             return
         ratio = model.variance_ratio
@@ -544,8 +544,7 @@ class DatabasePanel(Panel):
         self._pending_face = None
         self._face_timer.stop()
         self.mesh_view.show_mesh(vertices, faces, caption, reset_camera=True)
-        if self.main_window is not None and "database" in getattr(self.main_window, "views", {}):
-            self.main_window._show_view("database")
+        self.document.request_view("database")
 
     @property
     def shown_face(self) -> tuple[str, str] | None:

@@ -35,6 +35,7 @@ from PySide6.QtWidgets import (
 
 from core.errors import OmoteError
 from core.estimate import METRICS, Estimate, ExpressionEstimator
+from core.jobs import read_mesh_job
 from gui.commands import SetEstimateParams, SetInputMesh, SetInputSubject
 from gui.export import export_postures, save_contact_sheet
 from gui.panels import Panel, register_panel
@@ -264,7 +265,8 @@ class EstimatePanel(Panel):
                 kind = "fit" if self._fit_of(document.input_mesh_path) is not None else "file"
                 self.kind_combo.setCurrentIndex(self.kind_combo.findData(kind))
                 self.input_stack.setCurrentIndex(self._STACK[kind])
-            elif self.kind_combo.currentData() == "subject":
+            elif self.kind_combo.currentData() == "subject" or document.input_subject is not None:
+                self.kind_combo.setCurrentIndex(self.kind_combo.findData("subject"))
                 self.input_stack.setCurrentIndex(0)
             name = document.input_mesh_path.name if document.input_mesh_path else "no file"
             self.file_label.setText(name if document.input_mesh is not None else "no file")
@@ -322,12 +324,7 @@ class EstimatePanel(Panel):
 
     def approved_neutral_fits(self) -> list:
         """The workspace's accepted fits whose posture is neutral (core.workspace.Fit records)."""
-        workspace = getattr(self.document, "workspace", None)
-        if workspace is None and hasattr(self.main_window, "_recovery_workspace"):
-            try:
-                workspace = self.main_window._recovery_workspace()
-            except OmoteError:
-                workspace = None
+        workspace = self.document.workspace_or_recovery()
         if workspace is None:
             return []
         try:
@@ -371,8 +368,6 @@ class EstimatePanel(Panel):
 
     def open_mesh(self, path: str | Path) -> None:
         """Read a mesh file (in a worker) and use it as the input."""
-        from gui.app import read_mesh_job
-
         template = None if self.document.database is None else self.document.database.template
 
         def done(mesh):

@@ -20,7 +20,7 @@ from PySide6.QtWidgets import (
 from core.evaluate import (
     DEFAULT_COMPONENT_SWEEP, DEFAULT_NEIGHBOUR_SWEEP, METHODS, EvaluationReport, estimator_options, evaluate,
 )
-from gui.commands import SetEstimateParams
+from gui.commands import SetEstimateParams, SetInputMesh, SetInputSubject
 from gui.panels import Panel, register_panel
 from gui.workers import run_job
 
@@ -324,10 +324,10 @@ class EvaluatePanel(Panel):
         stack.beginMacro(f"open {subject}'s held-out estimate")
         if params != self.document.estimate_params:
             stack.push(SetEstimateParams(self.document, params, merge=False))
-        estimate_panel = self.main_window.panels.get("estimate") if self.main_window is not None else None
-        if estimate_panel is not None:
-            estimate_panel.choose_subject(subject)
+        if self.document.input_mesh is not None:
+            stack.push(SetInputMesh(self.document, None))
+        if subject != self.document.input_subject:
+            stack.push(SetInputSubject(self.document, subject))
         stack.endMacro()
-        if self.main_window is not None:
-            self.main_window.docks["estimate"].raise_()
-            self.main_window.statusBar().showMessage(f"{subject} held out{note}", 8000)
+        self.document.request_view("estimate")
+        self.document.status_message.emit(f"{subject} held out{note}")

@@ -74,11 +74,16 @@ from PySide6.QtWidgets import (
 
 from core.database import POSTURES
 from core.errors import OmoteError
-from core.fit_quality import EXCLUSION_REASONS, MEASURED, face_triangles, flipped_faces, scan_distances
-from core.fitting import UNIT_TO_MM, FitOptions, FitResult, fit_job
-from core.mesh import Mesh, vertex_normals
+from core.fit_quality import face_triangles, flipped_faces
+from core.fit_review import (
+    PRIOR_LABELS, RESIDUAL_LIMIT_MM, FitReview, PriorRequest, add_subject_job, database_identity,
+    default_prior_choice, guess_subject_posture, prior_choices, resolve_prior_job, scan_residuals,
+)
+from core.fitting import UNIT_TO_MM, FitOptions, fit_job
+from core.mesh import Mesh
 from core.progress import Progress, scaled
 from core.template import load_template
+from gui.commands import VERDICT_LABELS, SetFitVerdict
 from gui.panels import Panel, register_panel
 from gui.views.mesh_view import FACE_COLOUR, MeshView, _faces_for_vtk
 from gui.views.scan_display import display_of, scan_polydata
@@ -89,143 +94,11 @@ log = logging.getLogger("omote.gui")
 FIT_COLOUR = "#6fa8ff"
 FOLD_COLOUR = "#ff3030"
 NO_DATA_COLOUR = "#6a6a6a"
-RESIDUAL_LIMIT_MM = 10.0
 PREVIEW_INTERVAL_MS = 100
 HISTOGRAM_BINS = 40
-PRIOR_LABELS = {"none": "none", "demo": "demo database", "database": "the open database"}
 QA_COLOURS = {"pass": "#7fd67f", "check": "#ffc857", "fail": "#ff7070"}
-REASON_LABELS = {"outside_face_region": "outside the face region", "inside_opening": "inside an eye or the mouth",
-                 "hole_boundary": "on a hole's rim", "facing_away": "facing away (behind the fit)",
-                 "beyond_gate": f"beyond {RESIDUAL_LIMIT_MM:g} mm"}
-VERDICT_LABELS = {"accepted": "approved", "rejected": "rejected", "unreviewed": "unreviewed",
-                  "needs_work": "needs work"}
-
 
 # -- jobs (worker side: arrays only) -------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class FitReview:
-    """A finished fit and what the panel shows about it.
-
-    scan : the scan that was fitted (its own frame and unit).  result : the core FitResult.
-    residual_mm : (n_scan_vertices,) float, each scan vertex's distance to the fitted surface in mm; NaN where it is
-        not measured (see :func:`scan_residuals`); excluded : the left-out vertices counted per reason.
-    shown_residual_mm : the same on the vertices of the scan's display mesh (gui.views.scan_display: the mean over
-        the vertices clustered into each vertex of a decimated copy; ``residual_mm`` itself for a small scan).
-    prior_request : the :class:`PriorRequest` it was fitted with.  prior : the core.assist.ShapePrior that request
-        resolved to in the worker and was offered to the fit (None: none chosen, or none available); the fit may
-        still have set it aside (``result.report["shape_prior_note"]``).
-    """
-
-    scan: Mesh
-    result: FitResult
-    options: FitOptions
-    residual_mm: np.ndarray
-    seconds: float
-    shown_residual_mm: np.ndarray | None = None
-    prior_request: "PriorRequest | None" = None
-    prior: object | None = None  # the core.assist.ShapePrior offered to the fit (None: none asked for or available)
-    excluded: dict | None = None  # reason -> scan vertices left out of residual_mm (core.fit_quality)
-    folds: np.ndarray | None = None  # (k,) template face ids of the fit's flipped face-region triangles
-
-    @property
-    def measured(self) -> np.ndarray:
-        return self.residual_mm[np.isfinite(self.residual_mm)]
-
-    def prior_parameters(self) -> dict:
-        """The shape prior part of the stored parameters: what was chosen and which prior that meant."""
-        request = self.prior_request or PriorRequest()
-        return {"choice": request.choice, "database": request.database_name or None,
-                "source": None if self.prior is None else self.prior.source}
-
-    def summary(self, n_template_vertices: int) -> str:
-        """The summary label: distances both ways over the populations the histogram shows, what was left out."""
-        report, measured = self.result.report, self.measured
-        used = int(np.isfinite(self.residual_mm).sum() + sum((self.excluded or {}).values()))
-        left_out = ", ".join(f"{count:,} {REASON_LABELS[name]}" for name, count in (self.excluded or {}).items()
-                             if count)
-        scan_to_fit = (f"scan to fit: mean {measured.mean():.3f} mm, p95 {np.percentile(measured, 95):.3f} mm over "
-                       f"{len(measured):,} scan vertices on the skin the fit covers (of {used:,}"
-                       + (f"; left out: {left_out}" if left_out else "") + ")") if len(measured) else \
-            "scan to fit: no scan vertex lies on the skin the fit covers"
-        back = report.get("fit_to_scan_mean_mm")
-        fit_to_scan = (f"fit to scan: mean {back:.3f} mm, p95 {report['fit_to_scan_p95_mm']:.3f} mm over "
-                       f"{report['fit_to_scan_vertices']:,} face vertices with scan data; ") \
-            if back is not None and np.isfinite(back) else ""
-        closed = report.get("closed_openings") or []
-        return (f"{scan_to_fit}; {fit_to_scan}{report['vertices_on_scan']:,} of {n_template_vertices:,} template "
-                f"vertices on the scan; " + (f"closed: {', '.join(n.replace('_', ' ') for n in closed)}; "
-                                             if closed else "")
-                + f"unit {self.result.unit}, size ×{self.result.relative_size:.3f}; {self.seconds:.1f} s. "
-                + self.prior_summary())
-
-    def prior_summary(self) -> str:
-        """One sentence for the summary label: the prior the fit used, or why it used none (the fit's note)."""
-        request = self.prior_request or PriorRequest()
-        report = self.result.report
-        if request.choice == "none":
-            return "No shape prior."
-        label = PRIOR_LABELS[request.choice] + (f" {request.database_name}" if request.database_name else "")
-        if self.prior is None:
-            return f"No shape prior: {label} has none in the topology of template {self.result.template.name!r}."
-        label += f" ({self.prior.model.n_samples:,} shapes, {self.prior.model.n_components} components)"
-        if report.get("shape_prior_note"):
-            return f"Shape prior {label} set aside — {report['shape_prior_note']}."
-        residual = report.get("shape_prior_residual_mm")
-        if report.get("shape_prior") is None or residual is None:
-            return f"Shape prior {label} not used by the fit."
-        return f"Shape prior: {label}; its model fit lies {residual:.2f} mm (RMS) from the annotation."
-
-
-def scan_residuals(scan: Mesh, result: FitResult, limit_mm: float = RESIDUAL_LIMIT_MM) -> tuple[np.ndarray, dict]:
-    """((n,) float mm, left-out counts): every scan vertex's distance to the fit's surface, measured by the rules of
-    the fit report (core.fit_quality.scan_distances: the skin the fit covers, nearer than `limit_mm`); NaN for
-    vertices no face uses and for those left out, counted per reason (core.fit_quality.EXCLUSION_REASONS)."""
-    used = np.zeros(scan.n_vertices, dtype=bool)
-    used[np.asarray(scan.faces).ravel()] = True
-    transform = result.scan_to_template
-    points = np.asarray(scan.vertices, dtype=np.float64)[used] @ transform[:3, :3].T + transform[:3, 3]
-    normals = vertex_normals(np.asarray(scan.vertices, dtype=np.float64), scan.faces)[used] @ transform[:3, :3].T
-    distances, reasons = scan_distances(result.template, result.vertices, points, limit_mm, normals)
-    residual = np.full(scan.n_vertices, np.nan)
-    residual[np.flatnonzero(used)[reasons == MEASURED]] = distances[reasons == MEASURED]
-    excluded = {name: int((reasons == k + 1).sum()) for k, name in enumerate(EXCLUSION_REASONS)}
-    return residual, excluded
-
-
-@dataclass(frozen=True, eq=False)
-class PriorRequest:
-    """The shape prior a fit is asked to use (made on the UI thread: references only, nothing computed).
-
-    choice : "none", "demo" (the demo database's prior: fit_job's ``model="auto"``) or "database" (the open one).
-    database : the open FaceDatabase, for "database".  database_name : its folder, or "(in memory)".
-    demo_folder : True when the open database is the cached demo database itself (its prior is cached on disk).
-    prior : a ShapePrior already built from `database` (the panel keeps the last one), or None.
-    """
-
-    choice: str = "none"
-    database: object | None = None
-    database_name: str = ""
-    demo_folder: bool = False
-    prior: object | None = None
-
-
-def resolve_prior_job(request: PriorRequest, template):
-    """Worker job: the ShapePrior `request` means, or None (building one from a database takes seconds)."""
-    from core.assist import resolve_shape_prior_job
-    from core.fitting import FittingError
-
-    if request.choice == "none":
-        return None
-    if request.choice == "demo" or request.demo_folder:
-        return (yield from resolve_shape_prior_job("auto", template, FittingError))
-    if request.choice != "database" or request.database is None:
-        raise FittingError(f"unknown shape prior choice {request.choice!r}")
-    if request.prior is not None:
-        return request.prior
-    prior = yield from resolve_shape_prior_job(request.database, template, FittingError)
-    return type(prior)(prior.model, prior.starts, f"database {request.database_name}: {prior.source}")
 
 
 def fit_review_job(scan: Mesh, template, landmarks: dict, lines: dict, options: FitOptions,
@@ -259,49 +132,6 @@ def fit_review_job(scan: Mesh, template, landmarks: dict, lines: dict, options: 
                      excluded, folds)
 
 
-def _demo_database_folder() -> Path | None:
-    """Where the demo database is cached (core.synth.generate.default_database_path); None when this build has no
-    demo generator."""
-    try:
-        from core.synth.generate import default_database_path
-    except ImportError:
-        return None
-    return default_database_path()
-
-
-def guess_subject_posture(name: str) -> tuple[str, str]:
-    """("S012", "open_smile") from "S012_open_smile.ply"; the stem and "neutral" when no posture is named."""
-    stem = Path(name).name.split(".")[0] if name else ""
-    lowered = stem.lower()
-    for posture in sorted(POSTURES, key=len, reverse=True):
-        match = re.match(rf"^(?P<subject>.+?)[ _\-.]+{re.escape(posture)}$", lowered)
-        if match:
-            return stem[: len(match["subject"])], posture
-    return stem or "subject", "neutral"
-
-
-def add_subject_job(database_folder: Path, subject: str, fit_files: dict[str, Path], metadata: dict, template):
-    """Worker job: read the fits (template frame, mm), append them as one subject, save; returns the folder."""
-    from core.database import FaceDatabase, add_subject
-    from core.io import read_mesh
-
-    yield Progress(0.05, f"reading {len(fit_files)} fits")
-    shapes = {posture: read_mesh(path, weld=False).vertices for posture, path in fit_files.items()}
-    folder = Path(database_folder)
-    if (folder / "database.json").is_file():
-        yield Progress(0.3, f"opening {folder.name}")
-        database = FaceDatabase.load(folder, mmap=False)
-    else:  # a new database in the fits' template
-        database = FaceDatabase(template, np.zeros((0, template.n_vertices, 3), np.float32), (), (), {},
-                                {"source": "Omote Fit panel"})
-    yield Progress(0.5, f"adding {subject}")
-    database = add_subject(database, subject, shapes, metadata)
-    yield Progress(0.7, f"saving {folder.name}")
-    database.save(folder)
-    yield Progress(1.0, f"added {subject} to {folder.name}")
-    return folder
-
-
 # -- the panel -----------------------------------------------------------------------------------------------------
 
 
@@ -330,7 +160,6 @@ class FitPanel(Panel):
         self.last_error: str | None = None
         self._scan_name = "scan"
         self._input_scan = None
-        self._connected_annotate = None
         self._framed = False  # the camera looks at the face of the shown scan (set after its first fit)
         self.histogram_counts = np.zeros(0, dtype=int)
         self._prior_wanted: str | None = None  # the user's shape prior choice; None: the default
@@ -339,9 +168,11 @@ class FitPanel(Panel):
         self._preview_timer.timeout.connect(self._show_pending_preview)
         self._build_controls()
         self._build_view()
-        document.scan_changed.connect(self._on_input_changed)
+        document.annotated_scan_changed.connect(self._on_input_changed)
+        document.annotation_changed.connect(self._on_annotation_changed)
         document.workspace_changed.connect(self.refresh_fits)
         document.fits_changed.connect(self.refresh_fits)
+        document.fits_changed.connect(self._show_verdict)
         document.database_changed.connect(self._update_prior_choices)
         self._update_prior_choices()
         self._on_input_changed()
@@ -491,72 +322,18 @@ class FitPanel(Panel):
 
     # -- input ---------------------------------------------------------------------------------------------------
 
-    def _annotate_panel(self):
-        """The Annotate panel (connected to on first use: the main window may build panels after this one)."""
-        panels = getattr(self.main_window, "panels", None) or {}
-        annotate = panels.get("annotate")
-        if annotate is not None and annotate is not self._connected_annotate:
-            self._connected_annotate = annotate
-            annotate.state.annotation_changed.connect(self._on_annotation_changed)
-        return annotate
-
     def showEvent(self, event) -> None:  # noqa: N802 - Qt API
-        self._annotate_panel()
         self._update_prior_choices()  # the demo database may have been cached meanwhile
         super().showEvent(event)
 
     # -- the shape prior -------------------------------------------------------------------------------------------
 
-    def _open_database(self):
-        """(database, name, is the cached demo database) of the Document's open database; (None, "", False)."""
-        database = getattr(self.document, "database", None)
-        if database is None:
-            return None, "", False
-        path = getattr(self.document, "database_path", None)
-        if path is None:
-            return database, "(in memory)", False
-        demo_folder = _demo_database_folder()
-        try:
-            demo = demo_folder is not None and Path(path).resolve() == demo_folder.resolve()
-        except OSError:
-            demo = False
-        return database, Path(path).name, demo
-
     def prior_choices(self) -> dict[str, tuple[bool, str]]:
         """choice -> (available, why / what it is): the tooltips of the Shape prior items."""
-        template = self.template
-        demo_folder = _demo_database_folder()
-        choices = {"none": (True, "Fit without a statistical shape prior (stage 1: the similarity-placed template)")}
-        if template.name != "default":
-            choices["demo"] = (False, f"The demo database's prior is in the default template's topology; this fit "
-                                      f"uses template {template.name!r}")
-        elif demo_folder is None:
-            choices["demo"] = (False, "The demo database generator is not in this build")
-        elif not (demo_folder / "database.json").is_file():
-            choices["demo"] = (False, "The demo database is not in the cache yet: File > Open Demo Database "
-                                      "generates it once")
-        else:
-            choices["demo"] = (True, "The demo database's PCA prior (built once, about 20 s, then cached): the fit "
-                                     "starts from the model fit to the annotation, and sets it aside with a note "
-                                     "when it cannot reach the face")
-        database, name, _ = self._open_database()
-        if database is None:
-            choices["database"] = (False, "No database is open (File > Open Database…, the Database panel)")
-        elif database.n_vertices != template.n_vertices or not np.array_equal(database.faces, template.faces):
-            choices["database"] = (False, f"The open database {name} ({database.n_vertices:,} vertices) is not in "
-                                          f"the topology of the fit template {template.name!r} "
-                                          f"({template.n_vertices:,} vertices)")
-        else:
-            choices["database"] = (True, f"A PCA prior of the open database {name} ({database.n_shapes:,} shapes of "
-                                         f"{len(database.subject_ids):,} subjects), built in the worker at the first "
-                                         f"fit (seconds), then kept while the database is open")
-        return choices
+        return prior_choices(self.template, self.document.database, self.document.database_path)
 
     def default_prior_choice(self, choices: dict | None = None) -> str:
-        """The demo database when it is available, else none (never the open database: it may hold the subject
-        being fitted, and is the user's to choose)."""
-        choices = choices or self.prior_choices()
-        return "demo" if choices["demo"][0] else "none"
+        return default_prior_choice(choices or self.prior_choices())
 
     def prior_choice(self) -> str:
         return self.prior_combo.currentData()
@@ -595,44 +372,23 @@ class FitPanel(Panel):
         choice = self.prior_choice()
         if choice != "database":
             return PriorRequest(choice)
-        database, name, demo = self._open_database()
+        database = self.document.database
+        name, demo = database_identity(database, self.document.database_path)
         cached = self._database_prior[1] if self._database_prior is not None else None
         return PriorRequest("database", database, name, demo, cached)
 
     def _workspace(self):
-        workspace = getattr(self.document, "workspace", None) or getattr(self.main_window, "workspace", None)
-        if workspace is None and hasattr(self.main_window, "_recovery_workspace"):
-            try:
-                workspace = self.main_window._recovery_workspace()
-            except OmoteError as error:
-                log.warning("no workspace for fits: %s", error)
-        return workspace
+        return self.document.workspace_or_recovery()
 
     def current_input(self):
-        """(scan, annotation, name) to fit: the Annotate panel's, else (no Annotate panel) the Document's scan and its
-        workspace annotation; None when there is no scan or no annotation.
-
-        With an Annotate panel, only its scan: it follows the Document's scan and restores the workspace annotation
-        itself, after preparing a new scan in a worker (then annotation_changed brings the new input here). Looking
-        the new scan up meanwhile would hash it on the UI thread (~40 ms per 1M faces)."""
-        annotate = self._annotate_panel()
-        if annotate is not None:
-            if annotate.scan is None or annotate.annotation is None:
-                return None
-            return annotate.scan, annotate.annotation, Path(annotate.scan_path).name if annotate.scan_path else "scan"
-        scan = getattr(self.document, "scan", None)
-        workspace = self._workspace()
-        if scan is None or workspace is None:
+        """(scan, annotation, name) to fit: the Document's annotated scan and its annotation (the Annotate panel
+        opens the Document's current scan once it is prepared, with the annotation stored for it in the workspace);
+        None when there is no scan or no annotation."""
+        document = self.document
+        if document.annotated_scan is None or document.annotation is None:
             return None
-        from core.annotation import Annotation, scan_hash
-
-        digest = scan_hash(scan)
-        for record in workspace.scans():
-            if record.metadata.get("sha256") == digest:
-                content = workspace.annotation(record.id)
-                if content is not None:
-                    return scan, Annotation.from_json(content, self.template, scan, where="workspace"), record.name
-        return None
+        path = document.annotated_scan_path
+        return document.annotated_scan, document.annotation, Path(path).name if path else "scan"
 
     def _scan_record(self, scan, create: bool = False, name: str = "scan"):
         """The workspace scan id of `scan` (matched by sha256), adding it when `create`; None when unknown."""
@@ -652,8 +408,7 @@ class FitPanel(Panel):
         return workspace.scan(scan_id)
 
     def _on_annotation_changed(self, _name: str = "") -> None:
-        annotate = self._annotate_panel()
-        if annotate is not None and annotate.scan is not self._input_scan:
+        if self.document.annotated_scan is not self._input_scan:
             self._on_input_changed()  # another scan: new subject / posture defaults
         else:
             self._update_input_label()
@@ -1016,15 +771,22 @@ class FitPanel(Panel):
         note = self.note_edit.text().strip()
         try:
             fit_id = self.store_fit()
-            self._workspace().set_fit_verdict(fit_id, verdict, note)
+            self.document.undo_stack.push(SetFitVerdict(self.document, self._workspace(), fit_id, verdict, note))
         except OmoteError as error:
             self.last_error = str(error)
             report_error(self, "storing the fit", error)
             return None
-        self.verdict_label.setText(f"fit {fit_id}: {VERDICT_LABELS.get(verdict, verdict)}" + (f" — {note}" if note else ""))
-        self.document.fits_changed.emit()
-        self.document.status_message.emit(f"fit {fit_id} {VERDICT_LABELS.get(verdict, verdict)}")
         return fit_id
+
+    def _show_verdict(self) -> None:
+        """The verdict label: the stored verdict of the shown fit (it follows fits_changed: approve, undo, redo)."""
+        record = None if self.fit_id is None else next((f for f in self.workspace_fits() if f.id == self.fit_id),
+                                                        None)
+        if record is None:
+            self.verdict_label.setText("" if self.review is None else "not reviewed yet")
+            return
+        label = VERDICT_LABELS.get(record.qa_verdict, record.qa_verdict)
+        self.verdict_label.setText(f"fit {record.id}: {label}" + (f" — {record.qa_notes}" if record.qa_notes else ""))
 
     def workspace_fits(self):
         workspace = self._workspace()
@@ -1085,10 +847,9 @@ class FitPanel(Panel):
 
         def done(saved: Path) -> None:
             self.document.status_message.emit(f"added {name} ({', '.join(files)}) to {saved.name}")
-            path = getattr(self.document, "database_path", None)
-            if path is not None and Path(path).resolve() == saved.resolve() and hasattr(self.main_window,
-                                                                                        "open_database"):
-                self.main_window.open_database(saved)  # the database in use changed: reload it
+            path = self.document.database_path
+            if path is not None and Path(path).resolve() == saved.resolve():
+                self.document.request_database(saved)  # the database in use changed: reload it
             if on_done is not None:
                 on_done(saved)
 

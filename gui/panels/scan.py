@@ -525,9 +525,7 @@ class ScanPanel(Panel):
         if len(paths) > 1:
             self.document.status_message.emit(f"importing {path.name}; the Scan panel holds one scan at a time, "
                                               f"{len(paths) - 1} other file(s) not imported")
-        dock = getattr(self.main_window, "docks", {}).get(self.key)
-        if dock is not None:
-            dock.raise_()
+        self.document.request_view(self.key)
         self._run(lambda: import_job(path), self._on_imported, f"importing {path.name}")
 
     def _on_imported(self, result: ImportResult) -> None:

@@ -7,8 +7,6 @@ skipped with the reason below rather than failing or silently switching to the o
 from __future__ import annotations
 
 import os
-import sys
-import types
 
 import numpy as np
 import pytest
@@ -75,17 +73,17 @@ def make_database(n_subjects: int = 14, seed: int = 0, template: Template | None
 
 
 def use_fake_demo_generator(monkeypatch, database_folder, job=None) -> None:
-    """Stand in for core.synth.generate: its default_database_job returns `database_folder` (the real generator
-    is slow the first time and is tested with core); `job`, a generator function, replaces that job."""
+    """Stand in for the demo generator: core.synth.generate.default_database_job returns `database_folder` (the
+    real generator is slow the first time and is tested with core); `job`, a generator function, replaces that
+    job. The rest of the module (default_database_path) is the real one."""
     from core.progress import Progress
+    from core.synth import generate
 
     def default_database_job():
         yield Progress(0.0, "checking the demo database")
         return database_folder
 
-    module = types.ModuleType("core.synth.generate")
-    module.default_database_job = job or default_database_job
-    monkeypatch.setitem(sys.modules, "core.synth.generate", module)
+    monkeypatch.setattr(generate, "default_database_job", job or default_database_job)
 
 
 @pytest.fixture(scope="session")

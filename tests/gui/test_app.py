@@ -135,6 +135,27 @@ def test_title_shows_unsaved_changes_and_save_clears_them(qtbot, loaded_window, 
     assert loaded_window.export_model_action.isEnabled()
 
 
+def test_the_demo_is_titled_by_its_database_and_undo_entries_are_whole(qtbot, main_window, database_folder,
+                                                                       monkeypatch, tmp_path):
+    import shutil
+
+    from PySide6.QtCore import Qt
+
+    monkeypatch.setenv("OMOTE_CACHE_DIR", str(tmp_path / "cache"))
+    from core.synth.generate import default_database_path
+
+    assert main_window.windowTitle().replace("[*]", "") == "Untitled — Omote"
+    shutil.copytree(database_folder, default_database_path())
+    use_fake_demo_generator(monkeypatch, default_database_path())
+    main_window.open_demo()
+    qtbot.waitUntil(lambda: main_window.document.database is not None and not main_window.is_busy(), timeout=60_000)
+    assert main_window.windowTitle().replace("[*]", "") == "Demo database — Omote"
+    assert main_window.save_workspace_as(tmp_path / "ws")
+    assert main_window.windowTitle().replace("[*]", "") == "ws — Demo database — Omote"
+    view = main_window.undo_view
+    assert view.wordWrap() and view.textElideMode() == Qt.TextElideMode.ElideNone
+
+
 def test_closing_with_unsaved_changes_asks(qtbot, loaded_window):
     asked = []
     loaded_window.ask_save_changes = lambda: asked.append(1) or "cancel"

@@ -198,6 +198,17 @@ def test_a_fit_is_never_approved_under_another_scan(qtbot, main_window, simulate
     assert stored.qa_verdict == "accepted" and len(workspace.fits()) == 1
     assert stored.parameters["subject"] == "F101" and stored.parameters["scan_name"] == "F101_neutral.ply"
     assert workspace.scan(stored.scan_id).name == "F101_neutral.ply"
+    # approving was one undo step: undone (while B is open), A's fit is unreviewed again; redone, approved again
+    stack = window.document.undo_stack
+    assert stack.undoText() == f"approved fit {fit_id}: A, approved on A"
+    stack.undo()
+    stored = next(f for f in workspace.fits() if f.id == fit_id)
+    assert (stored.qa_verdict, stored.qa_notes) == ("unreviewed", "")
+    assert panel.fits_table.item(0, 4).text() == "unreviewed"
+    stack.redo()
+    stored = next(f for f in workspace.fits() if f.id == fit_id)
+    assert (stored.qa_verdict, stored.qa_notes) == ("accepted", "A, approved on A")
+    assert panel.fits_table.item(0, 4).text() == "approved" and len(workspace.fits()) == 1
 
 
 def test_fit_without_annotation_is_a_clear_error(qtbot, main_window):
