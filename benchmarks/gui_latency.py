@@ -215,7 +215,7 @@ def startup(runs: int) -> None:
                 worst.append(f"{float(parts[1]):.0f} ms at {float(parts[2]) - started:.2f} s (after {parts[3]})")
             elif len(parts) == 2 and parts[0] == "omote-stall-max":
                 longest = float(parts[1])
-        if set(seen) != set(events):
+        if not set(events) <= set(seen):
             print(f"startup run {run} failed (exit {process.returncode}; saw {sorted(seen)}):", err[-2000:])
             return
         if run > 0:

@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import scipy.linalg
 import scipy.sparse.linalg
 
 from core.errors import ModelError
@@ -203,6 +202,13 @@ class ShapeModel:
             raise ModelError(f"{path}: unreadable model file ({error})") from None
 
 
+def _eigh(matrix: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues (ascending) and eigenvectors of a symmetric matrix, by numpy's LAPACK ?syevd, which releases the
+    GIL: scipy.linalg.eigh holds it, so a model built in a worker of the GUI froze its UI thread for the whole
+    decomposition (~1.6 s for 900 shapes; numpy's worst heartbeat gap meanwhile: ~25 ms)."""
+    return np.linalg.eigh(matrix)
+
+
 class ShapeSet:
     """Shapes prepared for building many exact models from subsets of them (leave-one-out, hold-outs, groups).
 
@@ -238,7 +244,7 @@ class ShapeSet:
     def _full_basis(self) -> tuple[np.ndarray, np.ndarray]:
         """(s^2 (r,), Y (M, r)): eigenvalues of the full centred Gram matrix and every shape's coordinates."""
         if self._basis is None:
-            eigenvalues, eigenvectors = scipy.linalg.eigh(self.gram, driver="evd")  # already centred
+            eigenvalues, eigenvectors = _eigh(self.gram)  # already centred
             order = np.argsort(eigenvalues)[::-1]
             eigenvalues, eigenvectors = eigenvalues[order], eigenvectors[:, order]
             keep = eigenvalues > max(float(eigenvalues[0]), 0.0) * self.n_shapes * np.finfo(float).eps * 10
@@ -297,10 +303,7 @@ class ShapeSet:
         centred = gram - row_means[:, None] - row_means[None, :] + row_means.mean()
         centred = (centred + centred.T) / 2
         total = float(np.trace(centred)) / (m - 1)
-        if isinstance(wanted, int) and wanted < m // 3:
-            eigenvalues, eigenvectors = scipy.linalg.eigh(centred, subset_by_index=[m - wanted, m - 1], driver="evr")
-        else:
-            eigenvalues, eigenvectors = scipy.linalg.eigh(centred, driver="evd")
+        eigenvalues, eigenvectors = _eigh(centred)
         order = np.argsort(eigenvalues)[::-1]
         eigenvalues, eigenvectors = eigenvalues[order], eigenvectors[:, order]
         # Discard the null space: centring removes one dimension, and duplicate shapes remove more.

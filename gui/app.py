@@ -68,6 +68,23 @@ STALL_REPORT_MS = 20  # gaps between heartbeats longer than this are stalls of t
 STALL_SETTLE_MS = 500  # after the model: the views' redraw still counts
 
 
+PRELOAD_MODULES = ("core.database", "core.io", "core.pca", "core.synth.generate", "vtk", "pyvista", "pyvistaqt",
+                   "pyqtgraph")
+
+
+def preload() -> None:
+    """Import what the panels and the database jobs need and load the default template (a worker job, one at a
+    time: imports hold the GIL only in short slices, so the UI thread keeps running; on the UI thread the same work
+    stalled it for ~4 s at start-up)."""
+    import importlib
+
+    from gui.templates import default_template
+
+    for name in PRELOAD_MODULES:
+        importlib.import_module(name)
+    default_template()
+
+
 # -- the main window ---------------------------------------------------------------------------------------------
 
 
@@ -98,6 +115,8 @@ class MainWindow(QMainWindow):
         self._closing = False
         self._painted = False
         self._deferred = first_panel is not None  # panels still to build (build_remaining_panels)
+        self._preload = "no"  # "no" | "running" | "done": see after_preload
+        self._after_preload: list = []
         self._adding_panels = False
         self._pending_panels: list[str] = []  # keys of the panels still to build (first_panel startup)
         self._after_panels: list = []  # callables waiting for every panel
@@ -184,6 +203,11 @@ class MainWindow(QMainWindow):
         layout, emit ``panels_built`` and run the ``after_panels`` work."""
         if self._closing:
             return
+        if self._pending_panels and self._preload != "done":
+            # the 3D and plot stack (VTK, pyvista, pyvistaqt, pyqtgraph: ~3.5 s) and the template are loaded in a
+            # worker first, not on the UI thread by the first panel that needs them
+            self.after_preload(self.build_remaining_panels)
+            return
         if self._pending_panels:
             key = self._pending_panels.pop(0)
             cls = panel_class(key)
@@ -220,6 +244,26 @@ class MainWindow(QMainWindow):
         waiting, self._after_panels = self._after_panels, []
         for work in waiting:
             work()
+
+    def after_preload(self, work) -> None:
+        """Run `work()` once the heavy modules and the template are loaded (:func:`preload`, in a worker, started
+        by the first call); now when they are."""
+        if self._preload == "done":
+            work()
+            return
+        self._after_preload.append(work)
+        if self._preload == "running":
+            return
+        self._preload = "running"
+
+        def done(*_args) -> None:
+            self._preload = "done"
+            waiting, self._after_preload = self._after_preload, []
+            for queued in waiting:
+                queued()
+
+        run_job(self, preload, done, on_error=lambda error: (log.warning("preloading: %s", error), done()),
+                description="preparing the views", show_progress=False)
 
     def _raise_current(self, view: QWidget | None) -> None:
         """Keep `view` the current tab and its panel's dock raised (tabifying a new dock raises that one)."""
@@ -466,16 +510,10 @@ class MainWindow(QMainWindow):
         def done(result):
             self.after_panels(lambda: use(result))
 
-        # Import what the job needs here, in the UI thread: a worker importing matplotlib (core.synth) while the UI
-        # thread imports it too (pyvista, for the panels built after the first paint) can meet a half-initialised
-        # module and fail ("cannot import name ... from partially initialized module").
-        import core.database  # noqa: F401
-        import core.io  # noqa: F401
-        import core.pca  # noqa: F401
-
-        import core.synth.generate  # noqa: F401
-
-        self._start_database_job(demo_database_job, done, "opening the demo database")
+        # What the job imports is imported first, by the preload worker alone: a worker importing matplotlib
+        # (core.synth) while another thread imports it too (pyvista, for the panels built after the first paint) can
+        # meet a half-initialised module and fail ("cannot import name ... from partially initialized module").
+        self.after_preload(lambda: self._start_database_job(demo_database_job, done, "opening the demo database"))
 
     def _start_database_job(self, job_factory, done, description: str) -> None:
         """Run a database-opening job; the Document's ``database_loading`` follows its progress (the Database

@@ -35,6 +35,7 @@ from core.errors import OmoteError
 from gui.export import AnimationWriter
 from gui.panels import Panel, register_panel
 from gui.views.expression_grid import FACE_COLOUR, _vtk_faces, vertex_normals
+from gui.views.mesh_view import enable_fxaa
 from gui.workers import report_error
 
 log = logging.getLogger("omote.gui")
@@ -53,7 +54,7 @@ class AnimationView(QWidget):
         layout.setContentsMargins(0, 0, 0, 0)
         self.plotter = QtInteractor(self, multi_samples=0)
         self.plotter.ren_win.SetMultiSamples(0)
-        self.plotter.enable_anti_aliasing("fxaa")
+        enable_fxaa(self.plotter)
         self.plotter.set_background("white")
         layout.addWidget(self.plotter)
         self.label = self.plotter.add_text("", position="upper_left", font_size=10, color="black")

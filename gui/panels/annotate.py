@@ -49,9 +49,10 @@ from core.annotation import (
     import_slicer, load_annotation, mirror_line, mirror_name, save_annotation, scan_hash, surface_of,
 )
 from core.errors import OmoteError
-from core.template import PRIMARY_LANDMARKS, load_template
+from core.template import PRIMARY_LANDMARKS
 from gui.commands import SetAnnotation
 from gui.panels import Panel, register_panel
+from gui.templates import default_template
 from gui.views.mesh_view import FACE_COLOUR, MeshView
 from gui.views.scan_display import display_of, scan_polydata
 from gui.workers import report_error, run_job
@@ -108,7 +109,7 @@ class AnnotatePanel(Panel):
 
     def __init__(self, document, main_window) -> None:
         super().__init__(document, main_window)
-        self.template = load_template("default")
+        self.template = default_template()
         self.state = AnnotationState(document, self)
         self.detection = None  # the last Detect's core.landmarks.Detection
         self._detected_landmarks: dict = {}  # name -> position that Detect placed (re-detected by the next Detect)

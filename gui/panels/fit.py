@@ -82,9 +82,9 @@ from core.fit_review import (
 from core.fitting import UNIT_TO_MM, FitOptions, fit_job
 from core.mesh import Mesh
 from core.progress import Progress, scaled
-from core.template import load_template
 from gui.commands import VERDICT_LABELS, SetFitVerdict
 from gui.panels import Panel, register_panel
+from gui.templates import default_template
 from gui.views.mesh_view import FACE_COLOUR, MeshView, _faces_for_vtk
 from gui.views.scan_display import display_of, scan_polydata
 from gui.workers import report_error, run_job
@@ -146,7 +146,7 @@ class FitPanel(Panel):
 
     def __init__(self, document, main_window=None) -> None:
         super().__init__(document, main_window)
-        self.template = load_template("default")
+        self.template = default_template()
         self.review: FitReview | None = None
         self.fit_id: int | None = None  # the workspace fit of `review`, once stored
         self.preview_count = 0

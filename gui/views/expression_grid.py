@@ -28,6 +28,7 @@ from vtkmodules.vtkCommonDataModel import vtkPointLocator
 from vtkmodules.vtkFiltersCore import vtkDecimatePro  # (``import vtk`` loads every VTK module: ~1 s at startup)
 
 from core.database import POSTURES
+from gui.views.mesh_view import enable_fxaa
 from gui.views.scan_display import vertex_normals
 
 FACE_COLOUR = (0.87, 0.75, 0.62)
@@ -73,7 +74,7 @@ class ExpressionGrid(QWidget):
         self.plotter.ren_win.SetMultiSamples(0)
         self._fxaa = bool(fxaa)
         if fxaa:
-            self.plotter.enable_anti_aliasing("fxaa", all_renderers=True)
+            enable_fxaa(self.plotter, all_renderers=True)
         self.plotter.set_background("white")
         layout = QVBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)

@@ -11,6 +11,7 @@ without it (a plain widget with the plotter's background colour), so the main wi
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -29,6 +30,26 @@ BACKGROUND = "#2b2b2b"
 def _faces_for_vtk(faces: np.ndarray) -> np.ndarray:
     faces = np.asarray(faces, dtype=np.int64)
     return np.column_stack([np.full(len(faces), 3, dtype=np.int64), faces]).ravel()
+
+
+@functools.cache
+def _uses_egl() -> bool:
+    from pyvista.plotting.utilities.gl_checks import uses_egl
+
+    return uses_egl()
+
+
+def enable_fxaa(plotter, all_renderers: bool = False) -> None:
+    """FXAA on the plotter's renderer (or all of them), as ``plotter.enable_anti_aliasing("fxaa")`` does, but with
+    pyvista's check for an EGL / OSMesa build of VTK (SSAA there) made once per process: it makes and destroys a
+    render window each time (~0.1 s per renderer; ~0.9 s for the 3x3 expression grid, at start-up)."""
+    plotter.render_window.SetMultiSamples(0)
+    for renderer in (plotter.renderers if all_renderers else [plotter.renderer]):
+        if _uses_egl():
+            renderer.enable_anti_aliasing("ssaa")
+        else:
+            renderer.SetUseFXAA(True)
+            renderer.Modified()
 
 
 class MeshView(QWidget):
@@ -65,7 +86,7 @@ class MeshView(QWidget):
             # instead of ~140 ms for a 250k-face display copy, what a scan panel draws); FXAA smooths edges for less.
             self._plotter = QtInteractor(self, auto_update=False, multi_samples=0)
             self._plotter.ren_win.SetMultiSamples(0)
-            self._plotter.enable_anti_aliasing("fxaa")
+            enable_fxaa(self._plotter)
             self._plotter.set_background(BACKGROUND)
             self.layout().replaceWidget(self._placeholder, self._plotter.interactor)
             self._placeholder.hide()
