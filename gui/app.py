@@ -15,7 +15,7 @@ With ``OMOTE_STARTUP_PROBE=1`` the app prints ``omote-startup <event> <time.time
 (the window's first paint is flushed), ``preparing`` (a painted window shows a database being opened or prepared),
 ``panels`` (every panel built) and ``model`` (the PCA model is built);
 ``OMOTE_STARTUP_PROBE=exit`` also quits once the model is ready (benchmarks/gui_latency.py). The probe also reports the UI
-thread's stalls (``omote-stall``, from a 10 ms heartbeat timer; see ``_install_startup_probe``).
+thread's stalls (``omote-stall``, from a 10 ms heartbeat timer; see ``gui.startup._install_startup_probe``).
 
 Panels never reach into the window: they read the Document and push commands; the window provides what they ask
 the Document for (``recovery_workspace_factory``, ``view_requested``, ``database_requested``). The jobs it runs
@@ -30,15 +30,10 @@ QSettings.
 from __future__ import annotations
 
 import logging
-import os
-import sys
-import time
-import traceback
 from pathlib import Path
 
-import numpy as np
-from PySide6.QtCore import QByteArray, QEventLoop, QPoint, QRect, QSettings, Qt, QTimer, Signal
-from PySide6.QtGui import QAction, QImage, QKeySequence, QPainter, QShortcut
+from PySide6.QtCore import QByteArray, QSettings, Qt, QTimer, Signal
+from PySide6.QtGui import QAction, QKeySequence, QShortcut
 from PySide6.QtWidgets import (
     QApplication,
     QDockWidget,
@@ -55,17 +50,14 @@ from core.jobs import build_model_job, demo_database_job, load_database_job, rea
 from core.progress import Progress
 from gui.document import Document
 from gui.panels import WORKFLOW, panel_class, registered_panels
+from gui.window_screenshot import ScreenshotActions
+from gui.window_workspace import APP_NAME, WorkspaceActions
 from gui.workers import JobProgress, active_jobs, report_error, run_job, set_default_progress, shutdown
 
 log = logging.getLogger("omote.gui")
 
-APP_NAME = "Omote"
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".vtk", ".vtp", ".gltf", ".glb", ".wrl")
 AUTOSAVE_INTERVAL_MS = 30_000
-MAX_RECENT = 8
-HEARTBEAT_MS = 10  # the start-up probe's heartbeat (see _install_startup_probe)
-STALL_REPORT_MS = 20  # gaps between heartbeats longer than this are stalls of the UI thread
-STALL_SETTLE_MS = 500  # after the model: the views' redraw still counts
 
 
 PRELOAD_MODULES = ("core.database", "core.io", "core.pca", "core.synth.generate", "vtk", "pyvista", "pyvistaqt",
@@ -88,7 +80,7 @@ def preload() -> None:
 # -- the main window ---------------------------------------------------------------------------------------------
 
 
-class MainWindow(QMainWindow):
+class MainWindow(WorkspaceActions, ScreenshotActions, QMainWindow):
     """Omote's main window. ``settings=None`` with ``persist=False`` keeps nothing (screenshots, tests).
 
     first_panel : build only this panel now and the others with :meth:`build_remaining_panels` (after the window is
@@ -575,213 +567,6 @@ class MainWindow(QMainWindow):
         return bool(active_jobs()) or self._deferred or self._model_timer.isActive() or any(
             getattr(panel, "is_busy", lambda: False)() for panel in self.panels.values())
 
-    # -- workspaces ----------------------------------------------------------------------------------------------
-
-    def ask_save_changes(self) -> str:
-        """'save', 'discard' or 'cancel' (tests replace this method)."""
-        answer = QMessageBox.question(
-            self, APP_NAME, "The workspace has unsaved changes. Save them?",
-            QMessageBox.StandardButton.Save | QMessageBox.StandardButton.Discard | QMessageBox.StandardButton.Cancel,
-            QMessageBox.StandardButton.Save)
-        return {QMessageBox.StandardButton.Save: "save", QMessageBox.StandardButton.Discard: "discard"}.get(
-            answer, "cancel")
-
-    def maybe_save(self) -> bool:
-        """True when it is fine to drop the current state (saved, discarded, or nothing changed)."""
-        if not self.document.modified:
-            return True
-        answer = self.ask_save_changes()
-        if answer == "save":
-            return self.save_workspace()
-        return answer == "discard"
-
-    def _reset_document(self) -> None:
-        doc = self.document
-        doc.set_database(None)
-        doc.apply_state({})
-        doc.set_model(None)
-        doc.undo_stack.clear()
-        doc.mark_saved()
-
-    def _close_workspace(self) -> None:
-        if self.workspace is not None:
-            try:
-                self.workspace.close()
-            except OmoteError as error:
-                log.warning("closing the workspace: %s", error)
-        self.workspace = None
-        self.document.workspace = None
-
-    def new_workspace(self) -> bool:
-        if not self.maybe_save():
-            return False
-        self._close_workspace()
-        self._reset_document()
-        self._discard_recovery()
-        self._update_title()
-        return True
-
-    def open_workspace_dialog(self) -> None:
-        folder = QFileDialog.getExistingDirectory(self, "Open workspace folder")
-        if folder:
-            self.open_workspace(folder)
-
-    def open_workspace(self, folder: str | Path, check_unsaved: bool = True) -> bool:
-        """Open a workspace; after a crash its last autosave is restored (and left unsaved)."""
-        from core.workspace import Workspace
-
-        if check_unsaved and not self.maybe_save():
-            return False
-        try:
-            workspace = Workspace.open(folder)
-        except OmoteError as error:
-            self.show_error("Omote: opening a workspace", str(error))
-            return False
-        self._close_workspace()
-        self._reset_document()
-        self.workspace = workspace
-        self.document.workspace = workspace
-        recovered = workspace.recovery_state()
-        state = recovered if recovered is not None else (workspace.saved_state() or {})
-        self._restore_state(state, recovered is not None)
-        self.add_recent("workspace", workspace.folder)
-        if self.settings is not None:
-            self.settings.setValue("last_workspace", str(workspace.folder))
-        self._update_title()
-        return True
-
-    def _restore_state(self, state: dict, recovered: bool) -> None:
-        doc = self.document
-
-        def apply():
-            doc.apply_state(state)
-            doc.undo_stack.clear()
-            if recovered:
-                doc.mark_modified()
-                doc.status_message.emit("restored unsaved work from the last autosave")
-            else:
-                doc.mark_saved()
-            self._update_title()
-
-        database_path = state.get("database_path") or (
-            self.workspace.database_path() if self.workspace is not None else None)
-        if database_path:
-            self.open_database(database_path, then=apply)
-        else:
-            apply()
-
-    def save_workspace(self) -> bool:
-        if self.workspace is None:
-            return self.save_workspace_as_dialog()
-        return self._save_into(self.workspace)
-
-    def _save_into(self, workspace) -> bool:
-        doc = self.document
-        try:
-            with workspace.transaction():
-                workspace.set_database(doc.database_path, doc.database.summary() if doc.database is not None else {})
-                if doc.estimate is not None and getattr(doc, "_saved_estimate", None) is not doc.estimate:
-                    workspace.add_estimate(doc.input_subject or "input", doc.estimate_params.to_json(),
-                                           doc.estimate.summary(), doc.estimate.shapes)
-                workspace.save_state(doc.state())
-        except OmoteError as error:
-            self.show_error("Omote: saving the workspace", str(error))
-            return False
-        doc._saved_estimate = doc.estimate
-        doc.mark_saved()
-        self._discard_recovery()
-        self.document.status_message.emit(f"saved {workspace.folder}")
-        self._update_title()
-        return True
-
-    def save_workspace_as_dialog(self) -> bool:
-        folder = QFileDialog.getExistingDirectory(self, "Save workspace into folder")
-        return bool(folder) and self.save_workspace_as(folder)
-
-    def save_workspace_as(self, folder: str | Path) -> bool:
-        from core.workspace import Workspace
-
-        try:
-            workspace = Workspace.open_or_create(folder)
-        except OmoteError as error:
-            self.show_error("Omote: saving the workspace", str(error))
-            return False
-        self._close_workspace()
-        self.workspace = workspace
-        self.document.workspace = workspace
-        self.add_recent("workspace", workspace.folder)
-        if self.settings is not None:
-            self.settings.setValue("last_workspace", str(workspace.folder))
-        return self._save_into(workspace)
-
-    def _recovery_workspace(self):
-        from core.resources import cache_dir
-        from core.workspace import Workspace
-
-        if self._recovery is None:
-            self._recovery = Workspace.open_or_create(cache_dir() / "recovery")
-        return self._recovery
-
-    def _discard_recovery(self) -> None:
-        if self._recovery is not None:
-            self._recovery.discard_autosave()
-
-    def autosave(self) -> None:
-        """Write a snapshot of unsaved state (into the workspace, or the recovery workspace when untitled)."""
-        if not self.document.modified:
-            return
-        try:
-            target = self.workspace if self.workspace is not None else self._recovery_workspace()
-            target.autosave(self.document.state())
-        except OmoteError as error:
-            log.warning("autosave failed: %s", error)
-
-    def restore_session(self) -> None:
-        """At startup: restore untitled work after a crash, else reopen the last workspace."""
-        try:
-            recovery = self._recovery_workspace()
-            state = recovery.recovery_state()
-        except OmoteError as error:
-            log.warning("recovery workspace unusable: %s", error)
-            state = None
-        if state:
-            self._restore_state(state, recovered=True)
-            return
-        last = self.settings.value("last_workspace") if self.settings is not None else None
-        if last and Path(last).is_dir():
-            self.open_workspace(last, check_unsaved=False)
-
-    # -- recent files ------------------------------------------------------------------------------------------
-
-    def recent(self) -> list[tuple[str, str]]:
-        if self.settings is None:
-            return []
-        entries = self.settings.value("recent", []) or []
-        if isinstance(entries, str):
-            entries = [entries]
-        return [tuple(e.split(":", 1)) for e in entries if ":" in e]
-
-    def add_recent(self, kind: str, path) -> None:
-        if self.settings is None:
-            return
-        entry = f"{kind}:{Path(path)}"
-        entries = [f"{k}:{p}" for k, p in self.recent() if f"{k}:{p}" != entry]
-        self.settings.setValue("recent", [entry, *entries][:MAX_RECENT])
-
-    def _fill_recent_menu(self) -> None:
-        self.recent_menu.clear()
-        entries = [(k, p) for k, p in self.recent() if Path(p).exists()]
-        if not entries:
-            action = self.recent_menu.addAction("(no recent files)")
-            action.setEnabled(False)
-            return
-        for kind, path in entries:
-            label = f"{'Workspace' if kind == 'workspace' else 'Database'}: {path}"
-            if kind == "workspace":
-                self.recent_menu.addAction(label, lambda p=path: self.open_workspace(p))
-            else:
-                self.recent_menu.addAction(label, lambda p=path: self.open_database(p))
-
     # -- other file actions --------------------------------------------------------------------------------------
 
     def open_database_dialog(self) -> None:
@@ -879,69 +664,6 @@ class MainWindow(QMainWindow):
                 self.settings.setValue("window/state", self.saveState())
             self.settings.sync()
 
-    # -- screenshots -------------------------------------------------------------------------------------------
-
-    def grab_window(self) -> QImage:
-        """The whole window as an image, with every 3D view painted from its own render (OpenGL surfaces do not
-        show in QWidget.grab)."""
-        from pyvistaqt import QtInteractor
-
-        QApplication.processEvents()
-        image = self.grab().toImage()
-        painter = QPainter(image)
-        ratio = image.devicePixelRatio() or 1.0
-        for interactor in self.findChildren(QtInteractor):
-            if not interactor.isVisible() or getattr(interactor, "_closed", False):
-                continue
-            try:
-                interactor.render()
-                pixels = np.ascontiguousarray(interactor.screenshot(return_img=True))
-            except Exception as error:  # noqa: BLE001 - a view that cannot render is left as grabbed
-                log.warning("screenshot of a 3D view failed: %s", error)
-                continue
-            height, width = pixels.shape[:2]
-            rendered = QImage(pixels.data, width, height, 3 * width, QImage.Format.Format_RGB888).copy()
-            origin = interactor.mapTo(self, QPoint(0, 0))
-            target = QRect(origin, interactor.size())
-            painter.drawImage(QRect(int(target.x() * ratio), int(target.y() * ratio),
-                                    int(target.width() * ratio), int(target.height() * ratio)), rendered)
-        painter.end()
-        return image
-
-    def save_screenshot(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if not self.grab_window().save(str(path), "PNG"):
-            raise OmoteError(f"{path}: could not write the screenshot")
-        return path
-
-    def screenshot_when_ready(self, path: str | Path, on_done, timeout: float = 180.0) -> None:
-        """Wait until nothing loads or computes (and stays so for 0.3 s), then save the window and call on_done."""
-        started = time.monotonic()
-        calm = {"polls": 0}
-        timer = QTimer(self, interval=100)
-
-        def poll():
-            calm["polls"] = 0 if self.is_busy() else calm["polls"] + 1
-            timed_out = time.monotonic() - started > timeout
-            if calm["polls"] >= 3 or timed_out:
-                timer.stop()
-                if timed_out:
-                    log.warning("screenshot: still busy after %.0f s; saving anyway", timeout)
-                for panel in self.panels.values():
-                    getattr(panel, "prepare_screenshot", lambda: None)()
-                QApplication.processEvents()
-                try:
-                    saved = self.save_screenshot(path)
-                    print(f"wrote {saved}")
-                    on_done(True)
-                except OmoteError as error:
-                    print(f"omote: error: {error}", file=sys.stderr)
-                    on_done(False)
-
-        timer.timeout.connect(poll)
-        timer.start()
-
     # -- closing -------------------------------------------------------------------------------------------------
 
     def paintEvent(self, event) -> None:  # noqa: N802 - Qt API
@@ -976,170 +698,18 @@ class MainWindow(QMainWindow):
         event.accept()
 
 
-# -- entry point -------------------------------------------------------------------------------------------------
-
-
-def parse_size(text: str | None) -> tuple[int, int] | None:
-    if not text:
-        return None
-    try:
-        width, height = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise OmoteError(f"--size must look like 1600x1000, got {text!r}") from None
-    if width < 200 or height < 150:
-        raise OmoteError(f"--size {text} is too small (at least 200x150)")
-    return width, height
-
-
-def _install_excepthook() -> None:
-    """Exceptions in UI-thread slots: log them, show a dialog, keep running."""
-    def hook(kind, error, tb):
-        if issubclass(kind, KeyboardInterrupt):
-            sys.__excepthook__(kind, error, tb)
-            return
-        text = "".join(traceback.format_exception(kind, error, tb))
-        window = next((w for w in QApplication.topLevelWidgets() if isinstance(w, MainWindow)), None)
-        report_error(window, "handling an event", error, text)
-
-    sys.excepthook = hook
+# -- entry point (gui.startup) ------------------------------------------------------------------------------------
 
 
 def run_app(args) -> int:
-    """Open the desktop app for parsed `omote` arguments (see core/cli.py); returns the exit code."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
-    size = parse_size(getattr(args, "size", None))
-    screenshot = getattr(args, "screenshot", None)
-    existing = QApplication.instance()
-    app = existing or QApplication([sys.argv[0] if sys.argv else "omote"])
-    app.setApplicationName(APP_NAME)
-    app.setOrganizationName(APP_NAME)
-    _apply_style(app)
-    _install_excepthook()
-    command = getattr(args, "command", None)
-    # The demo shows the Database panel: build it alone, paint the window, then load the database and build the
-    # other panels (see MainWindow.build_remaining_panels).
-    window = MainWindow(persist=screenshot is None, autosave=screenshot is None,
-                        first_panel="database" if command == "demo" else None)
-    if command == "demo":  # the first paint already says what is coming (the first use prepares the database)
-        window.document.set_database_loading(Progress(0.0, "opening the demo database"))
-    if size is not None:
-        window.resize(*size)
-    probe = os.environ.get("OMOTE_STARTUP_PROBE")
-    if probe:
-        _install_startup_probe(window, exit_when_ready=probe == "exit")
-    started = {"done": False}
+    """Open the desktop app for parsed `omote` arguments (gui.startup.run_app); returns the exit code."""
+    from gui.startup import run_app as run
 
-    def start() -> None:
-        if started["done"]:
-            return
-        started["done"] = True
-        if command == "demo":
-            view, colouring = getattr(args, "view", None), getattr(args, "colouring", None)
-            window.open_demo(then=lambda: show_demo_view(window, view, colouring))
-        elif command is None and screenshot is None:
-            window.restore_session()
-        window.build_remaining_panels()
-        if screenshot is not None:
-            window.screenshot_when_ready(screenshot, done)
-
-    window.first_painted.connect(start)
-    QTimer.singleShot(10_000, start)  # in case the window is never painted (minimised, no compositor)
-    window.show()
-    if screenshot is None:
-        return int(app.exec())
-    # An app that already runs (tests, scripts) keeps running: wait in a local event loop instead of app.exec/quit.
-    loop = QEventLoop()
-    exit_code = {"value": 1}
-
-    def done(ok: bool) -> None:
-        exit_code["value"] = 0 if ok else 1
-        window._closing = True
-        window.close()
-        loop.quit()
-
-    loop.exec()
-    window.deleteLater()
-    return exit_code["value"]
+    return run(args)
 
 
-def show_demo_view(window: MainWindow, view: str | None, colouring: str | None = None) -> None:
-    """``omote demo --view/--colouring``: raise a panel; for estimate and animate, hold out the demo's first subject
-    and estimate its postures (the Animate panel follows the estimate)."""
-    database = window.document.database
-    if database is None or view in (None, "database"):
-        return
-    if view in ("estimate", "animate") and "estimate" in window.panels:
-        estimate = window.panels["estimate"]
-        estimate.choose_subject(database.subject_ids[0])
-        if colouring is not None:
-            estimate.colour_combo.setCurrentIndex(max(0, estimate.colour_combo.findData(colouring)))
-    if view in window.panels:
-        window.show_panel(view)
-    else:
-        window.show_error("Omote: demo", f"the {view} panel is not in this build")
+def parse_size(text: str | None) -> tuple[int, int] | None:
+    """``--size 1600x1000`` as (width, height) (gui.startup.parse_size)."""
+    from gui.startup import parse_size as parse
 
-
-def _install_startup_probe(window: MainWindow, exit_when_ready: bool) -> None:
-    """Print ``omote-startup <event> <time.time()>`` for first_paint, preparing, panels and model
-    (OMOTE_STARTUP_PROBE), and the UI thread's stalls: a heartbeat timer every :data:`HEARTBEAT_MS` notes each gap
-    between its beats longer than :data:`STALL_REPORT_MS`; once the model is built (and :data:`STALL_SETTLE_MS`
-    later, so the views' redraw is counted) the longest are printed as ``omote-stall <ms> <time.time() at its
-    end> <the last event before it>``, longest first, then ``omote-stall-max <ms>`` (0 when none)."""
-    reported: list[str] = []
-    stalls: list[tuple[float, float, str]] = []
-    last_beat = {"at": None}
-
-    def report(event: str) -> None:
-        if event not in reported:
-            reported.append(event)
-            print(f"omote-startup {event} {time.time():.4f}", flush=True)
-
-    def beat() -> None:
-        now = time.perf_counter()
-        if last_beat["at"] is not None:
-            gap_ms = (now - last_beat["at"]) * 1000 - HEARTBEAT_MS
-            if gap_ms > STALL_REPORT_MS:
-                stalls.append((gap_ms, time.time(), reported[-1] if reported else "start"))
-        last_beat["at"] = now
-
-    heartbeat = QTimer(window, interval=HEARTBEAT_MS)
-    heartbeat.setTimerType(Qt.TimerType.PreciseTimer)
-    heartbeat.timeout.connect(beat)
-    heartbeat.start()
-
-    def report_stalls() -> None:
-        for gap_ms, at, after in sorted(stalls, reverse=True)[:8]:
-            print(f"omote-stall {gap_ms:.1f} {at:.4f} {after}", flush=True)
-        print(f"omote-stall-max {max((s[0] for s in stalls), default=0.0):.1f}", flush=True)
-
-    def on_model() -> None:
-        if window.document.model is not None and "model" not in reported:
-            report("model")
-            QTimer.singleShot(STALL_SETTLE_MS, report_stalls)
-            if exit_when_ready:
-                QTimer.singleShot(STALL_SETTLE_MS + 50, quit_)
-
-    def quit_() -> None:
-        window._closing = True  # a measurement run: no "save changes?" question
-        window.close()
-        QApplication.instance().quit()
-
-    def on_loading() -> None:  # the Database panel shows a database being prepared, on a painted window
-        if window._painted and window.document.database_loading is not None:
-            report("preparing")
-
-    window.first_painted.connect(lambda: report("first_paint"))
-    window.first_painted.connect(on_loading)
-    window.document.database_loading_changed.connect(on_loading)
-    window.panels_built.connect(lambda: report("panels"))
-    if not window._deferred:
-        window.first_painted.connect(lambda: report("panels"))
-    window.document.model_changed.connect(on_model)
-
-
-def _apply_style(app: QApplication) -> None:
-    from core.resources import resources_dir
-
-    style = resources_dir() / "style.qss"
-    if style.is_file():
-        app.setStyleSheet(style.read_text(encoding="utf-8"))
+    return parse(text)

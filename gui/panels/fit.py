@@ -57,9 +57,8 @@ from __future__ import annotations
 
 import html
 import logging
-import re
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
