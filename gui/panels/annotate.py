@@ -49,6 +49,7 @@ from core.annotation import (
     import_slicer, load_annotation, mirror_line, mirror_name, save_annotation, scan_hash, surface_of,
 )
 from core.errors import OmoteError
+from core.facing import view_axes
 from core.template import PRIMARY_LANDMARKS
 from gui.commands import SetAnnotation
 from gui.panels import Panel, register_panel
@@ -114,6 +115,7 @@ class AnnotatePanel(Panel):
         self.detection = None  # the last Detect's core.landmarks.Detection
         self._detected_landmarks: dict = {}  # name -> position that Detect placed (re-detected by the next Detect)
         self._workspace_scan_id: int | None = None
+        self._facing = None  # the scan's (toward the viewer, up) axes: core.facing.view_axes
         self._display = None  # what the view draws of the scan (gui.views.scan_display.display_of)
         self._scene_scan = None  # the scan the 3D scene was built for (drawn lazily, when the view is visible)
         self._index_job = None  # building the closest-point index of `_index_for` (see _build_index)
@@ -199,7 +201,7 @@ class AnnotatePanel(Panel):
     def _build_view(self) -> None:
         self._view = QSplitter(Qt.Orientation.Horizontal)
         self._view.setObjectName("annotate_view")
-        self.scan_view = MeshView(caption="scan")
+        self.scan_view = MeshView(caption="scan", camera_buttons=True)
         self.guide_view = MeshView(caption="template guide")
         self._view.addWidget(self.scan_view)
         self._view.addWidget(self.guide_view)
@@ -248,16 +250,17 @@ class AnnotatePanel(Panel):
         never needs one (~1 s and ~100 MB per 1M faces, and VTK holds the GIL for ~0.12 s of it)."""
         with_index = self._view.isVisible()
 
-        def prepare() -> str:
+        def prepare() -> tuple:
             digest = scan_hash(mesh)
             display_of(mesh)
             if with_index:
                 surface_of(mesh)
-            return digest
+            return digest, view_axes(mesh)
 
-        def done(digest: str) -> None:
+        def done(prepared: tuple) -> None:
+            digest, facing = prepared
             if self.document.scan is mesh:  # still the current scan
-                self.open_scan(mesh, path, digest, build_index=False)
+                self.open_scan(mesh, path, digest, build_index=False, facing=facing)
 
         run_job(self, prepare, done, description="preparing the scan for annotation",
                 show_progress=with_index)  # without the index it is a hash and a cache look-up: no progress bar
@@ -272,9 +275,13 @@ class AnnotatePanel(Panel):
             except OmoteError as error:
                 report_error(self, "opening a scan", error)
 
-    def open_scan(self, mesh, path: str | None = None, digest: str | None = None, build_index: bool = True) -> None:
+    def open_scan(self, mesh, path: str | None = None, digest: str | None = None, build_index: bool = True,
+                  facing: tuple | None = None) -> None:
         """Annotate `mesh`; its annotation is restored from the workspace when it has one. With `build_index`, the
-        closest-point index is built now (else when the view needs it, in a worker)."""
+        closest-point index is built now (else when the view needs it, in a worker). `facing`: the scan's
+        (toward the viewer, up) axes (core.facing.view_axes; found now when not given): the view looks at its face
+        from the front."""
+        self._facing = facing if facing is not None else view_axes(mesh)
         self.detection = None
         self._detected_landmarks = {}
         if build_index:
@@ -349,8 +356,9 @@ class AnnotatePanel(Panel):
         self._picker.PickFromListOn()
         self._picker.AddPickList(self._scan_actor)
         self._scene_scan = self.scan
-        plotter.view_xy(render=False)
-        plotter.reset_camera(render=False)
+        toward, up = self._facing if self._facing is not None else ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0))
+        self.scan_view.set_front(np.mean(self._display.bounds, axis=0), toward, up)
+        self.scan_view.look("front", render=False)
 
     # -- workspace autosave --------------------------------------------------------------------------------------
 

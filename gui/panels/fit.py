@@ -1,10 +1,11 @@
 """The Fit panel: fit the template to the annotated scan, review the result, approve or reject it.
 
 Input
-    The scan being annotated and its annotation: the Annotate panel's (``panels["annotate"]``: its ``scan`` and
-    ``state.annotation``, which follow the Document's current scan), else the Document's scan with the annotation
-    stored for it in the workspace (matched by the scan's sha256). Landmarks are the annotated points, lines the
-    annotated curves (core.annotation.curves), as ``omote fit`` reads them.
+    The Document's annotated scan and its annotation (``document.annotated_scan`` / ``annotation``, signals
+    ``annotated_scan_changed`` / ``annotation_changed``): the Annotate panel opens the Document's current scan there,
+    with the annotation stored for it in the workspace (matched by the scan's sha256). Landmarks are the annotated
+    points, lines the annotated curves (core.annotation.curves), as ``omote fit`` reads them. A fit of another scan
+    is dropped when the input changes.
 
 Shape prior (Input group; ``fit_job(..., model=...)``, as ``omote fit --model none|auto|DB``)
     "none"; "demo database" (``model="auto"``: the cached demo database's prior; disabled, with a tooltip saying why,
@@ -33,20 +34,20 @@ Result
     face region, off its rims, not across an eye or the mouth, nearer than :data:`RESIDUAL_LIMIT_MM`); elsewhere it
     is grey. A colour bar in mm; below, the histogram of those residuals (pyqtgraph). The dock shows the report's
     QA verdict (``pass`` / ``check`` / ``fail``, core.fit_quality.verdict) as a green / amber / red banner with its
-    reasons (the fit's flipped triangles are drawn red over it), then the summary: the scan-to-fit distance over the same scan vertices as the histogram (all of them,
-    not the report's subsample), with the left-out vertices counted per reason, and the report's fit-to-scan
+    reasons (the fit's flipped triangles are drawn red over it), then the summary: the scan-to-fit distance over the
+    same scan vertices as the histogram (all of them, not the report's subsample), with the left-out vertices counted per reason, and the report's fit-to-scan
     distance; then the per-feature-line and per-landmark errors. The scan is drawn as
     its shared display mesh (gui.views.scan_display: a decimated copy above DISPLAY_FACES faces, each of its vertices
     coloured by the mean residual of the scan vertices clustered into it); residuals, the histogram and the report
     use the full scan.
 
-Review
+Review (gui.panels.fit_store; the drawing is gui.panels.fit_drawing)
     Approve / Reject with a note store the fit in the workspace (``Workspace.add_fit``: the fitted mesh in the
     template's frame and topology, the parameters -- subject, posture, the FitOptions, the scan's name, the shape
     prior (``{"choice": "none"|"demo"|"database", "database": its folder name, "source": the prior's source}``) --
     and the report as QA metrics, which hold ``shape_prior``, ``shape_prior_residual_mm`` and any
-    ``shape_prior_note``) and its verdict (``set_fit_verdict``: "accepted" / "rejected"); then
-    ``document.fits_changed`` is emitted. The workspace's fits are listed with their verdicts and notes. The subject
+    ``shape_prior_note``) and its verdict (gui.commands.SetFitVerdict, one undo step: "accepted" / "rejected"; undo
+    restores the verdict before); then ``document.fits_changed`` is emitted. The workspace's fits are listed with their verdicts and notes. The subject
     and posture of a fit are entered here (defaults: the workspace's scan record, else the scan's file name, e.g.
     ``S012_open_smile.ply``). An approved neutral fit is an input of the Estimate panel. "Add subject to database…"
     appends the approved fits of one subject (the latest per posture) to a database folder with the subject's
@@ -55,10 +56,9 @@ Review
 
 from __future__ import annotations
 
-import html
 import logging
 import time
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -66,8 +66,8 @@ import pyqtgraph as pg
 import pyvista as pv
 from PySide6.QtCore import Qt, QTimer, Signal
 from PySide6.QtWidgets import (
-    QCheckBox, QComboBox, QDialog, QDialogButtonBox, QFileDialog, QFormLayout, QGroupBox, QHBoxLayout, QHeaderView,
-    QLabel, QLineEdit, QPushButton, QSlider, QSpinBox, QSplitter, QTableWidget, QTableWidgetItem, QVBoxLayout,
+    QCheckBox, QComboBox, QFormLayout, QGroupBox, QHBoxLayout, QHeaderView,
+    QLabel, QLineEdit, QPushButton, QSlider, QSplitter, QTableWidget, QVBoxLayout,
     QWidget, QDoubleSpinBox,
 )
 
@@ -75,27 +75,23 @@ from core.database import POSTURES
 from core.errors import OmoteError
 from core.fit_quality import face_triangles, flipped_faces
 from core.fit_review import (
-    PRIOR_LABELS, RESIDUAL_LIMIT_MM, FitReview, PriorRequest, add_subject_job, database_identity,
+    PRIOR_LABELS, RESIDUAL_LIMIT_MM, FitReview, PriorRequest, database_identity,
     default_prior_choice, guess_subject_posture, prior_choices, resolve_prior_job, scan_residuals,
 )
 from core.fitting import UNIT_TO_MM, FitOptions, fit_job
 from core.mesh import Mesh
 from core.progress import Progress, scaled
-from gui.commands import VERDICT_LABELS, SetFitVerdict
 from gui.panels import Panel, register_panel
+from gui.panels.fit_drawing import FitDrawing
+from gui.panels.fit_store import FitStore
 from gui.templates import default_template
-from gui.views.mesh_view import FACE_COLOUR, MeshView, _faces_for_vtk
-from gui.views.scan_display import display_of, scan_polydata
+from gui.views.mesh_view import MeshView
+from gui.views.scan_display import display_of
 from gui.workers import report_error, run_job
 
 log = logging.getLogger("omote.gui")
 
-FIT_COLOUR = "#6fa8ff"
-FOLD_COLOUR = "#ff3030"
-NO_DATA_COLOUR = "#6a6a6a"
 PREVIEW_INTERVAL_MS = 100
-HISTOGRAM_BINS = 40
-QA_COLOURS = {"pass": "#7fd67f", "check": "#ffc857", "fail": "#ff7070"}
 
 # -- jobs (worker side: arrays only) -------------------------------------------------------------------------------
 
@@ -135,7 +131,7 @@ def fit_review_job(scan: Mesh, template, landmarks: dict, lines: dict, options: 
 
 
 @register_panel
-class FitPanel(Panel):
+class FitPanel(FitDrawing, FitStore, Panel):
     key = "fit"
     title = "Fit"
     object_name = "fit_panel"
@@ -285,7 +281,7 @@ class FitPanel(Panel):
     def _build_view(self) -> None:
         self._view = QSplitter(Qt.Orientation.Vertical)
         self._view.setObjectName("fit_view")
-        self.mesh_view = MeshView(caption="fit")
+        self.mesh_view = MeshView(caption="fit", camera_buttons=True)
         self.histogram = pg.PlotWidget(background="#1e1e1e")
         self.histogram.setObjectName("residual_histogram")
         self.histogram.setLabel("bottom", "scan to fit distance (mm)")
@@ -560,373 +556,3 @@ class FitPanel(Panel):
         self.preview_count += 1
         self.plotter.render()
         self.preview_shown.emit()
-
-    # -- drawing -------------------------------------------------------------------------------------------------
-
-    def _show_scan(self, scan) -> None:
-        if self.mesh_view.closed:
-            return
-        new = scan is not self._scan_shown
-        if new:  # the shared display mesh (a decimated copy of a big scan; made by the Annotate panel's worker)
-            self._scan_poly = scan_polydata(display_of(scan))
-            self._scan_shown = scan
-        self._draw_scan(render=False)
-        if new:
-            self.plotter.view_xy(render=False)
-            self.plotter.reset_camera(render=False)
-        self.plotter.render()
-
-    def _draw_scan(self, *_args, render: bool = True) -> None:
-        """(Re)add the scan actor: plain, or coloured by the residual with a colour bar in mm."""
-        if self.mesh_view.closed or self._scan_poly is None:
-            return
-        plotter = self.plotter
-        plotter.remove_actor("scan", render=False)
-        if self._scalar_bar:
-            try:
-                plotter.remove_scalar_bar()
-            except (KeyError, IndexError, AttributeError):
-                pass
-            self._scalar_bar = False
-        heat = self.colour_combo.currentData() == "residual" and self.review is not None \
-            and self.review.scan is self._scan_shown
-        if heat:
-            shown = self.review.shown_residual_mm
-            if shown is None:  # a FitReview made elsewhere
-                shown = display_of(self.review.scan).vertex_values(self.review.residual_mm)
-            self._scan_poly.point_data["residual_mm"] = shown
-            actor = plotter.add_mesh(self._scan_poly, scalars="residual_mm", cmap="inferno",
-                                     clim=(0.0, self.limit_spin.value()), nan_color=NO_DATA_COLOUR, name="scan",
-                                     reset_camera=False, render=False,
-                                     scalar_bar_args={"title": "scan to fit (mm)", "vertical": True, "position_x": 0.86,
-                                                      "position_y": 0.15, "height": 0.7, "width": 0.06, "n_labels": 5,
-                                                      "fmt": "%.2f", "color": "white"})
-            self._scalar_bar = True
-        else:
-            actor = plotter.add_mesh(self._scan_poly, color=FACE_COLOUR, specular=0.2, name="scan",
-                                     reset_camera=False, scalars=None, render=False)
-        actor.prop.interpolation = "phong"  # smooth, with the display mesh's normals (no VTK normals filter)
-        self._update_visibility(render=render)
-
-    def _set_fit_points(self, vertices: np.ndarray) -> None:
-        vertices = np.asarray(vertices, dtype=np.float64)
-        if self._fit_poly is None or self._fit_poly.n_points != len(vertices):
-            self._fit_poly = pv.PolyData(vertices.copy(), _faces_for_vtk(self.template.faces))
-            self.plotter.add_mesh(self._fit_poly, color=FIT_COLOUR, smooth_shading=True, specular=0.3, name="fit",
-                                  reset_camera=False, opacity=self.opacity_slider.value() / 100, render=False)
-            self._update_visibility(render=False)
-        else:
-            self._fit_poly.points = vertices  # in place: same topology
-
-    def _remove_fit_actor(self) -> None:
-        if not self.mesh_view.closed:
-            self.plotter.remove_actor("folds", render=False)
-            self.plotter.remove_actor("fit", render=True)
-        self._fit_poly = None
-
-    def _draw_folds(self, vertices: np.ndarray, folds: np.ndarray | None) -> None:
-        """The fit's flipped triangles (the QA's folds) in red over the fit, shown with it."""
-        self.plotter.remove_actor("folds", render=False)
-        if folds is None or not len(folds):
-            return
-        poly = pv.PolyData(np.asarray(vertices, dtype=np.float64), _faces_for_vtk(self.template.faces[folds]))
-        self.plotter.add_mesh(poly, color=FOLD_COLOUR, name="folds", reset_camera=False, render=False,
-                              show_edges=True, edge_color=FOLD_COLOUR, line_width=2)
-        self._update_visibility(render=False)
-
-    def _update_visibility(self, *_args, render: bool = True) -> None:
-        if self.mesh_view.closed:
-            return
-        actors = self.plotter.actors
-        if "scan" in actors:
-            actors["scan"].SetVisibility(self.show_scan_check.isChecked())
-        if "folds" in actors:
-            actors["folds"].SetVisibility(self.show_fit_check.isChecked())
-        if "fit" in actors:
-            actors["fit"].SetVisibility(self.show_fit_check.isChecked())
-            actors["fit"].GetProperty().SetOpacity(self.opacity_slider.value() / 100)
-        if render:
-            self.plotter.render()
-
-    def _show_review(self) -> None:
-        review = self.review
-        result, report = review.result, review.result.report
-        self._set_fit_points(result.vertices_in_scan_frame())
-        self._draw_folds(result.vertices_in_scan_frame(), review.folds)
-        measured = review.measured
-        p95 = float(np.percentile(measured, 95)) if len(measured) else float("nan")
-        if len(measured):  # a colour scale that shows the spread: twice the p95, at least 0.1 mm
-            self.limit_spin.blockSignals(True)
-            self.limit_spin.setValue(float(np.clip(2 * p95, 0.1, RESIDUAL_LIMIT_MM)))
-            self.limit_spin.blockSignals(False)
-        self._draw_scan(render=False)
-        if not self._framed:
-            self._frame_face(result)
-        self._draw_histogram(measured, p95)
-        self._show_qa(report.get("qa"))
-        self.summary_label.setText(review.summary(self.template.n_vertices))
-        self.summary_label.setToolTip(f"shape prior: {review.prior.source}" if review.prior is not None else "")
-        rows = [(name.replace("_", " "), e["mean_mm"], e["max_mm"]) for name, e in report["line_errors_mm"].items()]
-        rows += [("• " + name.replace("_", " "), e, e) for name, e in report["landmark_errors_mm"].items()]
-        self.line_table.setRowCount(len(rows))
-        for k, (name, mean, worst) in enumerate(rows):
-            self.line_table.setItem(k, 0, QTableWidgetItem(name))
-            for column, value in ((1, mean), (2, worst)):
-                item = QTableWidgetItem(f"{value:.3f}")
-                item.setTextAlignment(Qt.AlignmentFlag.AlignRight | Qt.AlignmentFlag.AlignVCenter)
-                self.line_table.setItem(k, column, item)
-        self.verdict_label.setText("not reviewed yet")
-        self.mesh_view.set_caption(f"fit of {self._scan_name}")
-        self._update_buttons()
-
-    def _show_qa(self, qa: dict | None) -> None:
-        """The report's QA verdict as a coloured banner with its reasons (core.fit_quality.verdict)."""
-        if not qa:
-            self.qa_label.setVisible(False)
-            return
-        colour = QA_COLOURS.get(qa["verdict"], QA_COLOURS["check"])
-        reasons = qa["reasons"] or ["every measure within its pass threshold (hover for the thresholds)"]
-        items = "".join(f"<li>{html.escape(reason)}</li>" for reason in reasons)
-        self.qa_label.setText(f"<b>QA: {qa['verdict'].upper()}</b> &nbsp; {qa['flipped_triangles']:,} flipped, "
-                              f"{qa['degenerate_triangles']:,} degenerate triangles"
-                              f"<ul style='margin-left: -20px; margin-top: 2px; margin-bottom: 0px'>{items}</ul>")
-        self.qa_label.setStyleSheet(f"QLabel#fit_qa {{ background: {colour}; color: #101010; padding: 6px; "
-                                    "border-radius: 4px; }")
-        self.qa_label.setToolTip("Thresholds: " + ", ".join(f"{k} {v:g}" for k, v in qa.get("thresholds", {}).items()))
-        self.qa_label.setVisible(True)
-
-    def _frame_face(self, result: FitResult) -> None:
-        """Look at the fitted face from the front (the template's +z and +y, in the scan's frame), filling most of
-        the view: a raw scan's neck, shoulders and hair cap stay at the edges."""
-        rotation = result.template_to_scan[:3, :3]
-        front = rotation @ np.array([0.0, 0.0, 1.0])
-        up = rotation @ np.array([0.0, 1.0, 0.0])
-        front, up = front / np.linalg.norm(front), up / np.linalg.norm(up)
-        face = result.vertices_in_scan_frame()[self.template.region("face")]
-        low, high = face.min(axis=0), face.max(axis=0)
-        centre, size = (low + high) / 2, float(np.linalg.norm(high - low))
-        camera = self.plotter.camera
-        distance = 0.55 * size / np.tan(np.radians(camera.view_angle) / 2)
-        camera.focal_point = tuple(centre)
-        camera.position = tuple(centre + front * distance)
-        camera.up = tuple(up)
-        camera.azimuth = -20
-        camera.elevation = 8
-        self.plotter.renderer.reset_camera_clipping_range()
-        self.plotter.render()
-        self._framed = True
-
-    def _draw_histogram(self, measured: np.ndarray, p95: float) -> None:
-        """Residual histogram up to three times the p95 (at least the colour scale); larger values in the last bin."""
-        if not len(measured):
-            self.histogram_curve.setData([0.0, 1.0], [0.0])
-            self.p95_line.setVisible(False)
-            return
-        top = max(min(float(measured.max()), max(3 * p95, self.limit_spin.value())), 1e-3)
-        counts, edges = np.histogram(np.minimum(measured, top), bins=HISTOGRAM_BINS, range=(0.0, top))
-        beyond = int((measured > top).sum())
-        self.histogram.setTitle(f"{len(measured):,} scan vertices on the skin the fit covers; {beyond:,} beyond "
-                                f"{top:.2f} mm (in the last bin)" if beyond else
-                                f"{len(measured):,} scan vertices on the skin the fit covers", color="#cccccc",
-                                size="9pt")
-        self.histogram_curve.setData(edges, counts)
-        self.p95_line.setValue(p95)
-        self.p95_line.setVisible(True)
-        self.histogram_counts = counts
-
-    # -- review and the workspace ----------------------------------------------------------------------------------
-
-    def parameters(self) -> dict:
-        review = self.review
-        return {"subject": self.subject_edit.text().strip(), "posture": self.posture_combo.currentData(),
-                "scan_name": self._scan_name, "options": asdict(review.options), "unit": review.result.unit,
-                "relative_size": review.result.relative_size, "shape_prior": review.prior_parameters()}
-
-    def store_fit(self) -> int:
-        """Store the shown fit in the workspace (once); returns its fit id."""
-        if self.review is None:
-            raise OmoteError("nothing to store: run a fit first")
-        if self.fit_id is not None:
-            return self.fit_id
-        workspace = self._workspace()
-        if workspace is None:
-            raise OmoteError("no workspace to store the fit in")
-        if not self.subject_edit.text().strip():
-            raise OmoteError("enter the subject of this fit first")
-        review = self.review
-        with workspace.transaction():
-            record = self._scan_record(review.scan, create=True, name=self._scan_name)
-            measured = review.measured
-            metrics = {**review.result.report, "residual_points": int(len(measured)),
-                       "residual_max_mm": float(measured.max()) if len(measured) else None}
-            self.fit_id = workspace.add_fit(record.id, review.result.mesh("template"), self.template.name,
-                                            self.parameters(), metrics)
-        return self.fit_id
-
-    def set_verdict(self, verdict: str, note: str | None = None) -> int | None:
-        """Approve ("accepted") or reject ("rejected") the shown fit with the note; stored in the workspace."""
-        if note is not None:
-            self.note_edit.setText(note)
-        note = self.note_edit.text().strip()
-        try:
-            fit_id = self.store_fit()
-            self.document.undo_stack.push(SetFitVerdict(self.document, self._workspace(), fit_id, verdict, note))
-        except OmoteError as error:
-            self.last_error = str(error)
-            report_error(self, "storing the fit", error)
-            return None
-        return fit_id
-
-    def _show_verdict(self) -> None:
-        """The verdict label: the stored verdict of the shown fit (it follows fits_changed: approve, undo, redo)."""
-        record = None if self.fit_id is None else next((f for f in self.workspace_fits() if f.id == self.fit_id),
-                                                        None)
-        if record is None:
-            self.verdict_label.setText("" if self.review is None else "not reviewed yet")
-            return
-        label = VERDICT_LABELS.get(record.qa_verdict, record.qa_verdict)
-        self.verdict_label.setText(f"fit {record.id}: {label}" + (f" — {record.qa_notes}" if record.qa_notes else ""))
-
-    def workspace_fits(self):
-        workspace = self._workspace()
-        if workspace is None:
-            return []
-        try:
-            return workspace.fits()
-        except OmoteError as error:
-            log.warning("listing fits: %s", error)
-            return []
-
-    def refresh_fits(self) -> None:
-        workspace = self._workspace()
-        fits = self.workspace_fits()
-        names = {}
-        if workspace is not None:
-            try:
-                names = {s.id: s.name for s in workspace.scans()}
-            except OmoteError:
-                names = {}
-        self.fits_table.setRowCount(len(fits))
-        for k, record in enumerate(fits):
-            values = (str(record.id), names.get(record.scan_id, str(record.scan_id)),
-                      str(record.parameters.get("subject", "")), str(record.parameters.get("posture", "")),
-                      VERDICT_LABELS.get(record.qa_verdict, record.qa_verdict), record.qa_notes)
-            for column, value in enumerate(values):
-                self.fits_table.setItem(k, column, QTableWidgetItem(value))
-
-    def approved_fits(self, subject: str | None = None) -> dict[str, object]:
-        """posture -> the latest approved workspace Fit (of `subject`, or of any subject when None)."""
-        chosen = {}
-        for record in self.workspace_fits():
-            if record.qa_verdict != "accepted":
-                continue
-            if subject is not None and record.parameters.get("subject") != subject:
-                continue
-            chosen[record.parameters.get("posture", "neutral")] = record
-        return chosen
-
-    def approved_subjects(self) -> list[str]:
-        return sorted({str(r.parameters.get("subject")) for r in self.workspace_fits()
-                       if r.qa_verdict == "accepted" and r.parameters.get("subject")})
-
-    # -- adding a subject to a database ---------------------------------------------------------------------------
-
-    def add_subject_to_database(self, subject: str, folder: str | Path, metadata: dict,
-                                database_subject: str | None = None, on_done=None):
-        """Append the approved fits of `subject` (latest per posture) to the database in `folder` (a worker)."""
-        fits = self.approved_fits(subject)
-        if not fits:
-            error = OmoteError(f"no approved fits of subject {subject!r} in the workspace")
-            self.last_error = str(error)
-            report_error(self, "adding a subject", error)
-            return None
-        files = {posture: record.mesh_file for posture, record in fits.items()}
-        folder = Path(folder)
-        name = database_subject or subject
-
-        def done(saved: Path) -> None:
-            self.document.status_message.emit(f"added {name} ({', '.join(files)}) to {saved.name}")
-            path = self.document.database_path
-            if path is not None and Path(path).resolve() == saved.resolve():
-                self.document.request_database(saved)  # the database in use changed: reload it
-            if on_done is not None:
-                on_done(saved)
-
-        def failed(error) -> None:
-            self.last_error = str(error)
-            report_error(self, "adding a subject to the database", error, self._db_job.traceback_text)
-
-        template = self.template
-        self._db_job = run_job(self, lambda: add_subject_job(folder, name, files, metadata, template), done,
-                               on_error=failed, description=f"adding {name} to {folder.name}")
-        return self._db_job
-
-    def add_subject_dialog(self) -> None:
-        subjects = self.approved_subjects()
-        if not subjects:
-            report_error(self, "adding a subject", OmoteError("no approved fits in the workspace yet"))
-            return
-        dialog = AddSubjectDialog(self, subjects, self.approved_fits, getattr(self.document, "database_path", None))
-        if dialog.exec() == QDialog.DialogCode.Accepted:
-            values = dialog.values()
-            self.add_subject_to_database(values["subject"], values["folder"], values["metadata"],
-                                         values["database_subject"])
-
-    def prepare_screenshot(self) -> None:
-        if not self.mesh_view.closed:
-            self.plotter.render()
-
-
-class AddSubjectDialog(QDialog):
-    """Which subject's approved fits, its metadata, and the database folder to append them to."""
-
-    def __init__(self, parent, subjects: list[str], approved_fits, database_path) -> None:
-        super().__init__(parent)
-        self.setWindowTitle("Add subject to database")
-        self._approved_fits = approved_fits
-        form = QFormLayout(self)
-        self.subject_combo = QComboBox(objectName="dialog_subject")
-        self.subject_combo.addItems(subjects)
-        self.postures_label = QLabel(wordWrap=True)
-        self.id_edit = QLineEdit(objectName="dialog_database_subject")
-        self.sex_combo = QComboBox(objectName="dialog_sex")
-        self.sex_combo.addItems(["", "female", "male"])
-        self.group_edit = QLineEdit(objectName="dialog_group")
-        self.age_spin = QSpinBox(objectName="dialog_age", minimum=0, maximum=130, specialValueText="unknown")
-        self.notes_edit = QLineEdit(objectName="dialog_notes")
-        folder_row = QHBoxLayout()
-        self.folder_edit = QLineEdit(str(database_path) if database_path else "", objectName="dialog_folder")
-        browse = QPushButton("Browse…")
-        folder_row.addWidget(self.folder_edit, 1)
-        folder_row.addWidget(browse)
-        form.addRow("Subject (fits)", self.subject_combo)
-        form.addRow("Approved postures", self.postures_label)
-        form.addRow("Subject id in the database", self.id_edit)
-        form.addRow("Sex", self.sex_combo)
-        form.addRow("Group", self.group_edit)
-        form.addRow("Age", self.age_spin)
-        form.addRow("Notes", self.notes_edit)
-        form.addRow("Database folder", folder_row)
-        buttons = QDialogButtonBox(QDialogButtonBox.StandardButton.Ok | QDialogButtonBox.StandardButton.Cancel)
-        form.addRow(buttons)
-        buttons.accepted.connect(self.accept)
-        buttons.rejected.connect(self.reject)
-        browse.clicked.connect(self._browse)
-        self.subject_combo.currentTextChanged.connect(self._on_subject)
-        self._on_subject(self.subject_combo.currentText())
-
-    def _on_subject(self, subject: str) -> None:
-        postures = list(self._approved_fits(subject))
-        self.postures_label.setText(", ".join(p for p in POSTURES if p in postures) or "none")
-        self.id_edit.setText(subject)
-
-    def _browse(self) -> None:
-        folder = QFileDialog.getExistingDirectory(self, "Database folder")
-        if folder:
-            self.folder_edit.setText(folder)
-
-    def values(self) -> dict:
-        metadata = {"sex": self.sex_combo.currentText(), "group": self.group_edit.text().strip(),
-                    "age": self.age_spin.value() or None, "notes": self.notes_edit.text().strip()}
-        return {"subject": self.subject_combo.currentText(), "database_subject": self.id_edit.text().strip(),
-                "metadata": metadata, "folder": self.folder_edit.text().strip()}

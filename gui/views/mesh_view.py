@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from PySide6.QtCore import Qt
 from PySide6.QtGui import QImage
-from PySide6.QtWidgets import QLabel, QVBoxLayout, QWidget
+from PySide6.QtWidgets import QHBoxLayout, QLabel, QToolButton, QVBoxLayout, QWidget
 
 if TYPE_CHECKING:
     import pyvista as pv
@@ -55,7 +55,7 @@ def enable_fxaa(plotter, all_renderers: bool = False) -> None:
 class MeshView(QWidget):
     """One 3D view of a face mesh, with an optional caption above it."""
 
-    def __init__(self, parent: QWidget | None = None, caption: str = "") -> None:
+    def __init__(self, parent: QWidget | None = None, caption: str = "", camera_buttons: bool = False) -> None:
         super().__init__(parent)
         layout = QVBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
@@ -63,7 +63,21 @@ class MeshView(QWidget):
         self.caption = QLabel(caption)
         self.caption.setAlignment(Qt.AlignmentFlag.AlignCenter)
         self.caption.setObjectName("mesh_view_caption")
-        layout.addWidget(self.caption)
+        self.camera_buttons: dict[str, QToolButton] = {}
+        if camera_buttons:  # Front / Side / Reset beside the caption (see look)
+            row = QHBoxLayout()
+            row.addWidget(self.caption, 1)
+            for name, tip in (("front", "Look at the face from the front"),
+                              ("side", "Look at the face from its left side"),
+                              ("reset", "The first view: from the front, a little from the side")):
+                button = QToolButton(text=name.capitalize(), objectName=f"view_{name}", toolTip=tip)
+                button.clicked.connect(lambda _checked=False, n=name: self.look(n))
+                row.addWidget(button)
+                self.camera_buttons[name] = button
+            layout.addLayout(row)
+        else:
+            layout.addWidget(self.caption)
+        self._front: tuple | None = None  # (centre, toward, up, size): see set_front
         self._placeholder = QWidget()  # stands in for the plotter until it is created
         self._placeholder.setObjectName("mesh_view_placeholder")
         self._placeholder.setAutoFillBackground(True)
@@ -93,6 +107,45 @@ class MeshView(QWidget):
             self._placeholder.deleteLater()
             self._placeholder = None
         return self._plotter
+
+    def set_front(self, centre, toward, up, size: float | None = None) -> None:
+        """Where the face is: its centre (3,), the direction it faces (toward the viewer, (3,)), its up (3,) and
+        its size in mm (None: frame everything drawn). Front / Side / Reset look at it from there."""
+        toward = np.asarray(toward, dtype=float)
+        toward = toward / np.linalg.norm(toward)
+        up = np.asarray(up, dtype=float)
+        up = up - (up @ toward) * toward
+        up = up / np.linalg.norm(up)
+        self._front = (np.asarray(centre, dtype=float), toward, up, size)
+
+    def look(self, direction: str = "reset", render: bool = True) -> None:
+        """Point the camera at the face (set_front; else everything drawn, seen along +z with +y up) from the
+        "front", its left "side", or "reset": the first view, from the front a little from the side. Plain VTK
+        camera calls, one render at the end."""
+        if self._closed:
+            return
+        renderer = self.plotter.renderer
+        if self._front is None:
+            bounds = np.asarray(renderer.ComputeVisiblePropBounds(), dtype=float).reshape(3, 2)
+            centre, toward, up, size = bounds.mean(axis=1), np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]), None
+        else:
+            centre, toward, up, size = self._front
+        if direction == "side":
+            toward = np.cross(up, toward)
+        camera = renderer.GetActiveCamera()
+        distance = 500.0 if size is None else 0.55 * size / np.tan(np.radians(camera.GetViewAngle()) / 2)
+        camera.SetFocalPoint(*centre)
+        camera.SetPosition(*(centre + distance * toward))
+        camera.SetViewUp(*up)
+        if direction == "reset":
+            camera.Azimuth(-20.0)
+            camera.Elevation(8.0)
+            camera.OrthogonalizeViewUp()
+        if size is None:
+            renderer.ResetCamera()
+        renderer.ResetCameraClippingRange()
+        if render:
+            self.plotter.render()
 
     @property
     def has_plotter(self) -> bool:

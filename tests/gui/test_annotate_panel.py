@@ -225,3 +225,35 @@ def test_detect_annotates_with_zero_clicks_in_one_undo_step(qtbot, main_window, 
     main_window.document.undo_stack.undo()
     main_window.document.undo_stack.undo()
     assert not panel.annotation.ready_to_fit(template)
+
+
+def _rotation_y(degrees: float) -> np.ndarray:
+    a = np.radians(degrees)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def test_the_scan_view_looks_at_a_turned_face_from_the_front_side_and_back(qtbot, main_window, simulated):
+    """A scan turned 70 degrees is shown from its face's front (core.facing.view_axes), not down z; Side looks at
+    it from the side, Front and Reset bring the front back."""
+    from types import SimpleNamespace
+
+    from core.mesh import Mesh
+
+    scan, _ = simulated
+    rotation = _rotation_y(70)
+    turned = Mesh(np.asarray(scan.mesh.vertices) @ rotation.T, scan.mesh.faces)
+    panel = _panel(qtbot, main_window, SimpleNamespace(mesh=turned))
+    camera = panel.scan_view.plotter.renderer.GetActiveCamera()
+
+    def direction() -> np.ndarray:
+        d = np.subtract(camera.GetPosition(), camera.GetFocalPoint())
+        return d / np.linalg.norm(d)
+
+    facing = rotation @ np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(direction() @ facing)) < 20  # down z it would be 70
+    panel.scan_view.camera_buttons["side"].click()
+    assert abs(direction() @ facing) < 0.35
+    panel.scan_view.camera_buttons["front"].click()
+    assert np.degrees(np.arccos(direction() @ facing)) < 20
+    panel.scan_view.camera_buttons["reset"].click()
+    assert 10 < np.degrees(np.arccos(direction() @ facing)) < 40  # the first view: a little from the side
