@@ -14,7 +14,12 @@ shown; ``build_remaining_panels()`` builds the others one per event-loop turn af
 With ``OMOTE_STARTUP_PROBE=1`` the app prints ``omote-startup <event> <time.time()>`` on stdout for ``first_paint``
 (the window's first paint is flushed), ``preparing`` (a painted window shows a database being opened or prepared),
 ``panels`` (every panel built) and ``model`` (the PCA model is built);
-``OMOTE_STARTUP_PROBE=exit`` also quits once the model is ready (benchmarks/gui_latency.py).
+``OMOTE_STARTUP_PROBE=exit`` also quits once the model is ready (benchmarks/gui_latency.py). The probe also reports the UI
+thread's stalls (``omote-stall``, from a 10 ms heartbeat timer; see ``gui.startup._install_startup_probe``).
+
+Panels never reach into the window: they read the Document and push commands; the window provides what they ask
+the Document for (``recovery_workspace_factory``, ``view_requested``, ``database_requested``). The jobs it runs
+are core.jobs generators.
 
 Workspaces (core.workspace): File > Save writes the Document's state into the workspace's SQLite index; an autosave
 timer writes a snapshot (into the open workspace, or into a recovery workspace in the user cache for untitled
@@ -25,15 +30,10 @@ QSettings.
 from __future__ import annotations
 
 import logging
-import os
-import sys
-import time
-import traceback
 from pathlib import Path
 
-import numpy as np
-from PySide6.QtCore import QByteArray, QEventLoop, QPoint, QRect, QSettings, Qt, QTimer, Signal
-from PySide6.QtGui import QAction, QImage, QKeySequence, QPainter, QShortcut
+from PySide6.QtCore import QByteArray, QSettings, Qt, QTimer, Signal
+from PySide6.QtGui import QAction, QKeySequence, QShortcut
 from PySide6.QtWidgets import (
     QApplication,
     QDockWidget,
@@ -46,79 +46,41 @@ from PySide6.QtWidgets import (
 )
 
 from core.errors import OmoteError
-from core.progress import Progress, scaled
+from core.jobs import build_model_job, demo_database_job, load_database_job, read_mesh_job
+from core.progress import Progress
 from gui.document import Document
 from gui.panels import WORKFLOW, panel_class, registered_panels
+from gui.window_screenshot import ScreenshotActions
+from gui.window_workspace import APP_NAME, WorkspaceActions
 from gui.workers import JobProgress, active_jobs, report_error, run_job, set_default_progress, shutdown
 
 log = logging.getLogger("omote.gui")
 
-APP_NAME = "Omote"
 MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".vtk", ".vtp", ".gltf", ".glb", ".wrl")
 AUTOSAVE_INTERVAL_MS = 30_000
-MAX_RECENT = 8
 
 
-# -- jobs (plain generators; they run in workers and touch no widget) -------------------------------------------
+PRELOAD_MODULES = ("core.database", "core.io", "core.pca", "core.synth.generate", "vtk", "pyvista", "pyvistaqt",
+                   "pyqtgraph")
 
 
-def load_database_job(path):
-    """Open a database folder and prepare its ShapeSet; returns (database, shape_set)."""
-    from core.database import FaceDatabase
-    from core.pca import ShapeSet
+def preload() -> None:
+    """Import what the panels and the database jobs need and load the default template (a worker job, one at a
+    time: imports hold the GIL only in short slices, so the UI thread keeps running; on the UI thread the same work
+    stalled it for ~4 s at start-up)."""
+    import importlib
 
-    yield Progress(0.05, f"opening {Path(path).name}")
-    database = FaceDatabase.load(path)
-    yield Progress(0.2, f"preparing {database.n_shapes} shapes for PCA")
-    shape_set = ShapeSet(database.shapes)
-    yield Progress(1.0, "database ready")
-    return database, shape_set
+    from gui.templates import default_template
 
-
-def demo_database_job():
-    """The default demo database (generated once, then cached) and its ShapeSet; returns (database, shape_set, path)."""
-    from core.database import FaceDatabase
-    from core.pca import ShapeSet
-
-    try:
-        from core.synth.generate import default_database_job
-    except ImportError as error:
-        raise OmoteError(f"the demo database generator is not available in this build ({error})") from None
-    yield Progress(0.0, "opening the demo database")
-    path = yield from scaled(default_database_job(), 0.0, 0.9)
-    yield Progress(0.9, "opening the demo database")
-    database = FaceDatabase.load(path)
-    yield Progress(0.95, f"preparing {database.n_shapes} shapes for PCA")
-    shape_set = ShapeSet(database.shapes)
-    yield Progress(1.0, "demo database ready")
-    return database, shape_set, path
-
-
-def build_model_job(shape_set, rows, n_components):
-    """The PCA model of `rows` and the coefficients of every shape in it; returns (model, rows, coefficients)."""
-    rows = np.asarray(rows)
-    if len(rows) < 2:
-        raise OmoteError(f"only {len(rows)} shape(s) match the selection; a model needs at least 2")
-    k = int(min(n_components, len(rows) - 1))
-    yield Progress(0.1, f"building a {k}-component model of {len(rows)} shapes")
-    model = shape_set.model(rows, k)
-    yield Progress(0.8, "projecting every shape")
-    coefficients = shape_set.matrix @ model.components.T + (shape_set.offset - model.mean) @ model.components.T
-    yield Progress(1.0, "model ready")
-    return model, rows, coefficients
-
-
-def read_mesh_job(path):
-    from core.io import read_mesh
-
-    yield Progress(0.1, f"reading {Path(path).name}")
-    return read_mesh(path, weld=False)  # a face in a template's topology: the file's vertex ids, seams or not
+    for name in PRELOAD_MODULES:
+        importlib.import_module(name)
+    default_template()
 
 
 # -- the main window ---------------------------------------------------------------------------------------------
 
 
-class MainWindow(QMainWindow):
+class MainWindow(WorkspaceActions, ScreenshotActions, QMainWindow):
     """Omote's main window. ``settings=None`` with ``persist=False`` keeps nothing (screenshots, tests).
 
     first_panel : build only this panel now and the others with :meth:`build_remaining_panels` (after the window is
@@ -136,15 +98,17 @@ class MainWindow(QMainWindow):
         self.persist = persist
         self.settings = settings if settings is not None else (QSettings() if persist else None)
         self.document = Document(self)
+        self.document.recovery_workspace_factory = self._recovery_workspace
         self.workspace = None  # core.workspace.Workspace
         self._recovery = None  # the untitled-work recovery workspace
         self.last_error: tuple[str, str] | None = None
-        self.model_error: str | None = None
         self._model_job = None
         self._database_job = None
         self._closing = False
         self._painted = False
         self._deferred = first_panel is not None  # panels still to build (build_remaining_panels)
+        self._preload = "no"  # "no" | "running" | "done": see after_preload
+        self._after_preload: list = []
         self._adding_panels = False
         self._pending_panels: list[str] = []  # keys of the panels still to build (first_panel startup)
         self._after_panels: list = []  # callables waiting for every panel
@@ -172,6 +136,8 @@ class MainWindow(QMainWindow):
         doc.database_changed.connect(self._update_actions)
         doc.model_changed.connect(self._update_actions)
         doc.status_message.connect(lambda text: self.statusBar().showMessage(text, 5000))
+        doc.view_requested.connect(self.show_panel)
+        doc.database_requested.connect(self.open_database)
         doc.model_params_changed.connect(self.schedule_model)
         doc.shape_set_changed.connect(self.schedule_model)
         self._model_timer = QTimer(self, singleShot=True, interval=120)
@@ -229,6 +195,11 @@ class MainWindow(QMainWindow):
         layout, emit ``panels_built`` and run the ``after_panels`` work."""
         if self._closing:
             return
+        if self._pending_panels and self._preload != "done":
+            # the 3D and plot stack (VTK, pyvista, pyvistaqt, pyqtgraph: ~3.5 s) and the template are loaded in a
+            # worker first, not on the UI thread by the first panel that needs them
+            self.after_preload(self.build_remaining_panels)
+            return
         if self._pending_panels:
             key = self._pending_panels.pop(0)
             cls = panel_class(key)
@@ -266,6 +237,26 @@ class MainWindow(QMainWindow):
         for work in waiting:
             work()
 
+    def after_preload(self, work) -> None:
+        """Run `work()` once the heavy modules and the template are loaded (:func:`preload`, in a worker, started
+        by the first call); now when they are."""
+        if self._preload == "done":
+            work()
+            return
+        self._after_preload.append(work)
+        if self._preload == "running":
+            return
+        self._preload = "running"
+
+        def done(*_args) -> None:
+            self._preload = "done"
+            waiting, self._after_preload = self._after_preload, []
+            for queued in waiting:
+                queued()
+
+        run_job(self, preload, done, on_error=lambda error: (log.warning("preloading: %s", error), done()),
+                description="preparing the views", show_progress=False)
+
     def _raise_current(self, view: QWidget | None) -> None:
         """Keep `view` the current tab and its panel's dock raised (tabifying a new dock raises that one)."""
         if view is None:
@@ -285,6 +276,11 @@ class MainWindow(QMainWindow):
     def _build_undo_dock(self) -> None:
         self.undo_view = QUndoView(self.document.undo_stack)
         self.undo_view.setEmptyLabel("(opened)")
+        # whole entries ("approved fit 3: the chin is clipped, refit"), wrapped, never elided
+        self.undo_view.setWordWrap(True)
+        self.undo_view.setTextElideMode(Qt.TextElideMode.ElideNone)
+        self.undo_view.setResizeMode(QUndoView.ResizeMode.Adjust)
+        self.undo_view.setUniformItemSizes(False)
         self.undo_dock = QDockWidget("Undo history", self)
         self.undo_dock.setObjectName("undo_history_dock")
         self.undo_dock.setWidget(self.undo_view)
@@ -400,12 +396,22 @@ class MainWindow(QMainWindow):
 
     # -- title, actions ------------------------------------------------------------------------------------------
 
+    def window_title(self) -> str:
+        """"<workspace>[*] — <database> — Omote"; untitled work names its database instead ("Demo database[*] —
+        Omote"), and "Untitled" only when there is neither."""
+        from core.fit_review import database_identity
+
+        doc = self.document
+        database = ""
+        if doc.database is not None:
+            name, demo = database_identity(doc.database, doc.database_path)
+            database = "Demo database" if demo else ("Unsaved database" if doc.database_path is None else name)
+        if self.workspace is not None:
+            return f"{self.workspace.name}[*]" + (f" — {database}" if database else "") + f" — {APP_NAME}"
+        return f"{database or 'Untitled'}[*] — {APP_NAME}"
+
     def _update_title(self, *_args) -> None:
-        name = self.workspace.name if self.workspace is not None else "Untitled"
-        database = self.document.database_path.name if self.document.database_path else (
-            "demo" if self.document.database is not None else "")
-        suffix = f" — {database}" if database else ""
-        self.setWindowTitle(f"{name}[*]{suffix} — {APP_NAME}")
+        self.setWindowTitle(self.window_title())
         self.setWindowModified(self.document.modified)
 
     def _update_actions(self, *_args) -> None:
@@ -496,19 +502,10 @@ class MainWindow(QMainWindow):
         def done(result):
             self.after_panels(lambda: use(result))
 
-        # Import what the job needs here, in the UI thread: a worker importing matplotlib (core.synth) while the UI
-        # thread imports it too (pyvista, for the panels built after the first paint) can meet a half-initialised
-        # module and fail ("cannot import name ... from partially initialized module").
-        import core.database  # noqa: F401
-        import core.io  # noqa: F401
-        import core.pca  # noqa: F401
-
-        try:
-            import core.synth.generate  # noqa: F401
-        except ImportError:
-            pass  # the job reports it
-
-        self._start_database_job(demo_database_job, done, "opening the demo database")
+        # What the job imports is imported first, by the preload worker alone: a worker importing matplotlib
+        # (core.synth) while another thread imports it too (pyvista, for the panels built after the first paint) can
+        # meet a half-initialised module and fail ("cannot import name ... from partially initialized module").
+        self.after_preload(lambda: self._start_database_job(demo_database_job, done, "opening the demo database"))
 
     def _start_database_job(self, job_factory, done, description: str) -> None:
         """Run a database-opening job; the Document's ``database_loading`` follows its progress (the Database
@@ -551,14 +548,12 @@ class MainWindow(QMainWindow):
             if doc.shape_set is not shape_set or doc.model_params != params:
                 return  # stale: a newer build is scheduled
             model, model_rows, coefficients = result
-            self.model_error = None
             doc.set_model(model, model_rows, coefficients, params)
 
         def failed(error):
             if doc.model_params != params:
                 return
-            self.model_error = str(error)
-            doc.set_model(None)
+            doc.set_model(None, error=str(error))
             if isinstance(error, OmoteError):
                 doc.status_message.emit(f"no model: {error}")
             else:
@@ -571,213 +566,6 @@ class MainWindow(QMainWindow):
         """Whether anything is still loading or computing (screenshots wait for this to be False)."""
         return bool(active_jobs()) or self._deferred or self._model_timer.isActive() or any(
             getattr(panel, "is_busy", lambda: False)() for panel in self.panels.values())
-
-    # -- workspaces ----------------------------------------------------------------------------------------------
-
-    def ask_save_changes(self) -> str:
-        """'save', 'discard' or 'cancel' (tests replace this method)."""
-        answer = QMessageBox.question(
-            self, APP_NAME, "The workspace has unsaved changes. Save them?",
-            QMessageBox.StandardButton.Save | QMessageBox.StandardButton.Discard | QMessageBox.StandardButton.Cancel,
-            QMessageBox.StandardButton.Save)
-        return {QMessageBox.StandardButton.Save: "save", QMessageBox.StandardButton.Discard: "discard"}.get(
-            answer, "cancel")
-
-    def maybe_save(self) -> bool:
-        """True when it is fine to drop the current state (saved, discarded, or nothing changed)."""
-        if not self.document.modified:
-            return True
-        answer = self.ask_save_changes()
-        if answer == "save":
-            return self.save_workspace()
-        return answer == "discard"
-
-    def _reset_document(self) -> None:
-        doc = self.document
-        doc.set_database(None)
-        doc.apply_state({})
-        doc.set_model(None)
-        doc.undo_stack.clear()
-        doc.mark_saved()
-
-    def _close_workspace(self) -> None:
-        if self.workspace is not None:
-            try:
-                self.workspace.close()
-            except OmoteError as error:
-                log.warning("closing the workspace: %s", error)
-        self.workspace = None
-        self.document.workspace = None
-
-    def new_workspace(self) -> bool:
-        if not self.maybe_save():
-            return False
-        self._close_workspace()
-        self._reset_document()
-        self._discard_recovery()
-        self._update_title()
-        return True
-
-    def open_workspace_dialog(self) -> None:
-        folder = QFileDialog.getExistingDirectory(self, "Open workspace folder")
-        if folder:
-            self.open_workspace(folder)
-
-    def open_workspace(self, folder: str | Path, check_unsaved: bool = True) -> bool:
-        """Open a workspace; after a crash its last autosave is restored (and left unsaved)."""
-        from core.workspace import Workspace
-
-        if check_unsaved and not self.maybe_save():
-            return False
-        try:
-            workspace = Workspace.open(folder)
-        except OmoteError as error:
-            self.show_error("Omote: opening a workspace", str(error))
-            return False
-        self._close_workspace()
-        self._reset_document()
-        self.workspace = workspace
-        self.document.workspace = workspace
-        recovered = workspace.recovery_state()
-        state = recovered if recovered is not None else (workspace.saved_state() or {})
-        self._restore_state(state, recovered is not None)
-        self.add_recent("workspace", workspace.folder)
-        if self.settings is not None:
-            self.settings.setValue("last_workspace", str(workspace.folder))
-        self._update_title()
-        return True
-
-    def _restore_state(self, state: dict, recovered: bool) -> None:
-        doc = self.document
-
-        def apply():
-            doc.apply_state(state)
-            doc.undo_stack.clear()
-            if recovered:
-                doc.mark_modified()
-                doc.status_message.emit("restored unsaved work from the last autosave")
-            else:
-                doc.mark_saved()
-            self._update_title()
-
-        database_path = state.get("database_path") or (
-            self.workspace.database_path() if self.workspace is not None else None)
-        if database_path:
-            self.open_database(database_path, then=apply)
-        else:
-            apply()
-
-    def save_workspace(self) -> bool:
-        if self.workspace is None:
-            return self.save_workspace_as_dialog()
-        return self._save_into(self.workspace)
-
-    def _save_into(self, workspace) -> bool:
-        doc = self.document
-        try:
-            with workspace.transaction():
-                workspace.set_database(doc.database_path, doc.database.summary() if doc.database is not None else {})
-                if doc.estimate is not None and getattr(doc, "_saved_estimate", None) is not doc.estimate:
-                    workspace.add_estimate(doc.input_subject or "input", doc.estimate_params.to_json(),
-                                           doc.estimate.summary(), doc.estimate.shapes)
-                workspace.save_state(doc.state())
-        except OmoteError as error:
-            self.show_error("Omote: saving the workspace", str(error))
-            return False
-        doc._saved_estimate = doc.estimate
-        doc.mark_saved()
-        self._discard_recovery()
-        self.document.status_message.emit(f"saved {workspace.folder}")
-        self._update_title()
-        return True
-
-    def save_workspace_as_dialog(self) -> bool:
-        folder = QFileDialog.getExistingDirectory(self, "Save workspace into folder")
-        return bool(folder) and self.save_workspace_as(folder)
-
-    def save_workspace_as(self, folder: str | Path) -> bool:
-        from core.workspace import Workspace
-
-        try:
-            workspace = Workspace.open_or_create(folder)
-        except OmoteError as error:
-            self.show_error("Omote: saving the workspace", str(error))
-            return False
-        self._close_workspace()
-        self.workspace = workspace
-        self.document.workspace = workspace
-        self.add_recent("workspace", workspace.folder)
-        if self.settings is not None:
-            self.settings.setValue("last_workspace", str(workspace.folder))
-        return self._save_into(workspace)
-
-    def _recovery_workspace(self):
-        from core.resources import cache_dir
-        from core.workspace import Workspace
-
-        if self._recovery is None:
-            self._recovery = Workspace.open_or_create(cache_dir() / "recovery")
-        return self._recovery
-
-    def _discard_recovery(self) -> None:
-        if self._recovery is not None:
-            self._recovery.discard_autosave()
-
-    def autosave(self) -> None:
-        """Write a snapshot of unsaved state (into the workspace, or the recovery workspace when untitled)."""
-        if not self.document.modified:
-            return
-        try:
-            target = self.workspace if self.workspace is not None else self._recovery_workspace()
-            target.autosave(self.document.state())
-        except OmoteError as error:
-            log.warning("autosave failed: %s", error)
-
-    def restore_session(self) -> None:
-        """At startup: restore untitled work after a crash, else reopen the last workspace."""
-        try:
-            recovery = self._recovery_workspace()
-            state = recovery.recovery_state()
-        except OmoteError as error:
-            log.warning("recovery workspace unusable: %s", error)
-            state = None
-        if state:
-            self._restore_state(state, recovered=True)
-            return
-        last = self.settings.value("last_workspace") if self.settings is not None else None
-        if last and Path(last).is_dir():
-            self.open_workspace(last, check_unsaved=False)
-
-    # -- recent files ------------------------------------------------------------------------------------------
-
-    def recent(self) -> list[tuple[str, str]]:
-        if self.settings is None:
-            return []
-        entries = self.settings.value("recent", []) or []
-        if isinstance(entries, str):
-            entries = [entries]
-        return [tuple(e.split(":", 1)) for e in entries if ":" in e]
-
-    def add_recent(self, kind: str, path) -> None:
-        if self.settings is None:
-            return
-        entry = f"{kind}:{Path(path)}"
-        entries = [f"{k}:{p}" for k, p in self.recent() if f"{k}:{p}" != entry]
-        self.settings.setValue("recent", [entry, *entries][:MAX_RECENT])
-
-    def _fill_recent_menu(self) -> None:
-        self.recent_menu.clear()
-        entries = [(k, p) for k, p in self.recent() if Path(p).exists()]
-        if not entries:
-            action = self.recent_menu.addAction("(no recent files)")
-            action.setEnabled(False)
-            return
-        for kind, path in entries:
-            label = f"{'Workspace' if kind == 'workspace' else 'Database'}: {path}"
-            if kind == "workspace":
-                self.recent_menu.addAction(label, lambda p=path: self.open_workspace(p))
-            else:
-                self.recent_menu.addAction(label, lambda p=path: self.open_database(p))
 
     # -- other file actions --------------------------------------------------------------------------------------
 
@@ -876,69 +664,6 @@ class MainWindow(QMainWindow):
                 self.settings.setValue("window/state", self.saveState())
             self.settings.sync()
 
-    # -- screenshots -------------------------------------------------------------------------------------------
-
-    def grab_window(self) -> QImage:
-        """The whole window as an image, with every 3D view painted from its own render (OpenGL surfaces do not
-        show in QWidget.grab)."""
-        from pyvistaqt import QtInteractor
-
-        QApplication.processEvents()
-        image = self.grab().toImage()
-        painter = QPainter(image)
-        ratio = image.devicePixelRatio() or 1.0
-        for interactor in self.findChildren(QtInteractor):
-            if not interactor.isVisible() or getattr(interactor, "_closed", False):
-                continue
-            try:
-                interactor.render()
-                pixels = np.ascontiguousarray(interactor.screenshot(return_img=True))
-            except Exception as error:  # noqa: BLE001 - a view that cannot render is left as grabbed
-                log.warning("screenshot of a 3D view failed: %s", error)
-                continue
-            height, width = pixels.shape[:2]
-            rendered = QImage(pixels.data, width, height, 3 * width, QImage.Format.Format_RGB888).copy()
-            origin = interactor.mapTo(self, QPoint(0, 0))
-            target = QRect(origin, interactor.size())
-            painter.drawImage(QRect(int(target.x() * ratio), int(target.y() * ratio),
-                                    int(target.width() * ratio), int(target.height() * ratio)), rendered)
-        painter.end()
-        return image
-
-    def save_screenshot(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if not self.grab_window().save(str(path), "PNG"):
-            raise OmoteError(f"{path}: could not write the screenshot")
-        return path
-
-    def screenshot_when_ready(self, path: str | Path, on_done, timeout: float = 180.0) -> None:
-        """Wait until nothing loads or computes (and stays so for 0.3 s), then save the window and call on_done."""
-        started = time.monotonic()
-        calm = {"polls": 0}
-        timer = QTimer(self, interval=100)
-
-        def poll():
-            calm["polls"] = 0 if self.is_busy() else calm["polls"] + 1
-            timed_out = time.monotonic() - started > timeout
-            if calm["polls"] >= 3 or timed_out:
-                timer.stop()
-                if timed_out:
-                    log.warning("screenshot: still busy after %.0f s; saving anyway", timeout)
-                for panel in self.panels.values():
-                    getattr(panel, "prepare_screenshot", lambda: None)()
-                QApplication.processEvents()
-                try:
-                    saved = self.save_screenshot(path)
-                    print(f"wrote {saved}")
-                    on_done(True)
-                except OmoteError as error:
-                    print(f"omote: error: {error}", file=sys.stderr)
-                    on_done(False)
-
-        timer.timeout.connect(poll)
-        timer.start()
-
     # -- closing -------------------------------------------------------------------------------------------------
 
     def paintEvent(self, event) -> None:  # noqa: N802 - Qt API
@@ -973,145 +698,18 @@ class MainWindow(QMainWindow):
         event.accept()
 
 
-# -- entry point -------------------------------------------------------------------------------------------------
-
-
-def parse_size(text: str | None) -> tuple[int, int] | None:
-    if not text:
-        return None
-    try:
-        width, height = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise OmoteError(f"--size must look like 1600x1000, got {text!r}") from None
-    if width < 200 or height < 150:
-        raise OmoteError(f"--size {text} is too small (at least 200x150)")
-    return width, height
-
-
-def _install_excepthook() -> None:
-    """Exceptions in UI-thread slots: log them, show a dialog, keep running."""
-    def hook(kind, error, tb):
-        if issubclass(kind, KeyboardInterrupt):
-            sys.__excepthook__(kind, error, tb)
-            return
-        text = "".join(traceback.format_exception(kind, error, tb))
-        window = next((w for w in QApplication.topLevelWidgets() if isinstance(w, MainWindow)), None)
-        report_error(window, "handling an event", error, text)
-
-    sys.excepthook = hook
+# -- entry point (gui.startup) ------------------------------------------------------------------------------------
 
 
 def run_app(args) -> int:
-    """Open the desktop app for parsed `omote` arguments (see core/cli.py); returns the exit code."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
-    size = parse_size(getattr(args, "size", None))
-    screenshot = getattr(args, "screenshot", None)
-    existing = QApplication.instance()
-    app = existing or QApplication([sys.argv[0] if sys.argv else "omote"])
-    app.setApplicationName(APP_NAME)
-    app.setOrganizationName(APP_NAME)
-    _apply_style(app)
-    _install_excepthook()
-    command = getattr(args, "command", None)
-    # The demo shows the Database panel: build it alone, paint the window, then load the database and build the
-    # other panels (see MainWindow.build_remaining_panels).
-    window = MainWindow(persist=screenshot is None, autosave=screenshot is None,
-                        first_panel="database" if command == "demo" else None)
-    if command == "demo":  # the first paint already says what is coming (the first use prepares the database)
-        window.document.set_database_loading(Progress(0.0, "opening the demo database"))
-    if size is not None:
-        window.resize(*size)
-    probe = os.environ.get("OMOTE_STARTUP_PROBE")
-    if probe:
-        _install_startup_probe(window, exit_when_ready=probe == "exit")
-    started = {"done": False}
+    """Open the desktop app for parsed `omote` arguments (gui.startup.run_app); returns the exit code."""
+    from gui.startup import run_app as run
 
-    def start() -> None:
-        if started["done"]:
-            return
-        started["done"] = True
-        if command == "demo":
-            view, colouring = getattr(args, "view", None), getattr(args, "colouring", None)
-            window.open_demo(then=lambda: show_demo_view(window, view, colouring))
-        elif command is None and screenshot is None:
-            window.restore_session()
-        window.build_remaining_panels()
-        if screenshot is not None:
-            window.screenshot_when_ready(screenshot, done)
-
-    window.first_painted.connect(start)
-    QTimer.singleShot(10_000, start)  # in case the window is never painted (minimised, no compositor)
-    window.show()
-    if screenshot is None:
-        return int(app.exec())
-    # An app that already runs (tests, scripts) keeps running: wait in a local event loop instead of app.exec/quit.
-    loop = QEventLoop()
-    exit_code = {"value": 1}
-
-    def done(ok: bool) -> None:
-        exit_code["value"] = 0 if ok else 1
-        window._closing = True
-        window.close()
-        loop.quit()
-
-    loop.exec()
-    window.deleteLater()
-    return exit_code["value"]
+    return run(args)
 
 
-def show_demo_view(window: MainWindow, view: str | None, colouring: str | None = None) -> None:
-    """``omote demo --view/--colouring``: raise a panel; for estimate and animate, hold out the demo's first subject
-    and estimate its postures (the Animate panel follows the estimate)."""
-    database = window.document.database
-    if database is None or view in (None, "database"):
-        return
-    if view in ("estimate", "animate") and "estimate" in window.panels:
-        estimate = window.panels["estimate"]
-        estimate.choose_subject(database.subject_ids[0])
-        if colouring is not None:
-            estimate.colour_combo.setCurrentIndex(max(0, estimate.colour_combo.findData(colouring)))
-    if view in window.panels:
-        window.show_panel(view)
-    else:
-        window.show_error("Omote: demo", f"the {view} panel is not in this build")
+def parse_size(text: str | None) -> tuple[int, int] | None:
+    """``--size 1600x1000`` as (width, height) (gui.startup.parse_size)."""
+    from gui.startup import parse_size as parse
 
-
-def _install_startup_probe(window: MainWindow, exit_when_ready: bool) -> None:
-    """Print ``omote-startup <event> <time.time()>`` for first_paint, panels and model (OMOTE_STARTUP_PROBE)."""
-    reported = set()
-
-    def report(event: str) -> None:
-        if event not in reported:
-            reported.add(event)
-            print(f"omote-startup {event} {time.time():.4f}", flush=True)
-
-    def on_model() -> None:
-        if window.document.model is not None and "model" not in reported:
-            report("model")
-            if exit_when_ready:
-                QTimer.singleShot(0, quit_)
-
-    def quit_() -> None:
-        window._closing = True  # a measurement run: no "save changes?" question
-        window.close()
-        QApplication.instance().quit()
-
-    def on_loading() -> None:  # the Database panel shows a database being prepared, on a painted window
-        if window._painted and window.document.database_loading is not None:
-            report("preparing")
-
-    window.first_painted.connect(lambda: report("first_paint"))
-    window.first_painted.connect(on_loading)
-    window.document.database_loading_changed.connect(on_loading)
-    window.panels_built.connect(lambda: report("panels"))
-    if not window._deferred:
-        window.first_painted.connect(lambda: report("panels"))
-    window.document.model_changed.connect(on_model)
-
-
-def _apply_style(app: QApplication) -> None:
-    from core.resources import resources_dir
-
-    style = resources_dir() / "style.qss"
-    if style.is_file():
-        app.setStyleSheet(style.read_text(encoding="utf-8"))
+    return parse(text)

@@ -1,10 +1,11 @@
 """The Fit panel: fit the template to the annotated scan, review the result, approve or reject it.
 
 Input
-    The scan being annotated and its annotation: the Annotate panel's (``panels["annotate"]``: its ``scan`` and
-    ``state.annotation``, which follow the Document's current scan), else the Document's scan with the annotation
-    stored for it in the workspace (matched by the scan's sha256). Landmarks are the annotated points, lines the
-    annotated curves (core.annotation.curves), as ``omote fit`` reads them.
+    The Document's annotated scan and its annotation (``document.annotated_scan`` / ``annotation``, signals
+    ``annotated_scan_changed`` / ``annotation_changed``): the Annotate panel opens the Document's current scan there,
+    with the annotation stored for it in the workspace (matched by the scan's sha256). Landmarks are the annotated
+    points, lines the annotated curves (core.annotation.curves), as ``omote fit`` reads them. A fit of another scan
+    is dropped when the input changes.
 
 Shape prior (Input group; ``fit_job(..., model=...)``, as ``omote fit --model none|auto|DB``)
     "none"; "demo database" (``model="auto"``: the cached demo database's prior; disabled, with a tooltip saying why,
@@ -33,20 +34,20 @@ Result
     face region, off its rims, not across an eye or the mouth, nearer than :data:`RESIDUAL_LIMIT_MM`); elsewhere it
     is grey. A colour bar in mm; below, the histogram of those residuals (pyqtgraph). The dock shows the report's
     QA verdict (``pass`` / ``check`` / ``fail``, core.fit_quality.verdict) as a green / amber / red banner with its
-    reasons (the fit's flipped triangles are drawn red over it), then the summary: the scan-to-fit distance over the same scan vertices as the histogram (all of them,
-    not the report's subsample), with the left-out vertices counted per reason, and the report's fit-to-scan
+    reasons (the fit's flipped triangles are drawn red over it), then the summary: the scan-to-fit distance over the
+    same scan vertices as the histogram (all of them, not the report's subsample), with the left-out vertices counted per reason, and the report's fit-to-scan
     distance; then the per-feature-line and per-landmark errors. The scan is drawn as
     its shared display mesh (gui.views.scan_display: a decimated copy above DISPLAY_FACES faces, each of its vertices
     coloured by the mean residual of the scan vertices clustered into it); residuals, the histogram and the report
     use the full scan.
 
-Review
+Review (gui.panels.fit_store; the drawing is gui.panels.fit_drawing)
     Approve / Reject with a note store the fit in the workspace (``Workspace.add_fit``: the fitted mesh in the
     template's frame and topology, the parameters -- subject, posture, the FitOptions, the scan's name, the shape
     prior (``{"choice": "none"|"demo"|"database", "database": its folder name, "source": the prior's source}``) --
     and the report as QA metrics, which hold ``shape_prior``, ``shape_prior_residual_mm`` and any
-    ``shape_prior_note``) and its verdict (``set_fit_verdict``: "accepted" / "rejected"); then
-    ``document.fits_changed`` is emitted. The workspace's fits are listed with their verdicts and notes. The subject
+    ``shape_prior_note``) and its verdict (gui.commands.SetFitVerdict, one undo step: "accepted" / "rejected"; undo
+    restores the verdict before); then ``document.fits_changed`` is emitted. The workspace's fits are listed with their verdicts and notes. The subject
     and posture of a fit are entered here (defaults: the workspace's scan record, else the scan's file name, e.g.
     ``S012_open_smile.ply``). An approved neutral fit is an input of the Estimate panel. "Add subject to database…"
     appends the approved fits of one subject (the latest per posture) to a database folder with the subject's
@@ -55,11 +56,9 @@ Review
 
 from __future__ import annotations
 
-import html
 import logging
-import re
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -67,165 +66,34 @@ import pyqtgraph as pg
 import pyvista as pv
 from PySide6.QtCore import Qt, QTimer, Signal
 from PySide6.QtWidgets import (
-    QCheckBox, QComboBox, QDialog, QDialogButtonBox, QFileDialog, QFormLayout, QGroupBox, QHBoxLayout, QHeaderView,
-    QLabel, QLineEdit, QPushButton, QSlider, QSpinBox, QSplitter, QTableWidget, QTableWidgetItem, QVBoxLayout,
+    QCheckBox, QComboBox, QFormLayout, QGroupBox, QHBoxLayout, QHeaderView,
+    QLabel, QLineEdit, QPushButton, QSlider, QSplitter, QTableWidget, QVBoxLayout,
     QWidget, QDoubleSpinBox,
 )
 
 from core.database import POSTURES
 from core.errors import OmoteError
-from core.fit_quality import EXCLUSION_REASONS, MEASURED, face_triangles, flipped_faces, scan_distances
-from core.fitting import UNIT_TO_MM, FitOptions, FitResult, fit_job
-from core.mesh import Mesh, vertex_normals
+from core.fit_quality import face_triangles, flipped_faces
+from core.fit_review import (
+    PRIOR_LABELS, RESIDUAL_LIMIT_MM, FitReview, PriorRequest, database_identity,
+    default_prior_choice, guess_subject_posture, prior_choices, resolve_prior_job, scan_residuals,
+)
+from core.fitting import UNIT_TO_MM, FitOptions, fit_job
+from core.mesh import Mesh
 from core.progress import Progress, scaled
-from core.template import load_template
 from gui.panels import Panel, register_panel
-from gui.views.mesh_view import FACE_COLOUR, MeshView, _faces_for_vtk
-from gui.views.scan_display import display_of, scan_polydata
+from gui.panels.fit_drawing import FitDrawing
+from gui.panels.fit_store import FitStore
+from gui.templates import default_template
+from gui.views.mesh_view import MeshView
+from gui.views.scan_display import display_of
 from gui.workers import report_error, run_job
 
 log = logging.getLogger("omote.gui")
 
-FIT_COLOUR = "#6fa8ff"
-FOLD_COLOUR = "#ff3030"
-NO_DATA_COLOUR = "#6a6a6a"
-RESIDUAL_LIMIT_MM = 10.0
 PREVIEW_INTERVAL_MS = 100
-HISTOGRAM_BINS = 40
-PRIOR_LABELS = {"none": "none", "demo": "demo database", "database": "the open database"}
-QA_COLOURS = {"pass": "#7fd67f", "check": "#ffc857", "fail": "#ff7070"}
-REASON_LABELS = {"outside_face_region": "outside the face region", "inside_opening": "inside an eye or the mouth",
-                 "hole_boundary": "on a hole's rim", "facing_away": "facing away (behind the fit)",
-                 "beyond_gate": f"beyond {RESIDUAL_LIMIT_MM:g} mm"}
-VERDICT_LABELS = {"accepted": "approved", "rejected": "rejected", "unreviewed": "unreviewed",
-                  "needs_work": "needs work"}
-
 
 # -- jobs (worker side: arrays only) -------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True, eq=False)
-class FitReview:
-    """A finished fit and what the panel shows about it.
-
-    scan : the scan that was fitted (its own frame and unit).  result : the core FitResult.
-    residual_mm : (n_scan_vertices,) float, each scan vertex's distance to the fitted surface in mm; NaN where it is
-        not measured (see :func:`scan_residuals`); excluded : the left-out vertices counted per reason.
-    shown_residual_mm : the same on the vertices of the scan's display mesh (gui.views.scan_display: the mean over
-        the vertices clustered into each vertex of a decimated copy; ``residual_mm`` itself for a small scan).
-    prior_request : the :class:`PriorRequest` it was fitted with.  prior : the core.assist.ShapePrior that request
-        resolved to in the worker and was offered to the fit (None: none chosen, or none available); the fit may
-        still have set it aside (``result.report["shape_prior_note"]``).
-    """
-
-    scan: Mesh
-    result: FitResult
-    options: FitOptions
-    residual_mm: np.ndarray
-    seconds: float
-    shown_residual_mm: np.ndarray | None = None
-    prior_request: "PriorRequest | None" = None
-    prior: object | None = None  # the core.assist.ShapePrior offered to the fit (None: none asked for or available)
-    excluded: dict | None = None  # reason -> scan vertices left out of residual_mm (core.fit_quality)
-    folds: np.ndarray | None = None  # (k,) template face ids of the fit's flipped face-region triangles
-
-    @property
-    def measured(self) -> np.ndarray:
-        return self.residual_mm[np.isfinite(self.residual_mm)]
-
-    def prior_parameters(self) -> dict:
-        """The shape prior part of the stored parameters: what was chosen and which prior that meant."""
-        request = self.prior_request or PriorRequest()
-        return {"choice": request.choice, "database": request.database_name or None,
-                "source": None if self.prior is None else self.prior.source}
-
-    def summary(self, n_template_vertices: int) -> str:
-        """The summary label: distances both ways over the populations the histogram shows, what was left out."""
-        report, measured = self.result.report, self.measured
-        used = int(np.isfinite(self.residual_mm).sum() + sum((self.excluded or {}).values()))
-        left_out = ", ".join(f"{count:,} {REASON_LABELS[name]}" for name, count in (self.excluded or {}).items()
-                             if count)
-        scan_to_fit = (f"scan to fit: mean {measured.mean():.3f} mm, p95 {np.percentile(measured, 95):.3f} mm over "
-                       f"{len(measured):,} scan vertices on the skin the fit covers (of {used:,}"
-                       + (f"; left out: {left_out}" if left_out else "") + ")") if len(measured) else \
-            "scan to fit: no scan vertex lies on the skin the fit covers"
-        back = report.get("fit_to_scan_mean_mm")
-        fit_to_scan = (f"fit to scan: mean {back:.3f} mm, p95 {report['fit_to_scan_p95_mm']:.3f} mm over "
-                       f"{report['fit_to_scan_vertices']:,} face vertices with scan data; ") \
-            if back is not None and np.isfinite(back) else ""
-        closed = report.get("closed_openings") or []
-        return (f"{scan_to_fit}; {fit_to_scan}{report['vertices_on_scan']:,} of {n_template_vertices:,} template "
-                f"vertices on the scan; " + (f"closed: {', '.join(n.replace('_', ' ') for n in closed)}; "
-                                             if closed else "")
-                + f"unit {self.result.unit}, size ×{self.result.relative_size:.3f}; {self.seconds:.1f} s. "
-                + self.prior_summary())
-
-    def prior_summary(self) -> str:
-        """One sentence for the summary label: the prior the fit used, or why it used none (the fit's note)."""
-        request = self.prior_request or PriorRequest()
-        report = self.result.report
-        if request.choice == "none":
-            return "No shape prior."
-        label = PRIOR_LABELS[request.choice] + (f" {request.database_name}" if request.database_name else "")
-        if self.prior is None:
-            return f"No shape prior: {label} has none in the topology of template {self.result.template.name!r}."
-        label += f" ({self.prior.model.n_samples:,} shapes, {self.prior.model.n_components} components)"
-        if report.get("shape_prior_note"):
-            return f"Shape prior {label} set aside — {report['shape_prior_note']}."
-        residual = report.get("shape_prior_residual_mm")
-        if report.get("shape_prior") is None or residual is None:
-            return f"Shape prior {label} not used by the fit."
-        return f"Shape prior: {label}; its model fit lies {residual:.2f} mm (RMS) from the annotation."
-
-
-def scan_residuals(scan: Mesh, result: FitResult, limit_mm: float = RESIDUAL_LIMIT_MM) -> tuple[np.ndarray, dict]:
-    """((n,) float mm, left-out counts): every scan vertex's distance to the fit's surface, measured by the rules of
-    the fit report (core.fit_quality.scan_distances: the skin the fit covers, nearer than `limit_mm`); NaN for
-    vertices no face uses and for those left out, counted per reason (core.fit_quality.EXCLUSION_REASONS)."""
-    used = np.zeros(scan.n_vertices, dtype=bool)
-    used[np.asarray(scan.faces).ravel()] = True
-    transform = result.scan_to_template
-    points = np.asarray(scan.vertices, dtype=np.float64)[used] @ transform[:3, :3].T + transform[:3, 3]
-    normals = vertex_normals(np.asarray(scan.vertices, dtype=np.float64), scan.faces)[used] @ transform[:3, :3].T
-    distances, reasons = scan_distances(result.template, result.vertices, points, limit_mm, normals)
-    residual = np.full(scan.n_vertices, np.nan)
-    residual[np.flatnonzero(used)[reasons == MEASURED]] = distances[reasons == MEASURED]
-    excluded = {name: int((reasons == k + 1).sum()) for k, name in enumerate(EXCLUSION_REASONS)}
-    return residual, excluded
-
-
-@dataclass(frozen=True, eq=False)
-class PriorRequest:
-    """The shape prior a fit is asked to use (made on the UI thread: references only, nothing computed).
-
-    choice : "none", "demo" (the demo database's prior: fit_job's ``model="auto"``) or "database" (the open one).
-    database : the open FaceDatabase, for "database".  database_name : its folder, or "(in memory)".
-    demo_folder : True when the open database is the cached demo database itself (its prior is cached on disk).
-    prior : a ShapePrior already built from `database` (the panel keeps the last one), or None.
-    """
-
-    choice: str = "none"
-    database: object | None = None
-    database_name: str = ""
-    demo_folder: bool = False
-    prior: object | None = None
-
-
-def resolve_prior_job(request: PriorRequest, template):
-    """Worker job: the ShapePrior `request` means, or None (building one from a database takes seconds)."""
-    from core.assist import resolve_shape_prior_job
-    from core.fitting import FittingError
-
-    if request.choice == "none":
-        return None
-    if request.choice == "demo" or request.demo_folder:
-        return (yield from resolve_shape_prior_job("auto", template, FittingError))
-    if request.choice != "database" or request.database is None:
-        raise FittingError(f"unknown shape prior choice {request.choice!r}")
-    if request.prior is not None:
-        return request.prior
-    prior = yield from resolve_shape_prior_job(request.database, template, FittingError)
-    return type(prior)(prior.model, prior.starts, f"database {request.database_name}: {prior.source}")
 
 
 def fit_review_job(scan: Mesh, template, landmarks: dict, lines: dict, options: FitOptions,
@@ -259,54 +127,11 @@ def fit_review_job(scan: Mesh, template, landmarks: dict, lines: dict, options: 
                      excluded, folds)
 
 
-def _demo_database_folder() -> Path | None:
-    """Where the demo database is cached (core.synth.generate.default_database_path); None when this build has no
-    demo generator."""
-    try:
-        from core.synth.generate import default_database_path
-    except ImportError:
-        return None
-    return default_database_path()
-
-
-def guess_subject_posture(name: str) -> tuple[str, str]:
-    """("S012", "open_smile") from "S012_open_smile.ply"; the stem and "neutral" when no posture is named."""
-    stem = Path(name).name.split(".")[0] if name else ""
-    lowered = stem.lower()
-    for posture in sorted(POSTURES, key=len, reverse=True):
-        match = re.match(rf"^(?P<subject>.+?)[ _\-.]+{re.escape(posture)}$", lowered)
-        if match:
-            return stem[: len(match["subject"])], posture
-    return stem or "subject", "neutral"
-
-
-def add_subject_job(database_folder: Path, subject: str, fit_files: dict[str, Path], metadata: dict, template):
-    """Worker job: read the fits (template frame, mm), append them as one subject, save; returns the folder."""
-    from core.database import FaceDatabase, add_subject
-    from core.io import read_mesh
-
-    yield Progress(0.05, f"reading {len(fit_files)} fits")
-    shapes = {posture: read_mesh(path, weld=False).vertices for posture, path in fit_files.items()}
-    folder = Path(database_folder)
-    if (folder / "database.json").is_file():
-        yield Progress(0.3, f"opening {folder.name}")
-        database = FaceDatabase.load(folder, mmap=False)
-    else:  # a new database in the fits' template
-        database = FaceDatabase(template, np.zeros((0, template.n_vertices, 3), np.float32), (), (), {},
-                                {"source": "Omote Fit panel"})
-    yield Progress(0.5, f"adding {subject}")
-    database = add_subject(database, subject, shapes, metadata)
-    yield Progress(0.7, f"saving {folder.name}")
-    database.save(folder)
-    yield Progress(1.0, f"added {subject} to {folder.name}")
-    return folder
-
-
 # -- the panel -----------------------------------------------------------------------------------------------------
 
 
 @register_panel
-class FitPanel(Panel):
+class FitPanel(FitDrawing, FitStore, Panel):
     key = "fit"
     title = "Fit"
     object_name = "fit_panel"
@@ -316,7 +141,7 @@ class FitPanel(Panel):
 
     def __init__(self, document, main_window=None) -> None:
         super().__init__(document, main_window)
-        self.template = load_template("default")
+        self.template = default_template()
         self.review: FitReview | None = None
         self.fit_id: int | None = None  # the workspace fit of `review`, once stored
         self.preview_count = 0
@@ -330,7 +155,6 @@ class FitPanel(Panel):
         self.last_error: str | None = None
         self._scan_name = "scan"
         self._input_scan = None
-        self._connected_annotate = None
         self._framed = False  # the camera looks at the face of the shown scan (set after its first fit)
         self.histogram_counts = np.zeros(0, dtype=int)
         self._prior_wanted: str | None = None  # the user's shape prior choice; None: the default
@@ -339,9 +163,11 @@ class FitPanel(Panel):
         self._preview_timer.timeout.connect(self._show_pending_preview)
         self._build_controls()
         self._build_view()
-        document.scan_changed.connect(self._on_input_changed)
+        document.annotated_scan_changed.connect(self._on_input_changed)
+        document.annotation_changed.connect(self._on_annotation_changed)
         document.workspace_changed.connect(self.refresh_fits)
         document.fits_changed.connect(self.refresh_fits)
+        document.fits_changed.connect(self._show_verdict)
         document.database_changed.connect(self._update_prior_choices)
         self._update_prior_choices()
         self._on_input_changed()
@@ -455,7 +281,7 @@ class FitPanel(Panel):
     def _build_view(self) -> None:
         self._view = QSplitter(Qt.Orientation.Vertical)
         self._view.setObjectName("fit_view")
-        self.mesh_view = MeshView(caption="fit")
+        self.mesh_view = MeshView(caption="fit", camera_buttons=True)
         self.histogram = pg.PlotWidget(background="#1e1e1e")
         self.histogram.setObjectName("residual_histogram")
         self.histogram.setLabel("bottom", "scan to fit distance (mm)")
@@ -491,72 +317,18 @@ class FitPanel(Panel):
 
     # -- input ---------------------------------------------------------------------------------------------------
 
-    def _annotate_panel(self):
-        """The Annotate panel (connected to on first use: the main window may build panels after this one)."""
-        panels = getattr(self.main_window, "panels", None) or {}
-        annotate = panels.get("annotate")
-        if annotate is not None and annotate is not self._connected_annotate:
-            self._connected_annotate = annotate
-            annotate.state.annotation_changed.connect(self._on_annotation_changed)
-        return annotate
-
     def showEvent(self, event) -> None:  # noqa: N802 - Qt API
-        self._annotate_panel()
         self._update_prior_choices()  # the demo database may have been cached meanwhile
         super().showEvent(event)
 
     # -- the shape prior -------------------------------------------------------------------------------------------
 
-    def _open_database(self):
-        """(database, name, is the cached demo database) of the Document's open database; (None, "", False)."""
-        database = getattr(self.document, "database", None)
-        if database is None:
-            return None, "", False
-        path = getattr(self.document, "database_path", None)
-        if path is None:
-            return database, "(in memory)", False
-        demo_folder = _demo_database_folder()
-        try:
-            demo = demo_folder is not None and Path(path).resolve() == demo_folder.resolve()
-        except OSError:
-            demo = False
-        return database, Path(path).name, demo
-
     def prior_choices(self) -> dict[str, tuple[bool, str]]:
         """choice -> (available, why / what it is): the tooltips of the Shape prior items."""
-        template = self.template
-        demo_folder = _demo_database_folder()
-        choices = {"none": (True, "Fit without a statistical shape prior (stage 1: the similarity-placed template)")}
-        if template.name != "default":
-            choices["demo"] = (False, f"The demo database's prior is in the default template's topology; this fit "
-                                      f"uses template {template.name!r}")
-        elif demo_folder is None:
-            choices["demo"] = (False, "The demo database generator is not in this build")
-        elif not (demo_folder / "database.json").is_file():
-            choices["demo"] = (False, "The demo database is not in the cache yet: File > Open Demo Database "
-                                      "generates it once")
-        else:
-            choices["demo"] = (True, "The demo database's PCA prior (built once, about 20 s, then cached): the fit "
-                                     "starts from the model fit to the annotation, and sets it aside with a note "
-                                     "when it cannot reach the face")
-        database, name, _ = self._open_database()
-        if database is None:
-            choices["database"] = (False, "No database is open (File > Open Database…, the Database panel)")
-        elif database.n_vertices != template.n_vertices or not np.array_equal(database.faces, template.faces):
-            choices["database"] = (False, f"The open database {name} ({database.n_vertices:,} vertices) is not in "
-                                          f"the topology of the fit template {template.name!r} "
-                                          f"({template.n_vertices:,} vertices)")
-        else:
-            choices["database"] = (True, f"A PCA prior of the open database {name} ({database.n_shapes:,} shapes of "
-                                         f"{len(database.subject_ids):,} subjects), built in the worker at the first "
-                                         f"fit (seconds), then kept while the database is open")
-        return choices
+        return prior_choices(self.template, self.document.database, self.document.database_path)
 
     def default_prior_choice(self, choices: dict | None = None) -> str:
-        """The demo database when it is available, else none (never the open database: it may hold the subject
-        being fitted, and is the user's to choose)."""
-        choices = choices or self.prior_choices()
-        return "demo" if choices["demo"][0] else "none"
+        return default_prior_choice(choices or self.prior_choices())
 
     def prior_choice(self) -> str:
         return self.prior_combo.currentData()
@@ -595,44 +367,23 @@ class FitPanel(Panel):
         choice = self.prior_choice()
         if choice != "database":
             return PriorRequest(choice)
-        database, name, demo = self._open_database()
+        database = self.document.database
+        name, demo = database_identity(database, self.document.database_path)
         cached = self._database_prior[1] if self._database_prior is not None else None
         return PriorRequest("database", database, name, demo, cached)
 
     def _workspace(self):
-        workspace = getattr(self.document, "workspace", None) or getattr(self.main_window, "workspace", None)
-        if workspace is None and hasattr(self.main_window, "_recovery_workspace"):
-            try:
-                workspace = self.main_window._recovery_workspace()
-            except OmoteError as error:
-                log.warning("no workspace for fits: %s", error)
-        return workspace
+        return self.document.workspace_or_recovery()
 
     def current_input(self):
-        """(scan, annotation, name) to fit: the Annotate panel's, else (no Annotate panel) the Document's scan and its
-        workspace annotation; None when there is no scan or no annotation.
-
-        With an Annotate panel, only its scan: it follows the Document's scan and restores the workspace annotation
-        itself, after preparing a new scan in a worker (then annotation_changed brings the new input here). Looking
-        the new scan up meanwhile would hash it on the UI thread (~40 ms per 1M faces)."""
-        annotate = self._annotate_panel()
-        if annotate is not None:
-            if annotate.scan is None or annotate.annotation is None:
-                return None
-            return annotate.scan, annotate.annotation, Path(annotate.scan_path).name if annotate.scan_path else "scan"
-        scan = getattr(self.document, "scan", None)
-        workspace = self._workspace()
-        if scan is None or workspace is None:
+        """(scan, annotation, name) to fit: the Document's annotated scan and its annotation (the Annotate panel
+        opens the Document's current scan once it is prepared, with the annotation stored for it in the workspace);
+        None when there is no scan or no annotation."""
+        document = self.document
+        if document.annotated_scan is None or document.annotation is None:
             return None
-        from core.annotation import Annotation, scan_hash
-
-        digest = scan_hash(scan)
-        for record in workspace.scans():
-            if record.metadata.get("sha256") == digest:
-                content = workspace.annotation(record.id)
-                if content is not None:
-                    return scan, Annotation.from_json(content, self.template, scan, where="workspace"), record.name
-        return None
+        path = document.annotated_scan_path
+        return document.annotated_scan, document.annotation, Path(path).name if path else "scan"
 
     def _scan_record(self, scan, create: bool = False, name: str = "scan"):
         """The workspace scan id of `scan` (matched by sha256), adding it when `create`; None when unknown."""
@@ -652,8 +403,7 @@ class FitPanel(Panel):
         return workspace.scan(scan_id)
 
     def _on_annotation_changed(self, _name: str = "") -> None:
-        annotate = self._annotate_panel()
-        if annotate is not None and annotate.scan is not self._input_scan:
+        if self.document.annotated_scan is not self._input_scan:
             self._on_input_changed()  # another scan: new subject / posture defaults
         else:
             self._update_input_label()
@@ -806,367 +556,3 @@ class FitPanel(Panel):
         self.preview_count += 1
         self.plotter.render()
         self.preview_shown.emit()
-
-    # -- drawing -------------------------------------------------------------------------------------------------
-
-    def _show_scan(self, scan) -> None:
-        if self.mesh_view.closed:
-            return
-        new = scan is not self._scan_shown
-        if new:  # the shared display mesh (a decimated copy of a big scan; made by the Annotate panel's worker)
-            self._scan_poly = scan_polydata(display_of(scan))
-            self._scan_shown = scan
-        self._draw_scan(render=False)
-        if new:
-            self.plotter.view_xy(render=False)
-            self.plotter.reset_camera(render=False)
-        self.plotter.render()
-
-    def _draw_scan(self, *_args, render: bool = True) -> None:
-        """(Re)add the scan actor: plain, or coloured by the residual with a colour bar in mm."""
-        if self.mesh_view.closed or self._scan_poly is None:
-            return
-        plotter = self.plotter
-        plotter.remove_actor("scan", render=False)
-        if self._scalar_bar:
-            try:
-                plotter.remove_scalar_bar()
-            except (KeyError, IndexError, AttributeError):
-                pass
-            self._scalar_bar = False
-        heat = self.colour_combo.currentData() == "residual" and self.review is not None \
-            and self.review.scan is self._scan_shown
-        if heat:
-            shown = self.review.shown_residual_mm
-            if shown is None:  # a FitReview made elsewhere
-                shown = display_of(self.review.scan).vertex_values(self.review.residual_mm)
-            self._scan_poly.point_data["residual_mm"] = shown
-            actor = plotter.add_mesh(self._scan_poly, scalars="residual_mm", cmap="inferno",
-                                     clim=(0.0, self.limit_spin.value()), nan_color=NO_DATA_COLOUR, name="scan",
-                                     reset_camera=False, render=False,
-                                     scalar_bar_args={"title": "scan to fit (mm)", "vertical": True, "position_x": 0.86,
-                                                      "position_y": 0.15, "height": 0.7, "width": 0.06, "n_labels": 5,
-                                                      "fmt": "%.2f", "color": "white"})
-            self._scalar_bar = True
-        else:
-            actor = plotter.add_mesh(self._scan_poly, color=FACE_COLOUR, specular=0.2, name="scan",
-                                     reset_camera=False, scalars=None, render=False)
-        actor.prop.interpolation = "phong"  # smooth, with the display mesh's normals (no VTK normals filter)
-        self._update_visibility(render=render)
-
-    def _set_fit_points(self, vertices: np.ndarray) -> None:
-        vertices = np.asarray(vertices, dtype=np.float64)
-        if self._fit_poly is None or self._fit_poly.n_points != len(vertices):
-            self._fit_poly = pv.PolyData(vertices.copy(), _faces_for_vtk(self.template.faces))
-            self.plotter.add_mesh(self._fit_poly, color=FIT_COLOUR, smooth_shading=True, specular=0.3, name="fit",
-                                  reset_camera=False, opacity=self.opacity_slider.value() / 100, render=False)
-            self._update_visibility(render=False)
-        else:
-            self._fit_poly.points = vertices  # in place: same topology
-
-    def _remove_fit_actor(self) -> None:
-        if not self.mesh_view.closed:
-            self.plotter.remove_actor("folds", render=False)
-            self.plotter.remove_actor("fit", render=True)
-        self._fit_poly = None
-
-    def _draw_folds(self, vertices: np.ndarray, folds: np.ndarray | None) -> None:
-        """The fit's flipped triangles (the QA's folds) in red over the fit, shown with it."""
-        self.plotter.remove_actor("folds", render=False)
-        if folds is None or not len(folds):
-            return
-        poly = pv.PolyData(np.asarray(vertices, dtype=np.float64), _faces_for_vtk(self.template.faces[folds]))
-        self.plotter.add_mesh(poly, color=FOLD_COLOUR, name="folds", reset_camera=False, render=False,
-                              show_edges=True, edge_color=FOLD_COLOUR, line_width=2)
-        self._update_visibility(render=False)
-
-    def _update_visibility(self, *_args, render: bool = True) -> None:
-        if self.mesh_view.closed:
-            return
-        actors = self.plotter.actors
-        if "scan" in actors:
-            actors["scan"].SetVisibility(self.show_scan_check.isChecked())
-        if "folds" in actors:
-            actors["folds"].SetVisibility(self.show_fit_check.isChecked())
-        if "fit" in actors:
-            actors["fit"].SetVisibility(self.show_fit_check.isChecked())
-            actors["fit"].GetProperty().SetOpacity(self.opacity_slider.value() / 100)
-        if render:
-            self.plotter.render()
-
-    def _show_review(self) -> None:
-        review = self.review
-        result, report = review.result, review.result.report
-        self._set_fit_points(result.vertices_in_scan_frame())
-        self._draw_folds(result.vertices_in_scan_frame(), review.folds)
-        measured = review.measured
-        p95 = float(np.percentile(measured, 95)) if len(measured) else float("nan")
-        if len(measured):  # a colour scale that shows the spread: twice the p95, at least 0.1 mm
-            self.limit_spin.blockSignals(True)
-            self.limit_spin.setValue(float(np.clip(2 * p95, 0.1, RESIDUAL_LIMIT_MM)))
-            self.limit_spin.blockSignals(False)
-        self._draw_scan(render=False)
-        if not self._framed:
-            self._frame_face(result)
-        self._draw_histogram(measured, p95)
-        self._show_qa(report.get("qa"))
-        self.summary_label.setText(review.summary(self.template.n_vertices))
-        self.summary_label.setToolTip(f"shape prior: {review.prior.source}" if review.prior is not None else "")
-        rows = [(name.replace("_", " "), e["mean_mm"], e["max_mm"]) for name, e in report["line_errors_mm"].items()]
-        rows += [("• " + name.replace("_", " "), e, e) for name, e in report["landmark_errors_mm"].items()]
-        self.line_table.setRowCount(len(rows))
-        for k, (name, mean, worst) in enumerate(rows):
-            self.line_table.setItem(k, 0, QTableWidgetItem(name))
-            for column, value in ((1, mean), (2, worst)):
-                item = QTableWidgetItem(f"{value:.3f}")
-                item.setTextAlignment(Qt.AlignmentFlag.AlignRight | Qt.AlignmentFlag.AlignVCenter)
-                self.line_table.setItem(k, column, item)
-        self.verdict_label.setText("not reviewed yet")
-        self.mesh_view.set_caption(f"fit of {self._scan_name}")
-        self._update_buttons()
-
-    def _show_qa(self, qa: dict | None) -> None:
-        """The report's QA verdict as a coloured banner with its reasons (core.fit_quality.verdict)."""
-        if not qa:
-            self.qa_label.setVisible(False)
-            return
-        colour = QA_COLOURS.get(qa["verdict"], QA_COLOURS["check"])
-        reasons = qa["reasons"] or ["every measure within its pass threshold (hover for the thresholds)"]
-        items = "".join(f"<li>{html.escape(reason)}</li>" for reason in reasons)
-        self.qa_label.setText(f"<b>QA: {qa['verdict'].upper()}</b> &nbsp; {qa['flipped_triangles']:,} flipped, "
-                              f"{qa['degenerate_triangles']:,} degenerate triangles"
-                              f"<ul style='margin-left: -20px; margin-top: 2px; margin-bottom: 0px'>{items}</ul>")
-        self.qa_label.setStyleSheet(f"QLabel#fit_qa {{ background: {colour}; color: #101010; padding: 6px; "
-                                    "border-radius: 4px; }")
-        self.qa_label.setToolTip("Thresholds: " + ", ".join(f"{k} {v:g}" for k, v in qa.get("thresholds", {}).items()))
-        self.qa_label.setVisible(True)
-
-    def _frame_face(self, result: FitResult) -> None:
-        """Look at the fitted face from the front (the template's +z and +y, in the scan's frame), filling most of
-        the view: a raw scan's neck, shoulders and hair cap stay at the edges."""
-        rotation = result.template_to_scan[:3, :3]
-        front = rotation @ np.array([0.0, 0.0, 1.0])
-        up = rotation @ np.array([0.0, 1.0, 0.0])
-        front, up = front / np.linalg.norm(front), up / np.linalg.norm(up)
-        face = result.vertices_in_scan_frame()[self.template.region("face")]
-        low, high = face.min(axis=0), face.max(axis=0)
-        centre, size = (low + high) / 2, float(np.linalg.norm(high - low))
-        camera = self.plotter.camera
-        distance = 0.55 * size / np.tan(np.radians(camera.view_angle) / 2)
-        camera.focal_point = tuple(centre)
-        camera.position = tuple(centre + front * distance)
-        camera.up = tuple(up)
-        camera.azimuth = -20
-        camera.elevation = 8
-        self.plotter.renderer.reset_camera_clipping_range()
-        self.plotter.render()
-        self._framed = True
-
-    def _draw_histogram(self, measured: np.ndarray, p95: float) -> None:
-        """Residual histogram up to three times the p95 (at least the colour scale); larger values in the last bin."""
-        if not len(measured):
-            self.histogram_curve.setData([0.0, 1.0], [0.0])
-            self.p95_line.setVisible(False)
-            return
-        top = max(min(float(measured.max()), max(3 * p95, self.limit_spin.value())), 1e-3)
-        counts, edges = np.histogram(np.minimum(measured, top), bins=HISTOGRAM_BINS, range=(0.0, top))
-        beyond = int((measured > top).sum())
-        self.histogram.setTitle(f"{len(measured):,} scan vertices on the skin the fit covers; {beyond:,} beyond "
-                                f"{top:.2f} mm (in the last bin)" if beyond else
-                                f"{len(measured):,} scan vertices on the skin the fit covers", color="#cccccc",
-                                size="9pt")
-        self.histogram_curve.setData(edges, counts)
-        self.p95_line.setValue(p95)
-        self.p95_line.setVisible(True)
-        self.histogram_counts = counts
-
-    # -- review and the workspace ----------------------------------------------------------------------------------
-
-    def parameters(self) -> dict:
-        review = self.review
-        return {"subject": self.subject_edit.text().strip(), "posture": self.posture_combo.currentData(),
-                "scan_name": self._scan_name, "options": asdict(review.options), "unit": review.result.unit,
-                "relative_size": review.result.relative_size, "shape_prior": review.prior_parameters()}
-
-    def store_fit(self) -> int:
-        """Store the shown fit in the workspace (once); returns its fit id."""
-        if self.review is None:
-            raise OmoteError("nothing to store: run a fit first")
-        if self.fit_id is not None:
-            return self.fit_id
-        workspace = self._workspace()
-        if workspace is None:
-            raise OmoteError("no workspace to store the fit in")
-        if not self.subject_edit.text().strip():
-            raise OmoteError("enter the subject of this fit first")
-        review = self.review
-        with workspace.transaction():
-            record = self._scan_record(review.scan, create=True, name=self._scan_name)
-            measured = review.measured
-            metrics = {**review.result.report, "residual_points": int(len(measured)),
-                       "residual_max_mm": float(measured.max()) if len(measured) else None}
-            self.fit_id = workspace.add_fit(record.id, review.result.mesh("template"), self.template.name,
-                                            self.parameters(), metrics)
-        return self.fit_id
-
-    def set_verdict(self, verdict: str, note: str | None = None) -> int | None:
-        """Approve ("accepted") or reject ("rejected") the shown fit with the note; stored in the workspace."""
-        if note is not None:
-            self.note_edit.setText(note)
-        note = self.note_edit.text().strip()
-        try:
-            fit_id = self.store_fit()
-            self._workspace().set_fit_verdict(fit_id, verdict, note)
-        except OmoteError as error:
-            self.last_error = str(error)
-            report_error(self, "storing the fit", error)
-            return None
-        self.verdict_label.setText(f"fit {fit_id}: {VERDICT_LABELS.get(verdict, verdict)}" + (f" — {note}" if note else ""))
-        self.document.fits_changed.emit()
-        self.document.status_message.emit(f"fit {fit_id} {VERDICT_LABELS.get(verdict, verdict)}")
-        return fit_id
-
-    def workspace_fits(self):
-        workspace = self._workspace()
-        if workspace is None:
-            return []
-        try:
-            return workspace.fits()
-        except OmoteError as error:
-            log.warning("listing fits: %s", error)
-            return []
-
-    def refresh_fits(self) -> None:
-        workspace = self._workspace()
-        fits = self.workspace_fits()
-        names = {}
-        if workspace is not None:
-            try:
-                names = {s.id: s.name for s in workspace.scans()}
-            except OmoteError:
-                names = {}
-        self.fits_table.setRowCount(len(fits))
-        for k, record in enumerate(fits):
-            values = (str(record.id), names.get(record.scan_id, str(record.scan_id)),
-                      str(record.parameters.get("subject", "")), str(record.parameters.get("posture", "")),
-                      VERDICT_LABELS.get(record.qa_verdict, record.qa_verdict), record.qa_notes)
-            for column, value in enumerate(values):
-                self.fits_table.setItem(k, column, QTableWidgetItem(value))
-
-    def approved_fits(self, subject: str | None = None) -> dict[str, object]:
-        """posture -> the latest approved workspace Fit (of `subject`, or of any subject when None)."""
-        chosen = {}
-        for record in self.workspace_fits():
-            if record.qa_verdict != "accepted":
-                continue
-            if subject is not None and record.parameters.get("subject") != subject:
-                continue
-            chosen[record.parameters.get("posture", "neutral")] = record
-        return chosen
-
-    def approved_subjects(self) -> list[str]:
-        return sorted({str(r.parameters.get("subject")) for r in self.workspace_fits()
-                       if r.qa_verdict == "accepted" and r.parameters.get("subject")})
-
-    # -- adding a subject to a database ---------------------------------------------------------------------------
-
-    def add_subject_to_database(self, subject: str, folder: str | Path, metadata: dict,
-                                database_subject: str | None = None, on_done=None):
-        """Append the approved fits of `subject` (latest per posture) to the database in `folder` (a worker)."""
-        fits = self.approved_fits(subject)
-        if not fits:
-            error = OmoteError(f"no approved fits of subject {subject!r} in the workspace")
-            self.last_error = str(error)
-            report_error(self, "adding a subject", error)
-            return None
-        files = {posture: record.mesh_file for posture, record in fits.items()}
-        folder = Path(folder)
-        name = database_subject or subject
-
-        def done(saved: Path) -> None:
-            self.document.status_message.emit(f"added {name} ({', '.join(files)}) to {saved.name}")
-            path = getattr(self.document, "database_path", None)
-            if path is not None and Path(path).resolve() == saved.resolve() and hasattr(self.main_window,
-                                                                                        "open_database"):
-                self.main_window.open_database(saved)  # the database in use changed: reload it
-            if on_done is not None:
-                on_done(saved)
-
-        def failed(error) -> None:
-            self.last_error = str(error)
-            report_error(self, "adding a subject to the database", error, self._db_job.traceback_text)
-
-        template = self.template
-        self._db_job = run_job(self, lambda: add_subject_job(folder, name, files, metadata, template), done,
-                               on_error=failed, description=f"adding {name} to {folder.name}")
-        return self._db_job
-
-    def add_subject_dialog(self) -> None:
-        subjects = self.approved_subjects()
-        if not subjects:
-            report_error(self, "adding a subject", OmoteError("no approved fits in the workspace yet"))
-            return
-        dialog = AddSubjectDialog(self, subjects, self.approved_fits, getattr(self.document, "database_path", None))
-        if dialog.exec() == QDialog.DialogCode.Accepted:
-            values = dialog.values()
-            self.add_subject_to_database(values["subject"], values["folder"], values["metadata"],
-                                         values["database_subject"])
-
-    def prepare_screenshot(self) -> None:
-        if not self.mesh_view.closed:
-            self.plotter.render()
-
-
-class AddSubjectDialog(QDialog):
-    """Which subject's approved fits, its metadata, and the database folder to append them to."""
-
-    def __init__(self, parent, subjects: list[str], approved_fits, database_path) -> None:
-        super().__init__(parent)
-        self.setWindowTitle("Add subject to database")
-        self._approved_fits = approved_fits
-        form = QFormLayout(self)
-        self.subject_combo = QComboBox(objectName="dialog_subject")
-        self.subject_combo.addItems(subjects)
-        self.postures_label = QLabel(wordWrap=True)
-        self.id_edit = QLineEdit(objectName="dialog_database_subject")
-        self.sex_combo = QComboBox(objectName="dialog_sex")
-        self.sex_combo.addItems(["", "female", "male"])
-        self.group_edit = QLineEdit(objectName="dialog_group")
-        self.age_spin = QSpinBox(objectName="dialog_age", minimum=0, maximum=130, specialValueText="unknown")
-        self.notes_edit = QLineEdit(objectName="dialog_notes")
-        folder_row = QHBoxLayout()
-        self.folder_edit = QLineEdit(str(database_path) if database_path else "", objectName="dialog_folder")
-        browse = QPushButton("Browse…")
-        folder_row.addWidget(self.folder_edit, 1)
-        folder_row.addWidget(browse)
-        form.addRow("Subject (fits)", self.subject_combo)
-        form.addRow("Approved postures", self.postures_label)
-        form.addRow("Subject id in the database", self.id_edit)
-        form.addRow("Sex", self.sex_combo)
-        form.addRow("Group", self.group_edit)
-        form.addRow("Age", self.age_spin)
-        form.addRow("Notes", self.notes_edit)
-        form.addRow("Database folder", folder_row)
-        buttons = QDialogButtonBox(QDialogButtonBox.StandardButton.Ok | QDialogButtonBox.StandardButton.Cancel)
-        form.addRow(buttons)
-        buttons.accepted.connect(self.accept)
-        buttons.rejected.connect(self.reject)
-        browse.clicked.connect(self._browse)
-        self.subject_combo.currentTextChanged.connect(self._on_subject)
-        self._on_subject(self.subject_combo.currentText())
-
-    def _on_subject(self, subject: str) -> None:
-        postures = list(self._approved_fits(subject))
-        self.postures_label.setText(", ".join(p for p in POSTURES if p in postures) or "none")
-        self.id_edit.setText(subject)
-
-    def _browse(self) -> None:
-        folder = QFileDialog.getExistingDirectory(self, "Database folder")
-        if folder:
-            self.folder_edit.setText(folder)
-
-    def values(self) -> dict:
-        metadata = {"sex": self.sex_combo.currentText(), "group": self.group_edit.text().strip(),
-                    "age": self.age_spin.value() or None, "notes": self.notes_edit.text().strip()}
-        return {"subject": self.subject_combo.currentText(), "database_subject": self.id_edit.text().strip(),
-                "metadata": metadata, "folder": self.folder_edit.text().strip()}

@@ -11,12 +11,13 @@ without it (a plain widget with the plotter's background colour), so the main wi
 
 from __future__ import annotations
 
+import functools
 from typing import TYPE_CHECKING
 
 import numpy as np
 from PySide6.QtCore import Qt
 from PySide6.QtGui import QImage
-from PySide6.QtWidgets import QLabel, QVBoxLayout, QWidget
+from PySide6.QtWidgets import QHBoxLayout, QLabel, QToolButton, QVBoxLayout, QWidget
 
 if TYPE_CHECKING:
     import pyvista as pv
@@ -31,10 +32,30 @@ def _faces_for_vtk(faces: np.ndarray) -> np.ndarray:
     return np.column_stack([np.full(len(faces), 3, dtype=np.int64), faces]).ravel()
 
 
+@functools.cache
+def _uses_egl() -> bool:
+    from pyvista.plotting.utilities.gl_checks import uses_egl
+
+    return uses_egl()
+
+
+def enable_fxaa(plotter, all_renderers: bool = False) -> None:
+    """FXAA on the plotter's renderer (or all of them), as ``plotter.enable_anti_aliasing("fxaa")`` does, but with
+    pyvista's check for an EGL / OSMesa build of VTK (SSAA there) made once per process: it makes and destroys a
+    render window each time (~0.1 s per renderer; ~0.9 s for the 3x3 expression grid, at start-up)."""
+    plotter.render_window.SetMultiSamples(0)
+    for renderer in (plotter.renderers if all_renderers else [plotter.renderer]):
+        if _uses_egl():
+            renderer.enable_anti_aliasing("ssaa")
+        else:
+            renderer.SetUseFXAA(True)
+            renderer.Modified()
+
+
 class MeshView(QWidget):
     """One 3D view of a face mesh, with an optional caption above it."""
 
-    def __init__(self, parent: QWidget | None = None, caption: str = "") -> None:
+    def __init__(self, parent: QWidget | None = None, caption: str = "", camera_buttons: bool = False) -> None:
         super().__init__(parent)
         layout = QVBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
@@ -42,7 +63,21 @@ class MeshView(QWidget):
         self.caption = QLabel(caption)
         self.caption.setAlignment(Qt.AlignmentFlag.AlignCenter)
         self.caption.setObjectName("mesh_view_caption")
-        layout.addWidget(self.caption)
+        self.camera_buttons: dict[str, QToolButton] = {}
+        if camera_buttons:  # Front / Side / Reset beside the caption (see look)
+            row = QHBoxLayout()
+            row.addWidget(self.caption, 1)
+            for name, tip in (("front", "Look at the face from the front"),
+                              ("side", "Look at the face from its left side"),
+                              ("reset", "The first view: from the front, a little from the side")):
+                button = QToolButton(text=name.capitalize(), objectName=f"view_{name}", toolTip=tip)
+                button.clicked.connect(lambda _checked=False, n=name: self.look(n))
+                row.addWidget(button)
+                self.camera_buttons[name] = button
+            layout.addLayout(row)
+        else:
+            layout.addWidget(self.caption)
+        self._front: tuple | None = None  # (centre, toward, up, size): see set_front
         self._placeholder = QWidget()  # stands in for the plotter until it is created
         self._placeholder.setObjectName("mesh_view_placeholder")
         self._placeholder.setAutoFillBackground(True)
@@ -65,13 +100,52 @@ class MeshView(QWidget):
             # instead of ~140 ms for a 250k-face display copy, what a scan panel draws); FXAA smooths edges for less.
             self._plotter = QtInteractor(self, auto_update=False, multi_samples=0)
             self._plotter.ren_win.SetMultiSamples(0)
-            self._plotter.enable_anti_aliasing("fxaa")
+            enable_fxaa(self._plotter)
             self._plotter.set_background(BACKGROUND)
             self.layout().replaceWidget(self._placeholder, self._plotter.interactor)
             self._placeholder.hide()
             self._placeholder.deleteLater()
             self._placeholder = None
         return self._plotter
+
+    def set_front(self, centre, toward, up, size: float | None = None) -> None:
+        """Where the face is: its centre (3,), the direction it faces (toward the viewer, (3,)), its up (3,) and
+        its size in mm (None: frame everything drawn). Front / Side / Reset look at it from there."""
+        toward = np.asarray(toward, dtype=float)
+        toward = toward / np.linalg.norm(toward)
+        up = np.asarray(up, dtype=float)
+        up = up - (up @ toward) * toward
+        up = up / np.linalg.norm(up)
+        self._front = (np.asarray(centre, dtype=float), toward, up, size)
+
+    def look(self, direction: str = "reset", render: bool = True) -> None:
+        """Point the camera at the face (set_front; else everything drawn, seen along +z with +y up) from the
+        "front", its left "side", or "reset": the first view, from the front a little from the side. Plain VTK
+        camera calls, one render at the end."""
+        if self._closed:
+            return
+        renderer = self.plotter.renderer
+        if self._front is None:
+            bounds = np.asarray(renderer.ComputeVisiblePropBounds(), dtype=float).reshape(3, 2)
+            centre, toward, up, size = bounds.mean(axis=1), np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]), None
+        else:
+            centre, toward, up, size = self._front
+        if direction == "side":
+            toward = np.cross(up, toward)
+        camera = renderer.GetActiveCamera()
+        distance = 500.0 if size is None else 0.55 * size / np.tan(np.radians(camera.GetViewAngle()) / 2)
+        camera.SetFocalPoint(*centre)
+        camera.SetPosition(*(centre + distance * toward))
+        camera.SetViewUp(*up)
+        if direction == "reset":
+            camera.Azimuth(-20.0)
+            camera.Elevation(8.0)
+            camera.OrthogonalizeViewUp()
+        if size is None:
+            renderer.ResetCamera()
+        renderer.ResetCameraClippingRange()
+        if render:
+            self.plotter.render()
 
     @property
     def has_plotter(self) -> bool:
