@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import re
 from collections.abc import Iterable, Sequence
@@ -31,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import DatabaseError, OmoteError
-from core.jsonfile import parse_json, read_json
+from core.jsonfile import dumps, parse_json, read_json
 from core.safefile import (TEXT_FILE_LIMIT, atomic_folder, check_regular_file, read_text, refuse_foreign_folder,
                            resolve_inside)
 from core.template import Template
@@ -273,7 +272,7 @@ class FaceDatabase:
                 "subjects": self.metadata,
                 "provenance": self.provenance,
             }
-            (staging / "database.json").write_text(json.dumps(spec, indent=1, default=_json_default))
+            (staging / "database.json").write_text(dumps(spec, indent=1))  # strict JSON: NaN written as null
         return folder
 
     @classmethod
@@ -324,14 +323,6 @@ def _open_shapes(path: Path, expected: tuple[int, int, int], mmap: bool) -> np.n
         return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
     except (OSError, ValueError, EOFError) as error:
         raise DatabaseError(f"{path}: unreadable ({error})") from None
-
-
-def _json_default(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
 
 
 # -- rigid alignment -------------------------------------------------------------------------------------------------
@@ -509,7 +500,7 @@ def _encode_cell(value) -> str:
     if isinstance(value, str):
         return _ESCAPE + value if value.startswith(_ESCAPED_STARTS) else value
     if isinstance(value, (dict, list, tuple)):
-        return json.dumps(value, default=_json_default, separators=(",", ":"))
+        return dumps(value, indent=None, separators=(",", ":"))
     return str(value)
 
 

@@ -42,7 +42,7 @@ import numpy as np
 
 from core.errors import OmoteError
 from core.jsonfile import parse_json
-from core.safefile import resolve_inside
+from core.safefile import atomic_file, remove_stale_staging, resolve_inside
 
 WORKSPACE_FILE = "workspace.sqlite"
 APPLICATION_ID = 0x4F4D5457  # "OMTW"
@@ -301,9 +301,7 @@ class Workspace:
         relative = Path("meshes") / kind / f"{stem}.ply"
         target = self.folder / relative
         target.parent.mkdir(parents=True, exist_ok=True)
-        staging = target.with_name(f".{target.stem}.{os.getpid()}.tmp.ply")
-        write_mesh(staging, mesh)
-        os.replace(staging, target)
+        write_mesh(target, mesh)  # staged beside it and renamed into place; a killed write's staging goes next time
         self._pending_files.append(target)
         return relative.as_posix()
 
@@ -492,10 +490,9 @@ class Workspace:
             if shapes:
                 relative = f"estimates/{estimate_id}.npz"
                 target = self.folder / relative
-                target.parent.mkdir(parents=True, exist_ok=True)
-                staging = target.with_name(f".{estimate_id}.{os.getpid()}.tmp.npz")
-                np.savez(staging, **{k: np.asarray(v, dtype=np.float64) for k, v in shapes.items()})
-                os.replace(staging, target)
+                remove_stale_staging(target.parent)
+                with atomic_file(target) as staging, open(staging, "wb") as stream:
+                    np.savez(stream, **{k: np.asarray(v, dtype=np.float64) for k, v in shapes.items()})
                 self._pending_files.append(target)
             db.execute("INSERT INTO estimates (id, input, parameters, summary, shapes_file, created) "
                        "VALUES (?, ?, ?, ?, ?, ?)",

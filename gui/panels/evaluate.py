@@ -19,6 +19,7 @@ from PySide6.QtWidgets import (
 
 from core.evaluate import (
     DEFAULT_COMPONENT_SWEEP, DEFAULT_NEIGHBOUR_SWEEP, METHODS, EvaluationReport, estimator_options, evaluate,
+    evaluation_defaults,
 )
 from gui.commands import SetEstimateParams, SetInputMesh, SetInputSubject
 from gui.panels import Panel, register_panel
@@ -176,7 +177,11 @@ class EvaluatePanel(Panel):
         self.run_button.setEnabled(database is not None and self._job is None)
         if database is not None:
             self.components.setMaximum(max(1, database.n_shapes - 2))
-            self.status.setText(f"{len(database.subject_ids)} subjects to hold out in turn.")
+            # the defaults cut to what this database holds (a 12-subject database has no 20 neighbours)
+            _, sweep, notes = evaluation_defaults(database, n_components=self.components.value())
+            self.neighbour_sweep.setText(",".join(map(str, sweep)))
+            self.status.setText(f"{len(database.subject_ids)} subjects to hold out in turn."
+                                + "".join(f" Default {note}." for note in notes))
         else:
             self.status.setText("Open a database to evaluate the estimator on it.")
 

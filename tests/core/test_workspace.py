@@ -166,3 +166,26 @@ def test_a_foreign_sqlite_file_is_left_unchanged(tmp_path):
         Workspace.open(foreign)
     assert (foreign / WORKSPACE_FILE).read_bytes() == before
     assert not (foreign / (WORKSPACE_FILE + "-wal")).exists()
+
+
+def test_staging_of_killed_writes_is_removed_by_the_next_write(tmp_path):
+    """A killed add_scan / add_estimate left hidden .tmp files that nothing removed; the next write there does."""
+    import subprocess
+    import sys
+
+    from core.safefile import STAGING_MARK
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    with Workspace.create(tmp_path / "ws") as workspace:
+        left = []  # what a killed process left (its pid is gone)
+        for folder in ("meshes/scans", "estimates"):
+            (tmp_path / "ws" / folder).mkdir(parents=True, exist_ok=True)
+            stale = tmp_path / "ws" / folder / f".x.ply{STAGING_MARK}{dead}-1"
+            stale.write_bytes(b"half a file")
+            left.append(stale)
+        workspace.add_scan("next", _mesh(2.0))
+        estimate_id = workspace.add_estimate("S001", {}, {}, {"i": np.ones((4, 3))})
+        assert not [p for p in left if p.exists()]
+        assert workspace.estimate_shapes(estimate_id)["i"].shape == (4, 3)
+        assert not [p for p in (tmp_path / "ws").rglob("*") if STAGING_MARK in p.name]

@@ -72,3 +72,12 @@ def test_cancel_stops_the_evaluation(qtbot, loaded_window):
     assert panel.report is None
     assert "cancelled" in panel.status.text()
     assert panel.run_button.isEnabled()
+
+
+def test_the_sweep_defaults_fit_the_open_database(loaded_window):
+    """A 14-subject database has 13 neighbours for a held-out subject: the default sweep (up to 20) is cut, and the
+    panel says so (the run failed with its own defaults before)."""
+    panel = loaded_window.panels["evaluate"]
+    sweep = [int(x) for x in panel.neighbour_sweep.text().split(",")]
+    assert sweep and max(sweep) <= len(loaded_window.document.database.subject_ids) - 1
+    assert "Default neighbours sweep" in panel.status.text()
