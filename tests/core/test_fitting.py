@@ -104,7 +104,11 @@ def demo_prior():
     benchmarks/fitting.py uses it. The scanned subjects (subject_scan: default_rng(seed)) are not in it: held out."""
     from core.assist import shape_prior_from_database
 
-    return shape_prior_from_database(generate.generate_database(generate.DEFAULT_SUBJECTS, seed=generate.DEFAULT_SEED))
+    from core.progress import run
+
+    database = run(generate.generate_database_job(generate.DEFAULT_SUBJECTS, generate.DEFAULT_SEED,
+                                                  workers=os.cpu_count() or 1))  # the same database, on every core
+    return shape_prior_from_database(database)
 
 
 def test_noisy_raw_scans_meet_the_issue_targets_with_a_held_out_prior(template, demo_prior):
