@@ -760,6 +760,7 @@ def _write_fit_outputs(args, mesh, report: dict) -> None:
 
 
 from core.assist import add_annotate_command as _add_annotate  # noqa: E402
+from core.batch import add_batch_command as _add_batch  # noqa: E402
 from core.landmarks import add_landmarks_command as _add_landmarks  # noqa: E402
 from core.photo import add_photo_command as _add_photo  # noqa: E402
 
@@ -774,6 +775,7 @@ COMMANDS: list[Callable] = [
     _add_landmarks,
     _add_annotate,
     _add_fit,
+    _add_batch,
     _add_db,
     _add_estimate,
     _add_evaluate,

@@ -518,3 +518,24 @@ def read_scan_truth(path: str | Path) -> ScanTruth:
     if vertices.ndim != 2 or vertices.shape[1] != 3 or pose.shape != (4, 4) or unit not in UNIT_SCALE:
         raise OmoteError(f"{path}: malformed truth file (vertices {vertices.shape}, pose {pose.shape}, unit {unit!r})")
     return ScanTruth(vertices, landmarks, unit, pose, spec)
+
+
+def write_scan_manifest(folder: str | Path, count: int, seed: int = 0, options: ScanOptions | None = None,
+                        template: Template | None = None) -> Path:
+    """Simulated raw scans of `template`'s face (default: the default template), seeds `seed`, `seed` + 1, ...,
+    written to `folder` as ``scan_<k>.ply`` with their truth files, and ``manifest.csv`` listing them (subject
+    ``s<k>``, posture neutral, and a ``landmarks`` column naming each truth file): the input of ``omote batch``."""
+    from core.io import write_mesh
+    from core.template import load_template
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    template = template if template is not None else load_template("default")
+    rows = ["subject,posture,file,landmarks"]
+    for k in range(count):
+        scan = synthesize_scan(template.vertices, template, seed=seed + k, unit=unit_for_seed(seed + k), options=options)
+        write_mesh(folder / f"scan_{k}.ply", scan.mesh)
+        write_scan_truth(folder / f"scan_{k}.truth.json", scan)
+        rows.append(f"s{k},neutral,scan_{k}.ply,scan_{k}.truth.json")
+    write_text_atomic(folder / "manifest.csv", "\n".join(rows) + "\n")
+    return folder / "manifest.csv"

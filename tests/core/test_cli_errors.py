@@ -116,6 +116,18 @@ def _cases(f: dict[str, Path]) -> dict[str, list[tuple[list[str], str | None]]]:
                  (["mesh", "info", p["garbage_ply"]], "garbage.ply"),
                  (["mesh", "info", p["unknown_suffix"]], "scan.xyz"),
                  (["mesh", "info", p["a_folder"]], "folder.ply")],
+        "batch": [(["batch", p["missing"], "--out", out], "no_such_file"),
+                  (["batch", p["manifest_no_columns"], "--out", out], "no_columns.csv"),
+                  (["batch", p["manifest_binary"], "--out", out], "binary.csv"),
+                  (["batch", p["manifest_missing_mesh"], "--out", out, "--steps", "clean,paint"], "paint"),
+                  (["batch", p["manifest_missing_mesh"], "--out", out, "--workers", "0"], "--workers"),
+                  (["batch", p["manifest_missing_mesh"], "--out", out, "--scheduler", "somewhere"], "somewhere"),
+                  (["batch", p["manifest_missing_mesh"], "--out", out, "--workers", "2", "--scheduler",
+                    "tcp://127.0.0.1:1"], "--scheduler"),
+                  (["batch", p["manifest_missing_mesh"], "--out", p["a_file"]], "plain_file"),
+                  (["batch", p["manifest_missing_mesh"], "--out", out, "--pipeline", p["bad_json"]], "bad.json"),
+                  (["batch", p["manifest_missing_mesh"], "--out", out, "--model", p["missing"]], "no_such_file"),
+                  (["batch", p["manifest_missing_mesh"]], "--out")],
         "clean": [(["clean", p["missing"], "--out", out + ".ply"], "no_such_file"),
                   (["clean", p["garbage_ply"], "--out", out + ".ply"], "garbage.ply"),
                   (["clean", p["grid_mesh"], "--pipeline", p["missing"], "--out", out + ".ply"], "no_such_file"),
@@ -224,7 +236,7 @@ def _check_one_line(code: int, err: str, expected: str | None, argv: list[str]) 
 
 
 @pytest.mark.parametrize("command", sorted(["", "demo", "synth", "template", "import-ict", "synth-scan", "mesh",
-                                            "clean", "landmarks", "annotate", "fit", "db", "estimate",
+                                            "batch", "clean", "landmarks", "annotate", "fit", "db", "estimate",
                                             "evaluate", "photo"]))
 def test_bad_input_is_one_line_exit_2(command, files, capsys):
     failures = []

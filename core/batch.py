@@ -1,0 +1,419 @@
+"""Batch processing of a manifest of raw scans (clean, annotate, fit) on a Dask cluster: ``omote batch``.
+
+The engine is ``dask.distributed``: a :class:`distributed.LocalCluster` of worker processes on this machine (one BLAS
+thread each), or an existing cluster named by its scheduler's address. One task per item (``client.submit`` with
+``retries=1``: a worker that dies takes its item to another worker), collected with ``distributed.as_completed``.
+No scheduling, queueing or retrying of Omote's own.
+
+Each item's outputs are written by its worker under ``OUT/items/<subject>/<posture>/`` through
+:func:`core.safefile.atomic_folder` (the folder is whole or absent). The status table ``OUT/batch.sqlite`` is written
+by the driver alone: item, state (done / failed), verdict, surface distance, flipped triangles, seconds, error line,
+the input's sha256 and the parameters' hash. A second run skips the items done with the same input and parameters.
+An item that fails (a corrupt file, no face found) is recorded with its one-line error and the batch goes on.
+``OUT/summary.md``, ``OUT/summary.csv`` (every item) and ``OUT/fits.csv`` (a manifest of the fits, for
+``omote db import``) are rewritten at the end of every run.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import io
+import json
+import os
+import sqlite3
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from core.errors import OmoteError
+
+STEPS = ("clean", "annotate", "fit")
+ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+_COLUMNS = ("subject", "posture", "state", "verdict", "distance_mean_mm", "flipped_triangles", "seconds", "error",
+            "input_sha256", "parameters_sha256", "file", "finished")
+
+
+class BatchError(OmoteError):
+    """A bad batch argument (steps, manifest, output folder, scheduler)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchItem:
+    """One manifest row: the scan `file` of `subject` in `posture`; `landmarks`: an optional landmarks JSON (the
+    manifest's ``landmarks`` column, relative to the manifest) given to cleanup, annotation and fit."""
+
+    subject: str
+    posture: str
+    file: Path
+    landmarks: Path | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class BatchSummary:
+    """What one run did: counts of items done now, skipped (done before) and failed, and the seconds it took."""
+
+    done: int
+    skipped: int
+    failed: int
+    seconds: float
+    dashboard: str | None = None
+
+
+def check_steps(steps: Sequence[str]) -> tuple[str, ...]:
+    """`steps` in the workflow's order; BatchError for an unknown or missing step."""
+    steps = tuple(s.strip() for s in steps if s.strip())
+    unknown = [s for s in steps if s not in STEPS]
+    if unknown or not steps:
+        raise BatchError(f"--steps: {', '.join(unknown) or 'none given'}: the steps are {', '.join(STEPS)}")
+    return tuple(s for s in STEPS if s in steps)
+
+
+def read_batch_manifest(manifest: str | Path) -> list[BatchItem]:
+    """The items of a manifest in ``omote db import``'s form (:func:`core.database.read_manifest`), raw scans."""
+    from core.database import check_name, read_manifest
+
+    items, seen = [], set()
+    for row in read_manifest(manifest):
+        check_name(row.subject, f"{manifest}:{row.line}: subject id", BatchError)
+        check_name(row.posture, f"{manifest}:{row.line}: posture", BatchError)
+        if (row.subject, row.posture) in seen:
+            raise BatchError(f"{manifest}:{row.line}: {row.subject}/{row.posture} is listed twice")
+        seen.add((row.subject, row.posture))
+        landmarks = row.metadata.get("landmarks")
+        items.append(BatchItem(row.subject, row.posture, Path(row.file),
+                               Path(manifest).parent / landmarks if landmarks else None))
+    if not items:
+        raise BatchError(f"{manifest}: no rows")
+    return items
+
+
+def file_sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as stream:
+        for block in iter(lambda: stream.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _parameters_hash(item: BatchItem, steps, pipeline: dict | None, model: str) -> str:
+    landmarks = file_sha256(item.landmarks) if item.landmarks is not None and item.landmarks.is_file() else None
+    text = json.dumps({"steps": steps, "pipeline": pipeline, "model": model, "landmarks": landmarks}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+# -- one item (runs on a worker) -------------------------------------------------------------------------------------
+
+
+def _start_item_process():
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    return ProcessPoolExecutor(1, multiprocessing.get_context("spawn"), initializer=_exit_with_parent,
+                               initargs=(os.getpid(),))
+
+
+def _exit_with_parent(parent: int) -> None:
+    """In the item process: end it when its Dask worker is gone (killed: nothing else would stop it)."""
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _item_process_alive(executor) -> bool:
+    return not getattr(executor, "_broken", False)
+
+
+def _make_item_process():
+    from core.child_process import LazyChild
+
+    return LazyChild(_start_item_process, lambda executor: executor.shutdown(wait=False, cancel_futures=True),
+                     _item_process_alive)
+
+
+_ITEM_PROCESS = _make_item_process()
+
+
+def run_item(item: BatchItem, folder: Path, steps: tuple[str, ...], pipeline: dict | None, prior) -> dict:
+    """The Dask task of one item: :func:`process_item` in this worker's item process, a child that runs one item
+    at a time in its main thread and lives as long as the worker (pymeshlab corrupts the heap when it runs in a
+    thread, and a Dask worker runs its tasks in threads). A dead item process raises here: Dask retries the item."""
+    import multiprocessing
+
+    if multiprocessing.current_process().daemon:
+        raise BatchError("this Dask worker is a daemon process and cannot start the item process: start the workers "
+                         "with DASK_DISTRIBUTED__WORKER__DAEMON=False in their environment")
+    return _ITEM_PROCESS.get().submit(process_item, item, folder, steps, pipeline, prior).result()
+
+
+def process_item(item: BatchItem, folder: Path, steps: tuple[str, ...], pipeline: dict | None, prior) -> dict:
+    """Run `steps` on one scan, writing its outputs into `folder` as a whole (:func:`core.safefile.atomic_folder`).
+
+    Returns the item's status row: state done with the fit's verdict, distance and flips, or state failed with the
+    one-line error of an OmoteError (a bad file, no face found). Another exception is a bug: it propagates.
+    """
+    from core.safefile import atomic_folder
+
+    start = time.monotonic()
+    log: list[str] = []
+    try:
+        with atomic_folder(folder) as staging:
+            report = _run_steps(item, staging, steps, pipeline, prior, log)
+            log.append(f"done in {time.monotonic() - start:.1f} s")
+            (staging / "log.txt").write_text("\n".join(log) + "\n", encoding="utf-8")
+    except OmoteError as error:
+        return {"state": "failed", "error": " ".join(str(error).split()), "seconds": time.monotonic() - start}
+    qa = report.get("qa", {})
+    return {"state": "done", "verdict": qa.get("verdict"), "distance_mean_mm": report.get("surface_distance_mean_mm"),
+            "flipped_triangles": qa.get("flipped_triangles"), "seconds": time.monotonic() - start, "error": None}
+
+
+def _run_steps(item: BatchItem, staging: Path, steps, pipeline: dict | None, prior, log: list[str]) -> dict:
+    from core.cli import _read_scan_in_mm
+    from core.io import UNIT_SCALES, write_mesh
+    from core.jsonfile import dumps
+    from core.progress import run
+    from core.template import load_template
+
+    def logged(job):
+        return run(job, lambda report: log.append(f"{report.fraction * 100:5.1f}% {report.message}")
+                   if report.message and (not log or not log[-1].endswith(report.message)) else None)
+
+    template = load_template("default")
+    scan, unit, guess = _read_scan_in_mm(item.file, "auto")
+    log.append(f"{item.file}: unit {unit} ({guess.reason})")
+    landmarks = {}
+    if item.landmarks is not None:
+        from core.annotation import read_landmarks_json
+
+        landmarks = {name: position * UNIT_SCALES[unit]
+                     for name, position in read_landmarks_json(item.landmarks, unit).items()}
+    report: dict = {"subject": item.subject, "posture": item.posture, "scan": str(item.file), "steps": list(steps)}
+    if "clean" in steps:
+        from core.cleanup import Pipeline, default_pipeline
+        from core.cleanup_changes import run_pipeline_measured
+
+        chosen = Pipeline.from_json(pipeline) if pipeline is not None else default_pipeline()
+        scan = logged(run_pipeline_measured(scan, chosen, landmarks or None)).mesh
+        scan = dataclasses.replace(scan, metadata={**scan.metadata, "unit": "mm"})
+        write_mesh(staging / "cleaned.ply", scan)
+    lines, closed, required = {}, (), dict(required_landmarks=(), required_lines=())
+    if "annotate" in steps:
+        from core.annotation import curves, save_annotation
+        from core.assist import propose_from_detection_job
+        from core.landmarks import detect_landmarks_job
+
+        detection = logged(detect_landmarks_job(scan))
+        annotation = logged(propose_from_detection_job(scan, template, detection, landmarks, model=prior))
+        annotation = dataclasses.replace(annotation, scan_id=None, scan_path="cleaned.ply")
+        save_annotation(staging / "annotation.json", annotation)
+        landmarks = {name: point.position for name, point in annotation.landmarks.items()}
+        lines, closed, required = curves(scan, annotation, template), annotation.closed_openings, {}
+    if "fit" in steps:
+        from core.fitting import FitOptions, fit_job
+
+        options = FitOptions(unit="mm", closed_openings=closed, **required)
+        result = logged(fit_job(scan, template, landmarks, lines, options, prior))
+        write_mesh(staging / "fit.ply", result.mesh("template"))
+        report.update(result.report)
+    (staging / "report.json").write_text(dumps(report, indent=2), encoding="utf-8")
+    return report
+
+
+# -- the driver ------------------------------------------------------------------------------------------------------
+
+
+def _open_table(path: Path) -> sqlite3.Connection:
+    table = sqlite3.connect(path)
+    table.execute("CREATE TABLE IF NOT EXISTS items (subject TEXT, posture TEXT, state TEXT, verdict TEXT, "
+                  "distance_mean_mm REAL, flipped_triangles INTEGER, seconds REAL, error TEXT, input_sha256 TEXT, "
+                  "parameters_sha256 TEXT, file TEXT, finished REAL, PRIMARY KEY (subject, posture))")
+    return table
+
+
+def read_status(out: str | Path) -> list[dict]:
+    """Every row of a batch's status table (``OUT/batch.sqlite``), as dicts, ordered by subject and posture."""
+    with _open_table(Path(out) / "batch.sqlite") as table:
+        cursor = table.execute(f"SELECT {', '.join(_COLUMNS)} FROM items ORDER BY subject, posture")
+        return [dict(zip(_COLUMNS, row)) for row in cursor]
+
+
+def _client(workers: int | None, scheduler: str | None):
+    from distributed import Client
+
+    if scheduler is not None:
+        try:
+            return Client(scheduler, timeout="10s"), None
+        except (OSError, TimeoutError, ValueError) as error:
+            raise BatchError(f"--scheduler {scheduler}: cannot connect ({error})") from None
+    cluster = local_cluster(workers)
+    return Client(cluster), cluster
+
+
+def local_cluster(workers: int | None = None):
+    """A :class:`distributed.LocalCluster` of `workers` processes (default: the core count) that can run items: one
+    thread and one BLAS thread each, not daemonic (a worker starts its item process, :func:`run_item`). The worker
+    processes inherit this process's environment (and its PYTHONPATH)."""
+    import dask
+    from distributed import LocalCluster
+
+    dask.config.set({"distributed.worker.daemon": False})  # for the workers a nanny starts again, too
+    return LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
+                        dashboard_address=None, env=dict(ONE_THREAD))
+
+
+def run_batch(manifest: str | Path, out: str | Path, steps: Sequence[str] = STEPS, pipeline: str | Path | None = None,
+              model: str = "none", workers: int | None = None, scheduler: str | None = None,
+              progress: Callable[[str], None] | None = None) -> BatchSummary:
+    """Run `steps` on every scan `manifest` lists, writing into folder `out` (see the module docstring).
+
+    pipeline : a cleanup pipeline JSON (default: the built-in pipeline). model : the shape prior, as ``omote fit
+    --model`` takes it (``none``, ``auto`` or a database folder), resolved once here. workers : LocalCluster
+    processes (default: the core count); scheduler : ``tcp://HOST:PORT`` of an existing cluster instead.
+    progress : called with a one-line status after each item.
+    """
+    from distributed import as_completed
+
+    from core.assist import shape_prior_from_option
+    from core.cleanup import Pipeline
+    from core.progress import run
+    from core.template import load_template
+
+    start = time.monotonic()
+    steps = check_steps(steps)
+    out = Path(out)
+    items = read_batch_manifest(manifest)
+    pipeline_dict = Pipeline.load(pipeline).to_json() if pipeline is not None else None
+    prior, _ = run(shape_prior_from_option(model, load_template("default"), BatchError))
+    out.mkdir(parents=True, exist_ok=True)
+    table = _open_table(out / "batch.sqlite")
+    previous = {(r["subject"], r["posture"]): r for r in read_status(out)}
+    pending, skipped = [], 0
+    for item in items:
+        if not item.file.is_file():
+            hashes = (None, _parameters_hash(item, steps, pipeline_dict, model))
+        else:
+            hashes = (file_sha256(item.file), _parameters_hash(item, steps, pipeline_dict, model))
+        before = previous.get((item.subject, item.posture))
+        if before and before["state"] == "done" and (before["input_sha256"], before["parameters_sha256"]) == hashes:
+            skipped += 1
+        else:
+            pending.append((item, hashes))
+    done = failed = 0
+    dashboard = None
+    if pending:
+        client, cluster = _client(workers, scheduler)
+        try:
+            dashboard = getattr(client, "dashboard_link", None) if scheduler else None
+            futures = {client.submit(run_item, item, out / "items" / item.subject / item.posture, steps,
+                                     pipeline_dict, prior, retries=1, pure=False): (item, hashes)
+                       for item, hashes in pending}
+            for future in as_completed(futures):
+                item, hashes = futures[future]
+                try:
+                    row = future.result()
+                except Exception as error:  # noqa: BLE001 - a bug or a lost worker: recorded, the batch goes on
+                    row = {"state": "failed", "error": f"{type(error).__name__}: {' '.join(str(error).split())}"}
+                done, failed = done + (row["state"] == "done"), failed + (row["state"] == "failed")
+                _record(table, item, hashes, row)
+                if progress is not None:
+                    progress(f"{done + failed + skipped}/{len(items)} items ({done} done, {skipped} skipped, "
+                             f"{failed} failed) {item.subject}/{item.posture}: {row.get('verdict') or row['state']}")
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    table.close()
+    write_summaries(out, items)
+    return BatchSummary(done, skipped, failed, time.monotonic() - start, dashboard)
+
+
+def _record(table: sqlite3.Connection, item: BatchItem, hashes, row: dict) -> None:
+    values = {"subject": item.subject, "posture": item.posture, "verdict": None, "distance_mean_mm": None,
+              "flipped_triangles": None, "seconds": None, "error": None, **row, "input_sha256": hashes[0],
+              "parameters_sha256": hashes[1], "file": str(item.file), "finished": time.time()}
+    with table:
+        table.execute(f"INSERT OR REPLACE INTO items ({', '.join(_COLUMNS)}) VALUES ({', '.join('?' * len(_COLUMNS))})",
+                      [values[c] for c in _COLUMNS])
+
+
+def write_summaries(out: Path, items: Sequence[BatchItem]) -> None:
+    """``summary.csv``, ``summary.md`` (every item of the manifest) and ``fits.csv`` (the done items' fits, a
+    manifest ``omote db import`` reads) in `out`, each written atomically."""
+    from core.safefile import write_text_atomic
+
+    listed = {(item.subject, item.posture) for item in items}
+    rows = [r for r in read_status(out) if (r["subject"], r["posture"]) in listed]
+    shown = ("subject", "posture", "state", "verdict", "distance_mean_mm", "flipped_triangles", "seconds", "error")
+    text = io.StringIO()
+    writer = csv.writer(text, lineterminator="\n")
+    writer.writerow(shown)
+    writer.writerows([_cell(r[c]) for c in shown] for r in rows)
+    write_text_atomic(out / "summary.csv", text.getvalue())
+    lines = ["| " + " | ".join(shown) + " |", "|" + "---|" * len(shown)]
+    lines += ["| " + " | ".join(_cell(r[c]).replace("|", "/") for c in shown) + " |" for r in rows]
+    counts = {state: sum(r["state"] == state for r in rows) for state in ("done", "failed")}
+    write_text_atomic(out / "summary.md", f"# Batch summary\n\n{len(rows)} items: {counts['done']} done, "
+                                          f"{counts['failed']} failed\n\n" + "\n".join(lines) + "\n")
+    fits = io.StringIO()
+    writer = csv.writer(fits, lineterminator="\n")
+    writer.writerow(("subject", "posture", "file", "verdict"))
+    writer.writerows((r["subject"], r["posture"], f"items/{r['subject']}/{r['posture']}/fit.ply", r["verdict"])
+                     for r in rows if r["state"] == "done" and (out / "items" / r["subject"] / r["posture"]
+                                                                / "fit.ply").is_file())
+    write_text_atomic(out / "fits.csv", fits.getvalue())
+
+
+def _cell(value) -> str:
+    if value is None:
+        return ""
+    return f"{value:.3f}" if isinstance(value, float) else str(value)
+
+
+# -- omote batch -----------------------------------------------------------------------------------------------------
+
+
+def add_batch_command(subparsers) -> None:
+    p = subparsers.add_parser("batch", help="clean, annotate and fit every scan of a manifest on a Dask cluster "
+                                            "(this machine's cores by default); resumable")
+    p.add_argument("manifest", type=Path, help="CSV with columns subject,posture,file (raw scans, relative to the "
+                                               "manifest) and any metadata; an optional landmarks column names a "
+                                               "landmarks JSON per scan")
+    p.add_argument("--out", type=Path, required=True, help="batch folder: items/, batch.sqlite, summary.md, "
+                                                           "summary.csv, fits.csv")
+    p.add_argument("--steps", default="clean,annotate,fit", help="comma-separated steps among clean,annotate,fit")
+    p.add_argument("--pipeline", type=Path, help="cleanup pipeline JSON (default: the built-in pipeline)")
+    p.add_argument("--model", default="none", metavar="auto|none|DB", help="shape prior, as for `omote fit`")
+    from core.cli import _positive_int
+
+    p.add_argument("--workers", type=_positive_int, help="local worker processes (default: the core count)")
+    p.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, tcp://HOST:8786, instead of "
+                                                          "local workers")
+    p.set_defaults(handler=_batch_command)
+
+
+def _batch_command(args) -> int:
+    import sys
+
+    from core.jsonfile import check_writable
+
+    steps = check_steps(args.steps.split(","))
+    if args.workers is not None and args.scheduler is not None:
+        raise BatchError("--workers and --scheduler exclude each other (a cluster has its own workers)")
+    if args.scheduler is not None and not args.scheduler.startswith(("tcp://", "tls://", "inproc://", "ucx://")):
+        raise BatchError(f"--scheduler {args.scheduler!r}: expected an address such as tcp://HOST:8786")
+    if args.out.exists() and not args.out.is_dir():
+        raise BatchError(f"--out {args.out}: exists and is not a folder")
+    if not args.out.exists():
+        check_writable(args.out, "batch folder", BatchError)
+    summary = run_batch(args.manifest, args.out, steps, args.pipeline, args.model, args.workers, args.scheduler,
+                        progress=lambda line: print(line, file=sys.stderr, flush=True))
+    print(f"wrote {args.out}: {summary.done} done, {summary.skipped} skipped, {summary.failed} failed in "
+          f"{summary.seconds:.1f} s; summary in {args.out / 'summary.md'}")
+    return 0

@@ -1,0 +1,128 @@
+"""omote batch (core.batch): a Dask LocalCluster of 2 workers on 4 small simulated scans, one corrupt.
+
+The scans are simulated raw scans of 12,000 range samples; the steps are clean and fit, with the landmarks of each
+scan's truth file (the manifest's landmarks column), so that no zero-click detection runs here (it is tested in
+test_landmarks.py and test_annotation.py).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from core import cli
+from core.batch import BatchError, local_cluster, read_batch_manifest, read_status, run_batch
+from core.synth.scan import ScanOptions, write_scan_manifest
+
+STEPS = ("clean", "fit")
+
+
+@pytest.fixture(scope="module")
+def manifest(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("batch_scans")
+    path = write_scan_manifest(folder, 4, seed=0, options=ScanOptions(target_vertices=12_000))
+    (folder / "scan_3.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\nnot numbers\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def batch(manifest, tmp_path_factory) -> tuple[Path, list[str]]:
+    """The batch run once (2 local workers): its folder and the progress lines it reported."""
+    assert "PYTHONPATH" in os.environ or Path(cli.__file__).resolve().parents[1] == Path.cwd().resolve()
+    out = tmp_path_factory.mktemp("batch") / "out"
+    lines: list[str] = []
+    summary = run_batch(manifest, out, STEPS, workers=2, progress=lines.append)
+    assert (summary.done, summary.skipped, summary.failed) == (3, 0, 1)
+    return out, lines
+
+
+def test_the_corrupt_scan_fails_alone_and_the_others_are_done(batch):
+    out, lines = batch
+    rows = {row["subject"]: row for row in read_status(out)}
+    assert sorted(rows) == ["s0", "s1", "s2", "s3"]
+    assert rows["s3"]["state"] == "failed" and "scan_3.ply" in rows["s3"]["error"]
+    assert "\n" not in rows["s3"]["error"]
+    assert not (out / "items" / "s3" / "neutral").exists()  # an item's folder is whole or absent
+    for subject in ("s0", "s1", "s2"):
+        row = rows[subject]
+        assert row["state"] == "done" and row["error"] is None
+        assert row["verdict"] in ("pass", "review")
+        assert 0 < row["distance_mean_mm"] < 1.0
+        assert row["flipped_triangles"] >= 0 and row["seconds"] > 0
+        assert len(row["input_sha256"]) == 64 and len(row["parameters_sha256"]) == 64
+        folder = out / "items" / subject / "neutral"
+        assert sorted(p.name for p in folder.iterdir()) == ["cleaned.ply", "fit.ply", "log.txt", "report.json"]
+    assert len(lines) == 4 and lines[-1].startswith("4/4 items") and "1 failed" in lines[-1]
+
+
+def test_summaries_list_every_item(batch):
+    out, _ = batch
+    with open(out / "summary.csv", newline="") as stream:
+        rows = list(csv.DictReader(stream))
+    assert [r["subject"] for r in rows] == ["s0", "s1", "s2", "s3"]
+    assert [r["state"] for r in rows] == ["done", "done", "done", "failed"]
+    text = (out / "summary.md").read_text()
+    assert "4 items: 3 done, 1 failed" in text and text.count("\n| s") == 5  # the header and 4 items
+
+
+def test_a_second_run_skips_the_done_items_and_retries_the_failed(batch, manifest):
+    out, _ = batch
+    before = {row["subject"]: row["finished"] for row in read_status(out)}
+    fit_time = (out / "items" / "s0" / "neutral" / "fit.ply").stat().st_mtime_ns
+    summary = run_batch(manifest, out, STEPS, workers=1)
+    assert (summary.done, summary.skipped, summary.failed) == (0, 3, 1)
+    after = {row["subject"]: row["finished"] for row in read_status(out)}
+    assert {s: after[s] for s in ("s0", "s1", "s2")} == {s: before[s] for s in ("s0", "s1", "s2")}
+    assert after["s3"] > before["s3"]  # the failed item is tried again
+    assert (out / "items" / "s0" / "neutral" / "fit.ply").stat().st_mtime_ns == fit_time
+
+
+def test_fits_csv_imports_with_db_import(batch, capsys):
+    out, _ = batch
+    database = out.parent / "db"
+    assert cli.main(["db", "import", str(out / "fits.csv"), "--out", str(database)]) == 0
+    assert "3 shapes of 3 subjects" in capsys.readouterr().out
+
+
+def test_changed_parameters_redo_the_items(manifest, tmp_path):
+    items = read_batch_manifest(manifest)
+    assert [item.subject for item in items] == ["s0", "s1", "s2", "s3"]
+    with pytest.raises(BatchError, match="paint"):
+        run_batch(manifest, tmp_path / "out", ("clean", "paint"))
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_worker_killed_mid_batch_loses_nothing(manifest, tmp_path):
+    """An existing cluster (--scheduler): one worker process is killed while it fits; Dask runs its item again."""
+    from distributed import Client
+
+    rows = manifest.read_text().splitlines()[:3]  # two good scans
+    small = manifest.parent / "two.csv"
+    small.write_text("\n".join(rows) + "\n")
+    with local_cluster(2) as cluster, \
+            Client(cluster) as client:
+        pids = client.run(os.getpid)
+        result = {}
+        thread = threading.Thread(target=lambda: result.update(
+            summary=run_batch(small, tmp_path / "out", STEPS, scheduler=cluster.scheduler_address)))
+        thread.start()
+        killed = None
+        deadline = time.monotonic() + 30
+        while killed is None and time.monotonic() < deadline:
+            busy = [address for address, tasks in client.processing().items() if tasks]
+            if busy:
+                time.sleep(1.0)  # the item is under way
+                killed = pids[busy[0]]
+                os.kill(killed, signal.SIGKILL)
+            time.sleep(0.05)
+        thread.join(120)
+    assert killed is not None and not thread.is_alive()
+    summary = result["summary"]
+    assert (summary.done, summary.failed) == (2, 0)
+    assert all(row["state"] == "done" for row in read_status(tmp_path / "out"))
