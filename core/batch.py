@@ -133,8 +133,14 @@ def _item_process_alive(executor) -> bool:
 def _make_item_process():
     from core.child_process import LazyChild
 
-    return LazyChild(_start_item_process, lambda executor: executor.shutdown(wait=False, cancel_futures=True),
-                     _item_process_alive)
+    return LazyChild(_start_item_process, _stop_item_process, _item_process_alive)
+
+
+def _stop_item_process(executor) -> None:
+    """End the item process at once (the worker is closing: an item still running there is Dask's to retry)."""
+    for process in list(getattr(executor, "_processes", {}).values()):
+        process.kill()
+    executor.shutdown(wait=False, cancel_futures=True)
 
 
 _ITEM_PROCESS = _make_item_process()
@@ -296,10 +302,8 @@ def run_batch(manifest: str | Path, out: str | Path, steps: Sequence[str] = STEP
     previous = {(r["subject"], r["posture"]): r for r in read_status(out)}
     pending, skipped = [], 0
     for item in items:
-        if not item.file.is_file():
-            hashes = (None, _parameters_hash(item, steps, pipeline_dict, model))
-        else:
-            hashes = (file_sha256(item.file), _parameters_hash(item, steps, pipeline_dict, model))
+        hashes = (file_sha256(item.file) if item.file.is_file() else None,
+                  _parameters_hash(item, steps, pipeline_dict, model))
         before = previous.get((item.subject, item.posture))
         if before and before["state"] == "done" and (before["input_sha256"], before["parameters_sha256"]) == hashes:
             skipped += 1
@@ -311,6 +315,12 @@ def run_batch(manifest: str | Path, out: str | Path, steps: Sequence[str] = STEP
         client, cluster = _client(workers, scheduler)
         try:
             dashboard = getattr(client, "dashboard_link", None) if scheduler else None
+            if progress is not None:
+                progress(f"{len(items)} items: {len(pending)} to run, {skipped} done before"
+                         + (f"; dashboard {dashboard}" if dashboard else ""))
+            running = time.monotonic()
+            if prior is not None:  # sent to every worker once, not with every task
+                prior = client.scatter(prior, broadcast=True)
             futures = {client.submit(run_item, item, out / "items" / item.subject / item.posture, steps,
                                      pipeline_dict, prior, retries=1, pure=False): (item, hashes)
                        for item, hashes in pending}
@@ -323,8 +333,10 @@ def run_batch(manifest: str | Path, out: str | Path, steps: Sequence[str] = STEP
                 done, failed = done + (row["state"] == "done"), failed + (row["state"] == "failed")
                 _record(table, item, hashes, row)
                 if progress is not None:
+                    left = (time.monotonic() - running) / (done + failed) * (len(pending) - done - failed)
                     progress(f"{done + failed + skipped}/{len(items)} items ({done} done, {skipped} skipped, "
-                             f"{failed} failed) {item.subject}/{item.posture}: {row.get('verdict') or row['state']}")
+                             f"{failed} failed; {left:.0f} s left) {item.subject}/{item.posture}: "
+                             f"{row.get('verdict') or row['state']}")
         finally:
             client.close()
             if cluster is not None:

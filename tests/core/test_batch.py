@@ -7,7 +7,9 @@ test_landmarks.py and test_annotation.py).
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import os
 import signal
 import threading
@@ -32,18 +34,19 @@ def manifest(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def batch(manifest, tmp_path_factory) -> tuple[Path, list[str]]:
-    """The batch run once (2 local workers): its folder and the progress lines it reported."""
-    assert "PYTHONPATH" in os.environ or Path(cli.__file__).resolve().parents[1] == Path.cwd().resolve()
+def batch(manifest, tmp_path_factory) -> tuple[Path, list[str], str]:
+    """`omote batch` run once (2 local workers): its folder, the progress lines on stderr and stdout."""
     out = tmp_path_factory.mktemp("batch") / "out"
-    lines: list[str] = []
-    summary = run_batch(manifest, out, STEPS, workers=2, progress=lines.append)
-    assert (summary.done, summary.skipped, summary.failed) == (3, 0, 1)
-    return out, lines
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        code = cli.main(["batch", str(manifest), "--out", str(out), "--steps", "fit,clean", "--workers", "2"])
+    assert code == 0, stderr.getvalue()
+    return out, stderr.getvalue().splitlines(), stdout.getvalue()
 
 
 def test_the_corrupt_scan_fails_alone_and_the_others_are_done(batch):
-    out, lines = batch
+    out, lines, stdout = batch
+    assert stdout.count("\n") == 1 and "3 done, 0 skipped, 1 failed" in stdout
     rows = {row["subject"]: row for row in read_status(out)}
     assert sorted(rows) == ["s0", "s1", "s2", "s3"]
     assert rows["s3"]["state"] == "failed" and "scan_3.ply" in rows["s3"]["error"]
@@ -52,17 +55,19 @@ def test_the_corrupt_scan_fails_alone_and_the_others_are_done(batch):
     for subject in ("s0", "s1", "s2"):
         row = rows[subject]
         assert row["state"] == "done" and row["error"] is None
-        assert row["verdict"] in ("pass", "review")
+        assert row["verdict"] in ("pass", "check")
         assert 0 < row["distance_mean_mm"] < 1.0
         assert row["flipped_triangles"] >= 0 and row["seconds"] > 0
         assert len(row["input_sha256"]) == 64 and len(row["parameters_sha256"]) == 64
         folder = out / "items" / subject / "neutral"
         assert sorted(p.name for p in folder.iterdir()) == ["cleaned.ply", "fit.ply", "log.txt", "report.json"]
-    assert len(lines) == 4 and lines[-1].startswith("4/4 items") and "1 failed" in lines[-1]
+    counts = [line for line in lines if line.startswith(("1/4", "2/4", "3/4", "4/4"))]
+    assert "4 items: 4 to run, 0 done before" in lines, lines
+    assert len(counts) == 4 and counts[-1].startswith("4/4 items") and "1 failed; 0 s left" in counts[-1], lines
 
 
 def test_summaries_list_every_item(batch):
-    out, _ = batch
+    out = batch[0]
     with open(out / "summary.csv", newline="") as stream:
         rows = list(csv.DictReader(stream))
     assert [r["subject"] for r in rows] == ["s0", "s1", "s2", "s3"]
@@ -72,7 +77,7 @@ def test_summaries_list_every_item(batch):
 
 
 def test_a_second_run_skips_the_done_items_and_retries_the_failed(batch, manifest):
-    out, _ = batch
+    out = batch[0]
     before = {row["subject"]: row["finished"] for row in read_status(out)}
     fit_time = (out / "items" / "s0" / "neutral" / "fit.ply").stat().st_mtime_ns
     summary = run_batch(manifest, out, STEPS, workers=1)
@@ -84,7 +89,7 @@ def test_a_second_run_skips_the_done_items_and_retries_the_failed(batch, manifes
 
 
 def test_fits_csv_imports_with_db_import(batch, capsys):
-    out, _ = batch
+    out = batch[0]
     database = out.parent / "db"
     assert cli.main(["db", "import", str(out / "fits.csv"), "--out", str(database)]) == 0
     assert "3 shapes of 3 subjects" in capsys.readouterr().out
