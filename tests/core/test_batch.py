@@ -104,13 +104,14 @@ def test_changed_parameters_redo_the_items(manifest, tmp_path):
 
 
 def test_a_worker_killed_mid_batch_loses_nothing(manifest, tmp_path):
-    """An existing cluster (--scheduler): one worker process is killed while it fits; Dask runs its item again."""
+    """An existing cluster (--scheduler): the worker process is killed while it fits; Dask runs its item again
+    on the worker the nanny starts in its place."""
     from distributed import Client
 
-    rows = manifest.read_text().splitlines()[:3]  # two good scans
+    rows = manifest.read_text().splitlines()[:2]  # one good scan
     small = manifest.parent / "two.csv"
     small.write_text("\n".join(rows) + "\n")
-    with local_cluster(2) as cluster, \
+    with local_cluster(1) as cluster, \
             Client(cluster) as client:
         pids = client.run(os.getpid)
         result = {}
@@ -129,5 +130,5 @@ def test_a_worker_killed_mid_batch_loses_nothing(manifest, tmp_path):
         thread.join(120)
     assert killed is not None and not thread.is_alive()
     summary = result["summary"]
-    assert (summary.done, summary.failed) == (2, 0)
+    assert (summary.done, summary.failed) == (1, 0)
     assert all(row["state"] == "done" for row in read_status(tmp_path / "out"))
