@@ -814,7 +814,8 @@ def read_landmarks_json(path: str | Path, unit: str | None = None) -> dict[str, 
     if not isinstance(spec, dict) or not isinstance(spec.get("landmarks"), dict):
         raise AnnotationError(f'{path}: a landmarks file must hold {{"landmarks": {{name: [x, y, z], ...}}}}')
     landmarks = {str(name): _position(value, str(path), name) for name, value in spec["landmarks"].items()}
-    mm_per = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+    from core.io.units import UNIT_SCALES as mm_per  # millimetres per unit
+
     recorded = spec.get("unit")
     if recorded is not None and recorded not in mm_per:
         raise AnnotationError(f"{path}: unit {recorded!r} is not one of mm, cm, m")

@@ -181,7 +181,7 @@ def process_item(item: BatchItem, folder: Path, steps: tuple[str, ...], pipeline
 
 
 def _run_steps(item: BatchItem, staging: Path, steps, pipeline: dict | None, prior, log: list[str]) -> dict:
-    from core.cli import _read_scan_in_mm
+    from core.io import read_scan_in_mm
     from core.io import UNIT_SCALES, write_mesh
     from core.jsonfile import dumps
     from core.progress import run
@@ -192,7 +192,7 @@ def _run_steps(item: BatchItem, staging: Path, steps, pipeline: dict | None, pri
                    if report.message and (not log or not log[-1].endswith(report.message)) else None)
 
     template = load_template("default")
-    scan, unit, guess = _read_scan_in_mm(item.file, "auto")
+    scan, unit, guess = read_scan_in_mm(item.file, "auto")
     log.append(f"{item.file}: unit {unit} ({guess.reason})")
     landmarks = {}
     if item.landmarks is not None:

@@ -405,18 +405,6 @@ def _add_mesh(subparsers) -> None:
     p.set_defaults(handler=_mesh_info)
 
 
-def _read_scan_in_mm(path: Path, unit: str, reconstruct: bool = False):
-    """(mesh in mm, unit used, unit guess) for a scan file."""
-    from core.io import guess_unit, read_mesh, reconstruct_surface, to_millimetres
-
-    mesh = read_mesh(path, allow_point_cloud=reconstruct)
-    if mesh.is_point_cloud:
-        mesh = reconstruct_surface(mesh)
-    guess = guess_unit(mesh)
-    used = guess.unit if unit == "auto" else unit
-    return to_millimetres(mesh, used), used, guess
-
-
 def _clean_outputs(args) -> Path:
     """The mesh file `omote clean` writes, checked before any work: a writable format and folder, and neither it
     nor its texture files overwrite the scan or the scan's texture unless --in-place."""
@@ -453,7 +441,9 @@ def _clean(args) -> int:
     out = _clean_outputs(args)
     pipeline = Pipeline.load(args.pipeline) if args.pipeline else default_pipeline()
     landmarks = None
-    mesh, unit, guess = _read_scan_in_mm(args.scan, args.unit, args.reconstruct)
+    from core.io import read_scan_in_mm
+
+    mesh, unit, guess = read_scan_in_mm(args.scan, args.unit, args.reconstruct)
     how = "given" if args.unit != "auto" else ("recorded" if guess.recorded else "guessed")
     print(f"unit: {unit} ({how}; {guess.reason})")
     if args.landmarks:

@@ -132,9 +132,6 @@ def format_stats(columns: dict[str, MeshStats]) -> str:
                      for row in table)
 
 
-_UNIT_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}  # millimetres per unit (as core.io.UNIT_SCALES)
-
-
 def points_off_surface(mesh: Mesh, points: dict, unit: str | None = None) -> str | None:
     """Why named points (landmarks, in the mesh's frame and unit) do not belong on this surface, or None.
 
@@ -151,8 +148,10 @@ def points_off_surface(mesh: Mesh, points: dict, unit: str | None = None) -> str
         return None
     from scipy.spatial import cKDTree
 
-    unit = unit if unit in _UNIT_MM else "mm"
-    mm = _UNIT_MM[unit]  # millimetres per scan unit
+    from core.io.units import UNIT_SCALES
+
+    unit = unit if unit in UNIT_SCALES else "mm"
+    mm = UNIT_SCALES[unit]  # millimetres per scan unit
     xyz = np.asarray([points[n] for n in names], dtype=np.float64)
     tree = cKDTree(mesh.vertices)
     low, high = np.percentile(mesh.vertices, [2, 98], axis=0)
@@ -176,7 +175,7 @@ def points_off_surface(mesh: Mesh, points: dict, unit: str | None = None) -> str
         where = f"{listed} lie {gap / mm:.3g} {unit} from the scan's surface (median)"
     for factor in (10.0, 0.1, 100.0, 0.01, 1000.0, 0.001):
         if fits(*problem(xyz * factor)):
-            theirs = [u for u, per in _UNIT_MM.items() if np.isclose(per, mm * factor)]
+            theirs = [u for u, per in UNIT_SCALES.items() if np.isclose(per, mm * factor)]
             if theirs:
                 return (f"{where}: they look like {theirs[0]} while the scan is in {unit} (times {factor:g} they lie "
                         "on it); give them in the scan's unit")

@@ -76,7 +76,7 @@ from core.safefile import atomic_file, remove_stale_staging
 __all__ = [
     "DEFAULT_LIMITS", "FACE_SIZE_MM", "READ_SUFFIXES", "UNIT_SCALES", "WRITE_SUFFIXES", "ReadLimits", "UnitGuess",
     "check_counts", "check_output_path", "guess_unit", "nose_tip_estimate", "read_mesh", "read_obj_polygons",
-    "read_obj_positions", "reconstruct_surface", "rough_face_pose", "to_millimetres", "transform_mesh",
+    "read_obj_positions", "read_scan_in_mm", "reconstruct_surface", "rough_face_pose", "to_millimetres", "transform_mesh",
     "triangulate_corners", "triangulate_polygon_list", "triangulate_polygons", "write_mesh", "written_paths",
 ]
 
@@ -162,6 +162,17 @@ def write_mesh(path: str | Path, mesh: Mesh) -> Path:
 
 
 _CLEANED_FOLDERS: set[Path] = set()
+
+
+def read_scan_in_mm(path: str | Path, unit: str = "auto", reconstruct: bool = False):
+    """(mesh in mm, the unit used, the :class:`UnitGuess`) for a scan file: `unit` "auto" takes the unit the file
+    records, else the guess from its size; a point cloud is reconstructed into a surface when `reconstruct`."""
+    mesh = read_mesh(path, allow_point_cloud=reconstruct)
+    if mesh.is_point_cloud:
+        mesh = reconstruct_surface(mesh)
+    guess = guess_unit(mesh)
+    used = guess.unit if unit == "auto" else unit
+    return to_millimetres(mesh, used), used, guess
 
 
 def check_output_path(path: str | Path) -> None:
