@@ -444,6 +444,22 @@ class RemoveSpikes(CleanupStep):
 
     def spikes(self, mesh: Mesh) -> np.ndarray:
         """(n,) bool: the vertices one pass removes."""
+        return self.spikes_and_centres(mesh)[0]
+
+    def flattened(self, mesh: Mesh) -> Mesh:
+        """`mesh` with its spikes moved to their neighbours' centre instead of removed (no holes, same vertices and
+        faces): a view of the scan for rendering and picking, not a cleanup."""
+        vertices = mesh.vertices
+        for _ in range(self.iterations):
+            spikes, centres = self.spikes_and_centres(mesh.with_vertices(vertices))
+            if not spikes.any():
+                break
+            vertices = vertices.copy()
+            vertices[spikes] = centres[spikes]
+        return mesh if vertices is mesh.vertices else mesh.with_vertices(vertices)
+
+    def spikes_and_centres(self, mesh: Mesh) -> tuple[np.ndarray, np.ndarray]:
+        """((n,) bool: the vertices one pass removes, (n, 3): each vertex's neighbours' centre)."""
         faces = np.asarray(mesh.faces)
         edges, _ = edge_face_counts(faces, mesh.n_vertices)
         ends = np.concatenate([edges[:, 0], edges[:, 1]])
@@ -456,7 +472,7 @@ class RemoveSpikes(CleanupStep):
         square_sum = np.bincount(ends, weights=(mesh.vertices[others] ** 2).sum(axis=1), minlength=mesh.n_vertices)
         spread = np.sqrt(np.maximum(square_sum / safe[:, 0] - (neighbour_mean ** 2).sum(axis=1), 0.0))
         offset = np.linalg.norm(mesh.vertices - neighbour_mean, axis=1)
-        return has & (offset > self.max_ratio * spread)
+        return has & (offset > self.max_ratio * spread), neighbour_mean
 
     def apply(self, mesh: Mesh) -> Mesh:
         for _ in range(self.iterations):

@@ -254,14 +254,53 @@ def _planar_edges(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return edges, normal
 
 
+def fit_pose(template: Template, vertices: np.ndarray) -> tuple[float, np.ndarray]:
+    """(scale, rotation) of the best similarity from the fit's face region onto the template's: the frame in which
+    a fit's triangles are compared with the template's."""
+    ids = template.region("face")
+    scale, rotation, _ = similarity_transform(vertices[ids], template.vertices[ids])
+    return scale, rotation
+
+
+def _folds(template: Template, vertices: np.ndarray, faces: np.ndarray | None, pose) -> tuple[np.ndarray, np.ndarray]:
+    """(flipped, degenerate), (k,) bool each, over the template triangles `faces` (ids; None: all)."""
+    scale, rotation = fit_pose(template, vertices) if pose is None else pose
+    triangles = template.faces if faces is None else template.faces[faces]
+    rest_edges, rest_normal = _planar_edges(template.vertices[triangles])
+    corners = vertices[triangles] @ rotation.T
+    fit_edges, fit_normal = _planar_edges(corners)
+    flipped = np.einsum("ij,ij->i", fit_normal, rest_normal) < 0
+    rest_area = 0.5 * np.abs(np.linalg.det(rest_edges))
+    fit_area = 0.5 * np.abs(np.linalg.det(fit_edges))
+    smallest_angle = np.full(len(corners), 180.0)
+    for k in range(3):
+        a = corners[:, (k + 1) % 3] - corners[:, k]
+        b = corners[:, (k + 2) % 3] - corners[:, k]
+        cosine = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
+        smallest_angle = np.minimum(smallest_angle, np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
+    degenerate = (fit_area * scale ** 2 < DEGENERATE_AREA_RATIO * rest_area) | (smallest_angle < DEGENERATE_ANGLE_DEG)
+    return flipped, degenerate
+
+
 def flipped_faces(template: Template, vertices: np.ndarray) -> np.ndarray:
     """(m,) bool over the template's triangles: the fit's triangle normal points against the template's after the
     best rotation of the fit's face region onto the template's (a fold)."""
-    ids = template.region("face")
-    _, rotation, _ = similarity_transform(vertices[ids], template.vertices[ids])
-    _, rest_normal = _planar_edges(template.vertices[template.faces])
-    _, fit_normal = _planar_edges(vertices[template.faces] @ rotation.T)
-    return np.einsum("ij,ij->i", fit_normal, rest_normal) < 0
+    return _folds(template, vertices, None, None)[0]
+
+
+def degenerate_faces(template: Template, vertices: np.ndarray) -> np.ndarray:
+    """(m,) bool over the template's triangles: collapsed in the fit (area under DEGENERATE_AREA_RATIO of the
+    template's, after the face region's scale, or an angle under DEGENERATE_ANGLE_DEG)."""
+    return _folds(template, vertices, None, None)[1]
+
+
+def folded_faces(template: Template, vertices: np.ndarray, faces: np.ndarray | None = None,
+                 pose: tuple[float, np.ndarray] | None = None) -> np.ndarray:
+    """(k,) bool over the template triangles `faces` (ids; None: all): flipped or degenerate in the fit (what QA
+    counts against it). `pose`: the fit's :func:`fit_pose` when the caller already has it (a loop that moves a few
+    vertices at a time)."""
+    flipped, degenerate = _folds(template, vertices, faces, pose)
+    return flipped | degenerate
 
 
 def triangle_quality(template: Template, vertices: np.ndarray) -> dict:
@@ -269,22 +308,13 @@ def triangle_quality(template: Template, vertices: np.ndarray) -> dict:
 
     Returns {"flipped_triangles", "degenerate_triangles", "max_stretch", "stretch_p99", "flipped_ids" (list of
     template face ids, at most 100)}."""
-    faces = template.faces[face_triangles(template)]
+    inside = face_triangles(template)
+    faces = template.faces[inside]
     ids = np.unique(faces)
-    scale, rotation, _ = similarity_transform(vertices[ids], template.vertices[ids])
-    fit_corners = vertices[faces] @ rotation.T
+    _, rotation, _ = similarity_transform(vertices[ids], template.vertices[ids])
     rest_edges, _ = _planar_edges(template.vertices[faces])
-    fit_edges, _ = _planar_edges(fit_corners)
-    flipped = flipped_faces(template, vertices)[face_triangles(template)]
-    rest_area = 0.5 * np.abs(np.linalg.det(rest_edges))
-    fit_area = 0.5 * np.abs(np.linalg.det(fit_edges))
-    smallest_angle = np.full(len(faces), 180.0)
-    for k in range(3):
-        a = fit_corners[:, (k + 1) % 3] - fit_corners[:, k]
-        b = fit_corners[:, (k + 2) % 3] - fit_corners[:, k]
-        cosine = np.einsum("ij,ij->i", a, b) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-300)
-        smallest_angle = np.minimum(smallest_angle, np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))))
-    degenerate = (fit_area * scale ** 2 < DEGENERATE_AREA_RATIO * rest_area) | (smallest_angle < DEGENERATE_ANGLE_DEG)
+    fit_edges, _ = _planar_edges(vertices[faces] @ rotation.T)
+    flipped, degenerate = _folds(template, vertices, inside, None)
     good = np.abs(np.linalg.det(rest_edges)) > 1e-12
     gradient = fit_edges[good] @ np.linalg.inv(rest_edges[good])
     singular = np.linalg.svd(gradient, compute_uv=False)
@@ -293,7 +323,7 @@ def triangle_quality(template: Template, vertices: np.ndarray) -> dict:
     return {"flipped_triangles": int(flipped.sum()), "degenerate_triangles": int(degenerate.sum()),
             "max_stretch": float(stretch.max()) if len(stretch) else 1.0,
             "stretch_p99": float(np.percentile(stretch, 99)) if len(stretch) else 1.0,
-            "flipped_ids": face_triangles(template)[flipped][:100].tolist()}
+            "flipped_ids": inside[flipped][:100].tolist()}
 
 
 # -- the whole QA ----------------------------------------------------------------------------------------------------

@@ -90,7 +90,7 @@ from scipy.spatial import cKDTree
 from core.alignment import SurfaceIndex, ThinPlateWarp, apply_similarity, closest_points_on_triangles, \
     fit_shape_model_job, similarity_transform
 from core.errors import OmoteError
-from core.fit_quality import fit_quality, flipped_faces, opening_rims, template_openings
+from core.fit_quality import face_triangles, fit_pose, fit_quality, folded_faces, opening_rims, template_openings
 from core.mesh import Mesh, vertex_normals
 from core.meshstats import points_off_surface
 from core.progress import Job, Progress, run, scaled
@@ -961,19 +961,13 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     current = np.where(on_scan[:, None], positions, current)
     relaxed = _untangle(template, graph.edges, current, np.concatenate([landmark_ids, np.flatnonzero(graph.rim)]),
                         options.untangle_rounds)
+    # a fold held by a landmark vertex (beside a nostril) or a rim (lips crossing at a mouth corner, a closed
+    # mouth's lips folded over): those may move too, a closed opening's rims held together
+    relaxed = _untangle(template, graph.edges, relaxed, np.zeros(0, dtype=np.int64), 3 * options.untangle_rounds,
+                        closure=pairs, closure_weight=options.closed_weight)
     moved = np.flatnonzero(on_scan & np.any(relaxed != current, axis=1))
-    if len(moved):  # back onto the scan, except where that folds a triangle again
-        projected = index.query(relaxed[moved])[0]
-        stay = np.zeros(template.n_vertices, dtype=bool)
-        for _ in range(4):
-            trial = relaxed.copy()
-            trial[moved] = projected
-            trial[stay] = relaxed[stay]
-            folded = flipped_faces(template, trial) & ~flipped_faces(template, relaxed)
-            if not folded.any():
-                break
-            stay[template.faces[folded].ravel()] = True
-        relaxed = trial
+    if len(moved):  # back onto the scan, except where that folds or collapses a triangle again
+        relaxed = _reproject(template, relaxed, moved, index.query(relaxed[moved])[0])
     current = relaxed
     uv = None
     if scan_corner_uv is not None:
@@ -1016,35 +1010,89 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
                      scan.texture if uv is not None else None, report, timings)
 
 
-def _untangle(template: Template, edges: np.ndarray, vertices: np.ndarray, fixed: np.ndarray, rounds: int):
-    """The fit with its folds relaxed: the vertices of flipped triangles (and their neighbours) move to the mean of
-    their neighbours, a few Jacobi steps per round, until no triangle is flipped or `rounds` run out.
+def _faces_touching(template: Template, vertices: np.ndarray) -> np.ndarray:
+    """Ids of the template triangles with a corner among `vertices` (bool (N,) mask)."""
+    return np.flatnonzero(vertices[template.faces].any(axis=1))
+
+
+def _reproject(template: Template, relaxed: np.ndarray, moved: np.ndarray, projected: np.ndarray,
+               tries: int = 8) -> np.ndarray:
+    """`relaxed` with the `moved` vertices put at `projected` (back on the scan), except those whose triangles
+    would fold or collapse again (they stay relaxed)."""
+    pose = fit_pose(template, relaxed)
+    touched = np.zeros(template.n_vertices, dtype=bool)
+    touched[moved] = True
+    faces = _faces_touching(template, touched)  # only these triangles can change
+    already = folded_faces(template, relaxed, faces, pose)
+    stay = np.zeros(template.n_vertices, dtype=bool)
+    for _ in range(tries):
+        trial = relaxed.copy()
+        keep = ~stay[moved]
+        trial[moved[keep]] = projected[keep]
+        folded = folded_faces(template, trial, faces, pose) & ~already
+        if not folded.any():
+            return trial
+        stay[template.faces[faces[folded]].ravel()] = True
+    return relaxed
+
+
+def _untangle(template: Template, edges: np.ndarray, vertices: np.ndarray, fixed: np.ndarray, rounds: int,
+              pull: float = 0.05, closure: sparse.spmatrix | None = None, closure_weight: float = 0.0):
+    """The fit with the folds of its face region undone: around every flipped or collapsed triangle the vertices
+    take the template's own local shape (its uniform-Laplacian coordinates, turned and scaled like the fit's face
+    region), held weakly (`pull`) at their places; a round solves that for the folded triangles' vertices and their
+    neighbours (two rings, one more every second round a fold persists), until no triangle is folded or `rounds`
+    run out.
 
     A projection onto a coarse or noisy scan can fold thin slivers of the template (creases at the temples, beside
-    a nostril, at a mouth corner): each vertex lies on the scan, yet a triangle between them faces backwards. The
-    landmark vertices and the openings' rims (`fixed`) stay; the moved vertices leave the scan by a fraction of an
-    edge."""
-    flipped = flipped_faces(template, vertices)
-    if not flipped.any() or rounds <= 0:
+    a nostril, at a mouth corner): each vertex lies on the scan, yet a triangle between them faces backwards.
+    Averaging the neighbours (a membrane) flattens such a patch but cannot turn it back over where its border is
+    itself twisted; the template's Laplacian coordinates carry its orientation, so they do. `fixed` vertices (the
+    landmarks, the openings' rims) stay; the moved ones leave the scan by a fraction of an edge. `closure` (rows
+    that are zero when a closed opening's rims meet, :func:`_closure_rows`) holds those rims together, with
+    `closure_weight`."""
+    counted = face_triangles(template)  # the face region's triangles, where QA counts folds
+    pose = fit_pose(template, vertices)
+    folded = counted[folded_faces(template, vertices, counted, pose)]
+    if not len(folded) or rounds <= 0:
         return vertices
     n = template.n_vertices
     adjacency = sparse.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]],
                                                              np.r_[edges[:, 1], edges[:, 0]])), shape=(n, n)).tocsr()
+    adjacency.data[:] = 1.0
     degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
+    laplacian = (sparse.identity(n, format="csr") - sparse.diags(1.0 / degree) @ adjacency).tocsr()
+    scale, rotation = pose
+    shape = (laplacian @ template.vertices) @ rotation / scale  # the template's local shape, in the fit's frame
+    in_face = np.zeros(len(template.faces), dtype=bool)
+    in_face[counted] = True
     keep = np.zeros(n, dtype=bool)
     keep[fixed] = True
     result = vertices.copy()
-    for _ in range(rounds):
+    for round_ in range(rounds):
         moving = np.zeros(n, dtype=bool)
-        moving[template.faces[flipped].ravel()] = True
-        for _ in range(2):  # and two rings of neighbours
+        moving[template.faces[folded].ravel()] = True
+        for _ in range(2 + round_ // 2):
             moving |= (adjacency @ moving.astype(np.float64)) > 0
         moving &= ~keep
-        for _ in range(5):
-            mean = (adjacency @ result) / degree[:, None]
-            result[moving] = mean[moving]
-        flipped = flipped_faces(template, result)
-        if not flipped.any():
+        ids = np.flatnonzero(moving)
+        if not len(ids):
+            break
+        rows = np.flatnonzero(moving | ((adjacency @ moving.astype(np.float64)) > 0))
+        block = laplacian[rows]
+        inside = block[:, ids]
+        rhs = shape[rows] - block[:, ~moving] @ result[~moving]
+        normal = inside.T @ inside + pull * sparse.identity(len(ids))
+        right = inside.T @ rhs + pull * result[ids]
+        if closure is not None and closure.shape[0]:
+            shut = closure[:, ids]
+            normal = normal + closure_weight ** 2 * (shut.T @ shut)
+            right = right - closure_weight ** 2 * (shut.T @ (closure[:, ~moving] @ result[~moving]))
+        result[ids] = sparse_linalg.spsolve(normal.tocsc(), right).reshape(-1, 3)
+        faces = _faces_touching(template, moving)
+        faces = faces[in_face[faces]]
+        folded = faces[folded_faces(template, result, faces, pose)]
+        if not len(folded):
             break
     return result
 

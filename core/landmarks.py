@@ -3,6 +3,10 @@
 :func:`detect_landmarks_job` (a generator yielding Progress, returning a :class:`Detection`; :func:`detect_landmarks`
 runs it to the end):
 
+0. **What is seen.** Spikes (samples a scanner threw along its ray: :class:`core.cleanup.RemoveSpikes`'s
+   scale-free test) are moved back to their neighbours' centre in the renders and in the surface the points are
+   cast onto: a spike in front of the nose or a lip would otherwise hold the point it covers, and confuses
+   MediaPipe. Everything else is the scan itself, in its own frame.
 1. **Find the face.** The scan is rendered off-screen with VTK (with its texture when it has one, else shaded in a
    skin tone) from candidate directions: the area-weighted mean normal first (a range scan faces its scanner), then
    the scan's principal axes, each with four rolls, until MediaPipe finds a face. The detected eye corners, nose
@@ -500,6 +504,14 @@ def _face_camera(frame: np.ndarray, centre: np.ndarray, height: float, yaw_deg: 
     return centre + distance * towards, centre, y
 
 
+def without_spikes(mesh: Mesh) -> Mesh:
+    """`mesh` with its spikes (:class:`core.cleanup.RemoveSpikes`'s test) moved back to their neighbours' centre:
+    the same vertices and faces, no new holes."""
+    from core.cleanup import RemoveSpikes
+
+    return RemoveSpikes().flattened(mesh)
+
+
 def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progress, None, Detection]:
     """Detect MediaPipe's 478 facial points on `mesh` (any unit and pose). See the module docstring.
 
@@ -508,6 +520,7 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
     if mesh.n_faces == 0:
         raise DetectionError("landmark detection needs a surface; this is a point cloud")
     yield Progress(0.0, "preparing the scan for landmark detection")
+    mesh = without_spikes(mesh)
     renderer = _Renderer(mesh)
     try:
         surface = _Surface(mesh)
