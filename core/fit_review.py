@@ -2,6 +2,7 @@
 summary of a finished fit, the subject and posture named by a scan's file, and adding approved fits to a database.
 
     scan_residuals(scan, result)           each scan vertex's distance to the fitted surface (mm), by the report's rules
+    residuals_in_template_frame(...)       the same for a stored fit (its vertices and scan_to_template transform)
     PriorRequest / resolve_prior_job       "none" | "demo" | "database": the ShapePrior it means (in a worker)
     prior_choices / default_prior_choice   which priors are available for a template and an open database, and why
     FitReview                              a finished fit with its residuals; its summary sentences
@@ -108,12 +109,19 @@ def scan_residuals(scan: Mesh, result: FitResult, limit_mm: float = RESIDUAL_LIM
     """((n,) float mm, left-out counts): every scan vertex's distance to the fit's surface, measured by the rules of
     the fit report (core.fit_quality.scan_distances: the skin the fit covers, nearer than `limit_mm`); NaN for
     vertices no face uses and for those left out, counted per reason (core.fit_quality.EXCLUSION_REASONS)."""
+    return residuals_in_template_frame(scan, result.template, result.vertices, result.scan_to_template, limit_mm)
+
+
+def residuals_in_template_frame(scan: Mesh, template, vertices: np.ndarray, scan_to_template: np.ndarray,
+                                limit_mm: float = RESIDUAL_LIMIT_MM) -> tuple[np.ndarray, dict]:
+    """:func:`scan_residuals` of a stored fit: `vertices` (N, 3) in the template's frame and topology, and the
+    (4, 4) `scan_to_template` transform of its report (a batch item's fit.ply and report.json)."""
     used = np.zeros(scan.n_vertices, dtype=bool)
     used[np.asarray(scan.faces).ravel()] = True
-    transform = result.scan_to_template
+    transform = np.asarray(scan_to_template, dtype=np.float64)
     points = np.asarray(scan.vertices, dtype=np.float64)[used] @ transform[:3, :3].T + transform[:3, 3]
     normals = vertex_normals(np.asarray(scan.vertices, dtype=np.float64), scan.faces)[used] @ transform[:3, :3].T
-    distances, reasons = scan_distances(result.template, result.vertices, points, limit_mm, normals)
+    distances, reasons = scan_distances(template, np.asarray(vertices, dtype=np.float64), points, limit_mm, normals)
     residual = np.full(scan.n_vertices, np.nan)
     residual[np.flatnonzero(used)[reasons == MEASURED]] = distances[reasons == MEASURED]
     excluded = {name: int((reasons == k + 1).sum()) for k, name in enumerate(EXCLUSION_REASONS)}
