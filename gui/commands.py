@@ -257,3 +257,51 @@ class SetFitVerdict(QUndoCommand):
 
     def undo(self) -> None:
         self._apply(self.before)
+
+
+# -- Review panel (a batch folder's review queue) ----------------------------------------------------------------
+
+
+class OpenBatch(QUndoCommand):
+    """Review another batch folder (core.batch_review.BatchFolder, or None to close it); undo reopens the one before."""
+
+    def __init__(self, document: Document, folder) -> None:
+        super().__init__(f"review batch {folder.path.name}" if folder is not None else "close the batch")
+        self.document = document
+        self.before, self.after = document.batch, folder
+
+    def redo(self) -> None:
+        self.document.set_batch(self.after)
+
+    def undo(self) -> None:
+        self.document.set_batch(self.before)
+
+
+class SetBatchReview(QUndoCommand):
+    """Approve or reject one batch item (a core.batch_review.Review, None: not reviewed), written to the batch's
+    table. Undo writes back the review it had before (or none). Stores its batch folder: undone or redone after
+    another batch was opened, it reopens its own first.
+
+    Raises core.batch_review.BatchReviewError when built for an item the batch does not hold.
+    """
+
+    def __init__(self, document: Document, subject: str, posture: str, review) -> None:
+        folder = document.batch
+        label = "clear the review of" if review is None else {"approved": "approve", "rejected": "reject"}[
+            review.decision]
+        super().__init__(f"{label} {subject}/{posture}" + (f": {review.note}" if review is not None and review.note
+                                                           else ""))
+        self.document, self.folder, self.subject, self.posture = document, folder, subject, posture
+        self.before = folder.review(subject, posture)
+        self.after = review
+
+    def _apply(self, review) -> None:
+        if self.document.batch is not self.folder:
+            self.document.set_batch(self.folder)
+        self.document.set_batch_review(self.subject, self.posture, review)
+
+    def redo(self) -> None:
+        self._apply(self.after)
+
+    def undo(self) -> None:
+        self._apply(self.before)

@@ -28,6 +28,8 @@ Signals (past-tense snake_case):
     annotation_changed(str)     the annotation changed; carries the changed line / landmark ("" for many)
     view_requested(str)         a panel asks for a panel's view to be shown (the main window shows it)
     database_requested(str)     a panel asks for a database folder to be (re)opened (the main window opens it)
+    batch_changed()             another batch folder (or none) is open for review (``batch``, gui.commands.OpenBatch)
+    batch_review_changed(str)   the review of one batch item changed in its table; carries "subject/posture"
 
 Workflow state shared by the panels lives here, never in a panel: the Scan panel's current scan (``scan_state``),
 the scan being annotated with its annotation (``annotated_scan``, ``annotation``: the Annotate panel edits it
@@ -37,8 +39,8 @@ recovery workspace the main window provides: ``workspace_or_recovery()``) and th
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, replace
 import logging
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -107,7 +109,7 @@ class EstimateParams:
         return values
 
     @classmethod
-    def from_json(cls, values: dict) -> "EstimateParams":
+    def from_json(cls, values: dict) -> EstimateParams:
         values = dict(values)
         if isinstance(values.get("weights"), list):
             values["weights"] = tuple(float(w) for w in values["weights"])
@@ -169,6 +171,8 @@ class Document(QObject):
     annotation_changed = Signal(str)
     view_requested = Signal(str)
     database_requested = Signal(str)
+    batch_changed = Signal()
+    batch_review_changed = Signal(str)
 
     def __init__(self, parent: QObject | None = None) -> None:
         super().__init__(parent)
@@ -197,6 +201,8 @@ class Document(QObject):
         # A callable returning the recovery workspace for untitled work (the main window's); see
         # workspace_or_recovery
         self.recovery_workspace_factory = None
+        # Review panel: the batch folder under review (core.batch_review.BatchFolder; its reviews live in its table)
+        self.batch = None
         self._derived = _Derived()
         self._extra_modified = False  # changes outside the undo stack (e.g. a new database) not yet saved
 
@@ -399,6 +405,19 @@ class Document(QObject):
             return
         self.annotation = annotation
         self.annotation_changed.emit(changed)
+
+    def set_batch(self, folder) -> None:
+        """Review the batch folder `folder` (core.batch_review.BatchFolder, or None)."""
+        if folder is self.batch:
+            return
+        self.batch = folder
+        self.batch_changed.emit()
+
+    def set_batch_review(self, subject: str, posture: str, review) -> None:
+        """Store `review` (core.batch_review.Review, None: not reviewed) of one item of the open batch in its table
+        (core.batch_review.BatchReviewError when it cannot be stored) and emit batch_review_changed."""
+        self.batch.set_review(subject, posture, review)
+        self.batch_review_changed.emit(f"{subject}/{posture}")
 
     def set_estimate_params(self, params: EstimateParams) -> None:
         if params == self.estimate_params:

@@ -37,7 +37,7 @@ from PySide6.QtWidgets import QWidget
 
 log = logging.getLogger("omote.gui")
 
-WORKFLOW = ("scan", "annotate", "fit", "database", "estimate", "animate", "evaluate")
+WORKFLOW = ("scan", "annotate", "fit", "review", "database", "estimate", "animate", "evaluate")
 
 _REGISTRY: dict[str, type] = {}
 

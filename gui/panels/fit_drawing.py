@@ -1,26 +1,20 @@
 """The Fit panel's drawing (a part of gui.panels.fit.FitPanel, kept in its own module): the scan (plain or as the
 residual heat map on its shared display mesh), the fit over it with its flipped triangles, the colour bar, the QA
-banner, the summary, the per-line table and the residual histogram."""
+banner, the summary, the per-line table and the residual histogram. The scene itself is drawn by gui.views.fit_scene
+(shared with the Review panel)."""
 
 from __future__ import annotations
 
-import html
-
 import numpy as np
-import pyvista as pv
 from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QTableWidgetItem
 
 from core.fit_review import RESIDUAL_LIMIT_MM
 from core.fitting import FitResult
-from gui.views.mesh_view import FACE_COLOUR, _faces_for_vtk
+from gui.views import fit_scene
 from gui.views.scan_display import display_of, scan_polydata
 
-FIT_COLOUR = "#6fa8ff"
-FOLD_COLOUR = "#ff3030"
-NO_DATA_COLOUR = "#6a6a6a"
 HISTOGRAM_BINS = 40
-QA_COLOURS = {"pass": "#7fd67f", "check": "#ffc857", "fail": "#ff7070"}
 
 
 class FitDrawing:
@@ -45,40 +39,25 @@ class FitDrawing:
         """(Re)add the scan actor: plain, or coloured by the residual with a colour bar in mm."""
         if self.mesh_view.closed or self._scan_poly is None:
             return
-        plotter = self.plotter
-        plotter.remove_actor("scan", render=False)
         if self._scalar_bar:
-            try:
-                plotter.remove_scalar_bar()
-            except (KeyError, IndexError, AttributeError):
-                pass
+            fit_scene.remove_scalar_bar(self.plotter)
             self._scalar_bar = False
         heat = self.colour_combo.currentData() == "residual" and self.review is not None \
             and self.review.scan is self._scan_shown
+        shown = None
         if heat:
             shown = self.review.shown_residual_mm
             if shown is None:  # a FitReview made elsewhere
                 shown = display_of(self.review.scan).vertex_values(self.review.residual_mm)
-            self._scan_poly.point_data["residual_mm"] = shown
-            actor = plotter.add_mesh(self._scan_poly, scalars="residual_mm", cmap="inferno",
-                                     clim=(0.0, self.limit_spin.value()), nan_color=NO_DATA_COLOUR, name="scan",
-                                     reset_camera=False, render=False,
-                                     scalar_bar_args={"title": "scan to fit (mm)", "vertical": True, "position_x": 0.86,
-                                                      "position_y": 0.15, "height": 0.7, "width": 0.06, "n_labels": 5,
-                                                      "fmt": "%.2f", "color": "white"})
-            self._scalar_bar = True
-        else:
-            actor = plotter.add_mesh(self._scan_poly, color=FACE_COLOUR, specular=0.2, name="scan",
-                                     reset_camera=False, scalars=None, render=False)
-        actor.prop.interpolation = "phong"  # smooth, with the display mesh's normals (no VTK normals filter)
+        fit_scene.draw_scan(self.plotter, self._scan_poly, shown, self.limit_spin.value())
+        self._scalar_bar = heat
         self._update_visibility(render=render)
 
     def _set_fit_points(self, vertices: np.ndarray) -> None:
         vertices = np.asarray(vertices, dtype=np.float64)
         if self._fit_poly is None or self._fit_poly.n_points != len(vertices):
-            self._fit_poly = pv.PolyData(vertices.copy(), _faces_for_vtk(self.template.faces))
-            self.plotter.add_mesh(self._fit_poly, color=FIT_COLOUR, smooth_shading=True, specular=0.3, name="fit",
-                                  reset_camera=False, opacity=self.opacity_slider.value() / 100, render=False)
+            self._fit_poly = fit_scene.fit_polydata(vertices, self.template.faces)
+            fit_scene.draw_fit(self.plotter, self._fit_poly, self.opacity_slider.value() / 100)
             self._update_visibility(render=False)
         else:
             self._fit_poly.points = vertices  # in place: same topology
@@ -91,12 +70,7 @@ class FitDrawing:
 
     def _draw_folds(self, vertices: np.ndarray, folds: np.ndarray | None) -> None:
         """The fit's flipped triangles (the QA's folds) in red over the fit, shown with it."""
-        self.plotter.remove_actor("folds", render=False)
-        if folds is None or not len(folds):
-            return
-        poly = pv.PolyData(np.asarray(vertices, dtype=np.float64), _faces_for_vtk(self.template.faces[folds]))
-        self.plotter.add_mesh(poly, color=FOLD_COLOUR, name="folds", reset_camera=False, render=False,
-                              show_edges=True, edge_color=FOLD_COLOUR, line_width=2)
+        fit_scene.draw_folds(self.plotter, vertices, None if folds is None else self.template.faces[folds])
         self._update_visibility(render=False)
 
     def _update_visibility(self, *_args, render: bool = True) -> None:
@@ -146,31 +120,13 @@ class FitDrawing:
 
     def _show_qa(self, qa: dict | None) -> None:
         """The report's QA verdict as a coloured banner with its reasons (core.fit_quality.verdict)."""
-        if not qa:
-            self.qa_label.setVisible(False)
-            return
-        colour = QA_COLOURS.get(qa["verdict"], QA_COLOURS["check"])
-        reasons = qa["reasons"] or ["every measure within its pass threshold (hover for the thresholds)"]
-        items = "".join(f"<li>{html.escape(reason)}</li>" for reason in reasons)
-        self.qa_label.setText(f"<b>QA: {qa['verdict'].upper()}</b> &nbsp; {qa['flipped_triangles']:,} flipped, "
-                              f"{qa['degenerate_triangles']:,} degenerate triangles"
-                              f"<ul style='margin-left: -20px; margin-top: 2px; margin-bottom: 0px'>{items}</ul>")
-        self.qa_label.setStyleSheet(f"QLabel#fit_qa {{ background: {colour}; color: #101010; padding: 6px; "
-                                    "border-radius: 4px; }")
-        self.qa_label.setToolTip("Thresholds: " + ", ".join(f"{k} {v:g}" for k, v in qa.get("thresholds", {}).items()))
-        self.qa_label.setVisible(True)
+        fit_scene.show_qa(self.qa_label, qa)
 
     def _frame_face(self, result: FitResult) -> None:
         """Look at the fitted face from the front (the template's +z and +y, in the scan's frame), filling most of
         the view: a raw scan's neck, shoulders and hair cap stay at the edges."""
-        rotation = result.template_to_scan[:3, :3]
-        front = rotation @ np.array([0.0, 0.0, 1.0])
-        up = rotation @ np.array([0.0, 1.0, 0.0])
-        front, up = front / np.linalg.norm(front), up / np.linalg.norm(up)
-        face = result.vertices_in_scan_frame()[self.template.region("face")]
-        low, high = face.min(axis=0), face.max(axis=0)
-        centre, size = (low + high) / 2, float(np.linalg.norm(high - low))
-        self.mesh_view.set_front(centre, front, up, size)  # Front / Side / Reset look at the face from there
+        self.mesh_view.set_front(*fit_scene.face_front(self.template, result.vertices_in_scan_frame(),
+                                                       result.template_to_scan))  # Front / Side / Reset
         self.mesh_view.look("reset")
         self._framed = True
 

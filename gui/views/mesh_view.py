@@ -55,8 +55,11 @@ def enable_fxaa(plotter, all_renderers: bool = False) -> None:
 class MeshView(QWidget):
     """One 3D view of a face mesh, with an optional caption above it."""
 
-    def __init__(self, parent: QWidget | None = None, caption: str = "", camera_buttons: bool = False) -> None:
+    def __init__(self, parent: QWidget | None = None, caption: str = "", camera_buttons: bool = False,
+                 shape: tuple[int, int] = (1, 1)) -> None:
+        """shape : viewports (rows, columns) of the one render window, their cameras linked (``look`` moves all)."""
         super().__init__(parent)
+        self._shape = tuple(shape)
         layout = QVBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
         layout.setSpacing(2)
@@ -98,10 +101,13 @@ class MeshView(QWidget):
 
             # No multisampling (as the expression grid): on software OpenGL 4x MSAA costs ~3x the frame time (~350
             # instead of ~140 ms for a 250k-face display copy, what a scan panel draws); FXAA smooths edges for less.
-            self._plotter = QtInteractor(self, auto_update=False, multi_samples=0)
+            self._plotter = QtInteractor(self, auto_update=False, multi_samples=0, shape=self._shape,
+                                         border=False)
             self._plotter.ren_win.SetMultiSamples(0)
-            enable_fxaa(self._plotter)
+            enable_fxaa(self._plotter, all_renderers=self._shape != (1, 1))
             self._plotter.set_background(BACKGROUND)
+            if self._shape != (1, 1):
+                self._plotter.link_views()
             self.layout().replaceWidget(self._placeholder, self._plotter.interactor)
             self._placeholder.hide()
             self._placeholder.deleteLater()
@@ -209,7 +215,7 @@ class MeshView(QWidget):
         qimage = QImage(image.data, width, height, 3 * width, QImage.Format.Format_RGB888)
         return qimage.copy()
 
-    def close(self) -> bool:  # noqa: A003 - QWidget.close
+    def close(self) -> bool:
         if not self._closed:
             self._closed = True
             if self._plotter is not None:
