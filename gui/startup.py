@@ -81,7 +81,8 @@ def run_app(args) -> int:
         started["done"] = True
         if command == "demo":
             view, colouring = getattr(args, "view", None), getattr(args, "colouring", None)
-            window.open_demo(then=lambda: show_demo_view(window, view, colouring))
+            batch = getattr(args, "batch", None)
+            window.open_demo(then=lambda: show_demo_view(window, view, colouring, batch))
         elif command is None and screenshot is None:
             window.restore_session()
         window.build_remaining_panels()
@@ -108,10 +109,12 @@ def run_app(args) -> int:
     return exit_code["value"]
 
 
-def show_demo_view(window: MainWindow, view: str | None, colouring: str | None = None) -> None:
-    """``omote demo --view/--colouring``: raise a panel; for estimate and animate, hold out the demo's first subject
-    and estimate its postures (the Animate panel follows the estimate)."""
+def show_demo_view(window: MainWindow, view: str | None, colouring: str | None = None, batch=None) -> None:
+    """``omote demo --view/--colouring/--batch``: raise a panel; for estimate and animate, hold out the demo's first
+    subject and estimate its postures (the Animate panel follows the estimate); for review, open the batch folder."""
     database = window.document.database
+    if view == "review" and batch is not None and "review" in window.panels:
+        window.panels["review"].open_batch(batch)
     if database is None or view in (None, "database"):
         return
     if view in ("estimate", "animate") and "estimate" in window.panels:

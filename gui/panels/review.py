@@ -428,13 +428,14 @@ class ReviewPanel(Panel):
             fit_scene.draw_fit(plotter, fit_scene.fit_polydata(content.fit_vertices, content.faces), 0.5)
             fit_scene.draw_folds(plotter, content.fit_vertices, None if folds is None else content.faces[folds])
         plotter.subplot(0, 1)
-        plotter.add_text("scan to fit distance", position="upper_left", font_size=10, color="white",
+        plotter.add_text("distance to the fit", position="upper_left", font_size=10, color="white",
                          name="right_title")
         if display is not None and shown is not None:
             measured = content.residual_mm[np.isfinite(content.residual_mm)]
             p95 = float(np.percentile(measured, 95)) if len(measured) else 1.0
             limit = float(np.clip(2 * p95, 0.1, RESIDUAL_LIMIT_MM))  # a scale that shows the spread
-            fit_scene.draw_scan(plotter, scan_polydata(display), shown, limit, name="heat")
+            fit_scene.draw_scan(plotter, scan_polydata(display), shown, limit, name="heat",
+                                bar=fit_scene.residual_bar("mm", position_x=0.84))
         plotter.subplot(0, 0)
         if content.fit_vertices is not None:
             self.mesh_view.set_front(*fit_scene.face_front(default_template(), content.fit_vertices,

@@ -23,9 +23,9 @@ QA_COLOURS = {"pass": "#7fd67f", "check": "#ffc857", "fail": "#ff7070"}
 HEAT_MAP = "inferno"
 
 
-def residual_bar(title: str = "scan to fit (mm)") -> dict:
+def residual_bar(title: str = "scan to fit (mm)", position_x: float = 0.86) -> dict:
     """The heat map's colour bar: vertical, at the right of its viewport."""
-    return {"title": title, "vertical": True, "position_x": 0.86, "position_y": 0.15, "height": 0.7, "width": 0.06,
+    return {"title": title, "vertical": True, "position_x": position_x, "position_y": 0.15, "height": 0.7, "width": 0.06,
             "n_labels": 5, "fmt": "%.2f", "color": "white"}
 
 
@@ -36,16 +36,17 @@ def remove_scalar_bar(plotter) -> None:
         pass
 
 
-def draw_scan(plotter, poly, residual_mm: np.ndarray | None = None, limit_mm: float = 1.0, name: str = "scan"):
+def draw_scan(plotter, poly, residual_mm: np.ndarray | None = None, limit_mm: float = 1.0, name: str = "scan",
+              bar: dict | None = None):
     """(Re)add the scan `poly` (gui.views.scan_display.scan_polydata) under `name`: plain, or coloured by
-    `residual_mm` (one value per point of `poly`, NaN grey) from 0 to `limit_mm` with a colour bar. Returns the
-    actor; does not render."""
+    `residual_mm` (one value per point of `poly`, NaN grey) from 0 to `limit_mm` with a colour bar (`bar`: its
+    arguments, default :func:`residual_bar`). Returns the actor; does not render."""
     plotter.remove_actor(name, render=False)
     if residual_mm is not None:
         poly.point_data["residual_mm"] = np.asarray(residual_mm, dtype=np.float64)
         actor = plotter.add_mesh(poly, scalars="residual_mm", cmap=HEAT_MAP, clim=(0.0, limit_mm),
                                  nan_color=NO_DATA_COLOUR, name=name, reset_camera=False, render=False,
-                                 scalar_bar_args=residual_bar())
+                                 scalar_bar_args=bar or residual_bar())
     else:
         actor = plotter.add_mesh(poly, color=FACE_COLOUR, specular=0.2, name=name, reset_camera=False, scalars=None,
                                  render=False)

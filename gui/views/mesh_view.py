@@ -140,6 +140,10 @@ class MeshView(QWidget):
             toward = np.cross(up, toward)
         camera = renderer.GetActiveCamera()
         distance = 500.0 if size is None else 0.55 * size / np.tan(np.radians(camera.GetViewAngle()) / 2)
+        left, bottom, right, top = renderer.GetViewport()  # (the widget's size: the render window's may lag)
+        width, height = self.width() * (right - left), self.height() * (top - bottom)
+        if height > 0 and width < height:  # a portrait viewport (one of several side by side): step back for the
+            distance *= np.sqrt(height / max(width, 1.0))  # face's width (narrower than the box `size` spans)
         camera.SetFocalPoint(*centre)
         camera.SetPosition(*(centre + distance * toward))
         camera.SetViewUp(*up)
