@@ -1,5 +1,5 @@
 """One child process for pymeshlab and MediaPipe work started from the GUI (cleanup pipelines, Poisson
-reconstruction, landmark detection).
+reconstruction, landmark detection, a face fitted to a photograph).
 
 pymeshlab never runs in a thread of the GUI process: there it corrupted the heap (segfaults inside
 ``meshing_remove_duplicate_vertices``, aborts in malloc after a screened Poisson reconstruction) although the same
@@ -55,6 +55,14 @@ def child_detect(mesh):
     from core.landmarks import detect_landmarks_job
 
     return _reported(detect_landmarks_job(mesh))
+
+
+def child_photo(image, source, focal_px):
+    """A neutral face fitted to a photograph (core.photo.photo_job: MediaPipe, so never in the GUI process);
+    `source` the (ShapeModel of neutrals, Template) pair, sent rather than the whole database."""
+    from core.photo import photo_job
+
+    return _reported(photo_job(image, source, focal_px=focal_px, n_components=None))
 
 
 def child_reconstruct(cloud_mm, depth: int):

@@ -140,22 +140,24 @@ def _describe_estimate_change(before: EstimateParams, after: EstimateParams) -> 
 
 
 class SetInputMesh(QUndoCommand):
-    """Estimate panel: use a mesh file (in the template's topology) as the input neutral instead of a subject.
+    """Estimate panel: use a mesh file (in the template's topology), or the neutral fitted to a photograph (`photo`),
+    as the input neutral instead of a subject.
 
-    Stores the mesh and the subject before and after, since the two inputs are exclusive.
+    Stores the mesh, its photograph and the subject before and after, since the inputs are exclusive.
     """
 
-    def __init__(self, document: Document, mesh, path=None) -> None:
+    def __init__(self, document: Document, mesh, path=None, photo=None) -> None:
         name = getattr(path, "name", None) or (str(path) if path else "mesh")
-        super().__init__(f"input: {name}" if mesh is not None else "clear input mesh")
+        super().__init__((f"input: photograph {name}" if photo is not None else f"input: {name}")
+                         if mesh is not None else "clear input mesh")
         self.document = document
-        self.before = (document.input_mesh, document.input_mesh_path, document.input_subject)
-        self.after = (mesh, path, None if mesh is not None else document.input_subject)
+        self.before = (document.input_mesh, document.input_mesh_path, document.input_subject, document.input_photo)
+        self.after = (mesh, path, None if mesh is not None else document.input_subject, photo)
 
     def _apply(self, state) -> None:
-        mesh, path, subject = state
+        mesh, path, subject, photo = state
         self.document.set_input_subject(subject)
-        self.document.set_input_mesh(mesh, path)
+        self.document.set_input_mesh(mesh, path, photo)
 
     def redo(self) -> None:
         self._apply(self.after)

@@ -190,6 +190,9 @@ class Document(QObject):
         # gui.commands.SetInputMesh). input_mesh is a core.mesh.Mesh, input_mesh_path where it was read from.
         self.input_mesh = None
         self.input_mesh_path: Path | None = None
+        # ... or a photograph: its fitted neutral is input_mesh (coloured from it), input_photo the
+        # gui.panels.estimate_photo.PhotoInput (the image, its detected landmarks and the fit); else None
+        self.input_photo = None
         self.estimate_params = EstimateParams()
         self._workspace = None  # core.workspace.Workspace | None (see the workspace property)
         self.scan_state: ScanState | None = None  # Scan panel (see gui.commands.SetScanState)
@@ -367,12 +370,14 @@ class Document(QObject):
         self.input_subject = subject
         self.input_changed.emit()
 
-    def set_input_mesh(self, mesh, path: str | Path | None = None) -> None:
-        """Use a mesh (core.mesh.Mesh in the template's topology) as the estimation input, or None for none."""
+    def set_input_mesh(self, mesh, path: str | Path | None = None, photo=None) -> None:
+        """Use a mesh (core.mesh.Mesh in the template's topology) as the estimation input, or None for none;
+        `photo`: the photograph it was fitted to (see input_photo)."""
         if mesh is self.input_mesh:
             return
         self.input_mesh = mesh
         self.input_mesh_path = None if mesh is None or path is None else Path(path)
+        self.input_photo = None if mesh is None else photo
         self.input_changed.emit()
 
     @property

@@ -2,9 +2,10 @@
 
 Input
     The input list holds the kinds of input this build can use: a database subject (held out: excluded from the
-    model and from the neighbour search) or a mesh file in the template's topology. Each kind is one
-    :class:`InputKind` in ``EstimatePanel.input_kinds``; approved workspace fits become one more entry there (a kind
-    that is not available is not listed).
+    model and from the neighbour search), a mesh file in the template's topology, an approved neutral fit of the
+    workspace, or a photograph (the database's neutral model fitted to the face in it; shown beside the grid with
+    its detected points; see gui.panels.estimate_inputs). Each kind is one :class:`InputKind` in
+    ``EstimatePanel.input_kinds``.
 
 Running
     Every change of the input or of an option re-runs the estimate (it is instant for one face). The expensive part,
@@ -24,22 +25,21 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
-from pathlib import Path
-
 import numpy as np
 from PySide6.QtCore import Qt, QTimer, Signal
 from PySide6.QtWidgets import (
-    QCheckBox, QComboBox, QFileDialog, QFormLayout, QGroupBox, QHBoxLayout, QHeaderView, QLabel, QLineEdit,
-    QPushButton, QSpinBox, QStackedWidget, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget,
+    QCheckBox, QComboBox, QFormLayout, QGroupBox, QHBoxLayout, QHeaderView, QLabel, QLineEdit,
+    QPushButton, QSpinBox, QSplitter, QStackedWidget, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget,
 )
 
 from core.errors import OmoteError
 from core.estimate import METRICS, Estimate, ExpressionEstimator
-from core.jobs import read_mesh_job
 from gui.commands import SetEstimateParams, SetInputMesh, SetInputSubject
-from gui.export import export_postures, save_contact_sheet
 from gui.panels import Panel, register_panel
+from gui.panels.estimate_export import EstimateExport
+from gui.panels.estimate_inputs import EstimateInputs
 from gui.views.expression_grid import ExpressionGrid, vertex_normals
+from gui.views.photo_view import PhotoView
 from gui.workers import report_error, run_job
 
 log = logging.getLogger("omote.gui")
@@ -48,7 +48,6 @@ WEIGHT_CHOICES = (("paper", "paper (0.50 0.25 0.10 0.10 0.05)"), ("uniform", "un
                   ("inverse-distance", "inverse distance"), ("custom", "custom…"))
 COLOURINGS = (("plain", "plain"), ("texture", "texture"), ("displacement", "displacement from neutral (mm)"),
               ("error", "error against the true posture (mm)"))
-MESH_FILTER = "Meshes (*.ply *.obj *.stl *.off *.vtk *.vtp)"
 
 
 @dataclass(frozen=True)
@@ -73,17 +72,30 @@ def estimate_job(estimator: ExpressionEstimator, neutral: np.ndarray, params, fa
 
 
 @register_panel
-class EstimatePanel(Panel):
+class EstimatePanel(EstimateInputs, EstimateExport, Panel):
     key = "estimate"
     title = "Estimate"
     object_name = "estimate_panel"
 
     estimate_finished = Signal()  # an estimate (or an error) was shown; tests wait for this
+    photo_finished = Signal()  # a photograph's fit failed or was cancelled (a fitted one: estimate_finished)
 
     def __init__(self, document, main_window=None) -> None:
         super().__init__(document, main_window)
         self.grid = ExpressionGrid()
         self.grid.setObjectName("expression_grid")
+        self.photo_view = PhotoView()
+        self.photo_view.setObjectName("estimate_photo")
+        self.photo_view.setVisible(False)
+        self._view = QSplitter(Qt.Orientation.Horizontal)
+        self._view.setObjectName("estimate_view")
+        self._view.addWidget(self.photo_view)
+        self._view.addWidget(self.grid)
+        self._view.setStretchFactor(0, 1)
+        self._view.setStretchFactor(1, 3)
+        self._photo_job = None
+        self._photo_shown = None  # the input photograph the colouring was last chosen for
+        self.setAcceptDrops(True)  # a photograph dropped on the panel (gui.panels.estimate_inputs)
         self._estimators: dict[tuple[str | None, int], ExpressionEstimator] = {}
         self._building: tuple | None = None
         self._job = None
@@ -93,7 +105,7 @@ class EstimatePanel(Panel):
         self._estimate_jobs: set = set()
         self._normals: dict[str, np.ndarray] = {}
         self.input_kinds = [InputKind("subject", "database subject (held out)"), InputKind("file", "mesh file"),
-                            InputKind("fit", "approved neutral fit (workspace)")]
+                            InputKind("fit", "approved neutral fit (workspace)"), InputKind("photo", "photograph")]
         self._build_controls()
         self._run_timer = QTimer(self, singleShot=True, interval=0)
         self._run_timer.timeout.connect(self.run_estimate)
@@ -127,6 +139,15 @@ class EstimatePanel(Panel):
         self.input_stack.addWidget(file_row)
         self.fit_combo = QComboBox(objectName="input_fit")  # approved neutral fits of the workspace (Fit panel)
         self.input_stack.addWidget(self.fit_combo)
+        photo_row = QWidget()
+        photo_layout = QHBoxLayout(photo_row)
+        photo_layout.setContentsMargins(0, 0, 0, 0)
+        self.photo_label = QLabel("no photograph", objectName="input_photo")
+        self.photo_button = QPushButton("Open…", objectName="open_input_photo")
+        self.photo_button.setToolTip("A photograph of one face seen from the front (or drop it on the panel)")
+        photo_layout.addWidget(self.photo_label, 1)
+        photo_layout.addWidget(self.photo_button)
+        self.input_stack.addWidget(photo_row)
         form.addRow("Face", self.input_stack)
         layout.addWidget(source)
 
@@ -188,6 +209,8 @@ class EstimatePanel(Panel):
         self.kind_combo.currentIndexChanged.connect(self._on_kind_chosen)
         self.subject_combo.currentIndexChanged.connect(self._on_subject_chosen)
         self.file_button.clicked.connect(self.open_mesh_dialog)
+        self.photo_button.clicked.connect(self.open_photo_dialog)
+        self.photo_view.photo_dropped.connect(self.open_photo)
         self.fit_combo.activated.connect(lambda _index: self.choose_fit(self.fit_combo.currentData()))
         for signal in ("workspace_changed", "fits_changed"):
             if hasattr(self.document, signal):
@@ -205,13 +228,14 @@ class EstimatePanel(Panel):
         self.sheet_button.clicked.connect(self.export_sheet_dialog)
 
     def view(self) -> QWidget:
-        return self.grid
+        return self._view
 
     def close_views(self) -> None:
         self.grid.close_plotter()
 
     def is_busy(self) -> bool:
-        return self._job is not None or bool(self._estimate_jobs) or self._run_timer.isActive()
+        return self._job is not None or bool(self._estimate_jobs) or self._run_timer.isActive() or \
+            (self._photo_job is not None and self._photo_job.running)
 
     # -- Document -> widgets ---------------------------------------------------------------------------------------
 
@@ -262,7 +286,8 @@ class EstimatePanel(Panel):
         self._updating = True
         try:
             if document.input_mesh is not None:
-                kind = "fit" if self._fit_of(document.input_mesh_path) is not None else "file"
+                kind = "photo" if document.input_photo is not None else (
+                    "fit" if self._fit_of(document.input_mesh_path) is not None else "file")
                 self.kind_combo.setCurrentIndex(self.kind_combo.findData(kind))
                 self.input_stack.setCurrentIndex(self._STACK[kind])
             elif self.kind_combo.currentData() == "subject" or document.input_subject is not None:
@@ -273,12 +298,17 @@ class EstimatePanel(Panel):
             self.subject_combo.setCurrentIndex(max(0, self.subject_combo.findData(document.input_subject)))
         finally:
             self._updating = False
+        self._show_photo()
         self._truth = self._true_shapes()
         self.grid.set_references(self._truth or None, render=False)
         held_out = bool(self._truth)
         self.truth_check.setEnabled(held_out)
         self._set_item_enabled(self.colour_combo, "error", held_out)
-        self._set_item_enabled(self.colour_combo, "texture", self._input_texture() is not None)
+        coloured = self._input_texture() is not None or self._input_colours() is not None
+        self._set_item_enabled(self.colour_combo, "texture", coloured)
+        if document.input_photo is not None and document.input_photo is not self._photo_shown:
+            self.colour_combo.setCurrentIndex(self.colour_combo.findData("texture"))  # a new photograph: its colours
+        self._photo_shown = document.input_photo
         self._schedule()
 
     @staticmethod
@@ -297,6 +327,7 @@ class EstimatePanel(Panel):
         self.input_stack.setCurrentIndex(self._STACK.get(kind, 1))
         if kind == "fit":
             self.refresh_fits()
+        self._show_photo()
         if kind == "subject" and self.document.input_mesh is not None:
             self.document.undo_stack.push(SetInputMesh(self.document, None))
 
@@ -317,69 +348,6 @@ class EstimatePanel(Panel):
         """Use a database subject as the (held-out) input."""
         self.kind_combo.setCurrentIndex(self.kind_combo.findData("subject"))
         self.subject_combo.setCurrentIndex(max(0, self.subject_combo.findData(subject)))
-
-    # -- approved neutral fits of the workspace (stored by the Fit panel) -----------------------------------------
-
-    _STACK = {"subject": 0, "file": 1, "fit": 2}
-
-    def approved_neutral_fits(self) -> list:
-        """The workspace's accepted fits whose posture is neutral (core.workspace.Fit records)."""
-        workspace = self.document.workspace_or_recovery()
-        if workspace is None:
-            return []
-        try:
-            return [f for f in workspace.fits()
-                    if f.qa_verdict == "accepted" and f.parameters.get("posture", "neutral") == "neutral"]
-        except OmoteError as error:
-            log.warning("listing workspace fits: %s", error)
-            return []
-
-    def _fit_of(self, path):
-        if path is None:
-            return None
-        return next((f for f in self.approved_neutral_fits() if Path(f.mesh_file) == Path(path)), None)
-
-    def refresh_fits(self) -> None:
-        current = self.fit_combo.currentData()
-        self.fit_combo.blockSignals(True)
-        self.fit_combo.clear()
-        self.fit_combo.addItem("(choose an approved fit)", None)
-        for record in self.approved_neutral_fits():
-            subject = record.parameters.get("subject") or "?"
-            self.fit_combo.addItem(f"fit {record.id}: {subject} ({record.parameters.get('scan_name', 'scan')})",
-                                   record.id)
-        self.fit_combo.setCurrentIndex(max(0, self.fit_combo.findData(current)))
-        self.fit_combo.blockSignals(False)
-
-    def choose_fit(self, fit_id: int | None) -> None:
-        """Use an approved neutral workspace fit (template topology, template frame) as the input (read in a
-        worker)."""
-        record = next((f for f in self.approved_neutral_fits() if f.id == fit_id), None)
-        if record is None:
-            return
-        self.kind_combo.setCurrentIndex(self.kind_combo.findData("fit"))
-        self.fit_combo.setCurrentIndex(max(0, self.fit_combo.findData(fit_id)))
-        self.open_mesh(record.mesh_file)
-
-    def open_mesh_dialog(self) -> None:
-        path, _ = QFileDialog.getOpenFileName(self, "Open a neutral face in the template's topology", "", MESH_FILTER)
-        if path:
-            self.open_mesh(path)
-
-    def open_mesh(self, path: str | Path) -> None:
-        """Read a mesh file (in a worker) and use it as the input."""
-        template = None if self.document.database is None else self.document.database.template
-
-        def done(mesh):
-            try:
-                if template is not None:
-                    template.check_shape(mesh.vertices, Path(path).name)
-            except OmoteError as error:
-                report_error(self, "opening the input face", error)
-                return
-            self.document.undo_stack.push(SetInputMesh(self.document, mesh, Path(path)))
-
-        run_job(self, lambda: read_mesh_job(path), done, description=f"reading {Path(path).name}")
 
     def _on_option_edited(self) -> None:
         if self._updating:
@@ -415,6 +383,10 @@ class EstimatePanel(Panel):
         if document.input_subject is not None and document.database is not None:
             return document.database.shape(document.input_subject, "neutral"), document.input_subject
         return None, None
+
+    def _input_colours(self):
+        mesh = self.document.input_mesh
+        return None if mesh is None or mesh.colors is None else mesh.colors
 
     def _input_texture(self):
         mesh = self.document.input_mesh
@@ -540,6 +512,7 @@ class EstimatePanel(Panel):
                              normals=normals)
         texture = self._input_texture()
         self.grid.set_texture(*(texture or (None, None)))
+        self.grid.set_vertex_colours(self._input_colours())
         self.grid.set_references(self._truth or None, render=False)
         self._update_colouring()
 
@@ -565,48 +538,3 @@ class EstimatePanel(Panel):
             self.grid.set_colouring("scalars", values, title="mm")
         else:
             self.grid.set_colouring("texture" if mode == "texture" else "plain")
-
-    # -- export --------------------------------------------------------------------------------------------------
-
-    def export_meshes(self, folder: str | Path, suffix: str = ".ply") -> list[Path]:
-        estimate = self.document.estimate
-        if estimate is None:
-            raise OmoteError("run an estimate first")
-        texture = self._input_texture()
-        prefix = self.document.input_subject or (self.document.input_mesh_path.stem
-                                                  if self.document.input_mesh_path else "estimate")
-        return export_postures(folder, estimate.shapes, self.document.database.faces, suffix, prefix,
-                               *(texture or (None, None)))
-
-    def export_meshes_dialog(self) -> None:
-        folder = QFileDialog.getExistingDirectory(self, "Export the estimated postures into")
-        if folder:
-            try:
-                paths = self.export_meshes(folder, self.export_format.currentText())
-            except OmoteError as error:
-                report_error(self, "exporting the postures", error)
-                return
-            self._show_status(f"wrote {len(paths)} meshes to {folder}")
-
-    def caption(self) -> str:
-        estimate = self.document.estimate
-        if estimate is None:
-            return ""
-        source = self.document.input_subject or (self.document.input_mesh_path.name
-                                                  if self.document.input_mesh_path else "mesh")
-        neighbours = ", ".join(f"{n.subject} ({n.weight:.2f})" for n in estimate.neighbours)
-        return (f"Omote expression estimate of {source}: {estimate.n_components} components, {estimate.weights} "
-                f"weights, {estimate.metric} distance; neighbours {neighbours}")
-
-    def export_sheet(self, path: str | Path) -> Path:
-        if self.document.estimate is None:
-            raise OmoteError("run an estimate first")
-        return save_contact_sheet(path, self.grid.screenshot(), self.caption())
-
-    def export_sheet_dialog(self) -> None:
-        path, _ = QFileDialog.getSaveFileName(self, "Save the contact sheet", "estimate.png", "PNG images (*.png)")
-        if path:
-            try:
-                self.export_sheet(path)
-            except OmoteError as error:
-                report_error(self, "saving the contact sheet", error)

@@ -102,6 +102,7 @@ class ExpressionGrid(QWidget):
         self.scalar_bar = None
         self._texture: pv.Texture | None = None
         self._uv: np.ndarray | None = None
+        self._colours: np.ndarray | None = None  # (N, 3) uint8 per-vertex colours (a photograph's), for "texture"
         self._camera_set = False
         self._closed = False
         for row in range(3):
@@ -289,18 +290,26 @@ class ExpressionGrid(QWidget):
         if self.colouring == "texture":
             self.set_colouring("texture" if self._texture is not None else "plain")
 
+    def set_vertex_colours(self, colours: np.ndarray | None) -> None:
+        """Per-vertex colours (N, 3) uint8 shown by the "texture" colouring when there is no texture image (a face
+        coloured from a photograph), or None for none."""
+        self._colours = None if colours is None else np.ascontiguousarray(np.asarray(colours)[:, :3], dtype=np.uint8)
+        if self.colouring == "texture":
+            self.set_colouring("texture" if self.has_texture else "plain")
+
     @property
     def has_texture(self) -> bool:
-        return self._texture is not None
+        return self._texture is not None or self._colours is not None
 
     def set_colouring(self, colouring: str, scalars: Mapping[str, np.ndarray] | None = None,
                       clim: tuple[float, float] | None = None, title: str = "mm", render: bool = True) -> None:
         """"plain", "texture", or "scalars" with posture -> (N,) values (one colour range for all viewports)."""
         if colouring not in COLOURINGS:
             raise ValueError(f"unknown colouring {colouring!r}")
-        if colouring == "texture" and self._texture is None:
+        if colouring == "texture" and not self.has_texture:
             colouring = "plain"
         self.colouring = colouring
+        by_vertex = colouring == "texture" and self._texture is None  # per-vertex colours (set_vertex_colours)
         for k, actor in enumerate(self._actors):
             coarse_actor = self._coarse_actors[k] if self._coarse_actors else None
             mesh = self._meshes[k]
@@ -313,15 +322,25 @@ class ExpressionGrid(QWidget):
                 if coarse_actor is not None:
                     self._coarse_meshes[k].point_data["scalars"] = values[self._lod.indices]
                     self._coarse_meshes[k].point_data.active_scalars_name = "scalars"
+            if by_vertex and len(self._colours) == mesh.n_points:
+                mesh.point_data["colours"] = self._colours
+                mesh.point_data.active_scalars_name = "colours"
+                if coarse_actor is not None:
+                    self._coarse_meshes[k].point_data["colours"] = self._colours[self._lod.indices]
+                    self._coarse_meshes[k].point_data.active_scalars_name = "colours"
             for one in (actor, coarse_actor):
                 if one is None:
                     continue
-                one.mapper.SetScalarVisibility(colouring == "scalars" and values is not None)
+                one.mapper.SetScalarVisibility((colouring == "scalars" and values is not None) or by_vertex)
+                if by_vertex:
+                    one.mapper.SetColorModeToDirectScalars()
+                else:
+                    one.mapper.SetColorModeToMapScalars()
                 if colouring == "texture":
                     one.texture = self._texture
                 else:
                     one.texture = None
-            if colouring == "texture":
+            if colouring == "texture" and not by_vertex:
                 mesh.active_texture_coordinates = self._uv
                 actor.prop.color = "white"
             else:
