@@ -5,6 +5,7 @@ GIF export follow; undo / redo; a photograph without a face is a clear error and
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 
 import numpy as np
@@ -14,7 +15,8 @@ from PySide6.QtWidgets import QFileDialog
 from core.mesh import Mesh
 from core.pca import ShapeSet
 
-pytest.importorskip("mediapipe")
+# not importorskip: importing MediaPipe here would put it in the GUI process this test checks it stays out of
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("mediapipe") is None, reason="needs mediapipe")
 
 
 @pytest.fixture(scope="module")
