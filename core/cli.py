@@ -511,6 +511,8 @@ def _add_demo(subparsers) -> None:
     p.add_argument("--colouring", choices=DEMO_COLOURINGS, default=argparse.SUPPRESS,
                    help="with --view estimate: plain faces, or a heat map (mm) of the displacement from the neutral "
                         "or of the error against the held-out subject's true postures")
+    p.add_argument("--photo", type=Path, metavar="IMAGE", default=argparse.SUPPRESS,
+                   help="with --view estimate: estimate from the face in this photograph instead of a subject")
     p.add_argument("--batch", type=Path, metavar="DIR", default=argparse.SUPPRESS,
                    help="with --view review: the batch folder (omote batch --out) to open in the Review panel")
     p.set_defaults(handler=None, desktop=True)

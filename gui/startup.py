@@ -81,8 +81,8 @@ def run_app(args) -> int:
         started["done"] = True
         if command == "demo":
             view, colouring = getattr(args, "view", None), getattr(args, "colouring", None)
-            batch = getattr(args, "batch", None)
-            window.open_demo(then=lambda: show_demo_view(window, view, colouring, batch))
+            batch, photo = getattr(args, "batch", None), getattr(args, "photo", None)
+            window.open_demo(then=lambda: show_demo_view(window, view, colouring, batch, photo))
         elif command is None and screenshot is None:
             window.restore_session()
         window.build_remaining_panels()
@@ -109,9 +109,11 @@ def run_app(args) -> int:
     return exit_code["value"]
 
 
-def show_demo_view(window: MainWindow, view: str | None, colouring: str | None = None, batch=None) -> None:
-    """``omote demo --view/--colouring/--batch``: raise a panel; for estimate and animate, hold out the demo's first
-    subject and estimate its postures (the Animate panel follows the estimate); for review, open the batch folder."""
+def show_demo_view(window: MainWindow, view: str | None, colouring: str | None = None, batch=None,
+                   photo=None) -> None:
+    """``omote demo --view/--colouring/--batch/--photo``: raise a panel; for estimate and animate, hold out the demo's
+    first subject and estimate its postures (the Animate panel follows the estimate), or estimate from the face in
+    the photograph `photo`; for review, open the batch folder `batch`."""
     database = window.document.database
     if view == "review" and batch is not None and "review" in window.panels:
         window.panels["review"].open_batch(batch)
@@ -119,7 +121,10 @@ def show_demo_view(window: MainWindow, view: str | None, colouring: str | None =
         return
     if view in ("estimate", "animate") and "estimate" in window.panels:
         estimate = window.panels["estimate"]
-        estimate.choose_subject(database.subject_ids[0])
+        if photo is not None:
+            estimate.open_photo(photo)
+        else:
+            estimate.choose_subject(database.subject_ids[0])
         if colouring is not None:
             estimate.colour_combo.setCurrentIndex(max(0, estimate.colour_combo.findData(colouring)))
     if view in window.panels:

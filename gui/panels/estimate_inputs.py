@@ -189,8 +189,8 @@ class EstimateInputs:
             self.photo_label.setText(photo.path.name)
             self.photo_label.setToolTip(photo.summary())
             self.photo_view.set_photo(photo.image, photo.fit.landmarks_px, table_points(),
-                                      f"{photo.path.name}: {len(photo.fit.landmarks_px)} points detected "
-                                      f"(yellow: fitted), {photo.fit.reprojection_px[0]:.1f} px mean error")
+                                      f"{len(photo.fit.landmarks_px)} points found (yellow: fitted); "
+                                      f"{photo.fit.reprojection_px[0]:.1f} px mean error")
         self.photo_view.setVisible(photo is not None or self.kind_combo.currentData() == "photo")
 
     def dragEnterEvent(self, event) -> None:  # noqa: N802 - Qt API: a photograph dropped on the panel

@@ -332,9 +332,12 @@ class ExpressionGrid(QWidget):
                 if one is None:
                     continue
                 one.mapper.SetScalarVisibility((colouring == "scalars" and values is not None) or by_vertex)
-                if by_vertex:
+                if by_vertex:  # the colours as they are, by name (not the lookup table over the active scalars)
+                    one.mapper.SetScalarModeToUsePointFieldData()
+                    one.mapper.SelectColorArray("colours")
                     one.mapper.SetColorModeToDirectScalars()
                 else:
+                    one.mapper.SetScalarModeToUsePointData()
                     one.mapper.SetColorModeToMapScalars()
                 if colouring == "texture":
                     one.texture = self._texture

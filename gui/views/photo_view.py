@@ -92,7 +92,8 @@ class PhotoView(QWidget):
             radius = 2.2 if big else 1.1
             painter.drawEllipse(centre, radius, radius)
         painter.setPen(QColor("#dddddd"))
-        painter.drawText(QRectF(0, target.bottom() + 2, self.width(), 20), Qt.AlignmentFlag.AlignCenter, self.caption)
+        caption = painter.fontMetrics().elidedText(self.caption, Qt.TextElideMode.ElideRight, self.width() - 8)
+        painter.drawText(QRectF(4, target.bottom() + 2, self.width() - 8, 20), Qt.AlignmentFlag.AlignCenter, caption)
 
     def dragEnterEvent(self, event) -> None:  # noqa: N802 - Qt API
         if dropped_image(event.mimeData()) is not None:

@@ -68,6 +68,9 @@ def test_a_photograph_gives_nine_faces_animate_and_gif(qtbot, main_window, datab
     assert np.allclose(document.input_mesh.vertices, photo.fit.neutral)
     assert np.abs(estimate.shapes["neutral"] - photo.fit.neutral).mean() < 1.0  # its model reconstruction
     assert panel.colour_combo.currentData() == "texture" and panel.grid.colouring == "texture"
+    pixels = np.asarray(panel.grid.screenshot()).reshape(-1, 3).astype(int)
+    face = pixels[(pixels.sum(axis=1) < 740) & (pixels.sum(axis=1) > 0)]  # neither the white background nor holes
+    assert len(face) > 1000 and np.median(face.max(axis=1)) > 80  # coloured from the photograph's skin, not black
     assert "mediapipe" not in sys.modules and "cv2" not in sys.modules  # the fit ran in the child process
 
     animate = main_window.panels["animate"]
