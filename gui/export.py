@@ -26,14 +26,15 @@ ANIMATION_SUFFIXES = (".gif", ".mp4")
 
 def export_postures(folder: str | Path, shapes: Mapping[str, np.ndarray], faces: np.ndarray, suffix: str = ".ply",
                     prefix: str = "estimate", uv: np.ndarray | None = None,
-                    texture: np.ndarray | None = None) -> list[Path]:
-    """Write every posture's shape as ``folder/<prefix>_<posture><suffix>``; returns the paths written."""
+                    texture: np.ndarray | None = None, colors: np.ndarray | None = None) -> list[Path]:
+    """Write every posture's shape as ``folder/<prefix>_<posture><suffix>`` (with the texture, or the per-vertex
+    `colors` (N, 3) uint8 of a face from a photograph); returns the paths written."""
     folder = Path(folder)
     suffix = suffix if suffix.startswith(".") else f".{suffix}"
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
     for posture, vertices in shapes.items():
-        mesh = Mesh(np.asarray(vertices, dtype=np.float64), faces, uv=uv, texture=texture)
+        mesh = Mesh(np.asarray(vertices, dtype=np.float64), faces, uv=uv, texture=texture, colors=colors)
         paths.append(write_mesh(folder / f"{prefix}_{posture}{suffix}", mesh))
     return paths
 

@@ -13,7 +13,8 @@ from gui.workers import report_error
 
 
 class EstimateExport:
-    """Mixed into EstimatePanel: needs its Document, ``grid``, ``export_format`` and ``_input_texture``."""
+    """Mixed into EstimatePanel: needs its Document, ``grid``, ``export_format``, ``_input_texture`` and
+    ``_input_colours``."""
 
     # -- export --------------------------------------------------------------------------------------------------
 
@@ -25,7 +26,7 @@ class EstimateExport:
         prefix = self.document.input_subject or (self.document.input_mesh_path.stem
                                                   if self.document.input_mesh_path else "estimate")
         return export_postures(folder, estimate.shapes, self.document.database.faces, suffix, prefix,
-                               *(texture or (None, None)))
+                               *(texture or (None, None)), colors=None if texture else self._input_colours())
 
     def export_meshes_dialog(self) -> None:
         folder = QFileDialog.getExistingDirectory(self, "Export the estimated postures into")

@@ -138,7 +138,7 @@ def test_a_mesh_file_input_is_not_held_out_and_has_no_true_postures(qtbot, panel
 
 
 def test_a_mesh_in_another_topology_is_refused(qtbot, panel, tmp_path, monkeypatch):
-    from gui.panels import estimate as estimate_module
+    from gui.panels import estimate_inputs as estimate_module  # open_mesh lives there
 
     reported = []
     monkeypatch.setattr(estimate_module, "report_error", lambda parent, title, error: reported.append(str(error)))

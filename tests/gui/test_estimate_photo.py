@@ -73,6 +73,11 @@ def test_a_photograph_gives_nine_faces_animate_and_gif(qtbot, main_window, datab
     assert len(face) > 1000 and np.median(face.max(axis=1)) > 80  # coloured from the photograph's skin, not black
     assert "mediapipe" not in sys.modules and "cv2" not in sys.modules  # the fit ran in the child process
 
+    written = panel.export_meshes(tmp_path / "meshes")
+    from core.io import read_mesh
+
+    assert len(written) == 9 and np.array_equal(read_mesh(written[0]).colors[:, :3], document.input_mesh.colors)
+
     animate = main_window.panels["animate"]
     assert animate.model is not None  # the Animate panel follows the estimate of the photograph
     gif = tmp_path / "visitor.gif"
@@ -99,3 +104,14 @@ def test_a_photograph_without_a_face_is_a_clear_error(qtbot, main_window, databa
         panel.photo_button.click()
     assert "no face was found" in main_window.last_error[1]
     assert main_window.document.input_photo is None and "no face" in panel.status.text()
+
+
+def test_cancel_stops_the_fit_and_keeps_the_input(qtbot, main_window, database, photograph, monkeypatch):
+    panel = _open(qtbot, main_window, database, photograph, monkeypatch)
+    with qtbot.waitSignal(panel.photo_finished, timeout=60_000):
+        panel.photo_button.click()
+        qtbot.waitUntil(lambda: panel.is_busy(), timeout=10_000)
+        panel.cancel_photo()
+    qtbot.waitUntil(lambda: not panel.is_busy(), timeout=30_000)
+    assert main_window.document.input_photo is None and main_window.document.input_mesh is None
+    assert panel.photo_label.text() == "no photograph"
