@@ -13,9 +13,9 @@ Running
     Document's shared ShapeSet), is cached per (held-out subject, n_components) and built in a worker when missing;
     the estimate itself then runs on the UI thread in milliseconds.
 
-Results
+Results (gui.panels.estimate_results)
     The grid shows the neutral (the input as the method sees it) and the estimated postures; colouring: plain,
-    texture (when the input has one), displacement from the neutral in mm, or the error against the true posture
+    texture (when the input has one, or the colours of a photograph), displacement from the neutral in mm, or the error against the true posture
     (held-out subject only), with one colour bar for all nine views. The true postures can be shown beside the
     estimates. The neighbour table lists subject, distance and weight. Export: each posture as PLY / OBJ, and a
     contact-sheet PNG of the grid.
@@ -29,15 +29,15 @@ import numpy as np
 from PySide6.QtCore import Qt, QTimer, Signal
 from PySide6.QtWidgets import (
     QCheckBox, QComboBox, QFormLayout, QGroupBox, QHBoxLayout, QHeaderView, QLabel, QLineEdit,
-    QPushButton, QSpinBox, QSplitter, QStackedWidget, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget,
+    QPushButton, QSpinBox, QSplitter, QStackedWidget, QTableWidget, QVBoxLayout, QWidget,
 )
 
 from core.errors import OmoteError
-from core.estimate import METRICS, Estimate, ExpressionEstimator
+from core.estimate import METRICS, ExpressionEstimator
 from gui.commands import SetEstimateParams, SetInputMesh, SetInputSubject
 from gui.panels import Panel, register_panel
-from gui.panels.estimate_export import EstimateExport
 from gui.panels.estimate_inputs import EstimateInputs
+from gui.panels.estimate_results import EstimateResults
 from gui.views.expression_grid import ExpressionGrid, vertex_normals
 from gui.views.photo_view import PhotoView
 from gui.workers import report_error, run_job
@@ -72,7 +72,7 @@ def estimate_job(estimator: ExpressionEstimator, neutral: np.ndarray, params, fa
 
 
 @register_panel
-class EstimatePanel(EstimateInputs, EstimateExport, Panel):
+class EstimatePanel(EstimateInputs, EstimateResults, Panel):
     key = "estimate"
     title = "Estimate"
     object_name = "estimate_panel"
@@ -491,50 +491,3 @@ class EstimatePanel(EstimateInputs, EstimateExport, Panel):
     def _show_status(self, text: str, error: bool = False) -> None:
         self.status.setText(text)
         self.status.setStyleSheet("color: #c0392b;" if error else "")
-
-    # -- results -------------------------------------------------------------------------------------------------
-
-    def _on_estimate_changed(self) -> None:
-        estimate: Estimate | None = self.document.estimate
-        self.neighbour_table.setRowCount(0)
-        if estimate is None or self.document.database is None:
-            return
-        self.neighbour_table.setRowCount(len(estimate.neighbours))
-        for row, neighbour in enumerate(estimate.neighbours):
-            for col, text in enumerate((neighbour.subject, f"{neighbour.distance:.2f}", f"{neighbour.weight:.3f}")):
-                item = QTableWidgetItem(text)
-                if col:
-                    item.setTextAlignment(Qt.AlignmentFlag.AlignRight | Qt.AlignmentFlag.AlignVCenter)
-                self.neighbour_table.setItem(row, col, item)
-        labels = {p: ("neutral (input)" if p == "neutral" else f"est. {p.replace('_', ' ')}") for p in estimate.shapes}
-        normals = self._normals if all(p in self._normals for p in estimate.shapes) else None
-        self.grid.set_shapes(estimate.shapes, self.document.database.faces, labels=labels, render=False,
-                             normals=normals)
-        texture = self._input_texture()
-        self.grid.set_texture(*(texture or (None, None)))
-        self.grid.set_vertex_colours(self._input_colours())
-        self.grid.set_references(self._truth or None, render=False)
-        self._update_colouring()
-
-    def colour_values(self) -> dict[str, np.ndarray] | None:
-        """The per-vertex values of the current colouring (posture -> (N,) mm), or None for plain / texture."""
-        estimate = self.document.estimate
-        mode = self.colour_combo.currentData()
-        if estimate is None:
-            return None
-        if mode == "displacement":
-            neutral = estimate.shapes["neutral"]
-            return {p: np.linalg.norm(s - neutral, axis=1) for p, s in estimate.shapes.items()}
-        if mode == "error" and self._truth:
-            return {p: np.linalg.norm(s - self._truth[p], axis=1) for p, s in estimate.shapes.items() if p in self._truth}
-        return None
-
-    def _update_colouring(self) -> None:
-        if self.document.estimate is None:
-            return
-        mode = self.colour_combo.currentData()
-        values = self.colour_values()
-        if values is not None:
-            self.grid.set_colouring("scalars", values, title="mm")
-        else:
-            self.grid.set_colouring("texture" if mode == "texture" else "plain")
