@@ -140,22 +140,24 @@ def _describe_estimate_change(before: EstimateParams, after: EstimateParams) -> 
 
 
 class SetInputMesh(QUndoCommand):
-    """Estimate panel: use a mesh file (in the template's topology) as the input neutral instead of a subject.
+    """Estimate panel: use a mesh file (in the template's topology), or the neutral fitted to a photograph (`photo`),
+    as the input neutral instead of a subject.
 
-    Stores the mesh and the subject before and after, since the two inputs are exclusive.
+    Stores the mesh, its photograph and the subject before and after, since the inputs are exclusive.
     """
 
-    def __init__(self, document: Document, mesh, path=None) -> None:
+    def __init__(self, document: Document, mesh, path=None, photo=None) -> None:
         name = getattr(path, "name", None) or (str(path) if path else "mesh")
-        super().__init__(f"input: {name}" if mesh is not None else "clear input mesh")
+        super().__init__((f"input: photograph {name}" if photo is not None else f"input: {name}")
+                         if mesh is not None else "clear input mesh")
         self.document = document
-        self.before = (document.input_mesh, document.input_mesh_path, document.input_subject)
-        self.after = (mesh, path, None if mesh is not None else document.input_subject)
+        self.before = (document.input_mesh, document.input_mesh_path, document.input_subject, document.input_photo)
+        self.after = (mesh, path, None if mesh is not None else document.input_subject, photo)
 
     def _apply(self, state) -> None:
-        mesh, path, subject = state
+        mesh, path, subject, photo = state
         self.document.set_input_subject(subject)
-        self.document.set_input_mesh(mesh, path)
+        self.document.set_input_mesh(mesh, path, photo)
 
     def redo(self) -> None:
         self._apply(self.after)
@@ -251,6 +253,54 @@ class SetFitVerdict(QUndoCommand):
         self.workspace.set_fit_verdict(self.fit_id, verdict, note)
         self.document.fits_changed.emit()
         self.document.status_message.emit(f"fit {self.fit_id} {VERDICT_LABELS.get(verdict, verdict)}")
+
+    def redo(self) -> None:
+        self._apply(self.after)
+
+    def undo(self) -> None:
+        self._apply(self.before)
+
+
+# -- Review panel (a batch folder's review queue) ----------------------------------------------------------------
+
+
+class OpenBatch(QUndoCommand):
+    """Review another batch folder (core.batch_review.BatchFolder, or None to close it); undo reopens the one before."""
+
+    def __init__(self, document: Document, folder) -> None:
+        super().__init__(f"review batch {folder.path.name}" if folder is not None else "close the batch")
+        self.document = document
+        self.before, self.after = document.batch, folder
+
+    def redo(self) -> None:
+        self.document.set_batch(self.after)
+
+    def undo(self) -> None:
+        self.document.set_batch(self.before)
+
+
+class SetBatchReview(QUndoCommand):
+    """Approve or reject one batch item (a core.batch_review.Review, None: not reviewed), written to the batch's
+    table. Undo writes back the review it had before (or none). Stores its batch folder: undone or redone after
+    another batch was opened, it reopens its own first.
+
+    Raises core.batch_review.BatchReviewError when built for an item the batch does not hold.
+    """
+
+    def __init__(self, document: Document, subject: str, posture: str, review) -> None:
+        folder = document.batch
+        label = "clear the review of" if review is None else {"approved": "approve", "rejected": "reject"}[
+            review.decision]
+        super().__init__(f"{label} {subject}/{posture}" + (f": {review.note}" if review is not None and review.note
+                                                           else ""))
+        self.document, self.folder, self.subject, self.posture = document, folder, subject, posture
+        self.before = folder.review(subject, posture)
+        self.after = review
+
+    def _apply(self, review) -> None:
+        if self.document.batch is not self.folder:
+            self.document.set_batch(self.folder)
+        self.document.set_batch_review(self.subject, self.posture, review)
 
     def redo(self) -> None:
         self._apply(self.after)
