@@ -298,3 +298,34 @@ def test_zero_click_closed_mouth_fits_closed(template, closed_mouth_scan, tmp_pa
     lips = set(template.region("lips").tolist())
     assert not [f for f in report["qa"]["flipped_ids"] if set(template.faces[f].tolist()) & lips]
     assert report["qa"]["verdict"] != "fail"
+
+
+def test_zero_click_statue_with_closed_eyes_and_mouth(template, tmp_path, capsys):
+    """A statue's face (another identity, uniform grey, no texture): eyes carved closed and lips together, so the
+    surface spans all three openings. `omote annotate` (zero clicks) finds the face and all three closed, in mm;
+    `omote fit` closes them (rims within 0.5 mm) and folds no triangle of the face region (measured: 0 flipped,
+    0 degenerate)."""
+    from core.cli import main
+    from core.io import write_mesh
+
+    identity = face.sample_identity(np.random.default_rng(11), "male", "asian")
+    truth = closed_mouth(template, generate.generate_face(identity, "neutral"))
+    fills = [opening_rims(template, name).fill_faces() for name in ("mouth", "eye_left", "eye_right")]
+    for name in ("eye_left", "eye_right"):  # lids together, as the lips
+        ids, a, b, w = opening_rims(template, name).pairs()
+        for _ in range(30):
+            truth[ids] = 0.5 * (truth[ids] + (1 - w)[:, None] * truth[a] + w[:, None] * truth[b])
+    spanned = Template(template.name, template.vertices, np.concatenate([template.faces, *fills]),
+                       template.feature_lines, template.landmarks, template.regions, template.symmetry)
+    statue = synthesize_scan(truth, spanned, seed=11, unit="mm", clean=True, options=ScanOptions(target_vertices=40_000))
+    path = write_mesh(tmp_path / "statue.ply", statue.mesh)
+    assert main(["annotate", str(path), "--out", str(tmp_path / "a.json")]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(summary["closed_openings"]) == {"mouth", "eye_left", "eye_right"}
+    assert summary["unit_from_face"] == "mm"
+    assert main(["fit", str(path), "--annotations", str(tmp_path / "a.json"), "--out", str(tmp_path / "f.ply"),
+                 "--report", str(tmp_path / "r.json")]) == 0
+    qa = json.loads((tmp_path / "r.json").read_text())["qa"]
+    assert all(qa["openings"][name]["gap_max_mm"] < 0.5 for name in ("mouth", "eye_left", "eye_right"))
+    assert qa["flipped_triangles"] == 0 and qa["degenerate_triangles"] == 0, qa["reasons"]
+    assert qa["verdict"] != "fail", qa["reasons"]
