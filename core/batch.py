@@ -6,7 +6,8 @@ thread each), or an existing cluster named by its scheduler's address. One task 
 No scheduling, queueing or retrying of Omote's own.
 
 Each item's outputs are written by its worker under ``OUT/items/<subject>/<posture>/`` through
-:func:`core.safefile.atomic_folder` (the folder is whole or absent). The status table ``OUT/batch.sqlite`` is written
+:func:`core.safefile.atomic_folder` (the folder is whole or absent): the cleaned scan, the annotation, the fit, the
+report, ``thumbnail.png`` (the fit's heat map, :func:`heat_map_thumbnail`) and ``log.txt``. The status table ``OUT/batch.sqlite`` is written
 by the driver alone: item, state (done / failed), verdict, surface distance, flipped triangles, seconds, error line,
 the input's sha256 and the parameters' hash. A second run skips the items done with the same input and parameters.
 An item that fails (a corrupt file, no face found) is recorded with its one-line error and the batch goes on.
@@ -31,6 +32,10 @@ from core.errors import OmoteError
 
 STEPS = ("clean", "annotate", "fit")
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+THUMBNAIL = "thumbnail.png"
+THUMBNAIL_SIZE = 256  # pixels, square
+HEAT_LIMIT_MM = 1.0  # the top of the thumbnails' colour scale (the Fit panel's default)
+NO_DATA_RGB = (0.42, 0.42, 0.42)  # scan vertices not measured (the Fit panel's grey)
 _COLUMNS = ("subject", "posture", "state", "verdict", "distance_mean_mm", "flipped_triangles", "seconds", "error",
             "input_sha256", "parameters_sha256", "file", "finished")
 
@@ -181,8 +186,7 @@ def process_item(item: BatchItem, folder: Path, steps: tuple[str, ...], pipeline
 
 
 def _run_steps(item: BatchItem, staging: Path, steps, pipeline: dict | None, prior, log: list[str]) -> dict:
-    from core.io import read_scan_in_mm
-    from core.io import UNIT_SCALES, write_mesh
+    from core.io import UNIT_SCALES, read_scan_in_mm, write_mesh
     from core.jsonfile import dumps
     from core.progress import run
     from core.template import load_template
@@ -209,7 +213,7 @@ def _run_steps(item: BatchItem, staging: Path, steps, pipeline: dict | None, pri
         scan = logged(run_pipeline_measured(scan, chosen, landmarks or None)).mesh
         scan = dataclasses.replace(scan, metadata={**scan.metadata, "unit": "mm"})
         write_mesh(staging / "cleaned.ply", scan)
-    lines, closed, required = {}, (), dict(required_landmarks=(), required_lines=())
+    lines, closed, required = {}, (), {"required_landmarks": (), "required_lines": ()}
     if "annotate" in steps:
         from core.annotation import curves, save_annotation
         from core.assist import propose_from_detection_job
@@ -228,8 +232,56 @@ def _run_steps(item: BatchItem, staging: Path, steps, pipeline: dict | None, pri
         result = logged(fit_job(scan, template, landmarks, lines, options, prior))
         write_mesh(staging / "fit.ply", result.mesh("template"))
         report.update(result.report)
+        from PIL import Image
+
+        Image.fromarray(heat_map_thumbnail(result, scan)).save(staging / THUMBNAIL)
+        log.append(f"thumbnail {THUMBNAIL}")
     (staging / "report.json").write_text(dumps(report, indent=2), encoding="utf-8")
     return report
+
+
+def heat_map_thumbnail(result, scan, size: int = THUMBNAIL_SIZE, limit_mm: float = HEAT_LIMIT_MM):
+    """(size, size, 3) uint8 RGB: the Fit panel's heat map seen from the front of the fit (the template's +z, +y
+    up, framed on the fit), rendered off-screen (:func:`core.landmarks.offscreen_plotter`).
+
+    The scan is drawn in the template's frame, each vertex coloured by its distance to the fitted surface
+    (:func:`core.fit_review.scan_residuals`; inferno from 0 to `limit_mm`, grey where not measured: outside the
+    face, in the openings). Not the fit's own distance to the scan: the fit's last step puts its vertices on the
+    scan, so that is 0 nearly everywhere (p95 1e-14 mm on a simulated scan) and shows nothing.
+
+    result : the core.fitting.FitResult; scan : the Mesh it was fitted to (its frame, mm)."""
+    import numpy as np
+    import pyvista as pv
+
+    from core.fit_review import scan_residuals
+    from core.landmarks import offscreen_plotter, quiet_native_stderr, window_image
+
+    residual, _ = scan_residuals(scan, result)
+    transform = result.scan_to_template
+    in_template = np.asarray(scan.vertices, dtype=np.float64) @ transform[:3, :3].T + transform[:3, 3]
+    faces = np.asarray(scan.faces)
+    poly = pv.PolyData(in_template, np.column_stack([np.full(len(faces), 3), faces]).ravel())
+    poly.point_data["scan_to_fit_mm"] = residual
+    plotter = offscreen_plotter(size)
+    try:
+        plotter.set_background("white")
+        plotter.add_mesh(poly, scalars="scan_to_fit_mm", cmap="inferno", clim=(0.0, limit_mm), nan_color=NO_DATA_RGB,
+                         smooth_shading=True, ambient=0.3, diffuse=0.7, specular=0.0, show_scalar_bar=False)
+        plotter.add_light(pv.Light(light_type="headlight"))
+        centre = (result.vertices.min(axis=0) + result.vertices.max(axis=0)) / 2.0
+        extent = float(np.ptp(result.vertices[:, :2], axis=0).max())
+        camera = plotter.camera
+        camera.focal_point = tuple(centre)
+        camera.position = tuple(centre + np.array([0.0, 0.0, 1.1 * extent / (2.0 * np.tan(np.radians(15.0)))]))
+        camera.up = (0.0, 1.0, 0.0)
+        camera.view_angle = 30.0
+        plotter.renderer.ResetCameraClippingRange()
+        with quiet_native_stderr():
+            plotter.render_window.Render()
+        return window_image(plotter.render_window)
+    finally:
+        with quiet_native_stderr():
+            plotter.close()
 
 
 # -- the driver ------------------------------------------------------------------------------------------------------
@@ -363,13 +415,16 @@ def write_summaries(out: Path, items: Sequence[BatchItem]) -> None:
     listed = {(item.subject, item.posture) for item in items}
     rows = [r for r in read_status(out) if (r["subject"], r["posture"]) in listed]
     shown = ("subject", "posture", "state", "verdict", "distance_mean_mm", "flipped_triangles", "seconds", "error")
+    thumbnails = [_thumbnail_path(out, r) for r in rows]
     text = io.StringIO()
     writer = csv.writer(text, lineterminator="\n")
-    writer.writerow(shown)
-    writer.writerows([_cell(r[c]) for c in shown] for r in rows)
+    writer.writerow((*shown, "thumbnail"))
+    writer.writerows([*(_cell(r[c]) for c in shown), thumbnail] for r, thumbnail in zip(rows, thumbnails))
     write_text_atomic(out / "summary.csv", text.getvalue())
-    lines = ["| " + " | ".join(shown) + " |", "|" + "---|" * len(shown)]
-    lines += ["| " + " | ".join(_cell(r[c]).replace("|", "/") for c in shown) + " |" for r in rows]
+    lines = ["| " + " | ".join((*shown, "thumbnail")) + " |", "|" + "---|" * (len(shown) + 1)]
+    lines += ["| " + " | ".join(_cell(r[c]).replace("|", "/") for c in shown)
+              + (f" | ![{r['subject']}/{r['posture']}]({thumbnail}) |" if thumbnail else " |  |")
+              for r, thumbnail in zip(rows, thumbnails)]
     counts = {state: sum(r["state"] == state for r in rows) for state in ("done", "failed")}
     write_text_atomic(out / "summary.md", f"# Batch summary\n\n{len(rows)} items: {counts['done']} done, "
                                           f"{counts['failed']} failed\n\n" + "\n".join(lines) + "\n")
@@ -380,6 +435,12 @@ def write_summaries(out: Path, items: Sequence[BatchItem]) -> None:
                      for r in rows if r["state"] == "done" and (out / "items" / r["subject"] / r["posture"]
                                                                 / "fit.ply").is_file())
     write_text_atomic(out / "fits.csv", fits.getvalue())
+
+
+def _thumbnail_path(out: Path, row: dict) -> str:
+    """The item's thumbnail relative to `out` (``items/<subject>/<posture>/thumbnail.png``), or "" if it has none."""
+    relative = f"items/{row['subject']}/{row['posture']}/{THUMBNAIL}"
+    return relative if row["state"] == "done" and (out / relative).is_file() else ""
 
 
 def _cell(value) -> str:

@@ -313,18 +313,38 @@ class FaceLandmarker:
 # -- rendering ----------------------------------------------------------------------------------------------------
 
 
+def offscreen_plotter(size: int):
+    """A pyvista Plotter rendering off-screen into a `size` x `size` window, with no lights (the caller adds its
+    own). Without a display on Linux it is VTK's OSMesa window, so it runs in tests, CI and batch workers."""
+    if not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
+        os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkOSOpenGLRenderWindow")
+    import pyvista as pv
+
+    with quiet_native_stderr():
+        return pv.Plotter(off_screen=True, window_size=(size, size), lighting="none")
+
+
+def window_image(window) -> np.ndarray:
+    """(h, w, 3) uint8 RGB, top row first: the frame last rendered in a VTK render `window`, read straight from it
+    (pyvista's screenshot() runs a window-to-image filter and may hand back an older frame)."""
+    import vtk
+    from vtk.util.numpy_support import vtk_to_numpy
+
+    width, height = window.GetSize()
+    colours = vtk.vtkUnsignedCharArray()
+    window.GetPixelData(0, 0, width - 1, height - 1, 1, colours, 0)
+    return vtk_to_numpy(colours).reshape(height, width, -1)[::-1, :, :3].copy()
+
+
 class _Renderer:
-    """One off-screen VTK render window showing the scan; renders it from any camera."""
+    """One off-screen VTK render window showing the scan (:func:`offscreen_plotter`); renders it from any camera."""
 
     def __init__(self, mesh: Mesh) -> None:
-        if not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
-            os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkOSOpenGLRenderWindow")
+        self.plotter = offscreen_plotter(VIEW_SIZE)
         import pyvista as pv
 
         faces = np.column_stack([np.full(mesh.n_faces, 3), mesh.faces]).ravel()
         poly = pv.PolyData(mesh.vertices, faces)
-        with quiet_native_stderr():
-            self.plotter = pv.Plotter(off_screen=True, window_size=(VIEW_SIZE, VIEW_SIZE), lighting="none")
         self.plotter.set_background(BACKGROUND_RGB)
         textured = mesh.uv is not None and mesh.texture is not None
         if textured:
@@ -352,15 +372,11 @@ class _Renderer:
         window = self.plotter.render_window
         with quiet_native_stderr():
             window.Render()
-        # read colour and depth of this one frame straight from the window (pyvista's screenshot() and
-        # get_image_depth() each run a window-to-image filter and may hand back an older frame)
-        from vtk.util.numpy_support import vtk_to_numpy
         import vtk
+        from vtk.util.numpy_support import vtk_to_numpy
 
+        image = window_image(window)
         width, height = window.GetSize()
-        colours = vtk.vtkUnsignedCharArray()
-        window.GetPixelData(0, 0, width - 1, height - 1, 1, colours, 0)
-        image = vtk_to_numpy(colours).reshape(height, width, -1)[::-1, :, :3]
         zbuffer = vtk.vtkFloatArray()
         window.GetZbufferData(0, 0, width - 1, height - 1, zbuffer)
         z = vtk_to_numpy(zbuffer).reshape(height, width)[::-1].astype(np.float64)

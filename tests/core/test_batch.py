@@ -19,7 +19,14 @@ from pathlib import Path
 import pytest
 
 from core import cli
-from core.batch import BatchError, local_cluster, read_batch_manifest, read_status, run_batch
+from core.batch import (
+    THUMBNAIL_SIZE,
+    BatchError,
+    local_cluster,
+    read_batch_manifest,
+    read_status,
+    run_batch,
+)
 from core.synth.scan import ScanOptions, write_scan_manifest
 
 STEPS = ("clean", "fit")
@@ -60,7 +67,8 @@ def test_the_corrupt_scan_fails_alone_and_the_others_are_done(batch):
         assert row["flipped_triangles"] >= 0 and row["seconds"] > 0
         assert len(row["input_sha256"]) == 64 and len(row["parameters_sha256"]) == 64
         folder = out / "items" / subject / "neutral"
-        assert sorted(p.name for p in folder.iterdir()) == ["cleaned.ply", "fit.ply", "log.txt", "report.json"]
+        assert sorted(p.name for p in folder.iterdir()) == ["cleaned.ply", "fit.ply", "log.txt", "report.json",
+                                                             "thumbnail.png"]
     counts = [line for line in lines if line.startswith(("1/4", "2/4", "3/4", "4/4"))]
     assert "4 items: 4 to run, 0 done before" in lines, lines
     assert len(counts) == 4 and counts[-1].startswith("4/4 items") and "1 failed; 0 s left" in counts[-1], lines
@@ -74,6 +82,33 @@ def test_summaries_list_every_item(batch):
     assert [r["state"] for r in rows] == ["done", "done", "done", "failed"]
     text = (out / "summary.md").read_text()
     assert "4 items: 3 done, 1 failed" in text and text.count("\n| s") == 5  # the header and 4 items
+
+
+def test_each_done_item_has_a_heat_map_thumbnail(batch):
+    """A PNG of THUMBNAIL_SIZE pixels, linked from summary.md and summary.csv: the face in heat-map colours (inferno,
+    saturated) on the white background, not a blank or grey image."""
+    import numpy as np
+    from matplotlib import colormaps
+    from PIL import Image
+
+    out = batch[0]
+    with open(out / "summary.csv", newline="") as stream:
+        listed = {r["subject"]: r["thumbnail"] for r in csv.DictReader(stream)}
+    assert listed["s3"] == "" and listed["s0"] == "items/s0/neutral/thumbnail.png"
+    text = (out / "summary.md").read_text()
+    inferno = (colormaps["inferno"](np.linspace(0, 1, 256))[:, :3] * 255).astype(np.float64)
+    for subject in ("s0", "s1", "s2"):
+        assert f"![{subject}/neutral]({listed[subject]})" in text
+        with Image.open(out / listed[subject]) as image:
+            assert image.format == "PNG" and image.size == (THUMBNAIL_SIZE, THUMBNAIL_SIZE)
+            pixels = np.asarray(image.convert("RGB"), dtype=np.float64).reshape(-1, 3)
+        background = (pixels > 250).all(axis=1)
+        assert 0.2 < 1 - background.mean() < 0.95  # the face fills much of the view, not all of it
+        saturated = pixels.max(axis=1) - pixels.min(axis=1) > 30
+        nearest = np.min(np.linalg.norm(pixels[saturated][:, None, :] - inferno[None, ::8], axis=2), axis=1)
+        heat = saturated.copy()
+        heat[saturated] = nearest < 40
+        assert heat.mean() > 0.05, heat.mean()
 
 
 def test_a_second_run_skips_the_done_items_and_retries_the_failed(batch, manifest):
