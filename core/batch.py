@@ -17,6 +17,7 @@ An item that fails (a corrupt file, no face found) is recorded with its one-line
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import hashlib
@@ -37,7 +38,8 @@ THUMBNAIL_SIZE = 256  # pixels, square
 HEAT_LIMIT_MM = 1.0  # the top of the thumbnails' colour scale (the Fit panel's default)
 NO_DATA_RGB = (0.42, 0.42, 0.42)  # scan vertices not measured (the Fit panel's grey)
 _COLUMNS = ("subject", "posture", "state", "verdict", "distance_mean_mm", "flipped_triangles", "seconds", "error",
-            "input_sha256", "parameters_sha256", "file", "finished")
+            "input_sha256", "parameters_sha256", "file", "finished", "started", "runs")
+_ADDED_COLUMNS = {"started": "REAL", "runs": "INTEGER"}  # added after the first batches: ALTER TABLE on old tables
 
 
 class BatchError(OmoteError):
@@ -171,7 +173,7 @@ def process_item(item: BatchItem, folder: Path, steps: tuple[str, ...], pipeline
     """
     from core.safefile import atomic_folder
 
-    start = time.monotonic()
+    start, started = time.monotonic(), time.time()
     log: list[str] = []
     try:
         with atomic_folder(folder) as staging:
@@ -179,10 +181,12 @@ def process_item(item: BatchItem, folder: Path, steps: tuple[str, ...], pipeline
             log.append(f"done in {time.monotonic() - start:.1f} s")
             (staging / "log.txt").write_text("\n".join(log) + "\n", encoding="utf-8")
     except OmoteError as error:
-        return {"state": "failed", "error": " ".join(str(error).split()), "seconds": time.monotonic() - start}
+        return {"state": "failed", "error": " ".join(str(error).split()), "seconds": time.monotonic() - start,
+                "started": started}
     qa = report.get("qa", {})
     return {"state": "done", "verdict": qa.get("verdict"), "distance_mean_mm": report.get("surface_distance_mean_mm"),
-            "flipped_triangles": qa.get("flipped_triangles"), "seconds": time.monotonic() - start, "error": None}
+            "flipped_triangles": qa.get("flipped_triangles"), "seconds": time.monotonic() - start, "error": None,
+            "started": started}
 
 
 def _run_steps(item: BatchItem, staging: Path, steps, pipeline: dict | None, prior, log: list[str]) -> dict:
@@ -288,16 +292,24 @@ def heat_map_thumbnail(result, scan, size: int = THUMBNAIL_SIZE, limit_mm: float
 
 
 def _open_table(path: Path) -> sqlite3.Connection:
-    table = sqlite3.connect(path)
+    """The status table: one row per item, written when its run ends (done or failed; an item in flight has no
+    row of this run). started / finished: wall-clock times (time.time()) of the item's last run, on its worker and
+    in the driver; runs: how many runs of the item were recorded."""
+    table = sqlite3.connect(path, timeout=30.0)
     table.execute("CREATE TABLE IF NOT EXISTS items (subject TEXT, posture TEXT, state TEXT, verdict TEXT, "
                   "distance_mean_mm REAL, flipped_triangles INTEGER, seconds REAL, error TEXT, input_sha256 TEXT, "
                   "parameters_sha256 TEXT, file TEXT, finished REAL, PRIMARY KEY (subject, posture))")
+    present = {row[1] for row in table.execute("PRAGMA table_info(items)")}
+    for name, kind in _ADDED_COLUMNS.items():
+        if name not in present:
+            table.execute(f"ALTER TABLE items ADD COLUMN {name} {kind}")
+    table.commit()
     return table
 
 
 def read_status(out: str | Path) -> list[dict]:
     """Every row of a batch's status table (``OUT/batch.sqlite``), as dicts, ordered by subject and posture."""
-    with _open_table(Path(out) / "batch.sqlite") as table:
+    with contextlib.closing(_open_table(Path(out) / "batch.sqlite")) as table:
         cursor = table.execute(f"SELECT {', '.join(_COLUMNS)} FROM items ORDER BY subject, posture")
         return [dict(zip(_COLUMNS, row)) for row in cursor]
 
@@ -350,6 +362,7 @@ def run_batch(manifest: str | Path, out: str | Path, steps: Sequence[str] = STEP
     pipeline_dict = Pipeline.load(pipeline).to_json() if pipeline is not None else None
     prior, _ = run(shape_prior_from_option(model, load_template("default"), BatchError))
     out.mkdir(parents=True, exist_ok=True)
+    _remove_stale_staging(out)
     table = _open_table(out / "batch.sqlite")
     previous = {(r["subject"], r["posture"]): r for r in read_status(out)}
     pending, skipped = [], 0
@@ -398,13 +411,31 @@ def run_batch(manifest: str | Path, out: str | Path, steps: Sequence[str] = STEP
     return BatchSummary(done, skipped, failed, time.monotonic() - start, dashboard)
 
 
+def _remove_stale_staging(out: Path) -> None:
+    """Remove the staging folders and files a killed run left in `out` (its summaries) and under ``out/items``
+    (the items in flight; an item run again removes its own too, :func:`core.safefile.atomic_folder`)."""
+    from core.safefile import remove_stale_staging
+
+    remove_stale_staging(out)
+    items = out / "items"
+    if items.is_dir():
+        remove_stale_staging(items)
+        for subject in items.iterdir():
+            if subject.is_dir() and not subject.is_symlink():
+                remove_stale_staging(subject)
+
+
 def _record(table: sqlite3.Connection, item: BatchItem, hashes, row: dict) -> None:
     values = {"subject": item.subject, "posture": item.posture, "verdict": None, "distance_mean_mm": None,
-              "flipped_triangles": None, "seconds": None, "error": None, **row, "input_sha256": hashes[0],
-              "parameters_sha256": hashes[1], "file": str(item.file), "finished": time.time()}
+              "flipped_triangles": None, "seconds": None, "error": None, "started": None, **row,
+              "input_sha256": hashes[0], "parameters_sha256": hashes[1], "file": str(item.file),
+              "finished": time.time(), "runs": 1}
+    columns = list(_COLUMNS)
+    updates = ", ".join(f"{c} = excluded.{c}" for c in columns if c not in ("subject", "posture", "runs"))
     with table:
-        table.execute(f"INSERT OR REPLACE INTO items ({', '.join(_COLUMNS)}) VALUES ({', '.join('?' * len(_COLUMNS))})",
-                      [values[c] for c in _COLUMNS])
+        table.execute(f"INSERT INTO items ({', '.join(columns)}) VALUES ({', '.join('?' * len(columns))}) "
+                      f"ON CONFLICT (subject, posture) DO UPDATE SET {updates}, runs = COALESCE(items.runs, 0) + 1",
+                      [values[c] for c in columns])
 
 
 def write_summaries(out: Path, items: Sequence[BatchItem]) -> None:

@@ -167,3 +167,77 @@ def test_a_worker_killed_mid_batch_loses_nothing(manifest, tmp_path):
     summary = result["summary"]
     assert (summary.done, summary.failed) == (1, 0)
     assert all(row["state"] == "done" for row in read_status(tmp_path / "out"))
+
+
+def _still_running(processes) -> list:
+    import psutil
+
+    running = []
+    for process in processes:
+        try:
+            if process.is_running() and process.status() != psutil.STATUS_ZOMBIE:
+                running.append(process)
+        except psutil.NoSuchProcess:
+            pass
+    return running
+
+
+def test_a_killed_driver_leaves_no_process_and_a_second_run_completes_the_rest_once(manifest, tmp_path):
+    """`omote batch` (a subprocess, 2 local workers, 3 good scans) is SIGKILLed once an item is done and another is
+    under way (its staging folder exists): its workers and their item processes end with it. A second run skips the
+    done items (their start, finish and run count unchanged, their fit not rewritten), runs each other item once,
+    and leaves no staging folder in items/."""
+    import subprocess
+    import sys
+
+    import psutil
+
+    from core.child_process import child_environment
+    from core.safefile import STAGING_MARK
+
+    small = manifest.parent / "three.csv"
+    small.write_text("\n".join(manifest.read_text().splitlines()[:4]) + "\n")  # s0, s1, s2
+    out = tmp_path / "out"
+    driver = subprocess.Popen([sys.executable, "-m", "core.cli", "batch", str(small), "--out", str(out),
+                               "--steps", ",".join(STEPS), "--workers", "2"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=child_environment())
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(driver.stderr), daemon=True)
+    reader.start()
+
+    def in_flight() -> list[Path]:
+        return [p for p in (out / "items").glob("*/*") if STAGING_MARK in p.name] if (out / "items").is_dir() else []
+
+    deadline = time.monotonic() + 180
+    while not (any(line.startswith("1/3 items") for line in lines) and in_flight()):
+        assert driver.poll() is None and time.monotonic() < deadline, lines
+        time.sleep(0.05)
+    descendants = psutil.Process(driver.pid).children(recursive=True)
+    assert len(descendants) >= 4, descendants  # 2 workers (and whatever they started), 2 item processes
+    driver.kill()
+    driver.wait(10)
+    deadline = time.monotonic() + 20
+    while _still_running(descendants) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _still_running(descendants), [(p.pid, p.cmdline()) for p in _still_running(descendants)]
+    before = {row["subject"]: row for row in read_status(out)}
+    assert before and all(row["state"] == "done" and row["runs"] == 1 for row in before.values()), before
+    assert len(before) < 3
+    fit_times = {s: (out / "items" / s / "neutral" / "fit.ply").stat().st_mtime_ns for s in before}
+
+    restarted = time.time()
+    summary = run_batch(small, out, STEPS, workers=2)
+    assert (summary.done, summary.skipped, summary.failed) == (3 - len(before), len(before), 0)
+    after = {row["subject"]: row for row in read_status(out)}
+    assert sorted(after) == ["s0", "s1", "s2"]
+    for subject, row in after.items():
+        assert row["state"] == "done" and row["runs"] == 1, row
+        if subject in before:  # not run again
+            assert (row["started"], row["finished"]) == (before[subject]["started"], before[subject]["finished"])
+            assert row["finished"] < restarted
+            assert (out / "items" / subject / "neutral" / "fit.ply").stat().st_mtime_ns == fit_times[subject]
+        else:
+            assert row["started"] > restarted
+        assert sorted(p.name for p in (out / "items" / subject / "neutral").iterdir()) == [
+            "cleaned.ply", "fit.ply", "log.txt", "report.json", "thumbnail.png"]
+    assert not [p for p in out.rglob("*") if STAGING_MARK in p.name]
