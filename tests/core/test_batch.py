@@ -1,8 +1,9 @@
-"""omote batch (core.batch): a Dask LocalCluster of 2 workers on 4 small simulated scans, one corrupt.
+"""omote batch (core.batch): a Dask LocalCluster of 2 workers on 4 small simulated scans, one corrupt; a killed
+worker, a killed driver; the zero-click annotation in a batch.
 
 The scans are simulated raw scans of 12,000 range samples; the steps are clean and fit, with the landmarks of each
-scan's truth file (the manifest's landmarks column), so that no zero-click detection runs here (it is tested in
-test_landmarks.py and test_annotation.py).
+scan's truth file (the manifest's landmarks column), except in the one test of the zero-click annotation in a batch
+(one scan; the detection itself is tested in test_landmarks.py and test_annotation.py).
 """
 
 from __future__ import annotations
@@ -241,3 +242,28 @@ def test_a_killed_driver_leaves_no_process_and_a_second_run_completes_the_rest_o
         assert sorted(p.name for p in (out / "items" / subject / "neutral").iterdir()) == [
             "cleaned.ply", "fit.ply", "log.txt", "report.json", "thumbnail.png"]
     assert not [p for p in out.rglob("*") if STAGING_MARK in p.name]
+
+
+def test_the_zero_click_annotation_runs_in_a_batch(manifest, tmp_path):
+    """A manifest of a raw scan with no landmarks: clean, annotate (MediaPipe's detection and the proposal, in the
+    item process) and fit, on 1 worker. The annotation's landmarks lie near the scan's true ones."""
+    import json
+
+    import numpy as np
+
+    from core.annotation import read_landmarks_json
+
+    raw = manifest.parent / "raw.csv"
+    raw.write_text(f"subject,posture,file\ns0,neutral,{manifest.parent / 'scan_0.ply'}\n")
+    summary = run_batch(raw, tmp_path / "out", ("clean", "annotate", "fit"), workers=1)
+    assert (summary.done, summary.failed) == (1, 0)
+    [row] = read_status(tmp_path / "out")
+    assert row["verdict"] in ("pass", "check") and 0 < row["distance_mean_mm"] < 1.0, row
+    folder = tmp_path / "out" / "items" / "s0" / "neutral"
+    assert sorted(p.name for p in folder.iterdir()) == ["annotation.json", "cleaned.ply", "fit.ply", "log.txt",
+                                                         "report.json", "thumbnail.png"]
+    assert "landmarks detected" in (folder / "log.txt").read_text()
+    found = json.loads((folder / "annotation.json").read_text())["landmarks"]
+    truth = read_landmarks_json(manifest.parent / "scan_0.truth.json", "mm")
+    errors = [np.linalg.norm(np.array(found[name]["position"]) - truth[name]) for name in truth if name in found]
+    assert len(errors) == len(truth) and np.median(errors) < 5.0, errors  # 2.5 mm measured
