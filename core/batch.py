@@ -7,9 +7,10 @@ No scheduling, queueing or retrying of Omote's own.
 
 Each item's outputs are written by its worker under ``OUT/items/<subject>/<posture>/`` through
 :func:`core.safefile.atomic_folder` (the folder is whole or absent): the cleaned scan, the annotation, the fit, the
-report, ``thumbnail.png`` (the fit's heat map, :func:`heat_map_thumbnail`) and ``log.txt``. The status table ``OUT/batch.sqlite`` is written
-by the driver alone: item, state (done / failed), verdict, surface distance, flipped triangles, seconds, error line,
-the input's sha256 and the parameters' hash. A second run skips the items done with the same input and parameters.
+report, ``thumbnail.png`` (the fit's heat map, :func:`heat_map_thumbnail`) and ``log.txt``. The status table
+``OUT/batch.sqlite`` is written by the driver alone: item, state (done / failed), verdict, surface distance, flipped
+triangles, seconds, error line, the input's sha256 and the parameters' hash, the item's start and finish times and
+its count of runs. A second run skips the items done with the same input and parameters.
 An item that fails (a corrupt file, no face found) is recorded with its one-line error and the batch goes on.
 ``OUT/summary.md``, ``OUT/summary.csv`` (every item) and ``OUT/fits.csv`` (a manifest of the fits, for
 ``omote db import``) are rewritten at the end of every run.
@@ -25,6 +26,7 @@ import io
 import json
 import os
 import sqlite3
+import statistics
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -335,7 +337,7 @@ def local_cluster(workers: int | None = None):
 
     dask.config.set({"distributed.worker.daemon": False})  # for the workers a nanny starts again, too
     return LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                        dashboard_address=None, env=dict(ONE_THREAD))
+                        dashboard_address=":0", env=dict(ONE_THREAD))  # a free port: never 8787 of another
 
 
 def run_batch(manifest: str | Path, out: str | Path, steps: Sequence[str] = STEPS, pipeline: str | Path | None = None,
@@ -346,7 +348,8 @@ def run_batch(manifest: str | Path, out: str | Path, steps: Sequence[str] = STEP
     pipeline : a cleanup pipeline JSON (default: the built-in pipeline). model : the shape prior, as ``omote fit
     --model`` takes it (``none``, ``auto`` or a database folder), resolved once here. workers : LocalCluster
     processes (default: the core count); scheduler : ``tcp://HOST:PORT`` of an existing cluster instead.
-    progress : called with a one-line status after each item.
+    progress : called with one line before the items run (counts, workers, the dashboard's link when there is
+    one) and one after each item (:func:`progress_line`).
     """
     from distributed import as_completed
 
@@ -376,14 +379,17 @@ def run_batch(manifest: str | Path, out: str | Path, steps: Sequence[str] = STEP
             pending.append((item, hashes))
     done = failed = 0
     dashboard = None
+    if not pending and progress is not None:
+        progress(f"{len(items)} items: 0 to run, {skipped} done before")
     if pending:
         client, cluster = _client(workers, scheduler)
         try:
-            dashboard = getattr(client, "dashboard_link", None) if scheduler else None
+            dashboard = live_dashboard(client)
+            n_workers = max(len(client.scheduler_info().get("workers", {})), 1)
             if progress is not None:
-                progress(f"{len(items)} items: {len(pending)} to run, {skipped} done before"
+                progress(f"{len(items)} items: {len(pending)} to run, {skipped} done before; {n_workers} workers"
                          + (f"; dashboard {dashboard}" if dashboard else ""))
-            running = time.monotonic()
+            item_seconds: list[float] = []
             if prior is not None:  # sent to every worker once, not with every task
                 prior = client.scatter(prior, broadcast=True)
             futures = {client.submit(run_item, item, out / "items" / item.subject / item.posture, steps,
@@ -397,11 +403,11 @@ def run_batch(manifest: str | Path, out: str | Path, steps: Sequence[str] = STEP
                     row = {"state": "failed", "error": f"{type(error).__name__}: {' '.join(str(error).split())}"}
                 done, failed = done + (row["state"] == "done"), failed + (row["state"] == "failed")
                 _record(table, item, hashes, row)
+                if row.get("seconds") is not None:
+                    item_seconds.append(row["seconds"])
                 if progress is not None:
-                    left = (time.monotonic() - running) / (done + failed) * (len(pending) - done - failed)
-                    progress(f"{done + failed + skipped}/{len(items)} items ({done} done, {skipped} skipped, "
-                             f"{failed} failed; {left:.0f} s left) {item.subject}/{item.posture}: "
-                             f"{row.get('verdict') or row['state']}")
+                    progress(progress_line(len(items), done, skipped, failed, item_seconds, n_workers,
+                                           f"{item.subject}/{item.posture}", row))
         finally:
             client.close()
             if cluster is not None:
@@ -409,6 +415,43 @@ def run_batch(manifest: str | Path, out: str | Path, steps: Sequence[str] = STEP
     table.close()
     write_summaries(out, items)
     return BatchSummary(done, skipped, failed, time.monotonic() - start, dashboard)
+
+
+def progress_line(total: int, done: int, skipped: int, failed: int, item_seconds: Sequence[float], workers: int,
+                  name: str, row: dict) -> str:
+    """One line of batch progress: ``7/20 items [#######.............] (5 done, 2 skipped, 0 failed; 83 s left)
+    s6/neutral: pass``. Time left: the items not finished, at the mean seconds of the items run so far, shared by
+    `workers`; a failed item's line ends with its error."""
+    finished = done + skipped + failed
+    width = 20
+    bar = "#" * (width * finished // max(total, 1))
+    left = statistics.fmean(item_seconds) * (total - finished) / max(workers, 1) if item_seconds else float("nan")
+    outcome = row.get("verdict") or row["state"]
+    if row["state"] == "failed" and row.get("error"):
+        error = row["error"]
+        outcome += f" ({error[:117] + '...' if len(error) > 120 else error})"
+    return (f"{finished}/{total} items [{bar:.<{width}}] ({done} done, {skipped} skipped, {failed} failed; "
+            f"{left:.0f} s left) {name}: {outcome}")
+
+
+def live_dashboard(client) -> str | None:
+    """The Dask dashboard's link, if the scheduler serves one, else None. Without bokeh the scheduler still serves
+    that address, with a page saying that the dashboard needs bokeh: that is no dashboard."""
+    import urllib.error
+    import urllib.request
+
+    try:
+        link = client.dashboard_link
+    except (AttributeError, KeyError, OSError):  # no HTTP server at all
+        return None
+    if not link:
+        return None
+    try:
+        with urllib.request.urlopen(link, timeout=2.0) as answer:
+            page = answer.read(4096)
+            return link if answer.status == 200 and b"needs bokeh" not in page else None
+    except (urllib.error.URLError, OSError, ValueError):
+        return None
 
 
 def _remove_stale_staging(out: Path) -> None:
@@ -484,6 +527,8 @@ def _cell(value) -> str:
 
 
 def add_batch_command(subparsers) -> None:
+    from core.arguments import positive_int
+
     p = subparsers.add_parser("batch", help="clean, annotate and fit every scan of a manifest on a Dask cluster "
                                             "(this machine's cores by default); resumable")
     p.add_argument("manifest", type=Path, help="CSV with columns subject,posture,file (raw scans, relative to the "
@@ -494,9 +539,7 @@ def add_batch_command(subparsers) -> None:
     p.add_argument("--steps", default="clean,annotate,fit", help="comma-separated steps among clean,annotate,fit")
     p.add_argument("--pipeline", type=Path, help="cleanup pipeline JSON (default: the built-in pipeline)")
     p.add_argument("--model", default="none", metavar="auto|none|DB", help="shape prior, as for `omote fit`")
-    from core.cli import _positive_int
-
-    p.add_argument("--workers", type=_positive_int, help="local worker processes (default: the core count)")
+    p.add_argument("--workers", type=positive_int, help="local worker processes (default: the core count)")
     p.add_argument("--scheduler", metavar="ADDRESS", help="an existing Dask scheduler, tcp://HOST:8786, instead of "
                                                           "local workers")
     p.set_defaults(handler=_batch_command)

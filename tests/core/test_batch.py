@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import importlib.util
 import io
 import os
 import signal
@@ -24,6 +25,7 @@ from core.batch import (
     THUMBNAIL_SIZE,
     BatchError,
     local_cluster,
+    progress_line,
     read_batch_manifest,
     read_status,
     run_batch,
@@ -71,8 +73,19 @@ def test_the_corrupt_scan_fails_alone_and_the_others_are_done(batch):
         assert sorted(p.name for p in folder.iterdir()) == ["cleaned.ply", "fit.ply", "log.txt", "report.json",
                                                              "thumbnail.png"]
     counts = [line for line in lines if line.startswith(("1/4", "2/4", "3/4", "4/4"))]
-    assert "4 items: 4 to run, 0 done before" in lines, lines
-    assert len(counts) == 4 and counts[-1].startswith("4/4 items") and "1 failed; 0 s left" in counts[-1], lines
+    first = [line for line in lines if line.startswith("4 items: 4 to run, 0 done before; 2 workers")]
+    assert len(first) == 1, lines
+    assert ("; dashboard http" in first[0]) == (importlib.util.find_spec("bokeh") is not None)  # a dashboard needs it
+    assert len(counts) == 4 and counts[-1].startswith("4/4 items [####################]"), lines
+    assert "1 failed; 0 s left" in counts[-1], lines
+    assert [line for line in counts if "s3/neutral: failed (" in line and "scan_3.ply" in line], lines
+
+
+def test_the_progress_line_counts_and_estimates_the_time_left():
+    line = progress_line(8, 1, 2, 1, [10.0, 20.0], 2, "s1/neutral", {"state": "done", "verdict": "pass"})
+    assert line == "4/8 items [##########..........] (1 done, 2 skipped, 1 failed; 30 s left) s1/neutral: pass"
+    failed = progress_line(8, 1, 2, 2, [10.0], 2, "s2/neutral", {"state": "failed", "error": "bad: " + "x" * 200})
+    assert failed.endswith("s2/neutral: failed (bad: " + "x" * 112 + "...)") and "; 15 s left)" in failed
 
 
 def test_summaries_list_every_item(batch):
