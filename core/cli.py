@@ -19,6 +19,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from core import arguments
 from core.errors import OmoteError
 
 
@@ -80,56 +81,6 @@ def _print_json(value) -> None:
     print(dumps(value, indent=2))
 
 
-def _shown(text: str) -> str:
-    """`text` quoted for an error line, cut to 40 characters (a 5000-digit argument is not repeated whole)."""
-    return repr(text) if len(text) <= 40 else f"{text[:30]!r}... ({len(text)} characters)"
-
-
-def _components(text: str) -> int | float:
-    """--components: a whole number, or a variance fraction such as 0.95."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {_shown(text)}") from None
-    if value.is_integer() and value >= 1:
-        return int(value)
-    if 0 < value < 1:
-        return value
-    raise argparse.ArgumentTypeError(f"must be a whole number >= 1 or a fraction in (0, 1), got {text}")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {_shown(text)}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    """--seed: a whole number >= 0 (numpy's generators take no negative seed)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {_shown(text)}") from None
-    if not 0 <= value < 2**128:
-        raise argparse.ArgumentTypeError(f"must be a whole number >= 0 (and < 2**128), got {_shown(text)}")
-    return value
-
-
-def _weights(text: str):
-    if text in ("paper", "uniform", "inverse-distance"):
-        return text
-    try:
-        return [float(w) for w in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"weights must be paper, uniform, inverse-distance or a comma-separated list of numbers, got {text!r}"
-        ) from None
-
-
 # -- omote db ... ----------------------------------------------------------------------------------------------------
 
 
@@ -161,7 +112,8 @@ def _add_db(subparsers) -> None:
 
     p = commands.add_parser("model", help="build a PCA shape model and save it as .npz")
     p.add_argument("database", type=Path)
-    p.add_argument("--components", type=_components, default=50, help="count, or variance fraction (default 50)")
+    p.add_argument("--components", type=arguments.components, default=50,
+                   help="count, or variance fraction (default 50)")
     p.add_argument("--posture", action="append", help="only shapes of this posture (repeatable)")
     p.add_argument("--group", help="only subjects of this metadata group (the group column of the metadata)")
     p.add_argument("--out", type=Path, required=True, help="model file to write (.npz)")
@@ -254,10 +206,10 @@ def _add_estimate(subparsers) -> None:
     p.add_argument("--out", type=Path, required=True,
                    help="folder for <posture>.ply and estimate.json, written as a whole (an existing folder must be "
                         "empty or an earlier estimate, which is replaced)")
-    p.add_argument("--components", type=_components, default=50,
+    p.add_argument("--components", type=arguments.components, default=50,
                    help="model components: a count, or a variance fraction such as 0.95")
-    p.add_argument("--neighbours", type=_positive_int, default=5, help="how many nearest subjects to combine")
-    p.add_argument("--weights", type=_weights, default="paper",
+    p.add_argument("--neighbours", type=arguments.positive_int, default=5, help="how many nearest subjects to combine")
+    p.add_argument("--weights", type=arguments.weights, default="paper",
                    help="paper (0.50,0.25,0.10,0.10,0.05), uniform, inverse-distance, or a list like 0.6,0.4")
     p.add_argument("--metric", choices=("euclidean", "mahalanobis"), default="euclidean",
                    help="distance between neutrals in the model's coefficients")
@@ -289,22 +241,13 @@ def _estimate(args) -> int:
 # -- omote import-ict / synth-scan ----------------------------------------------------------------------------------
 
 
-def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {_shown(text)}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"must lie in [0, 1], got {text}")
-    return value
-
-
 def _add_import_ict(subparsers) -> None:
     p = subparsers.add_parser("import-ict", help="sample a face database from the ICT-FaceKit model")
     p.add_argument("path", type=Path, help="the ICT-FaceKit folder (or its FaceXModel/)")
-    p.add_argument("--subjects", type=_positive_int, default=50, help="how many identities to sample (default 50)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed, a whole number >= 0")
-    p.add_argument("--style-correlation", type=_fraction, default=0.5,
+    p.add_argument("--subjects", type=arguments.positive_int, default=50,
+                   help="how many identities to sample (default 50)")
+    p.add_argument("--seed", type=arguments.seed, default=0, help="random seed, a whole number >= 0")
+    p.add_argument("--style-correlation", type=arguments.fraction, default=0.5,
                    help="share of the expression-style variance explained by identity, in [0, 1] (default 0.5)")
     p.add_argument("--out", type=Path, required=True, help="database folder to write")
     p.set_defaults(handler=_import_ict)
@@ -336,7 +279,7 @@ def _add_synth_scan(subparsers) -> None:
     p.add_argument("--truth", type=Path, required=True, help="truth JSON to write")
     p.add_argument("--unit", choices=("mm", "cm", "m"),
                    help="the scan's unit (default: from the seed: 0, 1, 2, 3, ... give mm, cm, m, mm, ...)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed of the noise, a whole number >= 0")
+    p.add_argument("--seed", type=arguments.seed, default=0, help="random seed of the noise, a whole number >= 0")
     p.add_argument("--clean", action="store_true", help="no noise, spikes, dropout holes or extra pieces")
     p.set_defaults(handler=_synth_scan)
 
@@ -517,16 +460,6 @@ def _add_demo(subparsers) -> None:
 # -- omote evaluate --------------------------------------------------------------------------------------------------
 
 
-def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated whole numbers, got {text!r}") from None
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"expected whole numbers >= 1, got {text!r}")
-    return values
-
-
 def _add_evaluate(subparsers) -> None:
     from core.evaluate import DEFAULT_COMPONENT_SWEEP, DEFAULT_COMPONENTS, DEFAULT_NEIGHBOUR_SWEEP, METHODS
 
@@ -539,14 +472,15 @@ def _add_evaluate(subparsers) -> None:
     p.add_argument("--out", type=Path, required=True, help="folder for the report")
     p.add_argument("--methods", nargs="+", default=list(METHODS), metavar="METHOD",
                    help=f"methods to compare (default all): {', '.join(METHODS)}")
-    p.add_argument("--components", type=_positive_int, default=None,
+    p.add_argument("--components", type=arguments.positive_int, default=None,
                    help=f"components for the method tables (default {DEFAULT_COMPONENTS}, or fewer when the held-out "
                         "models have fewer)")
-    p.add_argument("--neighbours", type=_positive_int, default=5, help="neighbours for the k-NN methods")
-    p.add_argument("--components-sweep", type=_int_list, default=list(DEFAULT_COMPONENT_SWEEP), metavar="K,K,...",
+    p.add_argument("--neighbours", type=arguments.positive_int, default=5, help="neighbours for the k-NN methods")
+    p.add_argument("--components-sweep", type=arguments.int_list, default=list(DEFAULT_COMPONENT_SWEEP),
+                   metavar="K,K,...",
                    help="component counts for the sweep (paper method; counts over a held-out model's size are "
                         "skipped)")
-    p.add_argument("--neighbours-sweep", type=_int_list, default=None, metavar="N,N,...",
+    p.add_argument("--neighbours-sweep", type=arguments.int_list, default=None, metavar="N,N,...",
                    help="neighbour counts for the sweep (inverse-distance k-NN) (default "
                         f"{','.join(map(str, DEFAULT_NEIGHBOUR_SWEEP))}, without the counts over what the database "
                         "holds)")
@@ -582,11 +516,12 @@ def _evaluate(args) -> int:
 
 def _add_synth(subparsers) -> None:
     p = subparsers.add_parser("synth", help="generate a synthetic face database (identities x nine postures)")
-    p.add_argument("--subjects", type=_positive_int, default=187, help="how many subjects (default 187)")
-    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
-    p.add_argument("--style-correlation", type=_fraction, default=None,
+    p.add_argument("--subjects", type=arguments.positive_int, default=187, help="how many subjects (default 187)")
+    p.add_argument("--seed", type=arguments.seed, default=0, help="random seed (default 0)")
+    p.add_argument("--style-correlation", type=arguments.fraction, default=None,
                    help="how much posture amplitudes follow the subject's shape, in [0, 1] (default 0.7)")
-    p.add_argument("--style-noise", type=_fraction, default=None, help="log-SD of posture amplitudes (default 0.25)")
+    p.add_argument("--style-noise", type=arguments.fraction, default=None,
+                   help="log-SD of posture amplitudes (default 0.25)")
     p.add_argument("--out", type=Path, required=True, help="database folder to write")
     p.set_defaults(handler=_synth)
 
