@@ -7,55 +7,117 @@ steps three ways, each into a fresh folder:
 * ``run_batch`` on a LocalCluster of 1 worker;
 * ``run_batch`` on a LocalCluster of 2 workers.
 
-    python benchmarks/batch.py [--scans 20] [--vertices 20000] [--steps clean,fit]
+    python benchmarks/batch.py [--scans 20] [--vertices 20000] [--steps clean,fit] [--loop-blas-threads default]
 
 Prints the wall times and two ratios: throughput of 2 workers / 1 worker (target >= 1.7 on 2 cores) and the overhead
 of Dask with 1 worker against the plain loop (target < 5%). The Dask times include starting the cluster and each
 worker's item process: the overhead a user sees.
+
+Same thread limits on both sides: ``omote batch`` runs every item with one BLAS / OpenMP thread
+(core.batch.ONE_THREAD, the issue's rule, so that 2 workers do not oversubscribe 2 cores), so this process sets the
+same limits before numpy is imported and the plain loop runs with them too. Without that the loop had every core's
+BLAS threads on the one item and the comparison measured BLAS threading, not Dask (``--loop-blas-threads default``
+measures that case: the environment as it is).
+
+Where the time goes is printed under each Dask run, from the status table (core.batch.read_status: each item's
+seconds on its worker, its start and finish times): the start-up until the first item starts (cluster, worker
+processes, the first item process), the mean item time against the loop's, and how busy the workers were.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from core.batch import check_steps, process_item, read_batch_manifest, run_batch  # noqa: E402
-from core.synth.scan import ScanOptions, write_scan_manifest  # noqa: E402
+from core.batch import ONE_THREAD
 
 
-def main() -> None:
+def _arguments() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scans", type=int, default=20)
     parser.add_argument("--vertices", type=int, default=20_000, help="range samples per simulated scan")
     parser.add_argument("--steps", default="clean,fit")
-    args = parser.parse_args()
+    parser.add_argument("--loop-blas-threads", choices=("1", "default"), default="1",
+                        help="BLAS threads of the plain loop: 1 as in each Dask worker (fair), or the environment's")
+    parser.add_argument("--only", choices=("loop", "1", "2"), action="append",
+                        help="run only these of the three (repeatable; default all)")
+    return parser.parse_args()
+
+
+ARGS = _arguments()
+if ARGS.loop_blas_threads == "1":
+    assert "numpy" not in sys.modules, "numpy was imported before the thread limits were set"
+    os.environ.update(ONE_THREAD)
+
+import statistics
+import tempfile
+import time
+
+from core.batch import (
+    check_steps,
+    process_item,
+    read_batch_manifest,
+    read_status,
+    run_batch,
+)
+from core.synth.scan import ScanOptions, write_scan_manifest
+
+
+def _where_the_time_went(out: Path, start_wall: float, wall: float, workers: int, loop_mean: float | None) -> str:
+    rows = sorted(read_status(out), key=lambda row: row["started"])
+    seconds = [row["seconds"] for row in rows]
+    first_start = min(row["started"] for row in rows) - start_wall
+    busy = sum(seconds) / (workers * wall)
+    against = f" (loop {loop_mean:.2f} s: {(statistics.fmean(seconds) / loop_mean - 1) * 100:+.1f}%)" \
+        if loop_mean else ""
+    return (f"    start-up until the first item starts {first_start:5.1f} s; item mean {statistics.fmean(seconds):.2f} s"
+            f"{against}, first {seconds[0]:.2f} s; workers busy {busy * 100:.0f}% of the wall time")
+
+
+def main() -> None:
+    args = ARGS
     steps = check_steps(args.steps.split(","))
+    only = set(args.only or ("loop", "1", "2"))
+    loop = loop_mean = None
+    times: dict[int, float] = {}
+    notes: dict[int, str] = {}
     with tempfile.TemporaryDirectory() as folder:
         root = Path(folder)
         manifest = write_scan_manifest(root / "scans", args.scans, seed=100,
                                        options=ScanOptions(target_vertices=args.vertices))
-        start = time.perf_counter()
-        for item in read_batch_manifest(manifest):
-            row = process_item(item, root / "loop" / item.subject / item.posture, steps, None, None)
-            assert row["state"] == "done", row
-        loop = time.perf_counter() - start
-        times = {}
-        for workers in (1, 2):
+        if "loop" in only:
             start = time.perf_counter()
+            item_seconds = []
+            for item in read_batch_manifest(manifest):
+                row = process_item(item, root / "loop" / item.subject / item.posture, steps, None, None)
+                assert row["state"] == "done", row
+                item_seconds.append(row["seconds"])
+            loop = time.perf_counter() - start
+            loop_mean = statistics.fmean(item_seconds)
+        for workers in (1, 2):
+            if str(workers) not in only:
+                continue
+            start, start_wall = time.perf_counter(), time.time()
             summary = run_batch(manifest, root / f"dask{workers}", steps, workers=workers)
             times[workers] = time.perf_counter() - start
             assert summary.done == args.scans, summary
-    print(f"{args.scans} scans ({args.vertices} samples), steps {','.join(steps)}")
-    print(f"plain loop      {loop:7.1f} s  ({loop / args.scans:.2f} s per scan)")
-    print(f"dask, 1 worker  {times[1]:7.1f} s")
-    print(f"dask, 2 workers {times[2]:7.1f} s")
-    print(f"throughput 2 workers / 1 worker: {times[1] / times[2]:.2f}x (target >= 1.7x)")
-    print(f"dask overhead, 1 worker against the plain loop: {(times[1] / loop - 1) * 100:+.1f}% (target < 5%)")
+            notes[workers] = _where_the_time_went(root / f"dask{workers}", start_wall, times[workers], workers,
+                                                  loop_mean)
+    print(f"{args.scans} scans ({args.vertices} samples), steps {','.join(steps)}; plain loop BLAS threads: "
+          f"{args.loop_blas_threads}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    if loop is not None:
+        print(f"plain loop      {loop:7.1f} s  ({loop / args.scans:.2f} s per scan; item mean {loop_mean:.2f} s)")
+    for workers in sorted(times):
+        print(f"dask, {workers} worker{'s' if workers > 1 else ' '} {times[workers]:7.1f} s")
+        print(notes[workers])
+    if 1 in times and 2 in times:
+        print(f"throughput 2 workers / 1 worker: {times[1] / times[2]:.2f}x (target >= 1.7x)")
+    if 1 in times and loop is not None:
+        print(f"dask overhead, 1 worker against the plain loop: {(times[1] / loop - 1) * 100:+.1f}% (target < 5%)")
 
 
 if __name__ == "__main__":
