@@ -48,10 +48,11 @@ def _arguments() -> argparse.Namespace:
     return parser.parse_args()
 
 
-ARGS = _arguments()
-if ARGS.loop_blas_threads == "1":
-    assert "numpy" not in sys.modules, "numpy was imported before the thread limits were set"
-    os.environ.update(ONE_THREAD)
+if __name__ == "__main__":  # not in the worker and item processes, which import this module as __mp_main__
+    ARGS = _arguments()
+    if ARGS.loop_blas_threads == "1":
+        assert "numpy" not in sys.modules, "numpy was imported before the thread limits were set"
+        os.environ.update(ONE_THREAD)
 
 import statistics
 import tempfile
@@ -67,22 +68,30 @@ from core.batch import (
 from core.synth.scan import ScanOptions, write_scan_manifest
 
 
-def _where_the_time_went(out: Path, start_wall: float, wall: float, workers: int, loop_mean: float | None) -> str:
+def _where_the_time_went(out: Path, start_wall: float, wall: float, workers: int, loop: dict | None) -> str:
     rows = sorted(read_status(out), key=lambda row: row["started"])
-    seconds = [row["seconds"] for row in rows]
-    first_start = min(row["started"] for row in rows) - start_wall
+    seconds, cpu = [row["seconds"] for row in rows], [row["cpu_seconds"] for row in rows]
+    first_start = rows[0]["started"] - start_wall
+    shut_down = start_wall + wall - max(row["finished"] for row in rows)
     busy = sum(seconds) / (workers * wall)
-    against = f" (loop {loop_mean:.2f} s: {(statistics.fmean(seconds) / loop_mean - 1) * 100:+.1f}%)" \
-        if loop_mean else ""
-    return (f"    start-up until the first item starts {first_start:5.1f} s; item mean {statistics.fmean(seconds):.2f} s"
-            f"{against}, first {seconds[0]:.2f} s; workers busy {busy * 100:.0f}% of the wall time")
+
+    def against(mine: float, theirs: float | None) -> str:
+        return f" (loop {theirs:.2f} s: {(mine / theirs - 1) * 100:+.1f}%)" if theirs else ""
+
+    loop = loop or {}
+    return (f"    start-up until the first item starts {first_start:.1f} s, after the last one {shut_down:.1f} s; "
+            f"workers busy {busy * 100:.0f}% of the wall time\n"
+            f"    item wall mean {statistics.fmean(seconds):.2f} s"
+            f"{against(statistics.fmean(seconds), loop.get('wall'))}"
+            f", first {seconds[0]:.2f} s; item CPU mean {statistics.fmean(cpu):.2f} s"
+            f"{against(statistics.fmean(cpu), loop.get('cpu'))}, first {cpu[0]:.2f} s")
 
 
 def main() -> None:
     args = ARGS
     steps = check_steps(args.steps.split(","))
     only = set(args.only or ("loop", "1", "2"))
-    loop = loop_mean = None
+    loop = loop_means = None
     times: dict[int, float] = {}
     notes: dict[int, str] = {}
     with tempfile.TemporaryDirectory() as folder:
@@ -91,13 +100,14 @@ def main() -> None:
                                        options=ScanOptions(target_vertices=args.vertices))
         if "loop" in only:
             start = time.perf_counter()
-            item_seconds = []
+            rows = []
             for item in read_batch_manifest(manifest):
-                row = process_item(item, root / "loop" / item.subject / item.posture, steps, None, None)
-                assert row["state"] == "done", row
-                item_seconds.append(row["seconds"])
+                rows.append(process_item(item, root / "loop" / item.subject / item.posture, steps, None, None))
+                assert rows[-1]["state"] == "done", rows[-1]
             loop = time.perf_counter() - start
-            loop_mean = statistics.fmean(item_seconds)
+            loop_means = {"wall": statistics.fmean(r["seconds"] for r in rows),
+                          "cpu": statistics.fmean(r["cpu_seconds"] for r in rows),
+                          "first wall": rows[0]["seconds"], "first cpu": rows[0]["cpu_seconds"]}
         for workers in (1, 2):
             if str(workers) not in only:
                 continue
@@ -106,11 +116,14 @@ def main() -> None:
             times[workers] = time.perf_counter() - start
             assert summary.done == args.scans, summary
             notes[workers] = _where_the_time_went(root / f"dask{workers}", start_wall, times[workers], workers,
-                                                  loop_mean)
+                                                  loop_means)
     print(f"{args.scans} scans ({args.vertices} samples), steps {','.join(steps)}; plain loop BLAS threads: "
           f"{args.loop_blas_threads}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if loop is not None:
-        print(f"plain loop      {loop:7.1f} s  ({loop / args.scans:.2f} s per scan; item mean {loop_mean:.2f} s)")
+        print(f"plain loop      {loop:7.1f} s  ({loop / args.scans:.2f} s per scan; item wall mean "
+              f"{loop_means['wall']:.2f} s, first {loop_means['first wall']:.2f} s; CPU mean "
+              f"{loop_means['cpu']:.2f} s, "
+              f"first {loop_means['first cpu']:.2f} s)")
     for workers in sorted(times):
         print(f"dask, {workers} worker{'s' if workers > 1 else ' '} {times[workers]:7.1f} s")
         print(notes[workers])

@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import functools
 import hashlib
 import io
 import json
@@ -35,13 +36,18 @@ from core.errors import OmoteError
 
 STEPS = ("clean", "annotate", "fit")
 ONE_THREAD = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+ITEM_PROCESS_UNSET = ("MALLOC_TRIM_THRESHOLD_",)
+"""Left out of the item process's environment. Dask's nanny sets MALLOC_TRIM_THRESHOLD_=65536 for its workers
+(``distributed.nanny.pre-spawn-environ``): glibc then hands freed memory back at once, and an item's many large
+temporary arrays cost 5-9x the page faults (measured: +0.7 to +1.7 s of system time on a 5 s item)."""
 THUMBNAIL = "thumbnail.png"
 THUMBNAIL_SIZE = 256  # pixels, square
+THUMBNAIL_POINTS = 6000  # scan vertices measured for a thumbnail (_sampled_residuals)
 HEAT_LIMIT_MM = 1.0  # the top of the thumbnails' colour scale (the Fit panel's default)
 NO_DATA_RGB = (0.42, 0.42, 0.42)  # scan vertices not measured (the Fit panel's grey)
 _COLUMNS = ("subject", "posture", "state", "verdict", "distance_mean_mm", "flipped_triangles", "seconds", "error",
-            "input_sha256", "parameters_sha256", "file", "finished", "started", "runs")
-_ADDED_COLUMNS = {"started": "REAL", "runs": "INTEGER"}  # added after the first batches: ALTER TABLE on old tables
+            "input_sha256", "parameters_sha256", "file", "finished", "started", "runs", "cpu_seconds")
+_ADDED_COLUMNS = {"started": "REAL", "runs": "INTEGER", "cpu_seconds": "REAL"}  # added later: ALTER TABLE old tables
 
 
 class BatchError(OmoteError):
@@ -112,15 +118,32 @@ def _parameters_hash(item: BatchItem, steps, pipeline: dict | None, model: str) 
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+@functools.cache
+def default_template():
+    """The default template, loaded once per process (0.5 s; the fit's caches of template-derived data, such as
+    its edge graph, are kept per template object and would be rebuilt for every item of a fresh one)."""
+    from core.template import load_template
+
+    return load_template("default")
+
+
 # -- one item (runs on a worker) -------------------------------------------------------------------------------------
 
 
 def _start_item_process():
+    """The item process, started now (the first submit starts it) in this process's environment without
+    :data:`ITEM_PROCESS_UNSET`."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    return ProcessPoolExecutor(1, multiprocessing.get_context("spawn"), initializer=_exit_with_parent,
-                               initargs=(os.getpid(),))
+    executor = ProcessPoolExecutor(1, multiprocessing.get_context("spawn"), initializer=_exit_with_parent,
+                                   initargs=(os.getpid(),))
+    saved = {name: os.environ.pop(name) for name in ITEM_PROCESS_UNSET if name in os.environ}
+    try:
+        executor.submit(os.getpid)  # the child is exec'd, with its environment, before submit returns
+    finally:
+        os.environ.update(saved)
+    return executor
 
 
 def _exit_with_parent(parent: int) -> None:
@@ -155,6 +178,62 @@ def _stop_item_process(executor) -> None:
 _ITEM_PROCESS = _make_item_process()
 
 
+def warm_item_process(steps: tuple[str, ...]) -> None:
+    """In the item process, before its first item: import what `steps` use and load the template (2-3 s of a first
+    item otherwise), while the driver gets ready."""
+    import PIL.Image  # noqa: F401
+    import pyvista  # noqa: F401
+
+    import core.fit_review
+    import core.fitting
+    import core.io
+
+    if "clean" in steps:
+        import pymeshlab  # noqa: F401
+
+        import core.cleanup_changes
+    if "annotate" in steps:
+        import mediapipe  # noqa: F401
+
+        import core.assist
+        import core.landmarks  # noqa: F401
+    default_template()
+
+
+@functools.cache
+def _item_process_plugin():
+    """The class of :class:`ItemProcessPlugin` (made on first use: importing core.batch does not import dask)."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class ItemProcessPlugin(WorkerPlugin):
+        """On each worker of a batch: start the item process and warm it (:func:`warm_item_process`) when the
+        worker joins, and stop it when the worker closes (a worker whose item process still runs hangs on exit
+        until its nanny kills it, 4 s later)."""
+
+        name = "omote-item-process"
+
+        def __init__(self, steps: tuple[str, ...]) -> None:
+            self.steps = tuple(steps)
+
+        def setup(self, worker) -> None:
+            import multiprocessing
+
+            if not multiprocessing.current_process().daemon:  # else run_item says why it cannot run items
+                _ITEM_PROCESS.get().submit(warm_item_process, self.steps)  # not waited for
+
+        def teardown(self, worker) -> None:
+            _ITEM_PROCESS.stop()
+
+    ItemProcessPlugin.__module__, ItemProcessPlugin.__qualname__ = __name__, "ItemProcessPlugin"
+    return ItemProcessPlugin
+
+
+def __getattr__(name: str):
+    if name == "ItemProcessPlugin":  # where pickle finds the plugin's class, on the driver and on the workers
+        return _item_process_plugin()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 def run_item(item: BatchItem, folder: Path, steps: tuple[str, ...], pipeline: dict | None, prior) -> dict:
     """The Dask task of one item: :func:`process_item` in this worker's item process, a child that runs one item
     at a time in its main thread and lives as long as the worker (pymeshlab corrupts the heap when it runs in a
@@ -175,7 +254,7 @@ def process_item(item: BatchItem, folder: Path, steps: tuple[str, ...], pipeline
     """
     from core.safefile import atomic_folder
 
-    start, started = time.monotonic(), time.time()
+    start, started, cpu = time.monotonic(), time.time(), time.process_time()
     log: list[str] = []
     try:
         with atomic_folder(folder) as staging:
@@ -184,24 +263,23 @@ def process_item(item: BatchItem, folder: Path, steps: tuple[str, ...], pipeline
             (staging / "log.txt").write_text("\n".join(log) + "\n", encoding="utf-8")
     except OmoteError as error:
         return {"state": "failed", "error": " ".join(str(error).split()), "seconds": time.monotonic() - start,
-                "started": started}
+                "started": started, "cpu_seconds": time.process_time() - cpu}
     qa = report.get("qa", {})
     return {"state": "done", "verdict": qa.get("verdict"), "distance_mean_mm": report.get("surface_distance_mean_mm"),
             "flipped_triangles": qa.get("flipped_triangles"), "seconds": time.monotonic() - start, "error": None,
-            "started": started}
+            "started": started, "cpu_seconds": time.process_time() - cpu}
 
 
 def _run_steps(item: BatchItem, staging: Path, steps, pipeline: dict | None, prior, log: list[str]) -> dict:
     from core.io import UNIT_SCALES, read_scan_in_mm, write_mesh
     from core.jsonfile import dumps
     from core.progress import run
-    from core.template import load_template
 
     def logged(job):
         return run(job, lambda report: log.append(f"{report.fraction * 100:5.1f}% {report.message}")
                    if report.message and (not log or not log[-1].endswith(report.message)) else None)
 
-    template = load_template("default")
+    template = default_template()
     scan, unit, guess = read_scan_in_mm(item.file, "auto")
     log.append(f"{item.file}: unit {unit} ({guess.reason})")
     landmarks = {}
@@ -259,10 +337,9 @@ def heat_map_thumbnail(result, scan, size: int = THUMBNAIL_SIZE, limit_mm: float
     import numpy as np
     import pyvista as pv
 
-    from core.fit_review import scan_residuals
     from core.landmarks import offscreen_plotter, quiet_native_stderr, window_image
 
-    residual, _ = scan_residuals(scan, result)
+    residual = _sampled_residuals(scan, result, THUMBNAIL_POINTS)
     transform = result.scan_to_template
     in_template = np.asarray(scan.vertices, dtype=np.float64) @ transform[:3, :3].T + transform[:3, 3]
     faces = np.asarray(scan.faces)
@@ -290,13 +367,36 @@ def heat_map_thumbnail(result, scan, size: int = THUMBNAIL_SIZE, limit_mm: float
             plotter.close()
 
 
+def _sampled_residuals(scan, result, points: int):
+    """(n,) float: :func:`core.fit_review.scan_residuals` measured at about `points` scan vertices (those of every
+    k-th face; their normals from those faces) and given to every vertex from its nearest measured one (NaN stays NaN:
+    left out). A thumbnail needs no more; all vertices of a 20,000-sample scan took 1.4 s, 14% of the item."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    from core.fit_review import scan_residuals
+    from core.mesh import Mesh
+
+    faces = np.asarray(scan.faces)
+    step = max(len(faces) * 3 // (2 * max(points, 1)), 1)  # a vertex is in about 6 faces: 3 corners / 2 new each
+    if step == 1:
+        return scan_residuals(scan, result)[0]
+    sampled = Mesh(scan.vertices, faces[::step])
+    residual, _ = scan_residuals(sampled, result)
+    measured = np.unique(faces[::step])
+    vertices = np.asarray(scan.vertices, dtype=np.float64)
+    _, nearest = cKDTree(vertices[measured]).query(vertices)
+    return residual[measured][nearest]
+
+
 # -- the driver ------------------------------------------------------------------------------------------------------
 
 
 def _open_table(path: Path) -> sqlite3.Connection:
     """The status table: one row per item, written when its run ends (done or failed; an item in flight has no
     row of this run). started / finished: wall-clock times (time.time()) of the item's last run, on its worker and
-    in the driver; runs: how many runs of the item were recorded."""
+    in the driver; runs: how many runs of the item were recorded; seconds / cpu_seconds: its last run's wall-clock and
+    CPU time in the item process (CPU time: what a loaded machine does not inflate)."""
     table = sqlite3.connect(path, timeout=30.0)
     table.execute("CREATE TABLE IF NOT EXISTS items (subject TEXT, posture TEXT, state TEXT, verdict TEXT, "
                   "distance_mean_mm REAL, flipped_triangles INTEGER, seconds REAL, error TEXT, input_sha256 TEXT, "
@@ -356,14 +456,13 @@ def run_batch(manifest: str | Path, out: str | Path, steps: Sequence[str] = STEP
     from core.assist import shape_prior_from_option
     from core.cleanup import Pipeline
     from core.progress import run
-    from core.template import load_template
 
     start = time.monotonic()
     steps = check_steps(steps)
     out = Path(out)
     items = read_batch_manifest(manifest)
     pipeline_dict = Pipeline.load(pipeline).to_json() if pipeline is not None else None
-    prior, _ = run(shape_prior_from_option(model, load_template("default"), BatchError))
+    prior = None if model == "none" else run(shape_prior_from_option(model, default_template(), BatchError))[0]
     out.mkdir(parents=True, exist_ok=True)
     _remove_stale_staging(out)
     table = _open_table(out / "batch.sqlite")
@@ -384,6 +483,7 @@ def run_batch(manifest: str | Path, out: str | Path, steps: Sequence[str] = STEP
     if pending:
         client, cluster = _client(workers, scheduler)
         try:
+            client.register_plugin(_item_process_plugin()(steps))  # the item processes start and warm up now
             dashboard = live_dashboard(client)
             n_workers = max(len(client.scheduler_info().get("workers", {})), 1)
             if progress is not None:
@@ -470,7 +570,7 @@ def _remove_stale_staging(out: Path) -> None:
 
 def _record(table: sqlite3.Connection, item: BatchItem, hashes, row: dict) -> None:
     values = {"subject": item.subject, "posture": item.posture, "verdict": None, "distance_mean_mm": None,
-              "flipped_triangles": None, "seconds": None, "error": None, "started": None, **row,
+              "flipped_triangles": None, "seconds": None, "error": None, "started": None, "cpu_seconds": None, **row,
               "input_sha256": hashes[0], "parameters_sha256": hashes[1], "file": str(item.file),
               "finished": time.time(), "runs": 1}
     columns = list(_COLUMNS)

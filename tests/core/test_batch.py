@@ -67,7 +67,8 @@ def test_the_corrupt_scan_fails_alone_and_the_others_are_done(batch):
         assert row["state"] == "done" and row["error"] is None
         assert row["verdict"] in ("pass", "check")
         assert 0 < row["distance_mean_mm"] < 1.0
-        assert row["flipped_triangles"] >= 0 and row["seconds"] > 0
+        assert row["flipped_triangles"] >= 0 and row["seconds"] > 0 and 0 < row["cpu_seconds"]
+        assert row["runs"] == 1 and row["started"] < row["finished"]
         assert len(row["input_sha256"]) == 64 and len(row["parameters_sha256"]) == 64
         folder = out / "items" / subject / "neutral"
         assert sorted(p.name for p in folder.iterdir()) == ["cleaned.ply", "fit.ply", "log.txt", "report.json",
@@ -257,9 +258,10 @@ def test_a_killed_driver_leaves_no_process_and_a_second_run_completes_the_rest_o
     assert not [p for p in out.rglob("*") if STAGING_MARK in p.name]
 
 
-def test_the_zero_click_annotation_runs_in_a_batch(manifest, tmp_path):
+def test_the_zero_click_annotation_runs_in_a_batch(manifest, tmp_path, caplog):
     """A manifest of a raw scan with no landmarks: clean, annotate (MediaPipe's detection and the proposal, in the
-    item process) and fit, on 1 worker. The annotation's landmarks lie near the scan's true ones."""
+    item process) and fit, on 1 worker. The annotation's landmarks lie near the scan's true ones. The worker closes
+    at the end without being killed (its item process stopped first)."""
     import json
 
     import numpy as np
@@ -270,6 +272,7 @@ def test_the_zero_click_annotation_runs_in_a_batch(manifest, tmp_path):
     raw.write_text(f"subject,posture,file\ns0,neutral,{manifest.parent / 'scan_0.ply'}\n")
     summary = run_batch(raw, tmp_path / "out", ("clean", "annotate", "fit"), workers=1)
     assert (summary.done, summary.failed) == (1, 0)
+    assert not [r.getMessage() for r in caplog.records if "killing" in r.getMessage()]
     [row] = read_status(tmp_path / "out")
     assert row["verdict"] in ("pass", "check") and 0 < row["distance_mean_mm"] < 1.0, row
     folder = tmp_path / "out" / "items" / "s0" / "neutral"
