@@ -3,7 +3,8 @@
 Simulated raw scans (core.synth.scan.write_scan_manifest, landmarks from their truth files) go through the same
 steps three ways, each into a fresh folder:
 
-* a plain loop: :func:`core.batch.process_item` for each item, one after the other, in this process's main thread;
+* a plain loop: :func:`core.batch.process_item` for each item, one after the other, in the main thread of a fresh
+  interpreter (timed from its start: its imports count, as they do in each Dask worker's item process);
 * ``run_batch`` on a LocalCluster of 1 worker;
 * ``run_batch`` on a LocalCluster of 2 workers.
 
@@ -45,6 +46,7 @@ def _arguments() -> argparse.Namespace:
                         help="BLAS threads of the plain loop: 1 as in each Dask worker (fair), or the environment's")
     parser.add_argument("--only", choices=("loop", "1", "2"), action="append",
                         help="run only these of the three (repeatable; default all)")
+    parser.add_argument("--loop-in", nargs=2, metavar=("MANIFEST", "OUT"), help=argparse.SUPPRESS)
     return parser.parse_args()
 
 
@@ -54,7 +56,9 @@ if __name__ == "__main__":  # not in the worker and item processes, which import
         assert "numpy" not in sys.modules, "numpy was imported before the thread limits were set"
         os.environ.update(ONE_THREAD)
 
+import json
 import statistics
+import subprocess
 import tempfile
 import time
 
@@ -87,8 +91,20 @@ def _where_the_time_went(out: Path, start_wall: float, wall: float, workers: int
             f"{against(statistics.fmean(cpu), loop.get('cpu'))}, first {cpu[0]:.2f} s")
 
 
+def _loop(manifest: Path, out: Path, steps: tuple[str, ...]) -> None:
+    """The plain loop (``--loop-in``): each item's status row, as JSON on stdout."""
+    rows = []
+    for item in read_batch_manifest(manifest):
+        rows.append(process_item(item, out / item.subject / item.posture, steps, None, None))
+        assert rows[-1]["state"] == "done", rows[-1]
+    print(json.dumps(rows))
+
+
 def main() -> None:
     args = ARGS
+    if args.loop_in:
+        _loop(Path(args.loop_in[0]), Path(args.loop_in[1]), check_steps(args.steps.split(",")))
+        return
     steps = check_steps(args.steps.split(","))
     only = set(args.only or ("loop", "1", "2"))
     loop = loop_means = None
@@ -98,13 +114,13 @@ def main() -> None:
         root = Path(folder)
         manifest = write_scan_manifest(root / "scans", args.scans, seed=100,
                                        options=ScanOptions(target_vertices=args.vertices))
-        if "loop" in only:
+        if "loop" in only:  # in a fresh interpreter, as each Dask worker's item process is: imports included
             start = time.perf_counter()
-            rows = []
-            for item in read_batch_manifest(manifest):
-                rows.append(process_item(item, root / "loop" / item.subject / item.posture, steps, None, None))
-                assert rows[-1]["state"] == "done", rows[-1]
+            answer = subprocess.run([sys.executable, __file__, "--steps", args.steps, "--loop-blas-threads",
+                                     args.loop_blas_threads, "--loop-in", str(manifest), str(root / "loop")],
+                                    check=True, stdout=subprocess.PIPE, text=True)
             loop = time.perf_counter() - start
+            rows = json.loads(answer.stdout)
             loop_means = {"wall": statistics.fmean(r["seconds"] for r in rows),
                           "cpu": statistics.fmean(r["cpu_seconds"] for r in rows),
                           "first wall": rows[0]["seconds"], "first cpu": rows[0]["cpu_seconds"]}
