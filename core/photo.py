@@ -233,25 +233,83 @@ class Correspondence:
 
 
 _CALIBRATIONS: dict = {}
+CALIBRATION_VERSION = 1  # bump when what the calibration measures changes (its cache files are then rebuilt)
 
 
-def correspondence(model, template) -> Correspondence:
-    """The template points of the table's MediaPipe points (:func:`table_points`), found once per model.
-
-    The table names which MediaPipe points are which landmark or feature line; where on the template each one lies
-    is measured with MediaPipe itself: the model's mean face is rendered from the front
-    (:func:`core.landmarks.detect_landmarks`), its detected points cast onto the surface and expressed as
-    barycentric points of the template's triangles. (The template's named landmarks differ from MediaPipe's
-    definitions of the same points by a few millimetres, and its jaw line is not the face outline MediaPipe
-    follows; measured this way every point means what MediaPipe means by it.) Cached per model.
-    """
+def calibration_key(model, template) -> str:
+    """The content hash of everything the calibration of :func:`correspondence` depends on: the model's mean face,
+    the template's triangles, the shipped MediaPipe model, the mediapipe package's version and
+    :data:`CALIBRATION_VERSION`."""
     import hashlib
+    from importlib import metadata
 
-    key = (hashlib.sha1(np.ascontiguousarray(model.mean, dtype=np.float64).tobytes()).hexdigest(),
-           hashlib.sha1(np.ascontiguousarray(template.faces).tobytes()).hexdigest())
-    cached = _CALIBRATIONS.get(key)
-    if cached is not None:
-        return cached
+    from core.landmarks import model_path
+
+    digest = hashlib.sha256()
+    digest.update(f"omote-photo-calibration-v{CALIBRATION_VERSION}\n".encode())
+    digest.update(np.ascontiguousarray(model.mean, dtype="<f8").tobytes())
+    digest.update(np.ascontiguousarray(template.faces, dtype="<i8").tobytes())
+    path = model_path()
+    digest.update(hashlib.sha256(path.read_bytes()).digest() if path.is_file() else b"no model")
+    try:
+        digest.update(metadata.version("mediapipe").encode())
+    except metadata.PackageNotFoundError:  # pragma: no cover - a declared dependency
+        pass
+    return digest.hexdigest()
+
+
+def calibration_path(key: str) -> Path:
+    """Where the calibration of key `key` is cached: ``cache_dir()/photo/calibration-<key>.npz``."""
+    from core.resources import cache_dir
+
+    return cache_dir() / "photo" / f"calibration-{key[:40]}.npz"
+
+
+def _read_calibration(path: Path, key: str, n_vertices: int, n_triangles: int) -> dict | None:
+    """The cached calibration at `path`, or None when it is missing, unreadable, of another key or inconsistent
+    (a corrupt cache file is rebuilt, never trusted)."""
+    from core.npzfile import read_npz
+
+    if not path.is_file():
+        return None
+    try:
+        arrays = read_npz(path, "photo calibration", max_bytes=16 * 1024 * 1024)
+    except OmoteError:
+        return None
+    try:
+        if str(arrays["key"]) != key:
+            return None
+        ids = np.asarray(arrays["ids"], dtype=np.int64)
+        triangles = np.asarray(arrays["triangles"], dtype=np.int64)
+        barycentric = np.asarray(arrays["barycentric"], dtype=np.float64)
+    except (KeyError, ValueError, TypeError):
+        return None
+    from core.landmarks import N_POINTS
+
+    p = len(ids)
+    if (ids.ndim != 1 or triangles.shape != (p,) or barycentric.shape != (p, 3) or p == 0
+            or ids.min() < 0 or ids.max() >= N_POINTS or len(np.unique(ids)) != p
+            or triangles.min() < 0 or triangles.max() >= n_triangles
+            or not np.isfinite(barycentric).all() or barycentric.min() < -1e-9
+            or not np.allclose(barycentric.sum(axis=1), 1.0, atol=1e-6)):
+        return None
+    return {"ids": ids, "triangles": triangles, "barycentric": barycentric}
+
+
+def _write_calibration(path: Path, key: str, calibration: dict) -> None:
+    from core.safefile import atomic_file
+
+    try:
+        with atomic_file(path) as staging:
+            with open(staging, "wb") as handle:
+                np.savez(handle, key=np.array(key), **calibration)
+    except OSError:  # a read-only or full cache: the calibration is measured again next time
+        pass
+
+
+def _measure_calibration(model, template) -> dict:
+    """MediaPipe's points on the model's mean face rendered from the front, cast onto its surface: the table's
+    points (:func:`table_points`) as (ids, triangles, barycentric)."""
     from core.alignment import closest_points_on_mesh
     from core.landmarks import DetectionError, detect_landmarks
     from core.mesh import Mesh
@@ -265,13 +323,41 @@ def correspondence(model, template) -> Correspondence:
                          "be fitted to photographs") from None
     ids = table_points()
     ids = ids[np.isfinite(detection.points[ids]).all(axis=1)]
-    _, faces, bary, _ = closest_points_on_mesh(mean, detection.points[ids])
+    _, triangles, barycentric, _ = closest_points_on_mesh(mean, detection.points[ids])
+    return {"ids": ids.astype(np.int64), "triangles": np.asarray(triangles, dtype=np.int64),
+            "barycentric": np.asarray(barycentric, dtype=np.float64)}
+
+
+def correspondence(model, template) -> Correspondence:
+    """The template points of the table's MediaPipe points (:func:`table_points`), found once per model.
+
+    The table names which MediaPipe points are which landmark or feature line; where on the template each one lies
+    is measured with MediaPipe itself: the model's mean face is rendered from the front
+    (:func:`core.landmarks.detect_landmarks`), its detected points cast onto the surface and expressed as
+    barycentric points of the template's triangles. (The template's named landmarks differ from MediaPipe's
+    definitions of the same points by a few millimetres, and its jaw line is not the face outline MediaPipe
+    follows; measured this way every point means what MediaPipe means by it.)
+
+    The measurement (about 4 s) is cached in memory and in the user cache (:func:`calibration_path`), keyed by
+    :func:`calibration_key`; a cache file that is unreadable, of another key or inconsistent is measured again
+    and replaced (written atomically).
+    """
+    key = calibration_key(model, template)
+    cached = _CALIBRATIONS.get(key)
+    if cached is not None:
+        return cached
+    path = calibration_path(key)
+    calibration = _read_calibration(path, key, template.n_vertices, len(template.faces))
+    if calibration is None:
+        calibration = _measure_calibration(model, template)
+        _write_calibration(path, key, calibration)
+    ids = calibration["ids"]
     names_of = _line_of_point()
     names = tuple(names_of[int(i)] for i in ids)
     weights = np.array([LINE_WEIGHTS.get(name, 1.0) for name in names])
     used = weights > 0
-    result = Correspondence(ids[used], template.faces[faces][used], bary[used], weights[used],
-                            tuple(np.array(names)[used]))
+    result = Correspondence(ids[used], template.faces[calibration["triangles"]][used],
+                            calibration["barycentric"][used], weights[used], tuple(np.array(names)[used]))
     _CALIBRATIONS.clear()
     _CALIBRATIONS[key] = result
     return result
@@ -559,26 +645,51 @@ def photo_postures(database, fit: PhotoFit, keep_detail: bool = False, n_compone
     return meshes, estimate
 
 
-def render_photo(mesh, yaw_deg: float = 0.0, view_angle_deg: float = 30.0, fill: float = 0.75):
-    """A synthetic photograph of a face mesh in the template's frame (mm, z out of the face): VTK off-screen,
-    skin-shaded (or textured), a square :data:`core.landmarks.VIEW_SIZE` image, the camera turned `yaw_deg` about
-    the vertical (+: towards the subject's left) with a vertical field of view `view_angle_deg`; the face's height
-    fills `fill` of the image. Returns (image (h, w, 3) uint8, focal length in pixels). For tests and benchmarks."""
-    from core.landmarks import VIEW_SIZE, _Renderer
-
-    vertices = mesh.vertices
+def _photo_view(vertices: np.ndarray, yaw_deg: float, view_angle_deg: float, fill: float):
+    """(position, focal point, up) of :func:`render_photo`'s camera for a face with these vertices."""
     centre = np.array([0.0, float(np.median(vertices[:, 1])), float(np.percentile(vertices[:, 2], 90))])
     height = float(np.ptp(vertices[:, 1]))
     distance = 0.5 * height / fill / np.tan(np.radians(view_angle_deg) / 2.0)
     yaw = np.radians(yaw_deg)
     position = centre + distance * np.array([np.sin(yaw), 0.0, np.cos(yaw)])
+    return position, centre, np.array([0.0, 1.0, 0.0])
+
+
+def render_photo_view(mesh, yaw_deg: float = 0.0, view_angle_deg: float = 30.0, fill: float = 0.75):
+    """:func:`render_photo`'s photograph as a :class:`core.landmarks.View` (image, camera and depth buffer)."""
+    from core.landmarks import _Renderer
+
+    position, centre, up = _photo_view(mesh.vertices, yaw_deg, view_angle_deg, fill)
     renderer = _Renderer(mesh)
     try:
-        view = renderer.render(position, centre, np.array([0.0, 1.0, 0.0]), view_angle_deg)
+        return renderer.render(position, centre, up, view_angle_deg)
     finally:
         renderer.close()
+
+
+def render_photo(mesh, yaw_deg: float = 0.0, view_angle_deg: float = 30.0, fill: float = 0.75):
+    """A synthetic photograph of a face mesh in the template's frame (mm, z out of the face): VTK off-screen,
+    skin-shaded (or textured), a square :data:`core.landmarks.VIEW_SIZE` image, the camera turned `yaw_deg` about
+    the vertical (+: towards the subject's left) with a vertical field of view `view_angle_deg`; the face's height
+    fills `fill` of the image. Returns (image (h, w, 3) uint8, focal length in pixels). For tests and benchmarks."""
+    from core.landmarks import VIEW_SIZE
+
+    view = render_photo_view(mesh, yaw_deg, view_angle_deg, fill)
     focal = VIEW_SIZE / 2.0 / np.tan(np.radians(view_angle_deg) / 2.0)
     return view.image, float(focal)
+
+
+def view_camera(view) -> Camera:
+    """The :class:`Camera` of a rendered :class:`core.landmarks.View` in MediaPipe's pixel coordinates (a pixel's
+    centre at index + 0.5): the true camera of a synthetic photograph, for measuring and tests."""
+    height, width = view.image.shape[:2]
+    forward = view.forward
+    up = view.up - (view.up @ forward) * forward
+    up = up / np.linalg.norm(up)
+    right = np.cross(forward, up)
+    rotation = np.stack([right, -up, forward])
+    focal = height / 2.0 / np.tan(np.radians(view.view_angle_deg) / 2.0)
+    return Camera(float(focal), np.array([width / 2.0, height / 2.0]), rotation, -rotation @ view.position, "exif")
 
 
 # -- omote photo (registered in core.cli.COMMANDS) -----------------------------------------------------------------

@@ -123,3 +123,48 @@ def test_cli_writes_the_folder(tmp_path, photograph, capsys):
     assert main(["photo", str(tmp_path / "nothing.png"), "--out", str(out), "--db", str(tmp_path / "db")]) == 2
     assert "omote: error:" in capsys.readouterr().err
     assert (out / "photo.json").is_file()  # a failed run leaves the folder as it was
+
+
+def test_the_calibration_is_cached_on_disk_and_a_corrupt_cache_is_rebuilt(training, monkeypatch):
+    from core import photo
+
+    model, template = neutral_model(training)
+    measured = photo._measure_calibration(model, template)
+    calls = []
+
+    def measure(*args):
+        calls.append(args)
+        return {name: array.copy() for name, array in measured.items()}
+
+    monkeypatch.setattr(photo, "_measure_calibration", measure)
+    monkeypatch.setattr(photo, "_CALIBRATIONS", {})
+    first = photo.correspondence(model, template)
+    path = photo.calibration_path(photo.calibration_key(model, template))
+    assert path.is_file() and len(calls) == 1
+    photo._CALIBRATIONS.clear()
+    second = photo.correspondence(model, template)  # from the file: not measured again
+    assert len(calls) == 1
+    assert np.array_equal(first.ids, second.ids) and np.array_equal(first.barycentric, second.barycentric)
+    assert np.array_equal(first.vertices, second.vertices)
+    for corrupt in (b"not an archive", path.read_bytes()[:200]):
+        path.write_bytes(corrupt)
+        photo._CALIBRATIONS.clear()
+        again = photo.correspondence(model, template)
+        assert np.array_equal(again.barycentric, first.barycentric)
+        assert photo._read_calibration(path, photo.calibration_key(model, template), template.n_vertices,
+                                       len(template.faces)) is not None  # rewritten whole
+    assert len(calls) == 3
+    # an archive that reads but does not hold this key's calibration (another key; out-of-range triangles)
+    for key, triangles in (("another", measured["triangles"]), (None, measured["triangles"] + len(template.faces))):
+        right_key = photo.calibration_key(model, template)
+        with open(path, "wb") as handle:
+            np.savez(handle, key=np.array(key or right_key), ids=measured["ids"], triangles=triangles,
+                     barycentric=measured["barycentric"])
+        photo._CALIBRATIONS.clear()
+        photo.correspondence(model, template)
+    assert len(calls) == 5
+    # another model (another mean face) is another key, so another file
+    other = photo.calibration_key(type(model)(model.mean + 1.0, model.components, model.variances,
+                                              model.total_variance, model.n_samples), template)
+    assert other != photo.calibration_key(model, template)
+    assert not list(path.parent.glob(".*staging*"))
