@@ -47,7 +47,7 @@ PRIOR_WEIGHT = 6.0  # measured (benchmarks/photo.py): MediaPipe's errors on a fa
 # per-line weights (others 1). The brows and the face outline are left out: on the benchmark's rendered faces
 # MediaPipe places them 8-12 px (3-4 mm) from where it places them on the model's mean face, and fitting them made
 # the neutral worse than the mean face.
-LINE_WEIGHTS = {"jaw": 0.0, "brow_left": 0.0, "brow_right": 0.0}
+LINE_WEIGHTS: dict[str, float] = {}
 MAX_YAW_DEG = 45.0
 DEFAULT_COMPONENTS = 30
 FILL_WEIGHT = 0.1  # texture: the mean skin colour's weight where neither a vertex nor its mirror is seen well
@@ -217,6 +217,9 @@ class Correspondence:
 
     ids : (p,) int MediaPipe indices; vertices : (p, 3) int template vertices; barycentric : (p, 3) float;
     weights : (p,) float, each point's weight in the fit; names : the line or landmark each point belongs to.
+    offsets : (y, p, 3) float mm, MediaPipe's mean displacement from the template point at each of `offset_yaws`
+    (y,) camera yaws, increasing (see :meth:`offset`); sigma : (p,) float, each point's error left after that
+    correction, as a fraction of the outer eye-corner distance (per image axis). None: not learned.
     """
 
     ids: np.ndarray
@@ -224,6 +227,21 @@ class Correspondence:
     barycentric: np.ndarray
     weights: np.ndarray
     names: tuple[str, ...]
+    offsets: np.ndarray | None = None
+    offset_yaws: np.ndarray | None = None
+    sigma: np.ndarray | None = None
+
+    def offset(self, yaw_deg: float) -> np.ndarray:
+        """(p, 3) mm: where MediaPipe puts each point on a face seen at camera yaw `yaw_deg` (:attr:`Camera.yaw_deg`),
+        relative to the template point, learned on rendered faces of the model (:func:`correspondence`):
+        linear between the learned yaws, the nearest beyond them; zeros when not learned."""
+        if self.offsets is None:
+            return np.zeros((len(self.ids), 3))
+        yaws = np.asarray(self.offset_yaws, dtype=np.float64)
+        yaw = float(np.clip(yaw_deg, yaws[0], yaws[-1]))
+        upper = int(np.clip(np.searchsorted(yaws, yaw), 1, len(yaws) - 1))
+        share = (yaw - yaws[upper - 1]) / (yaws[upper] - yaws[upper - 1])
+        return (1.0 - share) * self.offsets[upper - 1] + share * self.offsets[upper]
 
     def points(self, shape: np.ndarray) -> np.ndarray:
         """(..., p, 3) the template points of `shape` (..., N, 3) (a shape, or components (k, N, 3))."""
@@ -233,13 +251,17 @@ class Correspondence:
 
 
 _CALIBRATIONS: dict = {}
-CALIBRATION_VERSION = 1  # bump when what the calibration measures changes (its cache files are then rebuilt)
+CALIBRATION_VERSION = 2  # bump when what the calibration measures changes (its cache files are then rebuilt)
+DETECTOR_FACES = 24  # faces sampled from the model (seeded), rendered to learn MediaPipe's displacements
+DETECTOR_YAWS = (-20.0, 0.0, 20.0)  # camera yaws (Camera.yaw_deg) they are rendered at
+DETECTOR_VIEW_ANGLE = 30.0  # degrees, vertical field of view of those renders
+DETECTOR_SEED = 0
 
 
 def calibration_key(model, template) -> str:
-    """The content hash of everything the calibration of :func:`correspondence` depends on: the model's mean face,
-    the template's triangles, the shipped MediaPipe model, the mediapipe package's version and
-    :data:`CALIBRATION_VERSION`."""
+    """The content hash of everything the calibration of :func:`correspondence` depends on: the model (mean face,
+    components, variances), the template's triangles, the shipped MediaPipe model, the mediapipe package's version,
+    the DETECTOR_* settings and :data:`CALIBRATION_VERSION`."""
     import hashlib
     from importlib import metadata
 
@@ -248,7 +270,10 @@ def calibration_key(model, template) -> str:
     digest = hashlib.sha256()
     digest.update(f"omote-photo-calibration-v{CALIBRATION_VERSION}\n".encode())
     digest.update(np.ascontiguousarray(model.mean, dtype="<f8").tobytes())
+    digest.update(np.ascontiguousarray(model.components, dtype="<f8").tobytes())
+    digest.update(np.ascontiguousarray(model.variances, dtype="<f8").tobytes())
     digest.update(np.ascontiguousarray(template.faces, dtype="<i8").tobytes())
+    digest.update(repr((DETECTOR_FACES, DETECTOR_YAWS, DETECTOR_VIEW_ANGLE, DETECTOR_SEED)).encode())
     path = model_path()
     digest.update(hashlib.sha256(path.read_bytes()).digest() if path.is_file() else b"no model")
     try:
@@ -282,18 +307,26 @@ def _read_calibration(path: Path, key: str, n_vertices: int, n_triangles: int) -
         ids = np.asarray(arrays["ids"], dtype=np.int64)
         triangles = np.asarray(arrays["triangles"], dtype=np.int64)
         barycentric = np.asarray(arrays["barycentric"], dtype=np.float64)
+        offsets = np.asarray(arrays["offsets"], dtype=np.float64)
+        offset_yaws = np.asarray(arrays["offset_yaws"], dtype=np.float64)
+        sigma = np.asarray(arrays["sigma"], dtype=np.float64)
     except (KeyError, ValueError, TypeError):
         return None
     from core.landmarks import N_POINTS
 
     p = len(ids)
+    if (offset_yaws.shape != (len(DETECTOR_YAWS),) or offsets.shape != (len(offset_yaws), p, 3)
+            or sigma.shape != (p,) or not np.isfinite(offsets).all() or not np.isfinite(sigma).all()
+            or sigma.min() <= 0 or np.any(np.diff(offset_yaws) <= 0)):
+        return None
     if (ids.ndim != 1 or triangles.shape != (p,) or barycentric.shape != (p, 3) or p == 0
             or ids.min() < 0 or ids.max() >= N_POINTS or len(np.unique(ids)) != p
             or triangles.min() < 0 or triangles.max() >= n_triangles
             or not np.isfinite(barycentric).all() or barycentric.min() < -1e-9
             or not np.allclose(barycentric.sum(axis=1), 1.0, atol=1e-6)):
         return None
-    return {"ids": ids, "triangles": triangles, "barycentric": barycentric}
+    return {"ids": ids, "triangles": triangles, "barycentric": barycentric, "offsets": offsets,
+            "offset_yaws": offset_yaws, "sigma": sigma}
 
 
 def _write_calibration(path: Path, key: str, calibration: dict) -> None:
@@ -324,8 +357,63 @@ def _measure_calibration(model, template) -> dict:
     ids = table_points()
     ids = ids[np.isfinite(detection.points[ids]).all(axis=1)]
     _, triangles, barycentric, _ = closest_points_on_mesh(mean, detection.points[ids])
-    return {"ids": ids.astype(np.int64), "triangles": np.asarray(triangles, dtype=np.int64),
-            "barycentric": np.asarray(barycentric, dtype=np.float64)}
+    calibration = {"ids": ids.astype(np.int64), "triangles": np.asarray(triangles, dtype=np.int64),
+                   "barycentric": np.asarray(barycentric, dtype=np.float64)}
+    calibration.update(_measure_detector(model, template, calibration))
+    return calibration
+
+
+def _measure_detector(model, template, calibration: dict) -> dict:
+    """MediaPipe's systematic displacement of each calibrated point, and the error left after it, learned on
+    :data:`DETECTOR_FACES` faces sampled from the model (seeded; never a measured face) and rendered
+    (:func:`render_photo_view`) at each of :data:`DETECTOR_YAWS`, whose true points and camera are known.
+
+    offsets : (y, p, 3) mm, per yaw the mean over the faces of (where the detected pixel's ray meets the face) minus
+    (the calibrated template point of that face), in the model's frame; sigma : (p,) the root-mean-square distance
+    per image axis between the detected pixel and the projection of the corrected true point, over all renders, as
+    a fraction of the detected outer eye-corner distance. (On the mean face itself the calibration puts MediaPipe's
+    points exactly; on other faces MediaPipe places them 4-7 px from there on average, the same way on every face:
+    measured on 40 database subjects, 0.64 of the error before a camera fit is this shared displacement.)
+    """
+    from core.landmarks import FaceLandmarker, _Renderer
+    from core.mesh import Mesh
+
+    ids = calibration["ids"]
+    corners = template.faces[calibration["triangles"]]
+    barycentric = calibration["barycentric"]
+    rng = np.random.default_rng(DETECTOR_SEED)
+    sd = np.sqrt(np.asarray(model.variances, dtype=np.float64))
+    yaws = np.asarray(sorted(DETECTOR_YAWS), dtype=np.float64)
+    displacement = np.full((len(yaws), DETECTOR_FACES, len(ids), 3), np.nan)
+    records = []
+    with FaceLandmarker(num_faces=1) as landmarker:
+        for face_index in range(DETECTOR_FACES):
+            coefficients = np.clip(rng.standard_normal(len(sd)), -2.5, 2.5) * sd
+            shape = model.instance(coefficients)
+            truth = np.einsum("pcj,pc->pj", shape[corners], barycentric)
+            renderer = _Renderer(Mesh(shape, template.faces))
+            try:
+                views = [renderer.render(*_photo_view(shape, -yaw, DETECTOR_VIEW_ANGLE, 0.75), DETECTOR_VIEW_ANGLE)
+                         for yaw in yaws]  # render yaw: the side the camera is on, the opposite of Camera.yaw_deg
+            finally:
+                renderer.close()
+            for yaw_index, view in enumerate(views):
+                faces = landmarker.detect(view.image)
+                if not faces:
+                    continue
+                detected = faces[0][ids, :2]
+                surface = view.surface_points(detected - 0.5)  # View pixels: indices, MediaPipe's: edges
+                displacement[yaw_index, face_index] = surface - truth
+                records.append((yaw_index, view_camera(view), truth, detected, _eye_span(faces[0][:, :2])))
+    if not records:
+        raise PhotoError("MediaPipe finds no face on faces of the shape model; the model cannot be fitted to "
+                         "photographs")
+    seen = np.isfinite(displacement).all(axis=-1, keepdims=True)
+    offsets = np.where(seen, displacement, 0.0).sum(axis=1) / np.maximum(seen.sum(axis=1), 1)
+    errors = np.array([(detected - camera.project(truth + offsets[yaw_index])) / span
+                       for yaw_index, camera, truth, detected, span in records])
+    sigma = np.sqrt((errors ** 2).mean(axis=(0, 2)))
+    return {"offsets": offsets, "offset_yaws": yaws, "sigma": np.maximum(sigma, 1e-3)}
 
 
 def correspondence(model, template) -> Correspondence:
@@ -357,7 +445,8 @@ def correspondence(model, template) -> Correspondence:
     weights = np.array([LINE_WEIGHTS.get(name, 1.0) for name in names])
     used = weights > 0
     result = Correspondence(ids[used], template.faces[calibration["triangles"]][used],
-                            calibration["barycentric"][used], weights[used], tuple(np.array(names)[used]))
+                            calibration["barycentric"][used], weights[used], tuple(np.array(names)[used]),
+                            calibration["offsets"][:, used], calibration["offset_yaws"], calibration["sigma"][used])
     _CALIBRATIONS.clear()
     _CALIBRATIONS[key] = result
     return result
@@ -397,22 +486,51 @@ def fit_camera_and_shape(model, corr: Correspondence, pixels: np.ndarray, image_
     focal_px : a known focal length (kept), or None (a default, refined).
     Returns (coefficients (k,), Camera).
     """
-    from scipy.optimize import least_squares
-
-    width, height = image_size
-    principal = np.array([width / 2.0, height / 2.0])
     k = model.n_components if n_components is None else int(min(n_components, model.n_components))
     mean = corr.points(model.mean.reshape(-1, 3))  # (p, 3)
     basis = corr.points(model.components[:k].reshape(k, -1, 3))  # (k, p, 3)
     inverse_sd = 1.0 / np.sqrt(np.asarray(model.variances[:k], dtype=np.float64))
-    targets = np.asarray(pixels, dtype=np.float64)[corr.ids, :2]
-    span = _eye_span(np.asarray(pixels, dtype=np.float64)[:, :2])
-    scale = np.sqrt(corr.weights)[:, None] / (NOISE_OF_EYE_SPAN * span)
+    pixels = np.asarray(pixels, dtype=np.float64)
+    span = _eye_span(pixels[:, :2])
+    noise = corr.sigma if corr.sigma is not None else np.full(len(corr.ids), NOISE_OF_EYE_SPAN)
+    scale = np.sqrt(corr.weights) / (noise * span)
+    targets = pixels[corr.ids, :2]
+    start = (span, _eye_span(mean, corr.ids))
+    if corr.offsets is not None:  # the pose first, to know which of MediaPipe's learned displacements apply
+        _, camera = fit_points(mean + corr.offset(0.0), basis, inverse_sd, targets, scale, image_size, focal_px,
+                               prior_weight, rounds, start_span=start, pose_only=True)
+        mean = mean + corr.offset(camera.yaw_deg)
+    return fit_points(mean, basis, inverse_sd, targets, scale, image_size, focal_px,
+                      prior_weight, rounds, start_span=start)
+
+
+def fit_points(mean: np.ndarray, basis: np.ndarray, inverse_sd: np.ndarray, targets: np.ndarray,
+               scale: np.ndarray, image_size: tuple[int, int], focal_px: float | None = None,
+               prior_weight: float = PRIOR_WEIGHT, rounds: int = 3, start_span: tuple[float, float] | None = None,
+               pose_only: bool = False):
+    """The camera and coefficients b whose projected points ``mean + basis^T b`` best meet `targets`.
+
+    mean : (p, 3) model-frame points of the mean shape; basis : (k, p, 3) their change per coefficient;
+    inverse_sd : (k,) one over each coefficient's standard deviation (the Mahalanobis prior);
+    targets : (p, 2) pixels; scale : (p,) each point's residual weight (one over its error in pixels);
+    start_span : (detected, model) sizes of the same span (pixels, mm) that set the starting distance; else the
+    targets' and the mean points' spread.
+    Returns (coefficients (k,), Camera).
+    """
+    from scipy.optimize import least_squares
+
+    width, height = image_size
+    principal = np.array([width / 2.0, height / 2.0])
+    k = len(inverse_sd)
+    targets = np.asarray(targets, dtype=np.float64)
+    scale = np.asarray(scale, dtype=np.float64)[:, None]
     known = focal_px is not None
     focal0 = float(focal_px) if known else default_focal_px(width, height)
     # start: frontal, at the distance where the model's eye span has the detected size, centred on the targets
-    model_span = _eye_span(corr.points(model.mean.reshape(-1, 3)), corr.ids)
-    distance = focal0 * model_span / span
+    if start_span is None:
+        start_span = (float(np.sqrt(((targets - targets.mean(axis=0)) ** 2).sum(axis=1).mean())),
+                      float(np.sqrt(((mean[:, :2] - mean[:, :2].mean(axis=0)) ** 2).sum(axis=1).mean())))
+    distance = focal0 * start_span[1] / start_span[0]
     centre = mean.mean(axis=0) @ _FACE_TO_CAMERA.T
     translation0 = np.append((targets.mean(axis=0) - principal) * distance / focal0, distance) - centre
     root_prior = np.sqrt(prior_weight)
@@ -443,7 +561,7 @@ def fit_camera_and_shape(model, corr: Correspondence, pixels: np.ndarray, image_
         full[free] = p
         return residuals(full, True, not known)
 
-    for _ in range(rounds):
+    for _ in range(0 if pose_only else rounds):
         solution = least_squares(joint, params[free], method="trf", x_scale="jac", max_nfev=200)
         params[free] = solution.x
         if solution.status > 0 and solution.nfev < 5:
