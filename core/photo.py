@@ -375,8 +375,10 @@ def _measure_detector(model, template, calibration: dict) -> dict:
     points exactly; on other faces MediaPipe places them 4-7 px from there on average, the same way on every face:
     measured on 40 database subjects, 0.64 of the error before a camera fit is this shared displacement.)
     """
+    import contextlib
+
     from core.landmarks import FaceLandmarker, _Renderer
-    from core.mesh import Mesh
+    from core.mesh import Mesh, vertex_normals
 
     ids = calibration["ids"]
     corners = template.faces[calibration["triangles"]]
@@ -386,17 +388,22 @@ def _measure_detector(model, template, calibration: dict) -> dict:
     yaws = np.asarray(sorted(DETECTOR_YAWS), dtype=np.float64)
     displacement = np.full((len(yaws), DETECTOR_FACES, len(ids), 3), np.nan)
     records = []
-    with FaceLandmarker(num_faces=1) as landmarker:
+    renderer = None
+    with FaceLandmarker(num_faces=1) as landmarker, contextlib.ExitStack() as cleanup:
+        cleanup.callback(lambda: renderer is not None and renderer.close())
         for face_index in range(DETECTOR_FACES):
             coefficients = np.clip(rng.standard_normal(len(sd)), -2.5, 2.5) * sd
             shape = model.instance(coefficients)
             truth = np.einsum("pcj,pc->pj", shape[corners], barycentric)
-            renderer = _Renderer(Mesh(shape, template.faces))
-            try:
-                views = [renderer.render(*_photo_view(shape, -yaw, DETECTOR_VIEW_ANGLE, 0.75), DETECTOR_VIEW_ANGLE)
-                         for yaw in yaws]  # render yaw: the side the camera is on, the opposite of Camera.yaw_deg
-            finally:
-                renderer.close()
+            if renderer is None:
+                renderer = _Renderer(Mesh(shape, template.faces))
+            else:  # one render window for every face (a new one costs more than its renders)
+                surface = renderer.plotter.mesh
+                surface.points = shape
+                surface.point_data["Normals"] = vertex_normals(shape, template.faces)
+            # render yaw: the side the camera is on, the opposite of Camera.yaw_deg
+            views = [renderer.render(*_photo_view(shape, -yaw, DETECTOR_VIEW_ANGLE, 0.75), DETECTOR_VIEW_ANGLE)
+                     for yaw in yaws]
             for yaw_index, view in enumerate(views):
                 faces = landmarker.detect(view.image)
                 if not faces:
@@ -713,7 +720,7 @@ def photo_job(image: np.ndarray, source, focal_px: float | None = None,
         raise PhotoError(f"the face is turned {abs(camera.yaw_deg):.0f} degrees from the camera (at most "
                          f"{MAX_YAW_DEG:.0f}); use a photograph taken from the front")
     neutral = model.instance(coefficients)
-    fitted = corr.points(neutral)
+    fitted = corr.points(neutral) + corr.offset(camera.yaw_deg)  # where MediaPipe would put them
     errors = np.linalg.norm(camera.project(fitted) - points[corr.ids, :2], axis=1)
     colours = None
     if texture:

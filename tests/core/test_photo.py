@@ -16,9 +16,29 @@ from core.synth.generate import generate_database
 pytest.importorskip("mediapipe")
 
 
+TEST_DETECTOR_FACES = 8  # faces rendered to learn MediaPipe's displacements (24 in use; 8 keeps the file fast)
+
+
 @pytest.fixture(scope="module")
 def training():
-    return generate_database(20, seed=0, postures=("neutral",))
+    return generate_database(20, seed=0)  # every posture: the command line's test estimates them
+
+
+@pytest.fixture(scope="module", autouse=True)
+def measured(training):
+    """The 20-subject model's calibration, measured once for the file (with fewer learning faces) and put in the
+    in-memory cache, so each test's own empty user cache does not measure it again."""
+    from core import photo
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(photo, "DETECTOR_FACES", TEST_DETECTOR_FACES)
+        model, template = neutral_model(training)
+        calibration = photo._measure_calibration(model, template)
+        key, measure = photo.calibration_key(model, template), photo._measure_calibration
+        patch.setattr(photo, "_measure_calibration",
+                      lambda m, t: calibration if photo.calibration_key(m, t) == key else measure(m, t))
+        photo.correspondence(model, template)
+        yield calibration
 
 
 @pytest.fixture(scope="module")
@@ -47,6 +67,15 @@ def test_a_photograph_gives_a_neutral_closer_than_the_mean_face(training, truth,
     model, _ = neutral_model(training)
     fitted = face_error(fit.neutral, truth, template)
     mean = face_error(model.mean.reshape(-1, 3), truth, template)
+    # without what was learned of MediaPipe on rendered faces (displacements, per-point errors)
+    import dataclasses
+
+    from core.photo import correspondence, detect_faces, fit_camera_and_shape
+
+    plain = dataclasses.replace(correspondence(model, template), offsets=None, sigma=None)
+    coefficients, _ = fit_camera_and_shape(model, plain, detect_faces(image)[0], (640, 640))
+    uncorrected = face_error(model.instance(coefficients), truth, template)
+    print("MEASURED", fitted, mean, uncorrected, fit.reprojection_px, fit.camera.focal_px / focal)
     # measured: 1.89 mm against the mean face's 2.63 mm (this seed; a good case: benchmarks/photo.py averages less)
     assert fitted < 0.85 * mean
     assert np.array_equal(image, before)
@@ -103,12 +132,12 @@ def test_exif_focal_length_is_used(tmp_path, training, photograph):
     assert read_photo(tmp_path / "plain.png")[1] is None
 
 
-def test_cli_writes_the_folder(tmp_path, photograph, capsys):
+def test_cli_writes_the_folder(tmp_path, training, photograph, capsys):
     from PIL import Image
 
     from core.cli import main
 
-    database = generate_database(8, seed=2)
+    database = training  # its model's calibration is the file's (measured once)
     database.save(tmp_path / "db")
     Image.fromarray(photograph[0]).save(tmp_path / "face.png")
     out = tmp_path / "out"
@@ -125,11 +154,10 @@ def test_cli_writes_the_folder(tmp_path, photograph, capsys):
     assert (out / "photo.json").is_file()  # a failed run leaves the folder as it was
 
 
-def test_the_calibration_is_cached_on_disk_and_a_corrupt_cache_is_rebuilt(training, monkeypatch):
+def test_the_calibration_is_cached_on_disk_and_a_corrupt_cache_is_rebuilt(training, measured, monkeypatch):
     from core import photo
 
     model, template = neutral_model(training)
-    measured = photo._measure_calibration(model, template)
     calls = []
 
     def measure(*args):
@@ -158,8 +186,7 @@ def test_the_calibration_is_cached_on_disk_and_a_corrupt_cache_is_rebuilt(traini
     for key, triangles in (("another", measured["triangles"]), (None, measured["triangles"] + len(template.faces))):
         right_key = photo.calibration_key(model, template)
         with open(path, "wb") as handle:
-            np.savez(handle, key=np.array(key or right_key), ids=measured["ids"], triangles=triangles,
-                     barycentric=measured["barycentric"])
+            np.savez(handle, **{**measured, "key": np.array(key or right_key), "triangles": triangles})
         photo._CALIBRATIONS.clear()
         photo.correspondence(model, template)
     assert len(calls) == 5
@@ -168,3 +195,17 @@ def test_the_calibration_is_cached_on_disk_and_a_corrupt_cache_is_rebuilt(traini
                                               model.total_variance, model.n_samples), template)
     assert other != photo.calibration_key(model, template)
     assert not list(path.parent.glob(".*staging*"))
+
+
+def test_the_learned_displacement_is_linear_in_yaw_between_the_learned_yaws_and_held_beyond():
+    from core.photo import Correspondence
+
+    offsets = np.stack([np.full((2, 3), -2.0), np.zeros((2, 3)), np.full((2, 3), 4.0)])
+    corr = Correspondence(np.array([1, 2]), np.zeros((2, 3), dtype=np.int64), np.full((2, 3), 1 / 3), np.ones(2),
+                          ("a", "b"), offsets, np.array([-20.0, 0.0, 20.0]), np.ones(2))
+    assert np.allclose(corr.offset(0.0), 0.0)
+    assert np.allclose(corr.offset(10.0), 2.0) and np.allclose(corr.offset(-5.0), -0.5)
+    assert np.allclose(corr.offset(35.0), 4.0) and np.allclose(corr.offset(-90.0), -2.0)
+    plain = Correspondence(np.array([1, 2]), np.zeros((2, 3), dtype=np.int64), np.full((2, 3), 1 / 3),
+                           np.ones(2), ("a", "b"))
+    assert np.array_equal(plain.offset(12.0), np.zeros((2, 3)))
