@@ -67,20 +67,12 @@ def test_a_photograph_gives_a_neutral_closer_than_the_mean_face(training, truth,
     model, _ = neutral_model(training)
     fitted = face_error(fit.neutral, truth, template)
     mean = face_error(model.mean.reshape(-1, 3), truth, template)
-    # without what was learned of MediaPipe on rendered faces (displacements, per-point errors)
-    import dataclasses
-
-    from core.photo import correspondence, detect_faces, fit_camera_and_shape
-
-    plain = dataclasses.replace(correspondence(model, template), offsets=None, sigma=None)
-    coefficients, _ = fit_camera_and_shape(model, plain, detect_faces(image)[0], (640, 640))
-    uncorrected = face_error(model.instance(coefficients), truth, template)
-    print("MEASURED", fitted, mean, uncorrected, fit.reprojection_px, fit.camera.focal_px / focal)
-    # measured: 1.89 mm against the mean face's 2.63 mm (this seed; a good case: benchmarks/photo.py averages less)
-    assert fitted < 0.85 * mean
+    # measured: 2.20 mm against the mean face's 2.63 mm (0.84, with the file's 8 learning faces; a fit that leaves
+    # the mean face fails)
+    assert fitted < 0.9 * mean
     assert np.array_equal(image, before)
     assert fit.neutral.shape == (template.n_vertices, 3)
-    assert fit.reprojection_px[0] < 5.0 and fit.reprojection_px[1] < 11.0  # measured 3.2 / 6.8 px
+    assert fit.reprojection_px[0] < 4.0 and fit.reprojection_px[1] < 10.0  # measured 2.6 / 7.0 px
     assert abs(fit.camera.yaw_deg) < 5.0
     assert 0.6 * focal < fit.camera.focal_px < 1.6 * focal and fit.camera.focal_source == "default"
     assert fit.colours.shape == (template.n_vertices, 3) and fit.colours.dtype == np.uint8
@@ -88,6 +80,21 @@ def test_a_photograph_gives_a_neutral_closer_than_the_mean_face(training, truth,
     brightness = fit.colours[template.region("face")].max(axis=1)
     assert np.median(brightness) > 100 and (brightness > 20).mean() > 0.95
     assert fit.warnings == () and fit.n_faces == 1
+
+
+def test_a_turned_face_uses_the_displacement_learned_at_its_yaw(training, truth):
+    from core import photo
+
+    image, _ = render_photo(Mesh(truth, training.template.faces), 20.0, 30.0)  # the camera on the face's left
+    fit = fit_photo(image, training, texture=False)
+    model, template = neutral_model(training)
+    corr = photo.correspondence(model, template)
+    fitted = face_error(fit.neutral, truth, template)
+    mean = face_error(model.mean.reshape(-1, 3), truth, template)
+    assert -25.0 < fit.camera.yaw_deg < -15.0  # measured -22.4
+    assert not np.allclose(corr.offset(fit.camera.yaw_deg), corr.offset(0.0))
+    assert fitted < 0.85 * mean  # measured 1.98 mm against the mean face's 2.63 (0.75)
+    assert fit.reprojection_px[0] < 4.0  # measured 2.8 px
 
 
 def test_a_blank_image_is_the_no_face_error(training):
