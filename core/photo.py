@@ -5,21 +5,27 @@
 1. **Detect.** MediaPipe's Face Landmarker (the shipped model, :class:`core.landmarks.FaceLandmarker`) finds the
    faces; the largest is used (a warning says so when there are several).
 2. **Correspond.** The table of :mod:`core.landmarks` (MediaPipe indices of the template's 14 landmarks and 11
-   feature lines) says which MediaPipe points are used; where on the template each lies is measured once per
-   shape model by MediaPipe itself on the model's rendered mean face (:func:`correspondence`), as barycentric
-   points of template triangles (the model is linear, so such a point is as good as a vertex). The brows and the
-   face outline are left out (:data:`LINE_WEIGHTS`).
-3. **Fit.** A pinhole camera (focal length in pixels, principal point at the image centre, rotation and
-   translation from the model's frame: millimetres, x to the subject's left, y up, z out of the face) and the
-   coefficients b of the neutral shape model minimise
+   feature lines, brows and face outline included) says which MediaPipe points are used; where on the template
+   each lies is measured once per shape model by MediaPipe itself on the model's rendered mean face
+   (:func:`correspondence`), as barycentric points of template triangles (the model is linear, so such a point is
+   as good as a vertex). On other faces MediaPipe does not put its points where it puts them on the mean face:
+   :data:`DETECTOR_FACES` faces sampled from the model are rendered at :data:`DETECTOR_YAWS` and detected, and
+   their known truth gives each point's mean displacement per yaw (added to the model's points in the fit, at the
+   fitted yaw) and the error left after it (each point's weight). All of that is cached in the user cache, keyed
+   by the content hash of what it depends on (:func:`calibration_key`).
+3. **Fit.** (MediaPipe's points can be averaged over :data:`AUGMENTATIONS` detections: the photograph, mirrored,
+   and slightly turned, scaled and shifted, :func:`averaged_points`; off, it measured no better.) A pinhole camera (focal length in pixels,
+   principal point at the image centre, rotation and translation from the model's frame: millimetres, x to the
+   subject's left, y up, z out of the face) and the coefficients b of the neutral shape model minimise
 
-       sum_points w_j |project(mean_j + U_j^T b) - u_j|^2 / sigma^2  +  prior_weight * sum_k b_k^2 / variance_k
+       sum_points |project(mean_j + d_j(yaw) + U_j^T b) - u_j|^2 / (sigma_j s)^2
+       + prior_weight * sum_k b_k^2 / variance_k
        (+ ((log f - log f0) / FOCAL_LOG_SIGMA)^2 when the focal length is refined),
 
-   sigma = :data:`NOISE_OF_EYE_SPAN` times the detected outer eye-corner distance in pixels. The pose alone is
-   solved first (the mean shape; scipy's least_squares over rotation vector and translation, Levenberg-Marquardt),
-   then pose, focal length and coefficients together (a trust-region least_squares, restarted up to three times
-   until it stops moving). The focal length comes from EXIF
+   d_j the learned displacement, sigma_j the learned error as a fraction of s, the detected outer eye-corner
+   distance in pixels. The pose alone is solved first (the mean shape; scipy's least_squares over rotation vector
+   and translation, Levenberg-Marquardt), then pose, focal length and coefficients together (a trust-region
+   least_squares, restarted up to three times until it stops moving). The focal length comes from EXIF
    (``FocalLengthIn35mmFilm``, :func:`read_photo`) and is kept; without it a :data:`DEFAULT_FOV_DEG` field of view
    (over the image's diagonal) starts and the fit refines it. MediaPipe's relative depth is not used.
 4. **Texture.** :func:`vertex_colours`: each vertex the camera sees (front-facing, not behind nearer surface in a
@@ -44,9 +50,8 @@ DEFAULT_FOV_DEG = 50.0  # over the image diagonal, when EXIF gives no focal leng
 FOCAL_LOG_SIGMA = 0.35  # prior on the refined focal length: log-normal around the default
 NOISE_OF_EYE_SPAN = 0.02  # a detected point's error, as a fraction of the outer eye-corner distance
 PRIOR_WEIGHT = 6.0  # measured (benchmarks/photo.py): MediaPipe's errors on a face are correlated, not independent
-# per-line weights (others 1). The brows and the face outline are left out: on the benchmark's rendered faces
-# MediaPipe places them 8-12 px (3-4 mm) from where it places them on the model's mean face, and fitting them made
-# the neutral worse than the mean face.
+# per-line weights (others 1), on top of each point's learned error. (Before MediaPipe's displacements were learned
+# the brows and the face outline were left out: it places them 8-12 px from where it places them on the mean face.)
 LINE_WEIGHTS: dict[str, float] = {}
 MAX_YAW_DEG = 45.0
 DEFAULT_COMPONENTS = 30
@@ -181,6 +186,72 @@ def detect_faces(image: np.ndarray, max_faces: int = 4) -> list[np.ndarray]:
     return ordered
 
 
+def averaged_points(landmarker, image: np.ndarray, points: np.ndarray, mirror: np.ndarray | None,
+                    count: int | None = None) -> np.ndarray:
+    """(478, 3) MediaPipe's points of one face averaged over `count` (:data:`AUGMENTATIONS`) detections: `points`
+    (the face as detected in `image`), the image mirrored (points mapped back through `mirror`, MediaPipe's
+    left-right pairing) and, from the third on, turned (up to 6 degrees), scaled (0.9-1.1) and shifted (up to 1.5%
+    of the image) about its centre, mirrored every other time (seeded: the same photograph gives the same points).
+    In each, the face nearest `points` is used; a detection that finds none is left out. z is MediaPipe's, averaged."""
+    from PIL import Image
+
+    count = AUGMENTATIONS if count is None else int(count)
+    points = np.asarray(points, dtype=np.float64)
+    if count <= 1 or mirror is None:
+        return points.copy()
+    height, width = image.shape[:2]
+    centre = np.array([width / 2.0, height / 2.0])
+    rng = np.random.default_rng(12345)
+    picture = Image.fromarray(np.ascontiguousarray(image[..., :3]))
+    found = [points]
+    for index in range(1, count):
+        mirrored = index % 2 == 1
+        if index < 2:
+            zoom, turn, shift = 1.0, 0.0, np.zeros(2)
+        else:
+            zoom, turn = rng.uniform(0.9, 1.1), np.radians(rng.uniform(-6.0, 6.0))
+            shift = rng.uniform(-0.015, 0.015, 2) * np.array([width, height])
+        rotation = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+        inverse = rotation.T / zoom  # output pixel q -> input pixel inverse @ (q - centre - shift) + centre
+        offset = centre - inverse @ (centre + shift)
+        warped = picture.transform((width, height), Image.AFFINE, (inverse[0, 0], inverse[0, 1], offset[0],
+                                                                     inverse[1, 0], inverse[1, 1], offset[1]),
+                                   Image.BILINEAR)
+        pixels = np.asarray(warped)
+        if mirrored:
+            pixels = pixels[:, ::-1]
+        faces = landmarker.detect(np.ascontiguousarray(pixels))
+        if not faces:
+            continue
+        back = []
+        for face in faces:
+            face = face.copy()
+            if mirrored:
+                face[:, 0] = width - face[:, 0]
+                face = face[mirror]
+            face[:, :2] = (face[:, :2] - centre - shift) @ (rotation / zoom) + centre  # q -> p: R^T (q-c-s)/z + c
+            back.append(face)
+        nearest = min(back, key=lambda face: float(np.abs(face[:, :2] - points[:, :2]).mean()))
+        if np.abs(nearest[:, :2] - points[:, :2]).mean() < 0.1 * _eye_span(points[:, :2]):
+            found.append(nearest)
+    return np.mean(found, axis=0)
+
+
+def mirror_points(points: np.ndarray) -> np.ndarray:
+    """(478,) int: MediaPipe's left-right pairing of its points, from `points` (478, 3) detected on a frontal,
+    left-right symmetric face: each point's nearest mirrored point, as a one-to-one assignment."""
+    from scipy.optimize import linear_sum_assignment
+
+    points = np.asarray(points, dtype=np.float64)
+    middle = float(np.median(points[[1, 4, 6, 168, 10, 152], 0]))
+    mirrored = points.copy()
+    mirrored[:, 0] = 2.0 * middle - mirrored[:, 0]
+    rows, columns = linear_sum_assignment(((points[:, None, :] - mirrored[None, :, :]) ** 2).sum(axis=-1))
+    pairing = np.empty(len(points), dtype=np.int64)
+    pairing[rows] = columns
+    return pairing
+
+
 # -- MediaPipe points -> template points ---------------------------------------------------------------------------
 
 
@@ -220,6 +291,7 @@ class Correspondence:
     offsets : (y, p, 3) float mm, MediaPipe's mean displacement from the template point at each of `offset_yaws`
     (y,) camera yaws, increasing (see :meth:`offset`); sigma : (p,) float, each point's error left after that
     correction, as a fraction of the outer eye-corner distance (per image axis). None: not learned.
+    mirror : (478,) int, each MediaPipe point's mirror point (for :func:`averaged_points`).
     """
 
     ids: np.ndarray
@@ -230,6 +302,7 @@ class Correspondence:
     offsets: np.ndarray | None = None
     offset_yaws: np.ndarray | None = None
     sigma: np.ndarray | None = None
+    mirror: np.ndarray | None = None
 
     def offset(self, yaw_deg: float) -> np.ndarray:
         """(p, 3) mm: where MediaPipe puts each point on a face seen at camera yaw `yaw_deg` (:attr:`Camera.yaw_deg`),
@@ -256,6 +329,11 @@ DETECTOR_FACES = 24  # faces sampled from the model (seeded), rendered to learn 
 DETECTOR_YAWS = (-20.0, 0.0, 20.0)  # camera yaws (Camera.yaw_deg) they are rendered at
 DETECTOR_VIEW_ANGLE = 30.0  # degrees, vertical field of view of those renders
 DETECTOR_SEED = 0
+# MediaPipe runs per photograph, averaged (itself, mirrored, then small turns, scalings and shifts). Off: measured on
+# 12 database subjects x 3 yaws (learned and fitted both ways), 6 runs gave 2.42 mm against 2.46 with one (within
+# the spread between yaws) and tripled the calibration's time; MediaPipe's points move by 1.4-2.4 px between runs,
+# less than their 3 px error left after the learned displacement.
+AUGMENTATIONS = 1
 
 
 def calibration_key(model, template) -> str:
@@ -273,7 +351,7 @@ def calibration_key(model, template) -> str:
     digest.update(np.ascontiguousarray(model.components, dtype="<f8").tobytes())
     digest.update(np.ascontiguousarray(model.variances, dtype="<f8").tobytes())
     digest.update(np.ascontiguousarray(template.faces, dtype="<i8").tobytes())
-    digest.update(repr((DETECTOR_FACES, DETECTOR_YAWS, DETECTOR_VIEW_ANGLE, DETECTOR_SEED)).encode())
+    digest.update(repr((DETECTOR_FACES, DETECTOR_YAWS, DETECTOR_VIEW_ANGLE, DETECTOR_SEED, AUGMENTATIONS)).encode())
     path = model_path()
     digest.update(hashlib.sha256(path.read_bytes()).digest() if path.is_file() else b"no model")
     try:
@@ -310,6 +388,7 @@ def _read_calibration(path: Path, key: str, n_vertices: int, n_triangles: int) -
         offsets = np.asarray(arrays["offsets"], dtype=np.float64)
         offset_yaws = np.asarray(arrays["offset_yaws"], dtype=np.float64)
         sigma = np.asarray(arrays["sigma"], dtype=np.float64)
+        mirror = np.asarray(arrays["mirror"], dtype=np.int64)
     except (KeyError, ValueError, TypeError):
         return None
     from core.landmarks import N_POINTS
@@ -319,6 +398,9 @@ def _read_calibration(path: Path, key: str, n_vertices: int, n_triangles: int) -
             or sigma.shape != (p,) or not np.isfinite(offsets).all() or not np.isfinite(sigma).all()
             or sigma.min() <= 0 or np.any(np.diff(offset_yaws) <= 0)):
         return None
+    if (mirror.shape != (N_POINTS,) or mirror.min() < 0 or mirror.max() >= N_POINTS
+            or not np.array_equal(mirror[mirror], np.arange(N_POINTS))):
+        return None
     if (ids.ndim != 1 or triangles.shape != (p,) or barycentric.shape != (p, 3) or p == 0
             or ids.min() < 0 or ids.max() >= N_POINTS or len(np.unique(ids)) != p
             or triangles.min() < 0 or triangles.max() >= n_triangles
@@ -326,16 +408,15 @@ def _read_calibration(path: Path, key: str, n_vertices: int, n_triangles: int) -
             or not np.allclose(barycentric.sum(axis=1), 1.0, atol=1e-6)):
         return None
     return {"ids": ids, "triangles": triangles, "barycentric": barycentric, "offsets": offsets,
-            "offset_yaws": offset_yaws, "sigma": sigma}
+            "offset_yaws": offset_yaws, "sigma": sigma, "mirror": mirror}
 
 
 def _write_calibration(path: Path, key: str, calibration: dict) -> None:
     from core.safefile import atomic_file
 
     try:
-        with atomic_file(path) as staging:
-            with open(staging, "wb") as handle:
-                np.savez(handle, key=np.array(key), **calibration)
+        with atomic_file(path) as staging, open(staging, "wb") as handle:
+            np.savez(handle, key=np.array(key), **calibration)
     except OSError:  # a read-only or full cache: the calibration is measured again next time
         pass
 
@@ -388,19 +469,23 @@ def _measure_detector(model, template, calibration: dict) -> dict:
     yaws = np.asarray(sorted(DETECTOR_YAWS), dtype=np.float64)
     displacement = np.full((len(yaws), DETECTOR_FACES, len(ids), 3), np.nan)
     records = []
-    renderer = None
+    mean = model.mean.reshape(-1, 3)
+    renderer = _Renderer(Mesh(mean, template.faces))
     with FaceLandmarker(num_faces=1) as landmarker, contextlib.ExitStack() as cleanup:
-        cleanup.callback(lambda: renderer is not None and renderer.close())
+        cleanup.callback(renderer.close)
+        frontal = landmarker.detect(renderer.render(*_photo_view(mean, 0.0, DETECTOR_VIEW_ANGLE, 0.75),
+                                                    DETECTOR_VIEW_ANGLE).image)
+        if not frontal:
+            raise PhotoError("MediaPipe finds no face on the shape model's mean face; the model cannot be fitted "
+                             "to photographs")
+        mirror = mirror_points(frontal[0])
         for face_index in range(DETECTOR_FACES):
             coefficients = np.clip(rng.standard_normal(len(sd)), -2.5, 2.5) * sd
             shape = model.instance(coefficients)
             truth = np.einsum("pcj,pc->pj", shape[corners], barycentric)
-            if renderer is None:
-                renderer = _Renderer(Mesh(shape, template.faces))
-            else:  # one render window for every face (a new one costs more than its renders)
-                surface = renderer.plotter.mesh
-                surface.points = shape
-                surface.point_data["Normals"] = vertex_normals(shape, template.faces)
+            surface = renderer.plotter.mesh  # one render window for every face (a new one costs more than its renders)
+            surface.points = shape
+            surface.point_data["Normals"] = vertex_normals(shape, template.faces)
             # render yaw: the side the camera is on, the opposite of Camera.yaw_deg
             views = [renderer.render(*_photo_view(shape, -yaw, DETECTOR_VIEW_ANGLE, 0.75), DETECTOR_VIEW_ANGLE)
                      for yaw in yaws]
@@ -408,7 +493,7 @@ def _measure_detector(model, template, calibration: dict) -> dict:
                 faces = landmarker.detect(view.image)
                 if not faces:
                     continue
-                detected = faces[0][ids, :2]
+                detected = averaged_points(landmarker, view.image, faces[0], mirror)[ids, :2]
                 surface = view.surface_points(detected - 0.5)  # View pixels: indices, MediaPipe's: edges
                 displacement[yaw_index, face_index] = surface - truth
                 records.append((yaw_index, view_camera(view), truth, detected, _eye_span(faces[0][:, :2])))
@@ -420,7 +505,7 @@ def _measure_detector(model, template, calibration: dict) -> dict:
     errors = np.array([(detected - camera.project(truth + offsets[yaw_index])) / span
                        for yaw_index, camera, truth, detected, span in records])
     sigma = np.sqrt((errors ** 2).mean(axis=(0, 2)))
-    return {"offsets": offsets, "offset_yaws": yaws, "sigma": np.maximum(sigma, 1e-3)}
+    return {"offsets": offsets, "offset_yaws": yaws, "sigma": np.maximum(sigma, 1e-3), "mirror": mirror}
 
 
 def correspondence(model, template) -> Correspondence:
@@ -453,7 +538,8 @@ def correspondence(model, template) -> Correspondence:
     used = weights > 0
     result = Correspondence(ids[used], template.faces[calibration["triangles"]][used],
                             calibration["barycentric"][used], weights[used], tuple(np.array(names)[used]),
-                            calibration["offsets"][:, used], calibration["offset_yaws"], calibration["sigma"][used])
+                            calibration["offsets"][:, used], calibration["offset_yaws"], calibration["sigma"][used],
+                            calibration["mirror"])
     _CALIBRATIONS.clear()
     _CALIBRATIONS[key] = result
     return result
@@ -710,9 +796,20 @@ def photo_job(image: np.ndarray, source, focal_px: float | None = None,
         warnings.append(f"{len(faces)} faces were found in the photograph; the largest was used")
     points = faces[0]
     _check_turn(points)
-    yield Progress(0.3, "fitting the camera and the face")
+    yield Progress(0.2, "calibrating MediaPipe on the shape model (once per model)")
     clock = time.perf_counter()
     corr = correspondence(model, template)
+    timings["calibration"] = time.perf_counter() - clock
+    if AUGMENTATIONS > 1:
+        yield Progress(0.25, "detecting the face again, mirrored, turned and scaled")
+        clock = time.perf_counter()
+        from core.landmarks import FaceLandmarker
+
+        with FaceLandmarker(num_faces=min(len(faces), 4)) as landmarker:
+            points = averaged_points(landmarker, image, points, corr.mirror)
+        timings["detect"] += time.perf_counter() - clock
+    yield Progress(0.3, "fitting the camera and the face")
+    clock = time.perf_counter()
     height, width = image.shape[:2]
     coefficients, camera = fit_camera_and_shape(model, corr, points, (width, height), focal_px, None, prior_weight)
     timings["fit"] = time.perf_counter() - clock
