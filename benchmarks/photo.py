@@ -12,13 +12,22 @@ Targets (issue 18): frontal held-out generated faces <= 2.0 mm mean; at least 40
 every pose; under 5 s per photograph.
 
     python benchmarks/photo.py [--subjects 60] [--faces 6] [--components 30] [--ict ../shared/data/ict-facekit]
+    python benchmarks/photo.py --subjects 187 --detector-errors 40   # where MediaPipe's error comes from
 
-Measured (2 shared cores, --subjects 187 --faces 6 --ict): the targets are NOT met. Generated faces: fitted
-2.6-2.9 mm mean against the mean face's 2.70 (-8% to +4%); with a 60-subject model 2.5-2.7 against 2.82 (4-12%).
-ICT identities: 3.4 mm frontal against 3.2, 4.1-4.2 at +/-20 degrees. 0.5-1.7 s per photograph. Why: with the
-true camera, the true faces' 2D displacement from the mean face at the points used is 1.6-4.5 px, and MediaPipe's
-error on these renders is about 4 px; fitted to the exact projections instead (an oracle), the same fit gives
-1.0-1.4 mm.
+--detector-errors N renders the first N subjects of the model's own database (training faces, never the held-out
+seed) at each yaw (vertical field of view 30 degrees) and compares MediaPipe's points with the true projections of
+the calibrated points (after the best 2D similarity, which a camera fit absorbs), per group of points: root mean
+square, the part shared by every face (bias: what the calibration's learned displacement removes) and the rest
+(noise).
+
+Measured (2 cores shared with other sessions, load 6-9; --subjects 187 --faces 6 --ict): the targets are NOT met.
+Generated faces: fitted 2.48-2.63 mm mean against the mean face's 2.70 (2-8% better; before MediaPipe's
+displacements were learned 2.60-2.91, -8% to +4%). ICT identities: 3.40-3.50 against 3.23 (5-9% worse).
+3-6 s per photograph at that load. Why: MediaPipe's points on these renders are 5.7 px (rms) from the true
+projections after the best 2D similarity, 4.8 px of it the same on every face (learned now, see core.photo) and
+3 px not (noise that no linear function of the true shape predicts on held-out training faces); the true faces'
+2D displacement from the mean face at those points is only 1.6-4.5 px. Fitted to the exact projections instead
+(an oracle), the same fit gives 1.0-1.4 mm.
 """
 
 from __future__ import annotations
@@ -49,7 +58,7 @@ def measure(database, held_out, components: int, label: str) -> None:
     face = template.region("face")
     model, _ = neutral_model(database, components)
     clock = time.perf_counter()
-    correspondence(model, template)  # the one-off calibration on the model's mean face (cached)
+    correspondence(model, template)  # the one-off calibration (mean face + learned displacements; cached)
     calibration = time.perf_counter() - clock
     mean_face = model.mean.reshape(-1, 3)
     rows = {}
@@ -70,7 +79,7 @@ def measure(database, held_out, components: int, label: str) -> None:
                 rows.setdefault((yaw, view_angle), []).append((face_errors(fit.neutral, truth, face), baseline,
                                                                seconds))
     print(f"\n{label}: {model.n_components} components; {len(held_out.subject_ids)} held-out faces; calibration "
-          f"on the mean face {calibration:.1f} s (once per model)")
+          f"{calibration:.1f} s (once per model, then from the user cache)")
     print(f"{'yaw':>5} {'fov':>4} {'fitted':>6} | {'fit mean':>8} {'fit p95':>8} | {'mean-face':>9} {'p95':>6} | "
           f"{'ratio':>5} {'better':>6} | {'s/photo':>7}")
     pooled = []
@@ -91,6 +100,49 @@ def measure(database, held_out, components: int, label: str) -> None:
           f"{max(p[3] for p in pooled):.2f} s per photograph at most (< 5)")
 
 
+def detector_errors(database, n_faces: int, components: int) -> None:
+    """Print MediaPipe's error on rendered training faces: rms, shared bias and noise per group of points, per yaw."""
+    from core.landmarks import FaceLandmarker
+    from core.photo import render_photo_view, view_camera
+
+    template = database.template
+    model, _ = neutral_model(database, components)
+    corr = correspondence(model, template)
+    groups = {"brows": [n.startswith("brow") for n in corr.names], "outline": [n == "jaw" for n in corr.names]}
+    groups["eyes, nose, lips"] = [not (a or b) for a, b in zip(groups["brows"], groups["outline"])]
+    errors = {yaw: [] for yaw in YAWS}
+    with FaceLandmarker(num_faces=1) as landmarker:
+        for subject in database.subject_ids[:n_faces]:
+            truth = database.shape(subject)
+            for yaw in YAWS:
+                view = render_photo_view(Mesh(truth, template.faces), yaw, 30.0)
+                faces = landmarker.detect(view.image)
+                if not faces:
+                    continue
+                projected = view_camera(view).project(corr.points(truth))
+                detected = faces[0][corr.ids, :2]
+                errors[yaw].append(detected - _similar(projected, detected))
+    print(f"\nMediaPipe on {n_faces} rendered training faces (fov 30), px after the best 2D similarity")
+    print(f"{'yaw':>5} {'points':>17} | {'rms':>5} {'bias':>5} {'noise':>5}")
+    for yaw, entries in errors.items():
+        stack = np.array(entries)  # (faces, p, 2)
+        bias = stack.mean(axis=0)
+        for group, mask in groups.items():
+            mask = np.array(mask)
+            rms = np.sqrt((stack[:, mask] ** 2).sum(-1).mean())
+            shared = np.sqrt((bias[mask] ** 2).sum(-1).mean())
+            noise = np.sqrt(((stack[:, mask] - bias[mask]) ** 2).sum(-1).mean())
+            print(f"{yaw:+5.0f} {group:>17} | {rms:5.2f} {shared:5.2f} {noise:5.2f}")
+
+
+def _similar(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """`source` (n, 2) moved by the 2D similarity that best meets `target`."""
+    a, b = source - source.mean(axis=0), target - target.mean(axis=0)
+    za, zb = a[:, 0] + 1j * a[:, 1], b[:, 0] + 1j * b[:, 1]
+    moved = (np.conj(za) @ zb) / (np.conj(za) @ za) * za
+    return np.stack([moved.real, moved.imag], axis=1) + target.mean(axis=0)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--subjects", type=int, default=60,
@@ -99,9 +151,14 @@ def main() -> None:
     parser.add_argument("--components", type=int, default=30)
     parser.add_argument("--ict", metavar="DIR", help="also ICT-FaceKit identities (prior: 40 of seed 0, held-out "
                                                      "--faces of seed 1), e.g. ../shared/data/ict-facekit")
+    parser.add_argument("--detector-errors", type=int, metavar="N",
+                        help="instead: MediaPipe's error on N rendered training faces (bias and noise)")
     args = parser.parse_args()
 
     database = generate_database(args.subjects, seed=0, postures=("neutral",))
+    if args.detector_errors:
+        detector_errors(database, args.detector_errors, args.components)
+        return
     held_out = generate_database(args.faces, seed=1, postures=("neutral",))
     measure(database, held_out, args.components, f"generated faces: model of {args.subjects} subjects (seed 0)")
     if args.ict:
