@@ -23,10 +23,11 @@ square, the part shared by every face (bias: what the calibration's learned disp
 Measured (2 cores shared with other sessions, load 6-9; --subjects 187 --faces 6 --ict): the targets are NOT met.
 Generated faces: fitted 2.48-2.63 mm mean against the mean face's 2.70 (2-8% better; before MediaPipe's
 displacements were learned 2.60-2.91, -8% to +4%). ICT identities: 3.40-3.50 against 3.23 (5-9% worse).
-3-6 s per photograph at that load. Why: MediaPipe's points on these renders are 5.7 px (rms) from the true
-projections after the best 2D similarity, 4.8 px of it the same on every face (learned now, see core.photo) and
-3 px not (noise that no linear function of the true shape predicts on held-out training faces); the true faces'
-2D displacement from the mean face at those points is only 1.6-4.5 px. Fitted to the exact projections instead
+3-6 s per photograph at that load. Why (--detector-errors 40, frontal): MediaPipe's eye, nose and lip
+points on these renders are 6.8 px (rms) from the true projections after the best 2D similarity, 5.9 px of it the
+same on every face (learned now, see core.photo) and 3.4 px not (3.5-3.8 on the brows, 7-8 on the outline; noise
+that no linear function of the true shape predicts on held-out training faces); the true faces' 2D displacement
+from the mean face at those points is only 1.6-4.5 px. Fitted to the exact projections instead
 (an oracle), the same fit gives 1.0-1.4 mm.
 """
 
