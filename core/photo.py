@@ -5,21 +5,27 @@
 1. **Detect.** MediaPipe's Face Landmarker (the shipped model, :class:`core.landmarks.FaceLandmarker`) finds the
    faces; the largest is used (a warning says so when there are several).
 2. **Correspond.** The table of :mod:`core.landmarks` (MediaPipe indices of the template's 14 landmarks and 11
-   feature lines) says which MediaPipe points are used; where on the template each lies is measured once per
-   shape model by MediaPipe itself on the model's rendered mean face (:func:`correspondence`), as barycentric
-   points of template triangles (the model is linear, so such a point is as good as a vertex). The brows and the
-   face outline are left out (:data:`LINE_WEIGHTS`).
-3. **Fit.** A pinhole camera (focal length in pixels, principal point at the image centre, rotation and
-   translation from the model's frame: millimetres, x to the subject's left, y up, z out of the face) and the
-   coefficients b of the neutral shape model minimise
+   feature lines, brows and face outline included) says which MediaPipe points are used; where on the template
+   each lies is measured once per shape model by MediaPipe itself on the model's rendered mean face
+   (:func:`correspondence`), as barycentric points of template triangles (the model is linear, so such a point is
+   as good as a vertex). On other faces MediaPipe does not put its points where it puts them on the mean face:
+   :data:`DETECTOR_FACES` faces sampled from the model are rendered at :data:`DETECTOR_YAWS` and detected, and
+   their known truth gives each point's mean displacement per yaw (added to the model's points in the fit, at the
+   fitted yaw) and the error left after it (each point's weight). All of that is cached in the user cache, keyed
+   by the content hash of what it depends on (:func:`calibration_key`).
+3. **Fit.** (MediaPipe's points can be averaged over :data:`AUGMENTATIONS` detections: the photograph, mirrored,
+   and slightly turned, scaled and shifted, :func:`averaged_points`; off, it measured no better.) A pinhole camera (focal length in pixels,
+   principal point at the image centre, rotation and translation from the model's frame: millimetres, x to the
+   subject's left, y up, z out of the face) and the coefficients b of the neutral shape model minimise
 
-       sum_points w_j |project(mean_j + U_j^T b) - u_j|^2 / sigma^2  +  prior_weight * sum_k b_k^2 / variance_k
+       sum_points |project(mean_j + d_j(yaw) + U_j^T b) - u_j|^2 / (sigma_j s)^2
+       + prior_weight * sum_k b_k^2 / variance_k
        (+ ((log f - log f0) / FOCAL_LOG_SIGMA)^2 when the focal length is refined),
 
-   sigma = :data:`NOISE_OF_EYE_SPAN` times the detected outer eye-corner distance in pixels. The pose alone is
-   solved first (the mean shape; scipy's least_squares over rotation vector and translation, Levenberg-Marquardt),
-   then pose, focal length and coefficients together (a trust-region least_squares, restarted up to three times
-   until it stops moving). The focal length comes from EXIF
+   d_j the learned displacement, sigma_j the learned error as a fraction of s, the detected outer eye-corner
+   distance in pixels. The pose alone is solved first (the mean shape; scipy's least_squares over rotation vector
+   and translation, Levenberg-Marquardt), then pose, focal length and coefficients together (a trust-region
+   least_squares, restarted up to three times until it stops moving). The focal length comes from EXIF
    (``FocalLengthIn35mmFilm``, :func:`read_photo`) and is kept; without it a :data:`DEFAULT_FOV_DEG` field of view
    (over the image's diagonal) starts and the fit refines it. MediaPipe's relative depth is not used.
 4. **Texture.** :func:`vertex_colours`: each vertex the camera sees (front-facing, not behind nearer surface in a
@@ -44,10 +50,9 @@ DEFAULT_FOV_DEG = 50.0  # over the image diagonal, when EXIF gives no focal leng
 FOCAL_LOG_SIGMA = 0.35  # prior on the refined focal length: log-normal around the default
 NOISE_OF_EYE_SPAN = 0.02  # a detected point's error, as a fraction of the outer eye-corner distance
 PRIOR_WEIGHT = 6.0  # measured (benchmarks/photo.py): MediaPipe's errors on a face are correlated, not independent
-# per-line weights (others 1). The brows and the face outline are left out: on the benchmark's rendered faces
-# MediaPipe places them 8-12 px (3-4 mm) from where it places them on the model's mean face, and fitting them made
-# the neutral worse than the mean face.
-LINE_WEIGHTS = {"jaw": 0.0, "brow_left": 0.0, "brow_right": 0.0}
+# per-line weights (others 1), on top of each point's learned error. (Before MediaPipe's displacements were learned
+# the brows and the face outline were left out: it places them 8-12 px from where it places them on the mean face.)
+LINE_WEIGHTS: dict[str, float] = {}
 MAX_YAW_DEG = 45.0
 DEFAULT_COMPONENTS = 30
 FILL_WEIGHT = 0.1  # texture: the mean skin colour's weight where neither a vertex nor its mirror is seen well
@@ -181,6 +186,72 @@ def detect_faces(image: np.ndarray, max_faces: int = 4) -> list[np.ndarray]:
     return ordered
 
 
+def averaged_points(landmarker, image: np.ndarray, points: np.ndarray, mirror: np.ndarray | None,
+                    count: int | None = None) -> np.ndarray:
+    """(478, 3) MediaPipe's points of one face averaged over `count` (:data:`AUGMENTATIONS`) detections: `points`
+    (the face as detected in `image`), the image mirrored (points mapped back through `mirror`, MediaPipe's
+    left-right pairing) and, from the third on, turned (up to 6 degrees), scaled (0.9-1.1) and shifted (up to 1.5%
+    of the image) about its centre, mirrored every other time (seeded: the same photograph gives the same points).
+    In each, the face nearest `points` is used; a detection that finds none is left out. z is MediaPipe's, averaged."""
+    from PIL import Image
+
+    count = AUGMENTATIONS if count is None else int(count)
+    points = np.asarray(points, dtype=np.float64)
+    if count <= 1 or mirror is None:
+        return points.copy()
+    height, width = image.shape[:2]
+    centre = np.array([width / 2.0, height / 2.0])
+    rng = np.random.default_rng(12345)
+    picture = Image.fromarray(np.ascontiguousarray(image[..., :3]))
+    found = [points]
+    for index in range(1, count):
+        mirrored = index % 2 == 1
+        if index < 2:
+            zoom, turn, shift = 1.0, 0.0, np.zeros(2)
+        else:
+            zoom, turn = rng.uniform(0.9, 1.1), np.radians(rng.uniform(-6.0, 6.0))
+            shift = rng.uniform(-0.015, 0.015, 2) * np.array([width, height])
+        rotation = np.array([[np.cos(turn), -np.sin(turn)], [np.sin(turn), np.cos(turn)]])
+        inverse = rotation.T / zoom  # output pixel q -> input pixel inverse @ (q - centre - shift) + centre
+        offset = centre - inverse @ (centre + shift)
+        warped = picture.transform((width, height), Image.AFFINE, (inverse[0, 0], inverse[0, 1], offset[0],
+                                                                     inverse[1, 0], inverse[1, 1], offset[1]),
+                                   Image.BILINEAR)
+        pixels = np.asarray(warped)
+        if mirrored:
+            pixels = pixels[:, ::-1]
+        faces = landmarker.detect(np.ascontiguousarray(pixels))
+        if not faces:
+            continue
+        back = []
+        for face in faces:
+            face = face.copy()
+            if mirrored:
+                face[:, 0] = width - face[:, 0]
+                face = face[mirror]
+            face[:, :2] = (face[:, :2] - centre - shift) @ (rotation / zoom) + centre  # q -> p: R^T (q-c-s)/z + c
+            back.append(face)
+        nearest = min(back, key=lambda face: float(np.abs(face[:, :2] - points[:, :2]).mean()))
+        if np.abs(nearest[:, :2] - points[:, :2]).mean() < 0.1 * _eye_span(points[:, :2]):
+            found.append(nearest)
+    return np.mean(found, axis=0)
+
+
+def mirror_points(points: np.ndarray) -> np.ndarray:
+    """(478,) int: MediaPipe's left-right pairing of its points, from `points` (478, 3) detected on a frontal,
+    left-right symmetric face: each point's nearest mirrored point, as a one-to-one assignment."""
+    from scipy.optimize import linear_sum_assignment
+
+    points = np.asarray(points, dtype=np.float64)
+    middle = float(np.median(points[[1, 4, 6, 168, 10, 152], 0]))
+    mirrored = points.copy()
+    mirrored[:, 0] = 2.0 * middle - mirrored[:, 0]
+    rows, columns = linear_sum_assignment(((points[:, None, :] - mirrored[None, :, :]) ** 2).sum(axis=-1))
+    pairing = np.empty(len(points), dtype=np.int64)
+    pairing[rows] = columns
+    return pairing
+
+
 # -- MediaPipe points -> template points ---------------------------------------------------------------------------
 
 
@@ -217,6 +288,10 @@ class Correspondence:
 
     ids : (p,) int MediaPipe indices; vertices : (p, 3) int template vertices; barycentric : (p, 3) float;
     weights : (p,) float, each point's weight in the fit; names : the line or landmark each point belongs to.
+    offsets : (y, p, 3) float mm, MediaPipe's mean displacement from the template point at each of `offset_yaws`
+    (y,) camera yaws, increasing (see :meth:`offset`); sigma : (p,) float, each point's error left after that
+    correction, as a fraction of the outer eye-corner distance (per image axis). None: not learned.
+    mirror : (478,) int, each MediaPipe point's mirror point (for :func:`averaged_points`).
     """
 
     ids: np.ndarray
@@ -224,6 +299,22 @@ class Correspondence:
     barycentric: np.ndarray
     weights: np.ndarray
     names: tuple[str, ...]
+    offsets: np.ndarray | None = None
+    offset_yaws: np.ndarray | None = None
+    sigma: np.ndarray | None = None
+    mirror: np.ndarray | None = None
+
+    def offset(self, yaw_deg: float) -> np.ndarray:
+        """(p, 3) mm: where MediaPipe puts each point on a face seen at camera yaw `yaw_deg` (:attr:`Camera.yaw_deg`),
+        relative to the template point, learned on rendered faces of the model (:func:`correspondence`):
+        linear between the learned yaws, the nearest beyond them; zeros when not learned."""
+        if self.offsets is None:
+            return np.zeros((len(self.ids), 3))
+        yaws = np.asarray(self.offset_yaws, dtype=np.float64)
+        yaw = float(np.clip(yaw_deg, yaws[0], yaws[-1]))
+        upper = int(np.clip(np.searchsorted(yaws, yaw), 1, len(yaws) - 1))
+        share = (yaw - yaws[upper - 1]) / (yaws[upper] - yaws[upper - 1])
+        return (1.0 - share) * self.offsets[upper - 1] + share * self.offsets[upper]
 
     def points(self, shape: np.ndarray) -> np.ndarray:
         """(..., p, 3) the template points of `shape` (..., N, 3) (a shape, or components (k, N, 3))."""
@@ -233,25 +324,106 @@ class Correspondence:
 
 
 _CALIBRATIONS: dict = {}
+CALIBRATION_VERSION = 2  # bump when what the calibration measures changes (its cache files are then rebuilt)
+DETECTOR_FACES = 24  # faces sampled from the model (seeded), rendered to learn MediaPipe's displacements
+DETECTOR_YAWS = (-20.0, 0.0, 20.0)  # camera yaws (Camera.yaw_deg) they are rendered at
+DETECTOR_VIEW_ANGLE = 30.0  # degrees, vertical field of view of those renders
+DETECTOR_SEED = 0
+# MediaPipe runs per photograph, averaged (itself, mirrored, then small turns, scalings and shifts). Off: measured on
+# 12 database subjects x 3 yaws (learned and fitted both ways), 6 runs gave 2.42 mm against 2.46 with one (within
+# the spread between yaws) and tripled the calibration's time; MediaPipe's points move by 1.4-2.4 px between runs,
+# less than their 3 px error left after the learned displacement.
+AUGMENTATIONS = 1
 
 
-def correspondence(model, template) -> Correspondence:
-    """The template points of the table's MediaPipe points (:func:`table_points`), found once per model.
-
-    The table names which MediaPipe points are which landmark or feature line; where on the template each one lies
-    is measured with MediaPipe itself: the model's mean face is rendered from the front
-    (:func:`core.landmarks.detect_landmarks`), its detected points cast onto the surface and expressed as
-    barycentric points of the template's triangles. (The template's named landmarks differ from MediaPipe's
-    definitions of the same points by a few millimetres, and its jaw line is not the face outline MediaPipe
-    follows; measured this way every point means what MediaPipe means by it.) Cached per model.
-    """
+def calibration_key(model, template) -> str:
+    """The content hash of everything the calibration of :func:`correspondence` depends on: the model (mean face,
+    components, variances), the template's triangles, the shipped MediaPipe model, the mediapipe package's version,
+    the DETECTOR_* settings and :data:`CALIBRATION_VERSION`."""
     import hashlib
+    from importlib import metadata
 
-    key = (hashlib.sha1(np.ascontiguousarray(model.mean, dtype=np.float64).tobytes()).hexdigest(),
-           hashlib.sha1(np.ascontiguousarray(template.faces).tobytes()).hexdigest())
-    cached = _CALIBRATIONS.get(key)
-    if cached is not None:
-        return cached
+    from core.landmarks import model_path
+
+    digest = hashlib.sha256()
+    digest.update(f"omote-photo-calibration-v{CALIBRATION_VERSION}\n".encode())
+    digest.update(np.ascontiguousarray(model.mean, dtype="<f8").tobytes())
+    digest.update(np.ascontiguousarray(model.components, dtype="<f8").tobytes())
+    digest.update(np.ascontiguousarray(model.variances, dtype="<f8").tobytes())
+    digest.update(np.ascontiguousarray(template.faces, dtype="<i8").tobytes())
+    digest.update(repr((DETECTOR_FACES, DETECTOR_YAWS, DETECTOR_VIEW_ANGLE, DETECTOR_SEED, AUGMENTATIONS)).encode())
+    path = model_path()
+    digest.update(hashlib.sha256(path.read_bytes()).digest() if path.is_file() else b"no model")
+    try:
+        digest.update(metadata.version("mediapipe").encode())
+    except metadata.PackageNotFoundError:  # pragma: no cover - a declared dependency
+        pass
+    return digest.hexdigest()
+
+
+def calibration_path(key: str) -> Path:
+    """Where the calibration of key `key` is cached: ``cache_dir()/photo/calibration-<key>.npz``."""
+    from core.resources import cache_dir
+
+    return cache_dir() / "photo" / f"calibration-{key[:40]}.npz"
+
+
+def _read_calibration(path: Path, key: str, n_vertices: int, n_triangles: int) -> dict | None:
+    """The cached calibration at `path`, or None when it is missing, unreadable, of another key or inconsistent
+    (a corrupt cache file is rebuilt, never trusted)."""
+    from core.npzfile import read_npz
+
+    if not path.is_file():
+        return None
+    try:
+        arrays = read_npz(path, "photo calibration", max_bytes=16 * 1024 * 1024)
+    except OmoteError:
+        return None
+    try:
+        if str(arrays["key"]) != key:
+            return None
+        ids = np.asarray(arrays["ids"], dtype=np.int64)
+        triangles = np.asarray(arrays["triangles"], dtype=np.int64)
+        barycentric = np.asarray(arrays["barycentric"], dtype=np.float64)
+        offsets = np.asarray(arrays["offsets"], dtype=np.float64)
+        offset_yaws = np.asarray(arrays["offset_yaws"], dtype=np.float64)
+        sigma = np.asarray(arrays["sigma"], dtype=np.float64)
+        mirror = np.asarray(arrays["mirror"], dtype=np.int64)
+    except (KeyError, ValueError, TypeError):
+        return None
+    from core.landmarks import N_POINTS
+
+    p = len(ids)
+    if (offset_yaws.shape != (len(DETECTOR_YAWS),) or offsets.shape != (len(offset_yaws), p, 3)
+            or sigma.shape != (p,) or not np.isfinite(offsets).all() or not np.isfinite(sigma).all()
+            or sigma.min() <= 0 or np.any(np.diff(offset_yaws) <= 0)):
+        return None
+    if (mirror.shape != (N_POINTS,) or mirror.min() < 0 or mirror.max() >= N_POINTS
+            or not np.array_equal(mirror[mirror], np.arange(N_POINTS))):
+        return None
+    if (ids.ndim != 1 or triangles.shape != (p,) or barycentric.shape != (p, 3) or p == 0
+            or ids.min() < 0 or ids.max() >= N_POINTS or len(np.unique(ids)) != p
+            or triangles.min() < 0 or triangles.max() >= n_triangles
+            or not np.isfinite(barycentric).all() or barycentric.min() < -1e-9
+            or not np.allclose(barycentric.sum(axis=1), 1.0, atol=1e-6)):
+        return None
+    return {"ids": ids, "triangles": triangles, "barycentric": barycentric, "offsets": offsets,
+            "offset_yaws": offset_yaws, "sigma": sigma, "mirror": mirror}
+
+
+def _write_calibration(path: Path, key: str, calibration: dict) -> None:
+    from core.safefile import atomic_file
+
+    try:
+        with atomic_file(path) as staging, open(staging, "wb") as handle:
+            np.savez(handle, key=np.array(key), **calibration)
+    except OSError:  # a read-only or full cache: the calibration is measured again next time
+        pass
+
+
+def _measure_calibration(model, template) -> dict:
+    """MediaPipe's points on the model's mean face rendered from the front, cast onto its surface: the table's
+    points (:func:`table_points`) as (ids, triangles, barycentric)."""
     from core.alignment import closest_points_on_mesh
     from core.landmarks import DetectionError, detect_landmarks
     from core.mesh import Mesh
@@ -265,13 +437,109 @@ def correspondence(model, template) -> Correspondence:
                          "be fitted to photographs") from None
     ids = table_points()
     ids = ids[np.isfinite(detection.points[ids]).all(axis=1)]
-    _, faces, bary, _ = closest_points_on_mesh(mean, detection.points[ids])
+    _, triangles, barycentric, _ = closest_points_on_mesh(mean, detection.points[ids])
+    calibration = {"ids": ids.astype(np.int64), "triangles": np.asarray(triangles, dtype=np.int64),
+                   "barycentric": np.asarray(barycentric, dtype=np.float64)}
+    calibration.update(_measure_detector(model, template, calibration))
+    return calibration
+
+
+def _measure_detector(model, template, calibration: dict) -> dict:
+    """MediaPipe's systematic displacement of each calibrated point, and the error left after it, learned on
+    :data:`DETECTOR_FACES` faces sampled from the model (seeded; never a measured face) and rendered
+    (:func:`render_photo_view`) at each of :data:`DETECTOR_YAWS`, whose true points and camera are known.
+
+    offsets : (y, p, 3) mm, per yaw the mean over the faces of (where the detected pixel's ray meets the face) minus
+    (the calibrated template point of that face), in the model's frame; sigma : (p,) the root-mean-square distance
+    per image axis between the detected pixel and the projection of the corrected true point, over all renders, as
+    a fraction of the detected outer eye-corner distance. (On the mean face itself the calibration puts MediaPipe's
+    points exactly; on other faces MediaPipe places them 4-7 px from there on average, the same way on every face:
+    measured on 40 database subjects, 0.64 of the error before a camera fit is this shared displacement.)
+    """
+    import contextlib
+
+    from core.landmarks import FaceLandmarker, _Renderer
+    from core.mesh import Mesh, vertex_normals
+
+    ids = calibration["ids"]
+    corners = template.faces[calibration["triangles"]]
+    barycentric = calibration["barycentric"]
+    rng = np.random.default_rng(DETECTOR_SEED)
+    sd = np.sqrt(np.asarray(model.variances, dtype=np.float64))
+    yaws = np.asarray(sorted(DETECTOR_YAWS), dtype=np.float64)
+    displacement = np.full((len(yaws), DETECTOR_FACES, len(ids), 3), np.nan)
+    records = []
+    mean = model.mean.reshape(-1, 3)
+    renderer = _Renderer(Mesh(mean, template.faces))
+    with FaceLandmarker(num_faces=1) as landmarker, contextlib.ExitStack() as cleanup:
+        cleanup.callback(renderer.close)
+        frontal = landmarker.detect(renderer.render(*_photo_view(mean, 0.0, DETECTOR_VIEW_ANGLE, 0.75),
+                                                    DETECTOR_VIEW_ANGLE).image)
+        if not frontal:
+            raise PhotoError("MediaPipe finds no face on the shape model's mean face; the model cannot be fitted "
+                             "to photographs")
+        mirror = mirror_points(frontal[0])
+        for face_index in range(DETECTOR_FACES):
+            coefficients = np.clip(rng.standard_normal(len(sd)), -2.5, 2.5) * sd
+            shape = model.instance(coefficients)
+            truth = np.einsum("pcj,pc->pj", shape[corners], barycentric)
+            surface = renderer.plotter.mesh  # one render window for every face (a new one costs more than its renders)
+            surface.points = shape
+            surface.point_data["Normals"] = vertex_normals(shape, template.faces)
+            # render yaw: the side the camera is on, the opposite of Camera.yaw_deg
+            views = [renderer.render(*_photo_view(shape, -yaw, DETECTOR_VIEW_ANGLE, 0.75), DETECTOR_VIEW_ANGLE)
+                     for yaw in yaws]
+            for yaw_index, view in enumerate(views):
+                faces = landmarker.detect(view.image)
+                if not faces:
+                    continue
+                detected = averaged_points(landmarker, view.image, faces[0], mirror)[ids, :2]
+                surface = view.surface_points(detected - 0.5)  # View pixels: indices, MediaPipe's: edges
+                displacement[yaw_index, face_index] = surface - truth
+                records.append((yaw_index, view_camera(view), truth, detected, _eye_span(faces[0][:, :2])))
+    if not records:
+        raise PhotoError("MediaPipe finds no face on faces of the shape model; the model cannot be fitted to "
+                         "photographs")
+    seen = np.isfinite(displacement).all(axis=-1, keepdims=True)
+    offsets = np.where(seen, displacement, 0.0).sum(axis=1) / np.maximum(seen.sum(axis=1), 1)
+    errors = np.array([(detected - camera.project(truth + offsets[yaw_index])) / span
+                       for yaw_index, camera, truth, detected, span in records])
+    sigma = np.sqrt((errors ** 2).mean(axis=(0, 2)))
+    return {"offsets": offsets, "offset_yaws": yaws, "sigma": np.maximum(sigma, 1e-3), "mirror": mirror}
+
+
+def correspondence(model, template) -> Correspondence:
+    """The template points of the table's MediaPipe points (:func:`table_points`), found once per model.
+
+    The table names which MediaPipe points are which landmark or feature line; where on the template each one lies
+    is measured with MediaPipe itself: the model's mean face is rendered from the front
+    (:func:`core.landmarks.detect_landmarks`), its detected points cast onto the surface and expressed as
+    barycentric points of the template's triangles. (The template's named landmarks differ from MediaPipe's
+    definitions of the same points by a few millimetres, and its jaw line is not the face outline MediaPipe
+    follows; measured this way every point means what MediaPipe means by it.)
+
+    The measurement (about 4 s) is cached in memory and in the user cache (:func:`calibration_path`), keyed by
+    :func:`calibration_key`; a cache file that is unreadable, of another key or inconsistent is measured again
+    and replaced (written atomically).
+    """
+    key = calibration_key(model, template)
+    cached = _CALIBRATIONS.get(key)
+    if cached is not None:
+        return cached
+    path = calibration_path(key)
+    calibration = _read_calibration(path, key, template.n_vertices, len(template.faces))
+    if calibration is None:
+        calibration = _measure_calibration(model, template)
+        _write_calibration(path, key, calibration)
+    ids = calibration["ids"]
     names_of = _line_of_point()
     names = tuple(names_of[int(i)] for i in ids)
     weights = np.array([LINE_WEIGHTS.get(name, 1.0) for name in names])
     used = weights > 0
-    result = Correspondence(ids[used], template.faces[faces][used], bary[used], weights[used],
-                            tuple(np.array(names)[used]))
+    result = Correspondence(ids[used], template.faces[calibration["triangles"]][used],
+                            calibration["barycentric"][used], weights[used], tuple(np.array(names)[used]),
+                            calibration["offsets"][:, used], calibration["offset_yaws"], calibration["sigma"][used],
+                            calibration["mirror"])
     _CALIBRATIONS.clear()
     _CALIBRATIONS[key] = result
     return result
@@ -311,22 +579,51 @@ def fit_camera_and_shape(model, corr: Correspondence, pixels: np.ndarray, image_
     focal_px : a known focal length (kept), or None (a default, refined).
     Returns (coefficients (k,), Camera).
     """
-    from scipy.optimize import least_squares
-
-    width, height = image_size
-    principal = np.array([width / 2.0, height / 2.0])
     k = model.n_components if n_components is None else int(min(n_components, model.n_components))
     mean = corr.points(model.mean.reshape(-1, 3))  # (p, 3)
     basis = corr.points(model.components[:k].reshape(k, -1, 3))  # (k, p, 3)
     inverse_sd = 1.0 / np.sqrt(np.asarray(model.variances[:k], dtype=np.float64))
-    targets = np.asarray(pixels, dtype=np.float64)[corr.ids, :2]
-    span = _eye_span(np.asarray(pixels, dtype=np.float64)[:, :2])
-    scale = np.sqrt(corr.weights)[:, None] / (NOISE_OF_EYE_SPAN * span)
+    pixels = np.asarray(pixels, dtype=np.float64)
+    span = _eye_span(pixels[:, :2])
+    noise = corr.sigma if corr.sigma is not None else np.full(len(corr.ids), NOISE_OF_EYE_SPAN)
+    scale = np.sqrt(corr.weights) / (noise * span)
+    targets = pixels[corr.ids, :2]
+    start = (span, _eye_span(mean, corr.ids))
+    if corr.offsets is not None:  # the pose first, to know which of MediaPipe's learned displacements apply
+        _, camera = fit_points(mean + corr.offset(0.0), basis, inverse_sd, targets, scale, image_size, focal_px,
+                               prior_weight, rounds, start_span=start, pose_only=True)
+        mean = mean + corr.offset(camera.yaw_deg)
+    return fit_points(mean, basis, inverse_sd, targets, scale, image_size, focal_px,
+                      prior_weight, rounds, start_span=start)
+
+
+def fit_points(mean: np.ndarray, basis: np.ndarray, inverse_sd: np.ndarray, targets: np.ndarray,
+               scale: np.ndarray, image_size: tuple[int, int], focal_px: float | None = None,
+               prior_weight: float = PRIOR_WEIGHT, rounds: int = 3, start_span: tuple[float, float] | None = None,
+               pose_only: bool = False):
+    """The camera and coefficients b whose projected points ``mean + basis^T b`` best meet `targets`.
+
+    mean : (p, 3) model-frame points of the mean shape; basis : (k, p, 3) their change per coefficient;
+    inverse_sd : (k,) one over each coefficient's standard deviation (the Mahalanobis prior);
+    targets : (p, 2) pixels; scale : (p,) each point's residual weight (one over its error in pixels);
+    start_span : (detected, model) sizes of the same span (pixels, mm) that set the starting distance; else the
+    targets' and the mean points' spread.
+    Returns (coefficients (k,), Camera).
+    """
+    from scipy.optimize import least_squares
+
+    width, height = image_size
+    principal = np.array([width / 2.0, height / 2.0])
+    k = len(inverse_sd)
+    targets = np.asarray(targets, dtype=np.float64)
+    scale = np.asarray(scale, dtype=np.float64)[:, None]
     known = focal_px is not None
     focal0 = float(focal_px) if known else default_focal_px(width, height)
     # start: frontal, at the distance where the model's eye span has the detected size, centred on the targets
-    model_span = _eye_span(corr.points(model.mean.reshape(-1, 3)), corr.ids)
-    distance = focal0 * model_span / span
+    if start_span is None:
+        start_span = (float(np.sqrt(((targets - targets.mean(axis=0)) ** 2).sum(axis=1).mean())),
+                      float(np.sqrt(((mean[:, :2] - mean[:, :2].mean(axis=0)) ** 2).sum(axis=1).mean())))
+    distance = focal0 * start_span[1] / start_span[0]
     centre = mean.mean(axis=0) @ _FACE_TO_CAMERA.T
     translation0 = np.append((targets.mean(axis=0) - principal) * distance / focal0, distance) - centre
     root_prior = np.sqrt(prior_weight)
@@ -357,7 +654,7 @@ def fit_camera_and_shape(model, corr: Correspondence, pixels: np.ndarray, image_
         full[free] = p
         return residuals(full, True, not known)
 
-    for _ in range(rounds):
+    for _ in range(0 if pose_only else rounds):
         solution = least_squares(joint, params[free], method="trf", x_scale="jac", max_nfev=200)
         params[free] = solution.x
         if solution.status > 0 and solution.nfev < 5:
@@ -499,9 +796,20 @@ def photo_job(image: np.ndarray, source, focal_px: float | None = None,
         warnings.append(f"{len(faces)} faces were found in the photograph; the largest was used")
     points = faces[0]
     _check_turn(points)
-    yield Progress(0.3, "fitting the camera and the face")
+    yield Progress(0.2, "calibrating MediaPipe on the shape model (once per model)")
     clock = time.perf_counter()
     corr = correspondence(model, template)
+    timings["calibration"] = time.perf_counter() - clock
+    if AUGMENTATIONS > 1:
+        yield Progress(0.25, "detecting the face again, mirrored, turned and scaled")
+        clock = time.perf_counter()
+        from core.landmarks import FaceLandmarker
+
+        with FaceLandmarker(num_faces=min(len(faces), 4)) as landmarker:
+            points = averaged_points(landmarker, image, points, corr.mirror)
+        timings["detect"] += time.perf_counter() - clock
+    yield Progress(0.3, "fitting the camera and the face")
+    clock = time.perf_counter()
     height, width = image.shape[:2]
     coefficients, camera = fit_camera_and_shape(model, corr, points, (width, height), focal_px, None, prior_weight)
     timings["fit"] = time.perf_counter() - clock
@@ -509,7 +817,7 @@ def photo_job(image: np.ndarray, source, focal_px: float | None = None,
         raise PhotoError(f"the face is turned {abs(camera.yaw_deg):.0f} degrees from the camera (at most "
                          f"{MAX_YAW_DEG:.0f}); use a photograph taken from the front")
     neutral = model.instance(coefficients)
-    fitted = corr.points(neutral)
+    fitted = corr.points(neutral) + corr.offset(camera.yaw_deg)  # where MediaPipe would put them
     errors = np.linalg.norm(camera.project(fitted) - points[corr.ids, :2], axis=1)
     colours = None
     if texture:
@@ -559,26 +867,51 @@ def photo_postures(database, fit: PhotoFit, keep_detail: bool = False, n_compone
     return meshes, estimate
 
 
-def render_photo(mesh, yaw_deg: float = 0.0, view_angle_deg: float = 30.0, fill: float = 0.75):
-    """A synthetic photograph of a face mesh in the template's frame (mm, z out of the face): VTK off-screen,
-    skin-shaded (or textured), a square :data:`core.landmarks.VIEW_SIZE` image, the camera turned `yaw_deg` about
-    the vertical (+: towards the subject's left) with a vertical field of view `view_angle_deg`; the face's height
-    fills `fill` of the image. Returns (image (h, w, 3) uint8, focal length in pixels). For tests and benchmarks."""
-    from core.landmarks import VIEW_SIZE, _Renderer
-
-    vertices = mesh.vertices
+def _photo_view(vertices: np.ndarray, yaw_deg: float, view_angle_deg: float, fill: float):
+    """(position, focal point, up) of :func:`render_photo`'s camera for a face with these vertices."""
     centre = np.array([0.0, float(np.median(vertices[:, 1])), float(np.percentile(vertices[:, 2], 90))])
     height = float(np.ptp(vertices[:, 1]))
     distance = 0.5 * height / fill / np.tan(np.radians(view_angle_deg) / 2.0)
     yaw = np.radians(yaw_deg)
     position = centre + distance * np.array([np.sin(yaw), 0.0, np.cos(yaw)])
+    return position, centre, np.array([0.0, 1.0, 0.0])
+
+
+def render_photo_view(mesh, yaw_deg: float = 0.0, view_angle_deg: float = 30.0, fill: float = 0.75):
+    """:func:`render_photo`'s photograph as a :class:`core.landmarks.View` (image, camera and depth buffer)."""
+    from core.landmarks import _Renderer
+
+    position, centre, up = _photo_view(mesh.vertices, yaw_deg, view_angle_deg, fill)
     renderer = _Renderer(mesh)
     try:
-        view = renderer.render(position, centre, np.array([0.0, 1.0, 0.0]), view_angle_deg)
+        return renderer.render(position, centre, up, view_angle_deg)
     finally:
         renderer.close()
+
+
+def render_photo(mesh, yaw_deg: float = 0.0, view_angle_deg: float = 30.0, fill: float = 0.75):
+    """A synthetic photograph of a face mesh in the template's frame (mm, z out of the face): VTK off-screen,
+    skin-shaded (or textured), a square :data:`core.landmarks.VIEW_SIZE` image, the camera turned `yaw_deg` about
+    the vertical (+: towards the subject's left) with a vertical field of view `view_angle_deg`; the face's height
+    fills `fill` of the image. Returns (image (h, w, 3) uint8, focal length in pixels). For tests and benchmarks."""
+    from core.landmarks import VIEW_SIZE
+
+    view = render_photo_view(mesh, yaw_deg, view_angle_deg, fill)
     focal = VIEW_SIZE / 2.0 / np.tan(np.radians(view_angle_deg) / 2.0)
     return view.image, float(focal)
+
+
+def view_camera(view) -> Camera:
+    """The :class:`Camera` of a rendered :class:`core.landmarks.View` in MediaPipe's pixel coordinates (a pixel's
+    centre at index + 0.5): the true camera of a synthetic photograph, for measuring and tests."""
+    height, width = view.image.shape[:2]
+    forward = view.forward
+    up = view.up - (view.up @ forward) * forward
+    up = up / np.linalg.norm(up)
+    right = np.cross(forward, up)
+    rotation = np.stack([right, -up, forward])
+    focal = height / 2.0 / np.tan(np.radians(view.view_angle_deg) / 2.0)
+    return Camera(float(focal), np.array([width / 2.0, height / 2.0]), rotation, -rotation @ view.position, "exif")
 
 
 # -- omote photo (registered in core.cli.COMMANDS) -----------------------------------------------------------------

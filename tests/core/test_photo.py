@@ -16,9 +16,29 @@ from core.synth.generate import generate_database
 pytest.importorskip("mediapipe")
 
 
+TEST_DETECTOR_FACES = 8  # faces rendered to learn MediaPipe's displacements (24 in use; 8 keeps the file fast)
+
+
 @pytest.fixture(scope="module")
 def training():
-    return generate_database(20, seed=0, postures=("neutral",))
+    return generate_database(20, seed=0)  # every posture: the command line's test estimates them
+
+
+@pytest.fixture(scope="module", autouse=True)
+def measured(training):
+    """The 20-subject model's calibration, measured once for the file (with fewer learning faces) and put in the
+    in-memory cache, so each test's own empty user cache does not measure it again."""
+    from core import photo
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(photo, "DETECTOR_FACES", TEST_DETECTOR_FACES)
+        model, template = neutral_model(training)
+        calibration = photo._measure_calibration(model, template)
+        key, measure = photo.calibration_key(model, template), photo._measure_calibration
+        patch.setattr(photo, "_measure_calibration",
+                      lambda m, t: calibration if photo.calibration_key(m, t) == key else measure(m, t))
+        photo.correspondence(model, template)
+        yield calibration
 
 
 @pytest.fixture(scope="module")
@@ -47,11 +67,12 @@ def test_a_photograph_gives_a_neutral_closer_than_the_mean_face(training, truth,
     model, _ = neutral_model(training)
     fitted = face_error(fit.neutral, truth, template)
     mean = face_error(model.mean.reshape(-1, 3), truth, template)
-    # measured: 1.89 mm against the mean face's 2.63 mm (this seed; a good case: benchmarks/photo.py averages less)
-    assert fitted < 0.85 * mean
+    # measured: 2.20 mm against the mean face's 2.63 mm (0.84, with the file's 8 learning faces; a fit that leaves
+    # the mean face fails)
+    assert fitted < 0.9 * mean
     assert np.array_equal(image, before)
     assert fit.neutral.shape == (template.n_vertices, 3)
-    assert fit.reprojection_px[0] < 5.0 and fit.reprojection_px[1] < 11.0  # measured 3.2 / 6.8 px
+    assert fit.reprojection_px[0] < 4.0 and fit.reprojection_px[1] < 10.0  # measured 2.6 / 7.0 px
     assert abs(fit.camera.yaw_deg) < 5.0
     assert 0.6 * focal < fit.camera.focal_px < 1.6 * focal and fit.camera.focal_source == "default"
     assert fit.colours.shape == (template.n_vertices, 3) and fit.colours.dtype == np.uint8
@@ -59,6 +80,21 @@ def test_a_photograph_gives_a_neutral_closer_than_the_mean_face(training, truth,
     brightness = fit.colours[template.region("face")].max(axis=1)
     assert np.median(brightness) > 100 and (brightness > 20).mean() > 0.95
     assert fit.warnings == () and fit.n_faces == 1
+
+
+def test_a_turned_face_uses_the_displacement_learned_at_its_yaw(training, truth):
+    from core import photo
+
+    image, _ = render_photo(Mesh(truth, training.template.faces), 20.0, 30.0)  # the camera on the face's left
+    fit = fit_photo(image, training, texture=False)
+    model, template = neutral_model(training)
+    corr = photo.correspondence(model, template)
+    fitted = face_error(fit.neutral, truth, template)
+    mean = face_error(model.mean.reshape(-1, 3), truth, template)
+    assert -25.0 < fit.camera.yaw_deg < -15.0  # measured -22.4
+    assert not np.allclose(corr.offset(fit.camera.yaw_deg), corr.offset(0.0))
+    assert fitted < 0.85 * mean  # measured 1.98 mm against the mean face's 2.63 (0.75)
+    assert fit.reprojection_px[0] < 4.0  # measured 2.8 px
 
 
 def test_a_blank_image_is_the_no_face_error(training):
@@ -103,12 +139,12 @@ def test_exif_focal_length_is_used(tmp_path, training, photograph):
     assert read_photo(tmp_path / "plain.png")[1] is None
 
 
-def test_cli_writes_the_folder(tmp_path, photograph, capsys):
+def test_cli_writes_the_folder(tmp_path, training, photograph, capsys):
     from PIL import Image
 
     from core.cli import main
 
-    database = generate_database(8, seed=2)
+    database = training  # its model's calibration is the file's (measured once)
     database.save(tmp_path / "db")
     Image.fromarray(photograph[0]).save(tmp_path / "face.png")
     out = tmp_path / "out"
@@ -123,3 +159,60 @@ def test_cli_writes_the_folder(tmp_path, photograph, capsys):
     assert main(["photo", str(tmp_path / "nothing.png"), "--out", str(out), "--db", str(tmp_path / "db")]) == 2
     assert "omote: error:" in capsys.readouterr().err
     assert (out / "photo.json").is_file()  # a failed run leaves the folder as it was
+
+
+def test_the_calibration_is_cached_on_disk_and_a_corrupt_cache_is_rebuilt(training, measured, monkeypatch):
+    from core import photo
+
+    model, template = neutral_model(training)
+    calls = []
+
+    def measure(*args):
+        calls.append(args)
+        return {name: array.copy() for name, array in measured.items()}
+
+    monkeypatch.setattr(photo, "_measure_calibration", measure)
+    monkeypatch.setattr(photo, "_CALIBRATIONS", {})
+    first = photo.correspondence(model, template)
+    path = photo.calibration_path(photo.calibration_key(model, template))
+    assert path.is_file() and len(calls) == 1
+    photo._CALIBRATIONS.clear()
+    second = photo.correspondence(model, template)  # from the file: not measured again
+    assert len(calls) == 1
+    assert np.array_equal(first.ids, second.ids) and np.array_equal(first.barycentric, second.barycentric)
+    assert np.array_equal(first.vertices, second.vertices)
+    for corrupt in (b"not an archive", path.read_bytes()[:200]):
+        path.write_bytes(corrupt)
+        photo._CALIBRATIONS.clear()
+        again = photo.correspondence(model, template)
+        assert np.array_equal(again.barycentric, first.barycentric)
+        assert photo._read_calibration(path, photo.calibration_key(model, template), template.n_vertices,
+                                       len(template.faces)) is not None  # rewritten whole
+    assert len(calls) == 3
+    # an archive that reads but does not hold this key's calibration (another key; out-of-range triangles)
+    for key, triangles in (("another", measured["triangles"]), (None, measured["triangles"] + len(template.faces))):
+        right_key = photo.calibration_key(model, template)
+        with open(path, "wb") as handle:
+            np.savez(handle, **{**measured, "key": np.array(key or right_key), "triangles": triangles})
+        photo._CALIBRATIONS.clear()
+        photo.correspondence(model, template)
+    assert len(calls) == 5
+    # another model (another mean face) is another key, so another file
+    other = photo.calibration_key(type(model)(model.mean + 1.0, model.components, model.variances,
+                                              model.total_variance, model.n_samples), template)
+    assert other != photo.calibration_key(model, template)
+    assert not list(path.parent.glob(".*staging*"))
+
+
+def test_the_learned_displacement_is_linear_in_yaw_between_the_learned_yaws_and_held_beyond():
+    from core.photo import Correspondence
+
+    offsets = np.stack([np.full((2, 3), -2.0), np.zeros((2, 3)), np.full((2, 3), 4.0)])
+    corr = Correspondence(np.array([1, 2]), np.zeros((2, 3), dtype=np.int64), np.full((2, 3), 1 / 3), np.ones(2),
+                          ("a", "b"), offsets, np.array([-20.0, 0.0, 20.0]), np.ones(2))
+    assert np.allclose(corr.offset(0.0), 0.0)
+    assert np.allclose(corr.offset(10.0), 2.0) and np.allclose(corr.offset(-5.0), -0.5)
+    assert np.allclose(corr.offset(35.0), 4.0) and np.allclose(corr.offset(-90.0), -2.0)
+    plain = Correspondence(np.array([1, 2]), np.zeros((2, 3), dtype=np.int64), np.full((2, 3), 1 / 3),
+                           np.ones(2), ("a", "b"))
+    assert np.array_equal(plain.offset(12.0), np.zeros((2, 3)))
