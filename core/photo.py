@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import OmoteError
-from core.progress import Progress
+from core.progress import Progress, scaled
 
 DEFAULT_FOV_DEG = 50.0  # over the image diagonal, when EXIF gives no focal length
 FOCAL_LOG_SIGMA = 0.35  # prior on the refined focal length: log-normal around the default
@@ -421,9 +421,10 @@ def _write_calibration(path: Path, key: str, calibration: dict) -> None:
         pass
 
 
-def _measure_calibration(model, template) -> dict:
+def _measure_calibration(model, template) -> Generator[Progress, None, dict]:
     """MediaPipe's points on the model's mean face rendered from the front, cast onto its surface: the table's
-    points (:func:`table_points`) as (ids, triangles, barycentric)."""
+    points (:func:`table_points`) as (ids, triangles, barycentric); then :func:`_measure_detector` (generator
+    form: yields Progress)."""
     from core.alignment import closest_points_on_mesh
     from core.landmarks import DetectionError, detect_landmarks
     from core.mesh import Mesh
@@ -440,11 +441,11 @@ def _measure_calibration(model, template) -> dict:
     _, triangles, barycentric, _ = closest_points_on_mesh(mean, detection.points[ids])
     calibration = {"ids": ids.astype(np.int64), "triangles": np.asarray(triangles, dtype=np.int64),
                    "barycentric": np.asarray(barycentric, dtype=np.float64)}
-    calibration.update(_measure_detector(model, template, calibration))
+    calibration.update((yield from _measure_detector(model, template, calibration)))
     return calibration
 
 
-def _measure_detector(model, template, calibration: dict) -> dict:
+def _measure_detector(model, template, calibration: dict) -> Generator[Progress, None, dict]:
     """MediaPipe's systematic displacement of each calibrated point, and the error left after it, learned on
     :data:`DETECTOR_FACES` faces sampled from the model (seeded; never a measured face) and rendered
     (:func:`render_photo_view`) at each of :data:`DETECTOR_YAWS`, whose true points and camera are known.
@@ -480,6 +481,8 @@ def _measure_detector(model, template, calibration: dict) -> dict:
                              "to photographs")
         mirror = mirror_points(frontal[0])
         for face_index in range(DETECTOR_FACES):
+            yield Progress(face_index / DETECTOR_FACES, f"learning MediaPipe's displacements: face {face_index + 1} "
+                                                         f"of {DETECTOR_FACES}")
             coefficients = np.clip(rng.standard_normal(len(sd)), -2.5, 2.5) * sd
             shape = model.instance(coefficients)
             truth = np.einsum("pcj,pc->pj", shape[corners], barycentric)
@@ -509,6 +512,13 @@ def _measure_detector(model, template, calibration: dict) -> dict:
 
 
 def correspondence(model, template) -> Correspondence:
+    """:func:`correspondence_job` run to the end."""
+    from core.progress import run
+
+    return run(correspondence_job(model, template))
+
+
+def correspondence_job(model, template) -> Generator[Progress, None, Correspondence]:
     """The template points of the table's MediaPipe points (:func:`table_points`), found once per model.
 
     The table names which MediaPipe points are which landmark or feature line; where on the template each one lies
@@ -518,7 +528,8 @@ def correspondence(model, template) -> Correspondence:
     definitions of the same points by a few millimetres, and its jaw line is not the face outline MediaPipe
     follows; measured this way every point means what MediaPipe means by it.)
 
-    The measurement (about 4 s) is cached in memory and in the user cache (:func:`calibration_path`), keyed by
+    The measurement (about 30 s: the mean face and :data:`DETECTOR_FACES` learning faces; the job yields
+    progress) is cached in memory and in the user cache (:func:`calibration_path`), keyed by
     :func:`calibration_key`; a cache file that is unreadable, of another key or inconsistent is measured again
     and replaced (written atomically).
     """
@@ -529,7 +540,7 @@ def correspondence(model, template) -> Correspondence:
     path = calibration_path(key)
     calibration = _read_calibration(path, key, template.n_vertices, len(template.faces))
     if calibration is None:
-        calibration = _measure_calibration(model, template)
+        calibration = yield from _measure_calibration(model, template)
         _write_calibration(path, key, calibration)
     ids = calibration["ids"]
     names_of = _line_of_point()
@@ -798,10 +809,10 @@ def photo_job(image: np.ndarray, source, focal_px: float | None = None,
     _check_turn(points)
     yield Progress(0.2, "calibrating MediaPipe on the shape model (once per model)")
     clock = time.perf_counter()
-    corr = correspondence(model, template)
+    corr = yield from scaled(correspondence_job(model, template), 0.2, 0.3)
     timings["calibration"] = time.perf_counter() - clock
     if AUGMENTATIONS > 1:
-        yield Progress(0.25, "detecting the face again, mirrored, turned and scaled")
+        yield Progress(0.3, "detecting the face again, mirrored, turned and scaled")
         clock = time.perf_counter()
         from core.landmarks import FaceLandmarker
 

@@ -11,6 +11,7 @@ import pytest
 from core.alignment import apply_similarity, similarity_transform
 from core.mesh import Mesh
 from core.photo import PhotoError, fit_photo, neutral_model, read_photo, render_photo
+from core.progress import run
 from core.synth.generate import generate_database
 
 pytest.importorskip("mediapipe")
@@ -33,10 +34,15 @@ def measured(training):
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(photo, "DETECTOR_FACES", TEST_DETECTOR_FACES)
         model, template = neutral_model(training)
-        calibration = photo._measure_calibration(model, template)
+        calibration = run(photo._measure_calibration(model, template))
         key, measure = photo.calibration_key(model, template), photo._measure_calibration
-        patch.setattr(photo, "_measure_calibration",
-                      lambda m, t: calibration if photo.calibration_key(m, t) == key else measure(m, t))
+
+        def measured_once(m, t):  # a job, as photo._measure_calibration is
+            if photo.calibration_key(m, t) == key:
+                return calibration
+            return (yield from measure(m, t))
+
+        patch.setattr(photo, "_measure_calibration", measured_once)
         photo.correspondence(model, template)
         yield calibration
 
@@ -167,8 +173,11 @@ def test_the_calibration_is_cached_on_disk_and_a_corrupt_cache_is_rebuilt(traini
     model, template = neutral_model(training)
     calls = []
 
-    def measure(*args):
+    def measure(*args):  # a job, as photo._measure_calibration is (it yields its progress)
+        from core.progress import Progress
+
         calls.append(args)
+        yield Progress(0.5, "measuring")
         return {name: array.copy() for name, array in measured.items()}
 
     monkeypatch.setattr(photo, "_measure_calibration", measure)
