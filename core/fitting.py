@@ -34,10 +34,13 @@ Stages of :func:`fit_job` (each timed in :attr:`FitResult.timings`):
    closest scan point, with the same landmark and line targets (one n x n system for x, y and z together), twice.
 5. ``project`` -- template vertices with a valid, close closest point (exact, VTK cell locator) are put on the
    scan surface; the scan's texture coordinates at those points carry over to the fit (``FitResult.uv``). The
-   rims of the openings are not projected (a closed opening's two rims stay together). Folds this leaves on a
-   coarse or noisy scan (thin slivers at the temples, beside a nostril) are relaxed (:func:`_untangle`: the
-   flipped triangles' vertices and two rings move to their neighbours' mean, landmarks and rims fixed) and put
-   back on the scan wherever that folds nothing (fran_cut zero-click: 132 -> 15 flipped triangles).
+   rims of the openings are not projected (a closed opening's two rims stay together). Folds this leaves in the
+   face region on a coarse or noisy scan (thin slivers beside a nostril, lips crossing at a mouth corner) are
+   undone (:func:`_untangle`: around each flipped or collapsed triangle the vertices take the template's own
+   Laplacian coordinates, first with the landmarks and rims fixed, then with them free and closed openings held
+   shut) and put back on the scan wherever that folds or collapses nothing (:func:`_reproject`). fran_cut
+   zero-click: 15 flipped triangles -> 0 (132 before any relaxation); 9 held-out simulated raw scans: 8 of 9 with
+   none.
 6. ``report`` -- :func:`fit_report`: the QA of :mod:`core.fit_quality` (distances both ways over the skin the fit
    covers, the scan points left out and why, folded / collapsed / stretched triangles, the openings' gaps, the
    verdict ``pass`` / ``check`` / ``fail`` with its reasons), per-line and per-landmark errors.
