@@ -9,6 +9,7 @@ steps three ways, each into a fresh folder:
 * ``run_batch`` on a LocalCluster of 2 workers.
 
     python benchmarks/batch.py [--scans 20] [--vertices 20000] [--steps clean,fit] [--loop-blas-threads default]
+                               [--keep DIR]  (DIR: a copy of the last Dask run's batch folder, summary.md included)
 
 Prints the wall times and two ratios: throughput of 2 workers / 1 worker (target >= 1.7 on 2 cores) and the overhead
 of Dask with 1 worker against the plain loop (target < 5%). The Dask times include starting the cluster and each
@@ -42,6 +43,8 @@ def _arguments() -> argparse.Namespace:
     parser.add_argument("--scans", type=int, default=20)
     parser.add_argument("--vertices", type=int, default=20_000, help="range samples per simulated scan")
     parser.add_argument("--steps", default="clean,fit")
+    parser.add_argument("--keep", type=Path, help="copy the last Dask run's batch folder (summary.md, items, "
+                                                  "batch.sqlite) to this new folder")
     parser.add_argument("--loop-blas-threads", choices=("1", "default"), default="1",
                         help="BLAS threads of the plain loop: 1 as in each Dask worker (fair), or the environment's")
     parser.add_argument("--only", choices=("loop", "1", "2"), action="append",
@@ -133,6 +136,10 @@ def main() -> None:
             assert summary.done == args.scans, summary
             notes[workers] = _where_the_time_went(root / f"dask{workers}", start_wall, times[workers], workers,
                                                   loop_means)
+        if args.keep and times:
+            import shutil
+
+            shutil.copytree(root / f"dask{max(times)}", args.keep)
     print(f"{args.scans} scans ({args.vertices} samples), steps {','.join(steps)}; plain loop BLAS threads: "
           f"{args.loop_blas_threads}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if loop is not None:
