@@ -21,6 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import pyvista as pv  # noqa: E402
 
+from core.face_props import face_props  # noqa: E402
 from core.synth import face, generate  # noqa: E402
 from core.synth.generic_mesh import default_generic_mesh  # noqa: E402
 from core.synth.postures import POSTURES  # noqa: E402
@@ -38,21 +39,11 @@ def _add_face(plotter: pv.Plotter, vertices: np.ndarray, colour, generic) -> Non
     template = generic.template
     plotter.add_mesh(_polydata(vertices, template.faces), color=colour, smooth_shading=True, specular=0.15,
                      specular_power=12, ambient=0.12, diffuse=0.85)
-    for side in ("left", "right"):
-        rim = vertices[list(template.feature_lines[f"eye_{side}"].vertices)]
-        centre = rim.mean(0) - [0, 0, 10.5]
-        plotter.add_mesh(pv.Sphere(12.0, centre, theta_resolution=32, phi_resolution=32), color=(0.93, 0.92, 0.88),
-                         smooth_shading=True, specular=0.5)
-        iris_direction = np.array([0, 0, 1.0])
-        plotter.add_mesh(pv.Sphere(5.2, centre + iris_direction * 8.3), color=(0.25, 0.17, 0.12), smooth_shading=True)
-    lips = vertices[list(template.feature_lines["mouth"].vertices)]
-    width = np.ptp(lips[:, 0])
-    cavity = pv.ParametricEllipsoid(width * 0.5, max(np.ptp(lips[:, 1]), 4.0) * 0.9 + 6, 14.0)
-    cavity.translate(lips.mean(0) - [0, 0, 16.0], inplace=True)
-    plotter.add_mesh(cavity, color=(0.30, 0.08, 0.08), smooth_shading=True)
-    teeth = pv.ParametricEllipsoid(width * 0.36, 7.0, 8.0)
-    teeth.translate(lips.mean(0) - [0, 0, 9.0], inplace=True)
-    plotter.add_mesh(teeth, color=(0.92, 0.9, 0.82), smooth_shading=True)
+    for prop in face_props(vertices, template):  # eyeballs and the mouth interior (core.face_props)
+        ball = pv.Sphere(radius=1.0, theta_resolution=32, phi_resolution=32)
+        ball.points = np.asarray(ball.points) * prop.radii + prop.centre
+        plotter.add_mesh(ball, color=prop.colour, smooth_shading=True,
+                         specular=0.5 if prop.name.startswith("eye") else 0.0)
 
 
 def _light(plotter: pv.Plotter) -> None:

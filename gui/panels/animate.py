@@ -35,6 +35,7 @@ from core.errors import OmoteError
 from gui.export import AnimationWriter
 from gui.panels import Panel, register_panel
 from gui.views.expression_grid import FACE_COLOUR, _vtk_faces, vertex_normals
+from gui.views.face_props import FaceProps
 from gui.views.mesh_view import enable_fxaa
 from gui.workers import report_error
 
@@ -60,9 +61,12 @@ class AnimationView(QWidget):
         self.label = self.plotter.add_text("", position="upper_left", font_size=10, color="black")
         self.mesh: pv.PolyData | None = None
         self._faces: np.ndarray | None = None
+        self.template = None
+        self.props = FaceProps(self.plotter.renderer)  # eyeballs and the mouth interior behind the openings
         self._closed = False
 
     def show_shape(self, vertices: np.ndarray, faces: np.ndarray, text: str | None = None) -> None:
+        """Show a face; the eyes and mouth props follow it when ``template`` (its core.template.Template) is set."""
         if self._closed:
             return
         vertices = np.asarray(vertices, dtype=np.float64)
@@ -82,6 +86,7 @@ class AnimationView(QWidget):
         else:
             self.mesh.points = vertices
             self.mesh.point_data["normals"] = vertex_normals(vertices, self._faces)
+        self.props.update(vertices, self.template)
         if text is not None:
             self.label.SetText(2, text)
         self.plotter.render()
@@ -241,6 +246,7 @@ class AnimatePanel(Panel):
             self.info.setText(str(error))
             return
         self._faces = self.document.database.faces
+        self.view_widget.template = self.document.database.template
         ratio = self.model.variance_ratio
         self.variance_bars.setOpts(x=np.arange(1, len(ratio) + 1), height=100 * ratio, width=0.7)
         self.variance_plot.setXRange(0.4, len(ratio) + 0.6)

@@ -536,7 +536,7 @@ class DatabasePanel(Panel):
         self._pending_face = None
         self._shown_face = (subject, posture)
         self.mesh_view.show_mesh(database.shape(subject, posture), database.faces,
-                                 f"{subject} · {POSTURE_LABELS.get(posture, posture)}")
+                                 f"{subject} · {POSTURE_LABELS.get(posture, posture)}", template=database.template)
 
     def show_mesh(self, vertices, faces, caption: str) -> None:
         """Show any mesh (a dropped file) in the 3D view."""

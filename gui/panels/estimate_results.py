@@ -37,7 +37,7 @@ class EstimateResults:
         labels = {p: ("neutral (input)" if p == "neutral" else f"est. {p.replace('_', ' ')}") for p in estimate.shapes}
         normals = self._normals if all(p in self._normals for p in estimate.shapes) else None
         self.grid.set_shapes(estimate.shapes, self.document.database.faces, labels=labels, render=False,
-                             normals=normals)
+                             normals=normals, template=self.document.database.template)
         texture = self._input_texture()
         self.grid.set_texture(*(texture or (None, None)))
         self.grid.set_vertex_colours(self._input_colours())

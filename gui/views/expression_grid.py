@@ -28,6 +28,8 @@ from vtkmodules.vtkCommonDataModel import vtkPointLocator
 from vtkmodules.vtkFiltersCore import vtkDecimatePro  # (``import vtk`` loads every VTK module: ~1 s at startup)
 
 from core.database import POSTURES
+from core.template import Template
+from gui.views.face_props import FaceProps
 from gui.views.mesh_view import enable_fxaa
 from gui.views.scan_display import vertex_normals
 
@@ -90,6 +92,9 @@ class ExpressionGrid(QWidget):
         self._reference_meshes: list[pv.PolyData] = []
         self._reference_actors: list = []
         self._labels: list = []
+        self._template: Template | None = None  # its feature lines place the eyes and mouth props
+        self._props: list[FaceProps] = []
+        self._reference_props: list[FaceProps] = []
         self._lod: _Lod | None = None
         self._shapes: dict[str, np.ndarray] = {}
         self._references: dict[str, np.ndarray] = {}
@@ -112,6 +117,8 @@ class ExpressionGrid(QWidget):
                 label.SetMinimumFontSize(8)  # corner text that does not fit at the minimum is dropped
                 label.SetMaximumFontSize(13)
                 self._labels.append(label)
+        self._props = [FaceProps(renderer) for renderer in self.plotter.renderers]
+        self._reference_props = [FaceProps(renderer) for renderer in self.plotter.renderers]
         self.plotter.link_views()
         interactor = self.plotter.iren.interactor
         interactor.AddObserver("StartInteractionEvent", self._on_interaction_started)
@@ -197,11 +204,15 @@ class ExpressionGrid(QWidget):
 
     def set_shapes(self, shapes: Mapping[str, np.ndarray], faces: np.ndarray | None = None,
                    labels: Mapping[str, str] | None = None, render: bool = True,
-                   normals: Mapping[str, np.ndarray] | None = None) -> None:
+                   normals: Mapping[str, np.ndarray] | None = None, template: Template | None = None) -> None:
         """Show posture -> (N, 3) shapes. Postures go in the canonical order; missing ones leave a blank viewport.
 
         normals : optional posture -> (N, 3) vertex normals (e.g. computed by a worker with `vertex_normals`).
+        template : the shapes' template (kept for later calls): eyeballs and a mouth interior are drawn behind its
+            openings (core.face_props).
         """
+        if template is not None:
+            self._template = template if template.n_vertices == len(shapes[next(iter(shapes))]) else None
         postures = [p for p in POSTURES if p in shapes]
         first = np.asarray(shapes[postures[0]], dtype=np.float64)
         if faces is not None:
@@ -226,8 +237,10 @@ class ExpressionGrid(QWidget):
                     coarse.point_data["normals"] = normals_k[self._lod.indices]
                 text = (labels or {}).get(posture, posture.replace("_", " "))
                 self._labels[k].SetText(2, text)
+                self._props[k].update(vertices, self._template)
             else:
                 self._labels[k].SetText(2, "")
+                self._props[k].update(None, None)
             self._actors[k].SetVisibility(visible and not self._interacting_with_lod())
             if self._coarse_actors:
                 self._coarse_actors[k].SetVisibility(visible and self._interacting_with_lod())
@@ -276,6 +289,7 @@ class ExpressionGrid(QWidget):
                     self._reference_normals[posture] = vertex_normals(reference, self._faces)
                 self._reference_meshes[k].points = reference + offset
                 self._reference_meshes[k].point_data["normals"] = self._reference_normals[posture]
+            self._reference_props[k].update(reference if show else None, self._template, offset)
             self._reference_actors[k].SetVisibility(show)
 
     # -- colouring -------------------------------------------------------------------------------------------------

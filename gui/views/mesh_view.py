@@ -89,6 +89,7 @@ class MeshView(QWidget):
         self._plotter: QtInteractor | None = None
         self._mesh: pv.PolyData | None = None
         self._faces_key: tuple[int, int] | None = None
+        self._props = None  # gui.views.face_props.FaceProps, made for the first face shown with its template
         self._closed = False
 
     @property
@@ -169,8 +170,12 @@ class MeshView(QWidget):
         self.caption.setText(text)
 
     def show_mesh(self, vertices: np.ndarray, faces: np.ndarray, caption: str | None = None,
-                  reset_camera: bool | None = None) -> None:
-        """Show a mesh; with the same topology as the last one only the points are replaced."""
+                  reset_camera: bool | None = None, template=None) -> None:
+        """Show a mesh; with the same topology as the last one only the points are replaced.
+
+        template : the mesh's core.template.Template when it is a face in that topology: eyeballs and a mouth
+            interior are drawn behind its openings (gui.views.face_props); None draws none.
+        """
         if self._closed:
             return
         import pyvista as pv
@@ -187,6 +192,13 @@ class MeshView(QWidget):
             self.plotter.add_mesh(self._mesh, color=FACE_COLOUR, smooth_shading=True, specular=0.2,
                                   name="face", reset_camera=False)
             first = True
+        if self._props is None and template is not None:
+            from gui.views.face_props import FaceProps
+
+            self._props = FaceProps(self.plotter.renderer)
+        if self._props is not None:
+            self._props.update(vertices, template if template is not None
+                               and template.n_vertices == len(vertices) else None)
         if caption is not None:
             self.set_caption(caption)
         if reset_camera or (reset_camera is None and first):
@@ -203,6 +215,8 @@ class MeshView(QWidget):
         self._mesh = None
         self._faces_key = None
         self.set_caption(caption)
+        if self._props is not None:
+            self._props.update(None, None)
         if self._plotter is not None:
             self._plotter.remove_actor("face", render=False)
             self._plotter.render()
