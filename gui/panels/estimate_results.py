@@ -16,9 +16,13 @@ from gui.export import export_postures, save_contact_sheet
 from gui.workers import report_error
 
 
+COLOUR_BAR_TITLES = {"displacement": "displacement from the neutral (mm)",
+                     "error": "distance to the true posture (mm)"}
+
+
 class EstimateResults:
     """Mixed into EstimatePanel: needs its Document, ``grid``, ``neighbour_table``, ``colour_combo``,
-    ``export_format``, ``_truth``, ``_normals``, ``_input_texture`` and ``_input_colours``."""
+    ``export_format``, ``_truth``, ``_normals``, ``_input``, ``_input_texture`` and ``_input_colours``."""
 
     # -- results -------------------------------------------------------------------------------------------------
 
@@ -27,6 +31,8 @@ class EstimateResults:
         self.neighbour_table.setRowCount(0)
         if estimate is None or self.document.database is None:
             return
+        unit = "sd" if estimate.metric == "mahalanobis" else "mm"  # PC scores are mm (orthonormal components)
+        self.neighbour_table.setHorizontalHeaderLabels(["subject", f"distance ({unit})", "weight"])
         self.neighbour_table.setRowCount(len(estimate.neighbours))
         for row, neighbour in enumerate(estimate.neighbours):
             for col, text in enumerate((neighbour.subject, f"{neighbour.distance:.2f}", f"{neighbour.weight:.3f}")):
@@ -35,8 +41,11 @@ class EstimateResults:
                     item.setTextAlignment(Qt.AlignmentFlag.AlignRight | Qt.AlignmentFlag.AlignVCenter)
                 self.neighbour_table.setItem(row, col, item)
         labels = {p: ("neutral (input)" if p == "neutral" else f"est. {p.replace('_', ' ')}") for p in estimate.shapes}
+        shapes = self.shown_shapes()
         normals = self._normals if all(p in self._normals for p in estimate.shapes) else None
-        self.grid.set_shapes(estimate.shapes, self.document.database.faces, labels=labels, render=False,
+        if normals is not None and shapes["neutral"] is not estimate.shapes["neutral"]:
+            normals = {p: n for p, n in normals.items() if p != "neutral"}  # (the grid computes the input's)
+        self.grid.set_shapes(shapes, self.document.database.faces, labels=labels, render=False,
                              normals=normals, template=self.document.database.template)
         texture = self._input_texture()
         self.grid.set_texture(*(texture or (None, None)))
@@ -44,17 +53,30 @@ class EstimateResults:
         self.grid.set_references(self._truth or None, render=False)
         self._update_colouring()
 
+    def shown_shapes(self) -> dict[str, np.ndarray]:
+        """The grid's shapes: the input neutral as given (not its reconstruction in the model, which is what
+        ``estimate.shapes["neutral"]`` holds without keep_detail), then the estimated postures."""
+        estimate = self.document.estimate
+        shapes = dict(estimate.shapes)
+        given, _subject = self._input()
+        if given is not None and np.shape(given) == np.shape(shapes["neutral"]):
+            shapes["neutral"] = np.asarray(given, dtype=np.float64)
+        return shapes
+
     def colour_values(self) -> dict[str, np.ndarray] | None:
         """The per-vertex values of the current colouring (posture -> (N,) mm), or None for plain / texture."""
         estimate = self.document.estimate
         mode = self.colour_combo.currentData()
         if estimate is None:
             return None
-        if mode == "displacement":
+        if mode == "displacement":  # each estimate from the estimated neutral (the input's own: zero)
             neutral = estimate.shapes["neutral"]
-            return {p: np.linalg.norm(s - neutral, axis=1) for p, s in estimate.shapes.items()}
+            values = {p: np.linalg.norm(s - neutral, axis=1) for p, s in estimate.shapes.items()}
+            values["neutral"] = np.zeros(len(neutral))
+            return values
         if mode == "error" and self._truth:
-            return {p: np.linalg.norm(s - self._truth[p], axis=1) for p, s in estimate.shapes.items() if p in self._truth}
+            return {p: np.linalg.norm(s - self._truth[p], axis=1) for p, s in self.shown_shapes().items()
+                    if p in self._truth}
         return None
 
     def _update_colouring(self) -> None:
@@ -63,7 +85,8 @@ class EstimateResults:
         mode = self.colour_combo.currentData()
         values = self.colour_values()
         if values is not None:
-            self.grid.set_colouring("scalars", values, title="mm")
+            title = COLOUR_BAR_TITLES.get(mode, "mm")
+            self.grid.set_colouring("scalars", values, title=title)
         else:
             self.grid.set_colouring("texture" if mode == "texture" else "plain")
 

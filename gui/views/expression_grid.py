@@ -23,12 +23,13 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import pyvista as pv
 from pyvistaqt import QtInteractor
-from PySide6.QtWidgets import QVBoxLayout, QWidget
+from PySide6.QtWidgets import QHBoxLayout, QWidget
 from vtkmodules.vtkCommonDataModel import vtkPointLocator
 from vtkmodules.vtkFiltersCore import vtkDecimatePro  # (``import vtk`` loads every VTK module: ~1 s at startup)
 
 from core.database import POSTURES
 from core.template import Template
+from gui.views.colour_bar import ColourBar
 from gui.views.face_props import FaceProps
 from gui.views.mesh_view import enable_fxaa
 from gui.views.scan_display import vertex_normals
@@ -78,9 +79,13 @@ class ExpressionGrid(QWidget):
         if fxaa:
             enable_fxaa(self.plotter, all_renderers=True)
         self.plotter.set_background("white")
-        layout = QVBoxLayout(self)
+        layout = QHBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
-        layout.addWidget(self.plotter)
+        layout.setSpacing(0)
+        layout.addWidget(self.plotter, 1)
+        self.colour_bar = ColourBar(self)  # one titled bar for all nine viewports, outside the grid
+        self.colour_bar.setVisible(False)
+        layout.addWidget(self.colour_bar)
         self.postures: tuple[str, ...] = POSTURES
         self.lod_enabled = lod
         self.lod_faces = lod_faces
@@ -92,6 +97,7 @@ class ExpressionGrid(QWidget):
         self._reference_meshes: list[pv.PolyData] = []
         self._reference_actors: list = []
         self._labels: list = []
+        self._reference_labels: list = []  # "true <posture>" above the reference, when shown
         self._template: Template | None = None  # its feature lines place the eyes and mouth props
         self._props: list[FaceProps] = []
         self._reference_props: list[FaceProps] = []
@@ -104,7 +110,6 @@ class ExpressionGrid(QWidget):
         self.colouring = "plain"
         self.lookup_table = pv.LookupTable(cmap="viridis")
         self.lookup_table.scalar_range = (0.0, 1.0)
-        self.scalar_bar = None
         self._texture: pv.Texture | None = None
         self._uv: np.ndarray | None = None
         self._colours: np.ndarray | None = None  # (N, 3) uint8 per-vertex colours (a photograph's), for "texture"
@@ -117,6 +122,10 @@ class ExpressionGrid(QWidget):
                 label.SetMinimumFontSize(8)  # corner text that does not fit at the minimum is dropped
                 label.SetMaximumFontSize(13)
                 self._labels.append(label)
+                truth = self.plotter.add_text("", position="upper_right", font_size=9, color="#2f4f7f")
+                truth.SetMinimumFontSize(8)
+                truth.SetMaximumFontSize(13)
+                self._reference_labels.append(truth)
         self._props = [FaceProps(renderer) for renderer in self.plotter.renderers]
         self._reference_props = [FaceProps(renderer) for renderer in self.plotter.renderers]
         self.plotter.link_views()
@@ -177,11 +186,6 @@ class ExpressionGrid(QWidget):
         for actor in self._actors + self._coarse_actors:
             actor.mapper.lookup_table = self.lookup_table
             actor.mapper.SetScalarVisibility(False)
-        self.plotter.subplot(0, 2)
-        self.scalar_bar = self.plotter.add_scalar_bar(
-            title="mm", mapper=self._actors[0].mapper, vertical=True, position_x=0.84, position_y=0.08,
-            width=0.12, height=0.8, n_labels=5, fmt="%.1f", color="black", title_font_size=12, label_font_size=11)
-        self.scalar_bar.SetVisibility(False)
         self._camera_set = False
 
     @staticmethod
@@ -194,10 +198,6 @@ class ExpressionGrid(QWidget):
         for actor in self._actors + self._coarse_actors + self._reference_actors:
             for renderer in self.plotter.renderers:
                 renderer.remove_actor(actor, render=False)
-        if self.scalar_bar is not None:
-            with _suppress():
-                self.plotter.remove_scalar_bar()
-        self.scalar_bar = None
         self._meshes, self._actors = [], []
         self._coarse_meshes, self._coarse_actors = [], []
         self._reference_meshes, self._reference_actors = [], []
@@ -291,6 +291,7 @@ class ExpressionGrid(QWidget):
                 self._reference_meshes[k].point_data["normals"] = self._reference_normals[posture]
             self._reference_props[k].update(reference if show else None, self._template, offset)
             self._reference_actors[k].SetVisibility(show)
+            self._reference_labels[k].SetText(3, f"true {posture.replace('_', ' ')}" if show else "")
 
     # -- colouring -------------------------------------------------------------------------------------------------
 
@@ -371,10 +372,8 @@ class ExpressionGrid(QWidget):
             self.lookup_table.scalar_range = clim
             for actor in self._actors + self._coarse_actors:
                 actor.mapper.scalar_range = clim
-            if self.scalar_bar is not None:
-                self.scalar_bar.SetTitle(title)
-        if self.scalar_bar is not None:
-            self.scalar_bar.SetVisibility(colouring == "scalars" and bool(scalars))
+            self.colour_bar.set_range(self.lookup_table.values, clim, title)
+        self.colour_bar.setVisible(colouring == "scalars" and bool(scalars))
         if render:
             self.plotter.render()
 
@@ -432,14 +431,6 @@ class ExpressionGrid(QWidget):
     def closeEvent(self, event) -> None:  # noqa: N802 (Qt)
         self.close_plotter()
         super().closeEvent(event)
-
-
-class _suppress:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return True
 
 
 def posture_labels(postures: Sequence[str], prefix: str = "") -> dict[str, str]:

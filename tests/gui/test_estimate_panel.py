@@ -59,8 +59,12 @@ def test_estimate_puts_nine_template_sized_meshes_in_the_grid(qtbot, panel, data
     assert all(mesh.n_points == database.n_vertices for mesh in meshes)
     assert panel.grid.postures == POSTURES
     assert [panel.grid._labels[k].GetText(2) for k in (0, 8)] == ["neutral (input)", "est. closed smile"]
-    for posture, mesh in zip(panel.grid.postures, meshes):
+    # the input is shown as given (not its reconstruction in the model), then the estimates
+    assert np.allclose(meshes[0].points, database.shape("S002", "neutral"), atol=1e-4)
+    assert not np.allclose(estimate.shapes["neutral"], database.shape("S002", "neutral"), atol=1e-2)
+    for posture, mesh in list(zip(panel.grid.postures, meshes))[1:]:
         assert np.allclose(mesh.points, estimate.shapes[posture], atol=1e-4)
+    assert panel.neighbour_table.horizontalHeaderItem(1).text() == "distance (mm)"
     # the held-out subject is neither in the model nor among its own neighbours
     assert "S002" not in {n.subject for n in estimate.neighbours}
     table = panel.neighbour_table
@@ -93,14 +97,31 @@ def test_displacement_and_error_colourings_share_one_range(qtbot, panel, databas
     assert np.allclose(values["neutral"], 0)
     highest = max(v.max() for v in values.values())
     assert panel.grid.colour_range == pytest.approx((0.0, highest))
-    assert panel.grid.scalar_bar.GetVisibility()
+    assert not panel.grid.colour_bar.isHidden()
+    assert panel.grid.colour_bar.title.text() == "displacement from the neutral (mm)"
+    qtbot.waitUntil(lambda: panel.grid.colour_bar.isVisible())
+    bar, grid = panel.grid.colour_bar.geometry(), panel.grid.plotter.geometry()
+    assert bar.left() >= grid.right() and bar.height() > grid.height() / 2  # one bar, beside the 3x3 grid
+    assert panel.grid.colour_bar.tick_labels()[0] == f"{highest:.1f}"
     assert np.allclose(panel.grid.meshes()[4].point_data["scalars"], values["wide_open"], atol=1e-4)
     panel.colour_combo.setCurrentIndex(panel.colour_combo.findData("error"))
     errors = panel.colour_values()
+    assert np.allclose(errors["neutral"], 0)  # the input is its own truth
+    assert panel.grid.colour_bar.title.text() == "distance to the true posture (mm)"
     true_open = database.shape("S002", "wide_open")
     assert np.allclose(errors["wide_open"], np.linalg.norm(estimate.shapes["wide_open"] - true_open, axis=1))
     panel.colour_combo.setCurrentIndex(panel.colour_combo.findData("plain"))
-    assert not panel.grid.scalar_bar.GetVisibility()
+    assert panel.grid.colour_bar.isHidden()
+
+
+def test_estimate_and_truth_are_labelled_side_by_side(qtbot, panel):
+    _run(qtbot, panel)
+    assert panel.grid._reference_labels[4].GetText(3) == ""
+    panel.truth_check.setChecked(True)
+    qtbot.waitUntil(lambda: panel.grid._reference_labels[4].GetText(3) == "true wide open")
+    assert panel.grid._labels[4].GetText(2) == "est. wide open"
+    panel.truth_check.setChecked(False)
+    qtbot.waitUntil(lambda: panel.grid._reference_labels[4].GetText(3) == "")
 
 
 def test_exported_meshes_load_back_and_the_contact_sheet_is_not_blank(qtbot, panel, database, tmp_path):
