@@ -21,8 +21,8 @@ def test_props_sit_behind_the_openings_and_follow_the_shape():
         assert eye.centre[2] + eye.radii[2] < rim[:, 2].max() + 2.0  # behind the lids, not through them
     mouth = template.vertices[list(template.feature_lines["mouth"].vertices)]
     assert props["mouth_interior"].centre[2] < mouth[:, 2].mean()
-    moved = face_props(vertices + [1.0, 2.0, 3.0], template)
-    assert np.allclose(moved[0].centre, props["eye_left"].centre + [1.0, 2.0, 3.0])
+    moved = {p.name: p for p in face_props(vertices + [1.0, 2.0, 3.0], template)}
+    assert np.allclose(moved["eye_left"].centre, props["eye_left"].centre + [1.0, 2.0, 3.0])
 
 
 def test_no_props_without_the_feature_lines_and_a_clear_error_for_the_wrong_shape():
