@@ -16,10 +16,6 @@ from gui.export import export_postures, save_contact_sheet
 from gui.workers import report_error
 
 
-COLOUR_BAR_TITLES = {"displacement": "displacement from the neutral (mm)",
-                     "error": "distance to the true posture (mm)"}
-
-
 class EstimateResults:
     """Mixed into EstimatePanel: needs its Document, ``grid``, ``neighbour_table``, ``colour_combo``,
     ``export_format``, ``_truth``, ``_normals``, ``_input``, ``_input_texture`` and ``_input_colours``."""
@@ -85,8 +81,7 @@ class EstimateResults:
         mode = self.colour_combo.currentData()
         values = self.colour_values()
         if values is not None:
-            title = COLOUR_BAR_TITLES.get(mode, "mm")
-            self.grid.set_colouring("scalars", values, title=title)
+            self.grid.set_colouring("scalars", values, title=self.colour_combo.currentText())  # its words and unit
         else:
             self.grid.set_colouring("texture" if mode == "texture" else "plain")
 

@@ -98,7 +98,7 @@ def test_displacement_and_error_colourings_share_one_range(qtbot, panel, databas
     highest = max(v.max() for v in values.values())
     assert panel.grid.colour_range == pytest.approx((0.0, highest))
     assert not panel.grid.colour_bar.isHidden()
-    assert panel.grid.colour_bar.title.text() == "displacement from the neutral (mm)"
+    assert panel.grid.colour_bar.title.text() == "displacement from neutral (mm)"
     qtbot.waitUntil(lambda: panel.grid.colour_bar.isVisible())
     bar, grid = panel.grid.colour_bar.geometry(), panel.grid.plotter.geometry()
     assert bar.left() >= grid.right() and bar.height() > grid.height() / 2  # one bar, beside the 3x3 grid
@@ -107,7 +107,7 @@ def test_displacement_and_error_colourings_share_one_range(qtbot, panel, databas
     panel.colour_combo.setCurrentIndex(panel.colour_combo.findData("error"))
     errors = panel.colour_values()
     assert np.allclose(errors["neutral"], 0)  # the input is its own truth
-    assert panel.grid.colour_bar.title.text() == "distance to the true posture (mm)"
+    assert panel.grid.colour_bar.title.text() == "error against the true posture (mm)"
     true_open = database.shape("S002", "wide_open")
     assert np.allclose(errors["wide_open"], np.linalg.norm(estimate.shapes["wide_open"] - true_open, axis=1))
     panel.colour_combo.setCurrentIndex(panel.colour_combo.findData("plain"))
