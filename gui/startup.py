@@ -117,6 +117,10 @@ def show_demo_view(window: MainWindow, view: str | None, colouring: str | None =
     database = window.document.database
     if view == "review" and batch is not None and "review" in window.panels:
         window.panels["review"].open_batch(batch)
+    if database is not None and not window.document.selected_subjects:
+        # the paper's figure 1 at once: the first subject's arrows from its neutral to each posture (the demo's
+        # opening state, as loading it is: not an undo step)
+        window.document.set_selection((database.subject_ids[0],))
     if database is None or view in (None, "database"):
         return
     if view in ("estimate", "animate") and "estimate" in window.panels:

@@ -31,7 +31,7 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from core.database import POSTURE_LABELS, POSTURES
+from core.database import POSTURES
 from gui.commands import SetModelParams, SetSelection
 from gui.document import ModelParams
 from gui.panels import Panel, register_panel
@@ -41,6 +41,11 @@ from gui.views.pc_scatter import PCScatter, category_colours
 COLUMNS = ("Subject", "Sex", "Group", "Age", "Postures")
 FACE_DELAY_MS = 16  # a clicked point's face is rendered this long after the click's own response
 SUBJECT_ROLE = Qt.ItemDataRole.UserRole + 1
+
+
+def posture_caption(posture: str) -> str:
+    """A posture as every caption in the app writes it ("wide open"; the Estimate grid's captions too)."""
+    return posture.replace("_", " ")
 
 
 def _age_band(age) -> str:
@@ -295,7 +300,7 @@ class DatabasePanel(Panel):
         self.shapes_combo.addItem("all shapes", "all")
         if database is not None:
             for posture in database.posture_names:
-                self.shapes_combo.addItem(f"posture: {POSTURE_LABELS.get(posture, posture)}", f"posture:{posture}")
+                self.shapes_combo.addItem(f"posture: {posture_caption(posture)}", f"posture:{posture}")
             groups = sorted({str(m["group"]) for m in database.metadata.values() if m.get("group") not in (None, "")})
             for group in groups:
                 self.shapes_combo.addItem(f"group: {group}", f"group:{group}")
@@ -376,13 +381,14 @@ class DatabasePanel(Panel):
         positions = coefficients[rows][:, [x_pc, y_pc]]
         colour_key = self.colour_combo.currentData() or "posture"
         categories, order = self._categories(rows, colour_key)
-        names = [f"{database.subjects[r]} · {POSTURE_LABELS.get(database.postures[r], database.postures[r])}"
-                 for r in rows]
+        names = [f"{database.subjects[r]} · {posture_caption(database.postures[r])}" for r in rows]
         ratio = doc.model.variance_ratio
         self.scatter.set_points(
             positions, names, categories, order,
             title=f"{len(rows)} shapes in PC space ({doc.model_params.selection})",
-            axis_labels=(f"PC{x_pc + 1} ({ratio[x_pc] * 100:.1f}%)", f"PC{y_pc + 1} ({ratio[y_pc] * 100:.1f}%)"))
+            # PC scores are mm: the components are orthonormal over the vertices' coordinates in mm (core.pca)
+            axis_labels=tuple(f"PC {pc + 1} (mm), {ratio[pc] * 100:.1f}% of the variance" for pc in (x_pc, y_pc)),
+            category_labels={p: posture_caption(p) for p in POSTURES} if colour_key == "posture" else None)
         if autorange:
             self.scatter.auto_range()
         self._on_selection_changed()
@@ -455,12 +461,13 @@ class DatabasePanel(Panel):
         if doc.input_subject is not None and database.has(doc.input_subject, "neutral"):
             input_position = coefficients[database.index(doc.input_subject, "neutral")][[x_pc, y_pc]]
         positions, weights, labels = [], [], []
+        unit = "sd" if doc.estimate is not None and doc.estimate.metric == "mahalanobis" else "mm"
         if doc.estimate is not None:
             for neighbour in doc.estimate.neighbours:
                 if database.has(neighbour.subject, "neutral"):
                     positions.append(coefficients[database.index(neighbour.subject, "neutral")][[x_pc, y_pc]])
                     weights.append(neighbour.weight)
-                    labels.append(f"{neighbour.subject} {neighbour.weight:.2f}")
+                    labels.append(f"{neighbour.subject}  {neighbour.weight:.2f}  ({neighbour.distance:.0f} {unit})")
         self.scatter.set_highlights(input_position, np.array(positions).reshape(-1, 2) if positions else None,
                                     np.array(weights) if weights else None, labels)
 
@@ -536,7 +543,7 @@ class DatabasePanel(Panel):
         self._pending_face = None
         self._shown_face = (subject, posture)
         self.mesh_view.show_mesh(database.shape(subject, posture), database.faces,
-                                 f"{subject} · {POSTURE_LABELS.get(posture, posture)}", template=database.template)
+                                 f"{subject} · {posture_caption(posture)}", template=database.template)
 
     def show_mesh(self, vertices, faces, caption: str) -> None:
         """Show any mesh (a dropped file) in the 3D view."""

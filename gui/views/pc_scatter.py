@@ -114,9 +114,7 @@ class PCScatter(QWidget):
                                           hoverPen=pg.mkPen("#ffffff", width=2), hoverSize=11)
         self.scatter.setZValue(10)
         self.plot.addItem(self.scatter)
-        self.arrow_lines = pg.PlotCurveItem(pen=pg.mkPen("#ffffff", width=1.2), connect="pairs")
-        self.arrow_lines.setZValue(20)
-        self.plot.addItem(self.arrow_lines)
+        self.arrow_lines: list[pg.PlotCurveItem] = []  # one per colour (posture), segments as pairs
         self.arrow_heads: list[pg.ArrowItem] = []
         self.selected_ring = pg.ScatterPlotItem(size=12, brush=pg.mkBrush(None), pen=pg.mkPen("#ffffff", width=1.5))
         self.selected_ring.setZValue(15)
@@ -128,7 +126,14 @@ class PCScatter(QWidget):
                                                pen=pg.mkPen("#ffffff", width=1.5))
         self.input_marker.setZValue(40)
         self.plot.addItem(self.input_marker)
-        self.labels: list[pg.TextItem] = []
+        # the neighbours named in one box in the plot's lower-left corner (labels at the points overlapped each
+        # other where neighbours lie close together, and were clipped at the plot's edges)
+        self.neighbour_box = pg.TextItem("", color="#ff9fce", anchor=(0, 1), fill=pg.mkBrush(20, 20, 20, 200),
+                                         border=pg.mkPen("#ff4fa3"))
+        self.neighbour_box.setParentItem(self.plot.getViewBox())
+        self.neighbour_box.setZValue(60)
+        self.neighbour_box.hide()
+        self.plot.getViewBox().sigResized.connect(self._place_neighbour_box)
         self.legend = pg.LegendItem(offset=(-10, 10), labelTextColor="#dddddd", brush=pg.mkBrush(20, 20, 20, 190))
         self.legend.setParentItem(self.plot.getViewBox())
         self.hover_label = pg.TextItem("", color="#ffffff", anchor=(0, 1), fill=pg.mkBrush(0, 0, 0, 170))
@@ -145,8 +150,10 @@ class PCScatter(QWidget):
     # -- data ----------------------------------------------------------------------------------------------------
 
     def set_points(self, positions: np.ndarray, names: list[str], categories: list[str],
-                   order: list[str] | None = None, title: str = "", axis_labels: tuple[str, str] = ("", "")) -> None:
-        """positions : (n, 2); names : hover text per point; categories : colour category per point."""
+                   order: list[str] | None = None, title: str = "", axis_labels: tuple[str, str] = ("", ""),
+                   category_labels: dict[str, str] | None = None) -> None:
+        """positions : (n, 2); names : hover text per point; categories : colour category per point;
+        category_labels : the legend's text for a category (default the category itself)."""
         positions = np.asarray(positions, dtype=float).reshape(-1, 2)
         self.positions = positions
         self.names = list(names)
@@ -160,7 +167,7 @@ class PCScatter(QWidget):
         for category in order:
             if category in present:
                 sample = pg.ScatterPlotItem(size=9, brush=brushes[category], pen=pg.mkPen(None))
-                self.legend.addItem(sample, category)
+                self.legend.addItem(sample, (category_labels or {}).get(category, category))
         self.plot.setTitle(title, color="#dddddd", size="10pt")
         self.plot.setLabel("bottom", axis_labels[0])
         self.plot.setLabel("left", axis_labels[1])
@@ -174,25 +181,32 @@ class PCScatter(QWidget):
 
     def set_arrows(self, starts: np.ndarray, ends: np.ndarray, colours: list[QColor] | None = None) -> None:
         """Arrows from starts (n, 2) to ends (n, 2) (neutral -> posture)."""
-        for head in self.arrow_heads:
-            self.plot.removeItem(head)
-        self.arrow_heads = []
+        for item in self.arrow_heads + self.arrow_lines:
+            self.plot.removeItem(item)
+        self.arrow_heads, self.arrow_lines = [], []
         starts = np.asarray(starts, dtype=float).reshape(-1, 2)
         ends = np.asarray(ends, dtype=float).reshape(-1, 2)
         if len(starts) == 0:
-            self.arrow_lines.setData([], [])
             return
-        pairs = np.empty((2 * len(starts), 2))
-        pairs[0::2], pairs[1::2] = starts, ends
-        self.arrow_lines.setData(pairs[:, 0], pairs[:, 1])
+        names = [QColor(c).name() for c in colours] if colours is not None else ["#ffffff"] * len(starts)
+        for name in dict.fromkeys(names):  # each arrow's shaft in its posture's colour
+            chosen = np.array([n == name for n in names])
+            pairs = np.empty((2 * int(chosen.sum()), 2))
+            pairs[0::2], pairs[1::2] = starts[chosen], ends[chosen]
+            # a dark outline under the coloured shaft keeps it readable over points of the same colour
+            for pen, z in ((pg.mkPen("#000000", width=4.5), 19), (pg.mkPen(name, width=2.2), 20)):
+                line = pg.PlotCurveItem(pairs[:, 0], pairs[:, 1], pen=pen, connect="pairs")
+                line.setZValue(z)
+                self.plot.addItem(line)
+                self.arrow_lines.append(line)
         for k, (start, end) in enumerate(zip(starts[:300], ends[:300])):
             # ArrowItem angles are in screen degrees; the view may be scaled differently in x and y
             scene_start = self.view_box.mapViewToScene(QPointF(*start))
             scene_end = self.view_box.mapViewToScene(QPointF(*end))
             angle = np.degrees(np.arctan2(scene_end.y() - scene_start.y(), scene_end.x() - scene_start.x()))
             colour = colours[k] if colours is not None else QColor("#ffffff")
-            head = pg.ArrowItem(pos=tuple(end), angle=180 + angle, headLen=11, tipAngle=30, pen=pg.mkPen(colour),
-                                brush=pg.mkBrush(colour))
+            head = pg.ArrowItem(pos=tuple(end), angle=180 + angle, headLen=18, tipAngle=34,
+                                pen=pg.mkPen("#000000", width=1), brush=pg.mkBrush(colour))
             head.setZValue(25)
             self.plot.addItem(head)
             self.arrow_heads.append(head)
@@ -200,9 +214,7 @@ class PCScatter(QWidget):
     def set_highlights(self, input_position: np.ndarray | None, neighbour_positions: np.ndarray | None = None,
                        weights: np.ndarray | None = None, labels: list[str] | None = None) -> None:
         """The current input face (a star) and its neighbours (rings sized by weight)."""
-        for label in self.labels:
-            self.plot.removeItem(label)
-        self.labels = []
+        self.neighbour_box.hide()
         if input_position is None:
             self.input_marker.setData(pos=np.zeros((0, 2)))
         else:
@@ -213,14 +225,14 @@ class PCScatter(QWidget):
         weights = np.ones(len(neighbour_positions)) if weights is None else np.asarray(weights, dtype=float)
         sizes = 10 + 40 * weights / max(float(weights.max()), 1e-12)
         self.neighbour_rings.setData(pos=np.asarray(neighbour_positions, dtype=float), size=sizes)
-        for k, position in enumerate(np.asarray(neighbour_positions, dtype=float)):
-            if labels is None:
-                break
-            label = pg.TextItem(labels[k], color="#ff9fce", anchor=(-0.2, 1.2))
-            label.setPos(*position)
-            label.setZValue(35)
-            self.plot.addItem(label)
-            self.labels.append(label)
+        if labels:
+            self.neighbour_box.setText("neighbours (weight)\n" + "\n".join(labels))
+            self.neighbour_box.show()
+            self._place_neighbour_box()
+
+    def _place_neighbour_box(self, *_args) -> None:
+        """Keep the neighbour box in the lower-left corner of the plot area, inside it."""
+        self.neighbour_box.setPos(8, self.plot.getViewBox().height() - 8)
 
     def set_mode(self, mode: str) -> None:
         if mode not in MODES:

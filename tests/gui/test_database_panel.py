@@ -151,6 +151,28 @@ def test_table_filter_and_selection(loaded_window):
     assert doc.selected_subjects == ("S013",)
 
 
+def test_legend_axes_arrows_and_neighbours_read_as_the_paper_figure(qtbot, loaded_window):
+    from core.estimate import ExpressionEstimator
+
+    doc = loaded_window.document
+    panel = _panel(loaded_window)
+    scatter = panel.scatter
+    legend = [label.text for _, label in scatter.legend.items]
+    assert "wide open" in legend and "wide_open" not in legend  # as the captions write it
+    assert scatter.plot.getAxis("bottom").labelText.startswith("PC 1 (mm)")
+    assert scatter.plot.getAxis("left").labelText.startswith("PC 2 (mm)")
+    doc.undo_stack.push(SetSelection(doc, ["S003"]))
+    shafts = {line.opts["pen"].color().name() for line in scatter.arrow_lines}
+    assert len(shafts - {"#000000"}) == 8  # each posture's arrow in its own colour (and a dark outline)
+    estimator = ExpressionEstimator(doc.database, 10, exclude_subjects=["S004"])
+    doc.set_estimate(estimator.estimate(doc.database.shape("S004"), n_neighbours=5))
+    box = scatter.neighbour_box
+    assert box.isVisible() and box.toPlainText().count("mm)") == 5
+    inside = box.mapRectToItem(scatter.view_box, box.boundingRect())
+    assert scatter.view_box.boundingRect().contains(inside)  # one box, not clipped by the plot's edges
+    doc.set_estimate(None)
+
+
 def test_colour_by_metadata_changes_the_legend(loaded_window):
     panel = _panel(loaded_window)
     panel.colour_combo.setCurrentIndex(panel.colour_combo.findData("sex"))
