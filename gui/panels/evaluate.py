@@ -83,7 +83,10 @@ class EvaluatePanel(Panel):
             item.setFlags(item.flags() | Qt.ItemFlag.ItemIsUserCheckable)
             item.setCheckState(Qt.CheckState.Checked)
             self.methods.addItem(item)
-        self.methods.setMaximumHeight(190)
+        # every method in view, none behind a scroll bar
+        rows = sum(self.methods.sizeHintForRow(i) for i in range(self.methods.count()))
+        self.methods.setFixedHeight(rows + 2 * self.methods.frameWidth() + 4)
+        self.methods.setVerticalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
         form.addRow("Methods", self.methods)
         self.components = QSpinBox(minimum=1, maximum=1000, value=50)
         self.components.setToolTip("components of the held-out models for the method tables")
@@ -147,21 +150,32 @@ class EvaluatePanel(Panel):
         tables.addTab(subjects, "Per subject")
         self._view.addWidget(tables)
 
+        # the per-posture bars on the left, the two sweeps stacked on the right: three plots side by side need
+        # more width than the view has (their titles' minimum widths pushed the third past the window)
         plots = QSplitter(Qt.Orientation.Horizontal)
-        self.posture_plot = pg.PlotWidget(background="#1e1e1e", title="Mean error per posture (mm)")
+        plots.setObjectName("evaluate_plots")
+        self.posture_plot = pg.PlotWidget(background="#1e1e1e")
         self.posture_plot.addLegend(offset=(-5, 5), labelTextColor="#dddddd", brush=pg.mkBrush(20, 20, 20, 190))
-        self.component_plot = pg.PlotWidget(background="#1e1e1e", title="Paper method against components")
-        self.neighbour_plot = pg.PlotWidget(background="#1e1e1e", title="Inverse-distance k-NN against neighbours")
+        self.component_plot = pg.PlotWidget(background="#1e1e1e")
+        self.neighbour_plot = pg.PlotWidget(background="#1e1e1e")
+        for plot, title in ((self.posture_plot, "Mean error per posture (mm)"),
+                            (self.component_plot, "Paper method against components"),
+                            (self.neighbour_plot, "Inverse-distance k-NN against neighbours")):
+            plot.setTitle(title, color="#dddddd", size="9pt")
         for plot, label in ((self.component_plot, "components"), (self.neighbour_plot, "neighbours")):
             plot.setLabel("bottom", label)
             plot.setLabel("left", "mean error (mm)")
             plot.showGrid(x=True, y=True, alpha=0.25)
         self.posture_plot.setLabel("left", "mean error (mm)")
-        for plot in (self.posture_plot, self.component_plot, self.neighbour_plot):
-            plots.addWidget(plot)
-        plots.setSizes([600, 300, 300])
+        sweeps = QSplitter(Qt.Orientation.Vertical)
+        sweeps.addWidget(self.component_plot)
+        sweeps.addWidget(self.neighbour_plot)
+        plots.addWidget(self.posture_plot)
+        plots.addWidget(sweeps)
+        plots.setStretchFactor(0, 3)
+        plots.setStretchFactor(1, 2)
         self._view.addWidget(plots)
-        self._view.setSizes([420, 380])
+        self._view.setSizes([300, 500])
 
     def view(self) -> QWidget:
         return self._view

@@ -74,6 +74,26 @@ def test_cancel_stops_the_evaluation(qtbot, loaded_window):
     assert panel.run_button.isEnabled()
 
 
+def test_plots_titles_and_methods_fit_in_the_window(qtbot, loaded_window):
+    from PySide6.QtCore import QPoint, QRect
+
+    window = loaded_window
+    window.resize(1600, 1000)
+    window.show_panel("evaluate")
+    panel = window.panels["evaluate"]
+    qtbot.waitUntil(lambda: panel.neighbour_plot.isVisible())
+    shown = QRect(QPoint(0, 0), window.size())
+    for plot in (panel.posture_plot, panel.component_plot, panel.neighbour_plot):
+        corner = plot.mapTo(window, QPoint(0, 0))
+        assert shown.contains(QRect(corner, plot.size())), plot.getPlotItem().titleLabel.text
+        title = plot.getPlotItem().titleLabel
+        assert title.item.boundingRect().width() <= plot.width()  # the whole title, not cut
+    methods = panel.methods
+    assert methods.verticalScrollBar().maximum() == 0  # every method in view
+    last = methods.visualItemRect(methods.item(methods.count() - 1))
+    assert methods.viewport().rect().contains(last)
+
+
 def test_the_sweep_defaults_fit_the_open_database(loaded_window):
     """A 14-subject database has 13 neighbours for a held-out subject: the default sweep (up to 20) is cut, and the
     panel says so (the run failed with its own defaults before)."""
