@@ -1,8 +1,8 @@
 """The desktop app: QApplication, the main window (menus, docks, central views, status bar), and ``run_app``.
 
 Window layout (see gui/panels/__init__.py): every registered panel is a dock (its controls) on the left, the docks
-tabbed together in workflow order; a panel's big view (if any) is a tab of the central QTabWidget with the same
-title. Raising a dock shows its view and vice versa. The status bar holds the running job's progress and Cancel.
+tabbed together in workflow order (their one row of tabs on top); a panel's big view (if any) is a page of the central
+QTabWidget (its own tab bar hidden). Raising a dock shows its view and vice versa. The status bar holds the running job's progress and Cancel.
 
 Who computes what: the window owns the derived state of the Document. Opening a database runs one worker (load +
 ShapeSet); a change of the model parameters (or a new ShapeSet) schedules a model build in a worker (debounced, the
@@ -116,6 +116,10 @@ class MainWindow(WorkspaceActions, ScreenshotActions, QMainWindow):
         self.tabs = QTabWidget()
         self.tabs.setObjectName("views")
         self.tabs.setDocumentMode(True)
+        # one row of panel tabs, not two: the docks' (at their top, North) switches the view too (see
+        # _show_view), so the central tab widget's own bar is hidden
+        self.tabs.tabBar().hide()
+        self.setTabPosition(Qt.DockWidgetArea.LeftDockWidgetArea, QTabWidget.TabPosition.North)
         self.setCentralWidget(self.tabs)
         self.progress = JobProgress(self)
         self.statusBar().addPermanentWidget(self.progress)

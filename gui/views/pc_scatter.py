@@ -186,6 +186,8 @@ class PCScatter(QWidget):
         self.arrow_heads, self.arrow_lines = [], []
         starts = np.asarray(starts, dtype=float).reshape(-1, 2)
         ends = np.asarray(ends, dtype=float).reshape(-1, 2)
+        # the other shapes fade behind a subject's arrows (in a dense cluster the arrows were lost among them)
+        self.scatter.setOpacity(1.0 if len(starts) == 0 else 0.3)
         if len(starts) == 0:
             return
         names = [QColor(c).name() for c in colours] if colours is not None else ["#ffffff"] * len(starts)

@@ -123,6 +123,19 @@ def test_panels_are_docked_in_workflow_order_and_menus_lead_somewhere(main_windo
     assert not main_window.export_model_action.isEnabled()
 
 
+def test_one_row_of_panel_tabs(qtbot, main_window):
+    from PySide6.QtWidgets import QTabBar
+
+    main_window.resize(1600, 1000)
+    main_window.show()
+    qtbot.waitExposed(main_window)
+    rows = [bar for bar in main_window.findChildren(QTabBar) if bar.isVisible() and bar.count() > 1
+            and {bar.tabText(i) for i in range(bar.count())} >= {"Database", "Estimate"}]
+    assert len(rows) == 1 and rows[0] is not main_window.tabs.tabBar()
+    rows[0].setCurrentIndex(next(i for i in range(rows[0].count()) if rows[0].tabText(i) == "Estimate"))
+    qtbot.waitUntil(lambda: main_window.tabs.currentWidget() is main_window.views["estimate"])  # the view follows
+
+
 def test_title_shows_unsaved_changes_and_save_clears_them(qtbot, loaded_window, tmp_path):
     doc = loaded_window.document
     doc.mark_saved()
