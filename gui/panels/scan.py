@@ -63,7 +63,7 @@ from gui.commands import SetScanState
 from gui.document import ScanState
 from gui.panels import Panel, register_panel
 from gui.views.cleanup_changes import CleanupChangesView, clear_change_map, draw_change_map
-from gui.views.mesh_view import BACKGROUND, FACE_COLOUR, MeshView
+from gui.views.mesh_view import BACKGROUND, FACE_COLOUR, MeshView, smooth_texture
 from gui.views.scan_display import DisplayMesh, display_of, scan_polydata
 from gui.workers import run_job
 
@@ -999,7 +999,7 @@ class ScanPanel(Panel):
         poly = scan_polydata(display)
         options = dict(name="scan", reset_camera=False, smooth_shading=False, specular=0.15, render=False)
         if display.texture is not None:
-            actor = plotter.add_mesh(poly, texture=pv.Texture(np.ascontiguousarray(np.flipud(display.texture))),
+            actor = plotter.add_mesh(poly, texture=smooth_texture(display.texture),
                                      color="white", **options)
         elif display.colors is not None:
             actor = plotter.add_mesh(poly, scalars=np.asarray(display.colors)[:, :3], rgb=True, **options)

@@ -31,7 +31,7 @@ from core.database import POSTURES
 from core.template import Template
 from gui.views.colour_bar import ColourBar
 from gui.views.face_props import FaceProps
-from gui.views.mesh_view import enable_fxaa
+from gui.views.mesh_view import enable_fxaa, smooth_texture
 from gui.views.scan_display import vertex_normals
 
 FACE_COLOUR = (0.87, 0.75, 0.62)
@@ -300,7 +300,7 @@ class ExpressionGrid(QWidget):
         if uv is None or image is None:
             self._texture, self._uv = None, None
         else:
-            self._texture = pv.Texture(np.ascontiguousarray(np.flipud(image)))
+            self._texture = smooth_texture(image)
             self._uv = np.asarray(uv, dtype=np.float32)
         if self.colouring == "texture":
             self.set_colouring("texture" if self._texture is not None else "plain")

@@ -39,6 +39,17 @@ def _uses_egl() -> bool:
     return uses_egl()
 
 
+def smooth_texture(image: np.ndarray) -> "pv.Texture":
+    """A VTK texture of `image` ((h, w, 3|4) uint8, rows from the top) drawn smoothly: linear interpolation and
+    mipmaps (VTK's default, nearest texel, shows a photograph's or a scan's texture as blocks up close)."""
+    import pyvista as pv
+
+    texture = pv.Texture(np.ascontiguousarray(np.flipud(np.asarray(image))))
+    texture.interpolate = True
+    texture.mipmap = True
+    return texture
+
+
 def enable_fxaa(plotter, all_renderers: bool = False) -> None:
     """FXAA on the plotter's renderer (or all of them), as ``plotter.enable_anti_aliasing("fxaa")`` does, but with
     pyvista's check for an EGL / OSMesa build of VTK (SSAA there) made once per process: it makes and destroys a

@@ -42,3 +42,39 @@ def test_grid_draws_eyeballs_and_mouth_interior_behind_the_holes(qtbot):
         assert image[image.shape[0] - 1 - y, x].min() < 235  # teeth or the dark interior, not the background
     finally:
         grid.close_plotter()
+
+
+def test_textures_are_interpolated_not_blocky(qtbot):
+    """A 2x2 checker texture stretched over the whole view: interpolated, the middle is a blend, not a block."""
+    import pyvista as pv
+
+    from gui.views.mesh_view import smooth_texture
+
+    checker = np.zeros((2, 2, 3), dtype=np.uint8)
+    checker[0, 0] = checker[1, 1] = 255
+    texture = smooth_texture(checker)
+    plotter = pv.Plotter(off_screen=True, window_size=(200, 200))
+    try:
+        plotter.add_mesh(pv.Plane(i_size=1, j_size=1).texture_map_to_plane(), texture=texture, lighting=False)
+        plotter.view_xy()
+        plotter.camera.zoom(1.4)
+        image = plotter.screenshot(return_img=True)
+        middle_row = image[100, 20:180, 0].astype(int)
+        assert ((middle_row > 40) & (middle_row < 215)).sum() > 60  # a gradient across, not two flat blocks
+        assert texture.interpolate and texture.mipmap
+    finally:
+        plotter.close()
+
+
+def test_the_grid_draws_an_input_texture_interpolated(qtbot):
+    template = default_generic_mesh().template
+    grid = ExpressionGrid(lod=False, fxaa=False)
+    qtbot.addWidget(grid)
+    try:
+        grid.set_shapes({p: template.vertices for p in POSTURES}, template.faces, render=False)
+        uv = np.column_stack([template.vertices[:, 0], template.vertices[:, 1]])
+        grid.set_texture((uv - uv.min(0)) / np.ptp(uv, axis=0), np.full((8, 8, 3), 128, dtype=np.uint8))
+        grid.set_colouring("texture", render=False)
+        assert grid._actors[0].texture is not None and grid._actors[0].texture.interpolate
+    finally:
+        grid.close_plotter()
