@@ -18,7 +18,7 @@ SCLERA = (0.93, 0.92, 0.88)
 IRIS = (0.25, 0.17, 0.12)
 MOUTH_INTERIOR = (0.30, 0.08, 0.08)
 TEETH = (0.92, 0.90, 0.82)
-SOCKET = (0.45, 0.29, 0.27)
+SOCKET = (0.32, 0.21, 0.19)
 PROP_COLOURS = {"socket_left": SOCKET, "eye_left": SCLERA, "iris_left": IRIS,
                 "socket_right": SOCKET, "eye_right": SCLERA, "iris_right": IRIS,
                 "mouth_interior": MOUTH_INTERIOR, "teeth": TEETH}
@@ -60,13 +60,14 @@ def face_props(vertices: np.ndarray, template: Template) -> tuple[Prop, ...]:
     props = []
     for side in ("left", "right"):
         rim = vertices[list(template.feature_lines[f"eye_{side}"].vertices)]
-        radius = max(12.0, np.ptp(rim[:, 0]) / 2 + 1.0)  # an eyeball as wide as the opening, its front where
-        centre = rim.mean(0) - [0.0, 0.0, radius - 1.5]  # the contact sheet's 12 mm ball had it
+        # the contact sheet's 12 mm ball, widened to the opening (an ellipsoid: the lids' curve stays the ball's)
+        radii = np.array([max(12.0, np.ptp(rim[:, 0]) / 2 + 1.0), 12.0, 12.0])
+        centre = rim.mean(0) - [0.0, 0.0, 10.5]
         # a flat shadowed socket behind the lids fills the eye's corners, which the round eyeball leaves open
         props.append(Prop(f"socket_{side}", rim.mean(0) - [0.0, 0.0, 8.0],
                           np.array([np.ptp(rim[:, 0]) / 2 + 3.0, np.ptp(rim[:, 1]) / 2 + 3.0, 4.0]), SOCKET))
-        props.append(Prop(f"eye_{side}", centre, np.full(3, radius), SCLERA))
-        props.append(Prop(f"iris_{side}", centre + [0.0, 0.0, radius - 3.7], np.full(3, 5.2), IRIS))
+        props.append(Prop(f"eye_{side}", centre, radii, SCLERA))
+        props.append(Prop(f"iris_{side}", centre + [0.0, 0.0, 8.3], np.full(3, 5.2), IRIS))
     lips = vertices[list(template.feature_lines["mouth"].vertices)]
     middle, width = lips.mean(0), np.ptp(lips[:, 0])
     height = max(np.ptp(lips[:, 1]), 4.0) * 0.9 + 6.0
