@@ -389,7 +389,7 @@ class ExpressionGrid(QWidget):
         self.plotter.subplot(0, 0)
         self.plotter.view_xy()
         self.plotter.reset_camera()
-        self.plotter.camera.zoom(1.1 if not self._show_references else 1.0)
+        self.plotter.camera.zoom(1.1 if not self._show_references else 1.35)  # (the pair fills its viewport)
         self._camera_set = True
 
     def _interacting_with_lod(self) -> bool:
