@@ -14,7 +14,7 @@ def _display_point(renderer, point) -> tuple[int, int]:
     renderer.SetWorldPoint(*point, 1.0)
     renderer.WorldToDisplay()
     x, y, _ = renderer.GetDisplayPoint()
-    return int(round(x)), int(round(y))
+    return round(x), round(y)
 
 
 def test_grid_draws_eyeballs_and_mouth_interior_behind_the_holes(qtbot):
