@@ -23,12 +23,15 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import pyvista as pv
 from pyvistaqt import QtInteractor
-from PySide6.QtWidgets import QVBoxLayout, QWidget
+from PySide6.QtWidgets import QHBoxLayout, QWidget
 from vtkmodules.vtkCommonDataModel import vtkPointLocator
 from vtkmodules.vtkFiltersCore import vtkDecimatePro  # (``import vtk`` loads every VTK module: ~1 s at startup)
 
 from core.database import POSTURES
-from gui.views.mesh_view import enable_fxaa
+from core.template import Template
+from gui.views.colour_bar import ColourBar
+from gui.views.face_props import FaceProps
+from gui.views.mesh_view import enable_fxaa, smooth_texture
 from gui.views.scan_display import vertex_normals
 
 FACE_COLOUR = (0.87, 0.75, 0.62)
@@ -76,9 +79,13 @@ class ExpressionGrid(QWidget):
         if fxaa:
             enable_fxaa(self.plotter, all_renderers=True)
         self.plotter.set_background("white")
-        layout = QVBoxLayout(self)
+        layout = QHBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
-        layout.addWidget(self.plotter)
+        layout.setSpacing(0)
+        layout.addWidget(self.plotter, 1)
+        self.colour_bar = ColourBar(self)  # one titled bar for all nine viewports, outside the grid
+        self.colour_bar.setVisible(False)
+        layout.addWidget(self.colour_bar)
         self.postures: tuple[str, ...] = POSTURES
         self.lod_enabled = lod
         self.lod_faces = lod_faces
@@ -90,6 +97,10 @@ class ExpressionGrid(QWidget):
         self._reference_meshes: list[pv.PolyData] = []
         self._reference_actors: list = []
         self._labels: list = []
+        self._reference_labels: list = []  # "true <posture>" above the reference, when shown
+        self._template: Template | None = None  # its feature lines place the eyes and mouth props
+        self._props: list[FaceProps] = []
+        self._reference_props: list[FaceProps] = []
         self._lod: _Lod | None = None
         self._shapes: dict[str, np.ndarray] = {}
         self._references: dict[str, np.ndarray] = {}
@@ -99,7 +110,6 @@ class ExpressionGrid(QWidget):
         self.colouring = "plain"
         self.lookup_table = pv.LookupTable(cmap="viridis")
         self.lookup_table.scalar_range = (0.0, 1.0)
-        self.scalar_bar = None
         self._texture: pv.Texture | None = None
         self._uv: np.ndarray | None = None
         self._colours: np.ndarray | None = None  # (N, 3) uint8 per-vertex colours (a photograph's), for "texture"
@@ -112,6 +122,12 @@ class ExpressionGrid(QWidget):
                 label.SetMinimumFontSize(8)  # corner text that does not fit at the minimum is dropped
                 label.SetMaximumFontSize(13)
                 self._labels.append(label)
+                truth = self.plotter.add_text("", position="upper_right", font_size=9, color="#2f4f7f")
+                truth.SetMinimumFontSize(8)
+                truth.SetMaximumFontSize(13)
+                self._reference_labels.append(truth)
+        self._props = [FaceProps(renderer) for renderer in self.plotter.renderers]
+        self._reference_props = [FaceProps(renderer) for renderer in self.plotter.renderers]
         self.plotter.link_views()
         interactor = self.plotter.iren.interactor
         interactor.AddObserver("StartInteractionEvent", self._on_interaction_started)
@@ -170,11 +186,6 @@ class ExpressionGrid(QWidget):
         for actor in self._actors + self._coarse_actors:
             actor.mapper.lookup_table = self.lookup_table
             actor.mapper.SetScalarVisibility(False)
-        self.plotter.subplot(0, 2)
-        self.scalar_bar = self.plotter.add_scalar_bar(
-            title="mm", mapper=self._actors[0].mapper, vertical=True, position_x=0.84, position_y=0.08,
-            width=0.12, height=0.8, n_labels=5, fmt="%.1f", color="black", title_font_size=12, label_font_size=11)
-        self.scalar_bar.SetVisibility(False)
         self._camera_set = False
 
     @staticmethod
@@ -187,21 +198,21 @@ class ExpressionGrid(QWidget):
         for actor in self._actors + self._coarse_actors + self._reference_actors:
             for renderer in self.plotter.renderers:
                 renderer.remove_actor(actor, render=False)
-        if self.scalar_bar is not None:
-            with _suppress():
-                self.plotter.remove_scalar_bar()
-        self.scalar_bar = None
         self._meshes, self._actors = [], []
         self._coarse_meshes, self._coarse_actors = [], []
         self._reference_meshes, self._reference_actors = [], []
 
     def set_shapes(self, shapes: Mapping[str, np.ndarray], faces: np.ndarray | None = None,
                    labels: Mapping[str, str] | None = None, render: bool = True,
-                   normals: Mapping[str, np.ndarray] | None = None) -> None:
+                   normals: Mapping[str, np.ndarray] | None = None, template: Template | None = None) -> None:
         """Show posture -> (N, 3) shapes. Postures go in the canonical order; missing ones leave a blank viewport.
 
         normals : optional posture -> (N, 3) vertex normals (e.g. computed by a worker with `vertex_normals`).
+        template : the shapes' template (kept for later calls): eyeballs and a mouth interior are drawn behind its
+            openings (core.face_props).
         """
+        if template is not None:
+            self._template = template if template.n_vertices == len(shapes[next(iter(shapes))]) else None
         postures = [p for p in POSTURES if p in shapes]
         first = np.asarray(shapes[postures[0]], dtype=np.float64)
         if faces is not None:
@@ -226,8 +237,10 @@ class ExpressionGrid(QWidget):
                     coarse.point_data["normals"] = normals_k[self._lod.indices]
                 text = (labels or {}).get(posture, posture.replace("_", " "))
                 self._labels[k].SetText(2, text)
+                self._props[k].update(vertices, self._template)
             else:
                 self._labels[k].SetText(2, "")
+                self._props[k].update(None, None)
             self._actors[k].SetVisibility(visible and not self._interacting_with_lod())
             if self._coarse_actors:
                 self._coarse_actors[k].SetVisibility(visible and self._interacting_with_lod())
@@ -276,7 +289,9 @@ class ExpressionGrid(QWidget):
                     self._reference_normals[posture] = vertex_normals(reference, self._faces)
                 self._reference_meshes[k].points = reference + offset
                 self._reference_meshes[k].point_data["normals"] = self._reference_normals[posture]
+            self._reference_props[k].update(reference if show else None, self._template, offset)
             self._reference_actors[k].SetVisibility(show)
+            self._reference_labels[k].SetText(3, f"true {posture.replace('_', ' ')}" if show else "")
 
     # -- colouring -------------------------------------------------------------------------------------------------
 
@@ -285,7 +300,7 @@ class ExpressionGrid(QWidget):
         if uv is None or image is None:
             self._texture, self._uv = None, None
         else:
-            self._texture = pv.Texture(np.ascontiguousarray(np.flipud(image)))
+            self._texture = smooth_texture(image)
             self._uv = np.asarray(uv, dtype=np.float32)
         if self.colouring == "texture":
             self.set_colouring("texture" if self._texture is not None else "plain")
@@ -357,10 +372,8 @@ class ExpressionGrid(QWidget):
             self.lookup_table.scalar_range = clim
             for actor in self._actors + self._coarse_actors:
                 actor.mapper.scalar_range = clim
-            if self.scalar_bar is not None:
-                self.scalar_bar.SetTitle(title)
-        if self.scalar_bar is not None:
-            self.scalar_bar.SetVisibility(colouring == "scalars" and bool(scalars))
+            self.colour_bar.set_range(self.lookup_table.values, clim, title)
+        self.colour_bar.setVisible(colouring == "scalars" and bool(scalars))
         if render:
             self.plotter.render()
 
@@ -376,7 +389,7 @@ class ExpressionGrid(QWidget):
         self.plotter.subplot(0, 0)
         self.plotter.view_xy()
         self.plotter.reset_camera()
-        self.plotter.camera.zoom(1.1 if not self._show_references else 1.0)
+        self.plotter.camera.zoom(1.1 if not self._show_references else 1.35)  # (the pair fills its viewport)
         self._camera_set = True
 
     def _interacting_with_lod(self) -> bool:
@@ -418,14 +431,6 @@ class ExpressionGrid(QWidget):
     def closeEvent(self, event) -> None:  # noqa: N802 (Qt)
         self.close_plotter()
         super().closeEvent(event)
-
-
-class _suppress:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return True
 
 
 def posture_labels(postures: Sequence[str], prefix: str = "") -> dict[str, str]:
