@@ -60,14 +60,16 @@ def face_props(vertices: np.ndarray, template: Template) -> tuple[Prop, ...]:
     props = []
     for side in ("left", "right"):
         rim = vertices[list(template.feature_lines[f"eye_{side}"].vertices)]
-        # the contact sheet's 12 mm ball, widened to the opening (an ellipsoid: the lids' curve stays the ball's)
-        radii = np.array([max(12.0, np.ptp(rim[:, 0]) / 2 + 1.0), 12.0, 12.0])
-        centre = rim.mean(0) - [0.0, 0.0, 10.5]
-        # a flat shadowed socket behind the lids fills the eye's corners, which the round eyeball leaves open
-        props.append(Prop(f"socket_{side}", rim.mean(0) - [0.0, 0.0, 8.0],
-                          np.array([np.ptp(rim[:, 0]) / 2 + 3.0, np.ptp(rim[:, 1]) / 2 + 3.0, 4.0]), SOCKET))
+        # a ball as wide as the opening plus 2 mm and 12 mm deep, its front 1 mm behind the lids' mean: at the
+        # eye's corners it lies a few mm behind them, so it stays inside the head when the face is seen turned
+        half_width, half_height = np.ptp(rim[:, 0]) / 2, np.ptp(rim[:, 1]) / 2
+        radii = np.array([half_width + 2.0, 12.0, 12.0])
+        centre = np.array([rim[:, 0].mean(), rim[:, 1].mean(), rim[:, 2].mean() - 1.0 - radii[2]])
+        # a flat shadowed socket behind the lids fills what the ball leaves open at the corners
+        props.append(Prop(f"socket_{side}", rim.mean(0) - [0.0, 0.0, 9.0],
+                          np.array([half_width + 0.5, half_height + 2.0, 3.0]), SOCKET))
         props.append(Prop(f"eye_{side}", centre, radii, SCLERA))
-        props.append(Prop(f"iris_{side}", centre + [0.0, 0.0, 8.3], np.full(3, 5.2), IRIS))
+        props.append(Prop(f"iris_{side}", centre + [0.0, 0.0, radii[2] - 3.7], np.full(3, 5.2), IRIS))
     lips = vertices[list(template.feature_lines["mouth"].vertices)]
     middle, width = lips.mean(0), np.ptp(lips[:, 0])
     height = max(np.ptp(lips[:, 1]), 4.0) * 0.9 + 6.0
