@@ -4,7 +4,6 @@ small limit stands in for it.)"""
 
 from __future__ import annotations
 
-import resource
 import subprocess
 import sys
 import textwrap
@@ -39,18 +38,19 @@ def test_a_header_declaring_5m_faces_is_refused_cheaply(tmp_path):
     header = ("ply\nformat binary_little_endian 1.0\nelement vertex 2500000\nproperty float x\nproperty float y\n"
               "property float z\nelement face 5000000\nproperty list uchar int vertex_indices\nend_header\n")
     path.write_bytes(header.encode() + b"\0" * 1024)
+    # the child's own peak (VmHWM: its address space's high-water mark, new at exec); getrusage's ru_maxrss would
+    # carry over the parent's peak across fork + exec (a pytest worker that has held 1.4 GB reads as 1.4 GB)
     script = textwrap.dedent(f"""
-        import resource
         from core.errors import MeshError
         from core.io import ReadLimits, read_mesh
         try:
             read_mesh({str(path)!r}, limits=ReadLimits(max_faces=4_000_000))
         except MeshError as error:
             print(error)
-        print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+        with open("/proc/self/status") as status:
+            print(next(line.split()[1] for line in status if line.startswith("VmHWM:")))
     """)
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
-    message, maxrss_kb = result.stdout.strip().splitlines()
+    message, peak_kb = result.stdout.strip().splitlines()
     assert "5000000 faces" in message and "decimate" in message, message
-    assert int(maxrss_kb) < 1024 * 1024, f"{int(maxrss_kb) / 1024:.0f} MB"
-    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss > 0
+    assert 0 < int(peak_kb) < 1024 * 1024, f"{int(peak_kb) / 1024:.0f} MB"
