@@ -23,7 +23,7 @@ from core.errors import OmoteError
 from core.jobs import read_mesh_job
 from core.progress import Progress
 from gui.commands import SetInputMesh
-from gui.views.photo_view import IMAGE_SUFFIXES, dropped_image
+from gui.views.photo_view import IMAGE_SUFFIXES, ImageDropTarget
 from gui.workers import report_error, run_job
 
 log = logging.getLogger("omote.gui")
@@ -65,7 +65,7 @@ def photo_fit_job(path: Path, database):
     return PhotoInput(Path(path), image, fit), mesh
 
 
-class EstimateInputs:
+class EstimateInputs(ImageDropTarget):
     """Mixed into EstimatePanel: needs its Document, the input widgets and ``photo_view``."""
 
     # -- approved neutral fits of the workspace (stored by the Fit panel) -----------------------------------------
@@ -193,12 +193,5 @@ class EstimateInputs:
                                       f"{photo.fit.reprojection_px[0]:.1f} px mean error")
         self.photo_view.setVisible(photo is not None or self.kind_combo.currentData() == "photo")
 
-    def dragEnterEvent(self, event) -> None:  # noqa: N802 - Qt API: a photograph dropped on the panel
-        if dropped_image(event.mimeData()) is not None:
-            event.acceptProposedAction()
-
-    def dropEvent(self, event) -> None:  # noqa: N802 - Qt API
-        path = dropped_image(event.mimeData())
-        if path is not None:
-            event.acceptProposedAction()
-            self.open_photo(path)
+    def take_dropped_image(self, path: str) -> None:  # a photograph dropped on the panel (ImageDropTarget)
+        self.open_photo(path)

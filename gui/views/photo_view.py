@@ -27,7 +27,25 @@ def dropped_image(mime) -> str | None:
     return None
 
 
-class PhotoView(QWidget):
+class ImageDropTarget:
+    """Mixin for a QWidget (listed before it) that takes image files dropped on it: each one is handed to
+    :meth:`take_dropped_image` (with ``setAcceptDrops(True)`` on the widget)."""
+
+    def take_dropped_image(self, path: str) -> None:
+        raise NotImplementedError
+
+    def dragEnterEvent(self, event) -> None:  # noqa: N802 - Qt API
+        if dropped_image(event.mimeData()) is not None:
+            event.acceptProposedAction()
+
+    def dropEvent(self, event) -> None:  # noqa: N802 - Qt API
+        path = dropped_image(event.mimeData())
+        if path is not None:
+            event.acceptProposedAction()
+            self.take_dropped_image(path)
+
+
+class PhotoView(ImageDropTarget, QWidget):
     """The photograph an estimate was made from, and its detected points (see the module docstring)."""
 
     photo_dropped = Signal(str)
@@ -95,12 +113,5 @@ class PhotoView(QWidget):
         caption = painter.fontMetrics().elidedText(self.caption, Qt.TextElideMode.ElideRight, self.width() - 8)
         painter.drawText(QRectF(4, target.bottom() + 2, self.width() - 8, 20), Qt.AlignmentFlag.AlignCenter, caption)
 
-    def dragEnterEvent(self, event) -> None:  # noqa: N802 - Qt API
-        if dropped_image(event.mimeData()) is not None:
-            event.acceptProposedAction()
-
-    def dropEvent(self, event) -> None:  # noqa: N802 - Qt API
-        path = dropped_image(event.mimeData())
-        if path is not None:
-            event.acceptProposedAction()
-            self.photo_dropped.emit(path)
+    def take_dropped_image(self, path: str) -> None:
+        self.photo_dropped.emit(path)

@@ -115,3 +115,28 @@ def test_cancel_stops_the_fit_and_keeps_the_input(qtbot, main_window, database, 
     qtbot.waitUntil(lambda: not panel.is_busy(), timeout=30_000)
     assert main_window.document.input_photo is None and main_window.document.input_mesh is None
     assert panel.photo_label.text() == "no photograph"
+
+
+def test_an_image_dropped_on_the_panel_or_on_the_photograph_is_opened(qtbot, main_window, database, photograph,
+                                                                      monkeypatch):
+    from PySide6.QtCore import QMimeData, QPointF, Qt, QUrl
+    from PySide6.QtGui import QDropEvent
+
+    panel = _open(qtbot, main_window, database, photograph, monkeypatch)
+
+    def drop(widget, path):
+        mime = QMimeData()
+        mime.setUrls([QUrl.fromLocalFile(str(path))])
+        event = QDropEvent(QPointF(5, 5), Qt.DropAction.CopyAction, mime, Qt.MouseButton.LeftButton,
+                           Qt.KeyboardModifier.NoModifier)
+        event.ignore()  # a new event starts accepted
+        widget.dropEvent(event)
+        return event.isAccepted()
+
+    opened = []
+    monkeypatch.setattr(panel, "open_photo", opened.append)
+    assert drop(panel, photograph) and opened == [str(photograph)]
+    with qtbot.waitSignal(panel.photo_view.photo_dropped) as blocker:
+        assert drop(panel.photo_view, photograph)
+    assert blocker.args == [str(photograph)] and opened == [str(photograph)] * 2  # the panel opens it
+    assert not drop(panel, photograph.with_suffix(".txt")) and len(opened) == 2  # not an image: refused
