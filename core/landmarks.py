@@ -340,8 +340,9 @@ def window_image(window) -> np.ndarray:
     return vtk_to_numpy(colours).reshape(height, width, -1)[::-1, :, :3].copy()
 
 
-class _Renderer:
-    """One off-screen VTK render window showing the scan (:func:`offscreen_plotter`); renders it from any camera."""
+class ScanRenderer:
+    """One off-screen VTK render window showing the scan (:func:`offscreen_plotter`); renders it from any camera
+    into a :class:`View` (image and depth). Landmark detection and the photo calibration (core.photo) use it."""
 
     def __init__(self, mesh: Mesh) -> None:
         self.plotter = offscreen_plotter(VIEW_SIZE)
@@ -537,7 +538,7 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
         raise DetectionError("landmark detection needs a surface; this is a point cloud")
     yield Progress(0.0, "preparing the scan for landmark detection")
     mesh = without_spikes(mesh)
-    renderer = _Renderer(mesh)
+    renderer = ScanRenderer(mesh)
     try:
         surface = _Surface(mesh)
         with FaceLandmarker() as landmarker:

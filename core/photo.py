@@ -459,7 +459,7 @@ def _measure_detector(model, template, calibration: dict) -> Generator[Progress,
     """
     import contextlib
 
-    from core.landmarks import FaceLandmarker, _Renderer
+    from core.landmarks import FaceLandmarker, ScanRenderer
     from core.mesh import Mesh, vertex_normals
 
     ids = calibration["ids"]
@@ -471,7 +471,7 @@ def _measure_detector(model, template, calibration: dict) -> Generator[Progress,
     displacement = np.full((len(yaws), DETECTOR_FACES, len(ids), 3), np.nan)
     records = []
     mean = model.mean.reshape(-1, 3)
-    renderer = _Renderer(Mesh(mean, template.faces))
+    renderer = ScanRenderer(Mesh(mean, template.faces))
     with FaceLandmarker(num_faces=1) as landmarker, contextlib.ExitStack() as cleanup:
         cleanup.callback(renderer.close)
         frontal = landmarker.detect(renderer.render(*_photo_view(mean, 0.0, DETECTOR_VIEW_ANGLE, 0.75),
@@ -890,10 +890,10 @@ def _photo_view(vertices: np.ndarray, yaw_deg: float, view_angle_deg: float, fil
 
 def render_photo_view(mesh, yaw_deg: float = 0.0, view_angle_deg: float = 30.0, fill: float = 0.75):
     """:func:`render_photo`'s photograph as a :class:`core.landmarks.View` (image, camera and depth buffer)."""
-    from core.landmarks import _Renderer
+    from core.landmarks import ScanRenderer
 
     position, centre, up = _photo_view(mesh.vertices, yaw_deg, view_angle_deg, fill)
-    renderer = _Renderer(mesh)
+    renderer = ScanRenderer(mesh)
     try:
         return renderer.render(position, centre, up, view_angle_deg)
     finally:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
@@ -25,3 +24,19 @@ def ict_dir() -> Path:
 
 def scans_dir() -> Path:
     return SHARED_DATA / "scans"
+
+
+@pytest.fixture(scope="module")
+def batch_template(tmp_path_factory):
+    """A small batch folder (tests/core/batch_folders.py), made once per test module."""
+    from tests.core.batch_folders import make_batch_folder
+
+    return make_batch_folder(tmp_path_factory.mktemp("review") / "batch")
+
+
+@pytest.fixture
+def batch(batch_template, tmp_path):
+    """A test's own copy of `batch_template` (review decisions write into its batch.sqlite)."""
+    import shutil
+
+    return shutil.copytree(batch_template, tmp_path / "batch")

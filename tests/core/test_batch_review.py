@@ -16,19 +16,7 @@ from core.batch_review import (
     load_item_job,
 )
 from core.progress import run
-from tests.core.batch_folders import make_batch_folder, scan_transform
-
-
-@pytest.fixture(scope="module")
-def batch_template(tmp_path_factory):
-    return make_batch_folder(tmp_path_factory.mktemp("review") / "batch")
-
-
-@pytest.fixture
-def batch(batch_template, tmp_path):
-    import shutil
-
-    return shutil.copytree(batch_template, tmp_path / "batch")
+from tests.core.batch_folders import scan_transform
 
 
 def test_items_list_state_verdict_and_review(batch):

@@ -8,24 +8,10 @@ from __future__ import annotations
 import sqlite3
 
 import numpy as np
-import pytest
 from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QFileDialog
 
 from core.batch_review import BatchFolder
-from tests.core.batch_folders import make_batch_folder
-
-
-@pytest.fixture(scope="module")
-def batch_template(tmp_path_factory):
-    return make_batch_folder(tmp_path_factory.mktemp("review-gui") / "batch")
-
-
-@pytest.fixture
-def batch(batch_template, tmp_path):
-    import shutil
-
-    return shutil.copytree(batch_template, tmp_path / "batch")
 
 
 def _reviews(batch) -> dict:
