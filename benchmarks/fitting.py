@@ -81,7 +81,7 @@ def user_annotation(scan, template, annotator, model=None):
     errors = [float(np.linalg.norm(found[n] - scan.landmarks[n]) / scale) for n in KEY_LANDMARKS]
     raw = detection.landmarks()  # MediaPipe's points as detected
     raw_errors = [float(np.linalg.norm(raw[n] - scan.landmarks[n]) / scale) for n in KEY_LANDMARKS]
-    return (found, curves(scan.mesh, proposal, template), (errors, raw_errors), elapsed, detection.closed,
+    return (found, curves(scan.mesh, proposal, template), (errors, raw_errors), elapsed, proposal.closed_openings,
             proposal.confidence)
 
 

@@ -33,6 +33,7 @@ its child process (gui/cleanup_process.py), never in the GUI process.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 import sys
 from collections.abc import Generator
@@ -50,7 +51,6 @@ N_POINTS = 478
 VIEW_YAWS_DEG = (0.0, -30.0, 30.0)
 SIDE_VIEW_MARGIN = 0.15  # a side view's point replaces the frontal one when it sees it this much more frontally
 SIDE_VIEW_AGREEMENT = 0.03  # ... and only when that view's detection agrees with the frontal one
-TURN_MARGIN = 0.05  # a first view turned half round replaces it when its depth agreement is this much higher
 VIEW_SIZE = 640  # pixels, square, of every rendered view
 VIEW_ANGLE_DEG = 20.0
 FACE_FILL = 0.8  # the face's height (forehead to chin) as a fraction of the view's height
@@ -556,10 +556,11 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                         break
                 if found is not None and found[0] is not None:
                     # MediaPipe also "finds" an upright face on an upside-down one (eyes on the mouth and nose):
-                    # the same view turned half round; the face is the one whose depths MediaPipe predicts best
+                    # the same view turned half round; the face is the one shaped more like a face
                     turned = _face_in(renderer.render(*_whole_camera(mesh, surface.size, side * towards, -up)),
                                       landmarker, surface)
-                    if turned is not None and turned[0] is not None and turned[4] > found[4] + TURN_MARGIN:
+                    if turned is not None and turned[0] is not None and (
+                            _face_likeness(turned[2]) < _face_likeness(found[2])):
                         found = turned
                     first = found
                     break
@@ -567,7 +568,7 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                 raise DetectionError("no face was found on the scan (rendered from its front, sides, top and "
                                      "bottom); place the five landmarks by hand (eye corners, nose tip, mouth "
                                      "corners)")
-            frame, view, points, orientation, _ = first
+            frame, view, points, orientation = first
             # the face's size and centre from eyes and mouth (a cut scan may lack the forehead or the chin)
             eyes, mouth = (points[263] + points[33]) / 2.0, (points[61] + points[291]) / 2.0
             height = 2.6 * float(np.linalg.norm(eyes - mouth))  # forehead to chin: ~2.6 x eyes to mouth
@@ -623,33 +624,47 @@ def _whole_camera(mesh: Mesh, extent: float, towards: np.ndarray, up: np.ndarray
 
 def _face_in(view: View, landmarker: FaceLandmarker, surface: "_Surface"):
     """A face seen in `view`: None (no face), (None, ...) (a mirrored face: the surface's back), or
-    (frame, view with its pixels, surface points, winding orientation, depth agreement: :func:`_depth_agreement`)."""
+    (frame, view with its pixels, surface points, winding orientation)."""
     detected = _detect_anywhere(view.image, landmarker)
     if detected is None:
         return None
     view = view.with_pixels(detected[:, :2])
     orientation = _orientation(view, view.pixels, surface)
     points, _ = _cast(view, view.pixels, surface, orientation)
-    agreement = _depth_agreement(view, points, detected[:, 2])
     points = _fill_openings(points, view, surface)
     frame = _frame_from_points(points)
     if frame is None:
         return None
     if frame[2] @ view.forward >= 0:  # the face looks away from the camera: seen from behind, mirrored
-        return (None, view, points, orientation, agreement)
-    return (frame, view, points, orientation, agreement)
+        return (None, view, points, orientation)
+    return (frame, view, points, orientation)
 
 
-def _depth_agreement(view: View, points: np.ndarray, predicted: np.ndarray) -> float:
-    """How well the depths MediaPipe predicts for its points (`predicted`, smaller: nearer) match the surface's
-    depths there in `view`: their correlation over the points on the surface (-1..1; 0 when too few). A face
-    MediaPipe makes up where there is none (an upright face over an upside-down one's mouth and nose) has its nose
-    forward where the surface is not."""
-    on = np.isfinite(points).all(axis=1)
-    if on.sum() < 50:
-        return 0.0
-    depths = (points[on] - view.position) @ view.forward
-    return float(np.corrcoef(depths, predicted[on])[0, 1])
+@functools.lru_cache(maxsize=1)
+def _landmark_template() -> np.ndarray:
+    """(14, 3) the default template's landmarks, in :data:`LANDMARK_POINTS` order (a face's shape, in mm)."""
+    from core.template import load_template
+
+    template = load_template()
+    return template.vertices[[template.landmarks[name] for name in LANDMARK_POINTS]]
+
+
+def _face_likeness(points: np.ndarray) -> float:
+    """How far detected surface points are from a face's shape: the RMS distance, in eye spans, of their 14
+    landmarks (:data:`LANDMARK_POINTS`) from the default template's after the best similarity (rotation, scale,
+    shift; no mirror). A face MediaPipe makes up on an upside-down one (its eyes on the mouth and nostrils) sits on
+    the surface with the wrong depths: its landmarks are far from any turned and scaled face."""
+    from core.alignment import similarity_transform
+
+    template = _landmark_template()
+    found = np.stack([points[list(ids)].mean(axis=0) for ids in LANDMARK_POINTS.values()])
+    ok = np.isfinite(found).all(axis=1)
+    if ok.sum() < 6:
+        return np.inf
+    scale, rotation, translation = similarity_transform(template[ok], found[ok])
+    placed = scale * template[ok] @ rotation.T + translation
+    span = float(np.linalg.norm(found[0] - found[1]))
+    return float(np.sqrt(np.mean(np.sum((placed - found[ok]) ** 2, axis=1)))) / max(span, 1e-12)
 
 
 def _detect_anywhere(image: np.ndarray, landmarker: FaceLandmarker) -> np.ndarray | None:
