@@ -329,8 +329,8 @@ def fit_shape_model_job(
     landmark_weight : weight of each landmark, in units of one surface sample: one number, or (j,) one per landmark
         of `landmark_targets` (in its order).
     rim : (n_scan_faces,) bool, triangles to reject matches on; default :func:`boundary_faces` of the scan.
-    extra_targets : (vertex ids (j,), target positions (j, 3) in scan coordinates, weight: one or (j,)) point-to-point terms,
-        e.g. a feature line matched to a curve seen on the scan; ids may repeat.
+    extra_targets : (vertex ids (j,), target positions (j, 3) in scan coordinates, weight: one or (j,))
+        point-to-point terms, e.g. a feature line matched to a curve seen on the scan; ids may repeat.
     starts : (j, <= k) float, extra starting coefficients besides the mean (e.g. each posture's mean in the
         model's training set): each start runs `scout_rounds` rounds, the one with the lowest robust energy (sum
         of Geman-McClure distances, 1 per rejected sample, plus the prior) is continued. Guards against the

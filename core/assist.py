@@ -432,14 +432,14 @@ DETECTED_BIAS_MM = {
     "mouth": (0.9, 0.5, 0.7), "nose_base": (0.9, 0.4, 0.8), "nose_bridge": (0.5, -1.0, -0.2),
     "upper_lip": (0.6, -1.2, 0.2),
 }
-"""Where :func:`propose_from_detection_job` puts each landmark and line, on average, relative to the truth: name ->
-(x, y, z) mm in the detected face's frame (:attr:`core.landmarks.Detection.frame`: x to the subject's left, y up,
-z out of the face); the proposal moves every name but the given ones back by it. The median over 20 simulated raw
-scans of held-out subjects over the nine postures (seeds 401-420, none used by the tests, by the confidence below or
-by the zero-click figures) of the uncorrected proposal's error, a left / right pair mirrored onto one value:
-``python benchmarks/detection_confidence.py --first-seed 401 --uncorrected``: the proposal's brows lie 2.7 mm below
-and 1.8 mm inside the template's brow lines, its outer eye corners 2.1 mm low, its points on the midline 1.2-1.7 mm
-to the subject's left (a shift not looked into further)."""
+"""Where :func:`propose_from_detection_job` puts each landmark and line of the default template, on average, relative to
+the truth: name -> (x, y, z) mm in the detected face's frame (:attr:`core.landmarks.Detection.frame`: x to the
+subject's left, y up, z out of the face); the proposal moves every name but the given ones back by it. The median
+over 20 simulated raw scans of held-out subjects over the nine postures (seeds 401-420, none used by the tests, by
+the confidence below or by the zero-click figures) of the uncorrected proposal's error, a left / right pair mirrored
+onto one value: ``python benchmarks/detection_confidence.py --first-seed 401 --uncorrected``: the proposal's brows
+lie 2.7 mm below and 1.8 mm inside the template's brow lines, its outer eye corners 2.1 mm low, its points on the
+midline 1.2-1.7 mm to the subject's left (a shift not looked into further)."""
 
 """How far the fit trusts each name of an unreviewed detection's proposal (:attr:`Annotation.confidence`; names
 absent: 1). ``min(1, 2 mm / median error)`` of :func:`propose_from_detection_job`'s output (corrected by
@@ -459,7 +459,9 @@ def propose_from_detection_job(scan: Mesh, template: Template, detection, given:
     detected contours themselves, projected onto the scan (a closed mouth's inner lip loop runs along the line where
     the lips meet, both halves on it). The annotation's ``closed_openings`` are the detection's, and its
     ``confidence`` :data:`DETECTED_CONFIDENCE` for every name but the `given` ones. With `correct` (the default;
-    False only to measure it) every name but the given ones is then moved by its :data:`DETECTED_BIAS_MM`.
+    False only to measure it) and the default template every name but the given ones is then moved by its
+    :data:`DETECTED_BIAS_MM` (measured against that template's definitions of its landmarks and lines; another
+    template defines them otherwise: on ICT-FaceKit's the correction made the proposal worse).
     """
     given = dict(given or {})
     detected = detection.landmarks()
@@ -483,7 +485,7 @@ def propose_from_detection_job(scan: Mesh, template: Template, detection, given:
             name, tuple(surface.snap_many(curve)), template.feature_lines[name].closed))
     for name in given:
         annotation = annotation.with_landmark(name, surface.snap(given[name]))
-    if correct:
+    if correct and template.name == "default":  # the offsets are from the default template's own landmarks
         annotation = _without_bias(annotation, surface, detection, given)
     for name in detection.closed:
         annotation = annotation.with_closed(name)

@@ -51,6 +51,9 @@ N_POINTS = 478
 VIEW_YAWS_DEG = (0.0, -30.0, 30.0)
 SIDE_VIEW_MARGIN = 0.15  # a side view's point replaces the frontal one when it sees it this much more frontally
 SIDE_VIEW_AGREEMENT = 0.03  # ... and only when that view's detection agrees with the frontal one
+# the first view turned half round replaces it only when its face is this much more like a face (_face_likeness):
+# measured upside down / upright 0.11 / 0.045 (seed 303), while two upright faces' turned views came within 10%
+TURN_LIKENESS = 0.75
 VIEW_SIZE = 640  # pixels, square, of every rendered view
 VIEW_ANGLE_DEG = 20.0
 FACE_FILL = 0.8  # the face's height (forehead to chin) as a fraction of the view's height
@@ -560,7 +563,7 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                     turned = _face_in(renderer.render(*_whole_camera(mesh, surface.size, side * towards, -up)),
                                       landmarker, surface)
                     if turned is not None and turned[0] is not None and (
-                            _face_likeness(turned[2]) < _face_likeness(found[2])):
+                            _face_likeness(turned[2]) < TURN_LIKENESS * _face_likeness(found[2])):
                         found = turned
                     first = found
                     break

@@ -85,8 +85,8 @@ def test_detects_the_landmarks_of_a_simulated_raw_scan(scan_mm, detection_mm):
 def test_a_face_first_seen_upside_down_is_not_the_made_up_face_mediapipe_finds_on_it(template):
     """Seen upside down (the first camera's up guessed the wrong way), MediaPipe "finds" an upright face over the
     mouth and nose: on this simulated scan (a subject of benchmarks/fitting.py's recipe, seed 303) every key
-    landmark was 50-100 mm off and the eye span 61 mm. The view turned half round is also tried, and the face shaped
-    more like a face kept (core.landmarks._face_likeness, measured 0.11 eye spans upside down, 0.045 upright)."""
+    landmark was 50-100 mm off and the eye span 61 mm. The view turned half round is also tried, and its face kept
+    when it is clearly more like a face (core.landmarks._face_likeness: 0.11 eye spans upside down, 0.045 upright)."""
     seed = 303
     rng = np.random.default_rng(seed)
     identity = face.sample_identity(rng, "female" if seed % 2 else "male", ("asian", "white", "black")[seed % 3])
