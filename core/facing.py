@@ -1,11 +1,16 @@
-"""Which way a scan's face looks: the camera axes that show it from the front (no Qt; the scan views use them)."""
+"""Which way a scan's face looks and where the face is: the camera axes and the framing that show it from the front
+(no Qt; gui.views.scan_view uses them)."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from core.errors import OmoteError
 from core.io import rough_face_pose
+from core.mesh import Mesh
+from core.meshstats import face_components
 
 
 def view_axes(mesh, n_pieces: int = 1) -> tuple | None:
@@ -27,3 +32,59 @@ def view_axes(mesh, n_pieces: int = 1) -> tuple | None:
     if np.linalg.norm(up) < 0.3:  # looking along y: keep the pose's up
         up = rotation.T @ np.array([0.0, 1.0, 0.0])
     return toward, up / np.linalg.norm(up)
+
+
+FACE_HEIGHT_MM = 240.0  # crown to chin of a large head: a bust's face lies in this band below its top
+FACE_DEPTH_MM = 110.0  # nose tip to the ears: what of the head's front is the face
+
+
+@dataclass(frozen=True, eq=False)
+class FaceView:
+    """Where a scan's face is, for a camera looking at it from the front.
+
+    centre : (3,) float, the middle of the face.  toward : (3,) unit vector from the face toward the viewer.
+    up : (3,) unit vector perpendicular to `toward`.  size : the face's extent across the view (mm), its height or
+    width, whichever is larger.
+    """
+
+    centre: np.ndarray
+    toward: np.ndarray
+    up: np.ndarray
+    size: float
+
+
+def _largest_pieces(mesh, share: float = 0.3):
+    """The mesh's pieces of at least `share` of the largest's faces (a scanner's cameras each give one piece of the
+    face; the neck, hair cap and islands are smaller)."""
+    faces = np.asarray(mesh.faces)
+    _, label = face_components(faces, mesh.n_vertices)
+    counts = np.bincount(label)
+    kept = faces[counts[label] >= share * counts.max()]
+    used, compact = np.unique(kept, return_inverse=True)
+    return Mesh(np.asarray(mesh.vertices)[used], compact.reshape(kept.shape))
+
+
+def face_view(mesh, n_pieces: int = 1, axes: tuple | None = None) -> FaceView:
+    """The face of a scan in any pose (a cropped face, or a bust with neck, shoulders and hair): seen along `axes`
+    (view_axes(mesh, n_pieces) when None; +z / +y when that is None too), the face is the front
+    FACE_DEPTH_MM of the band FACE_HEIGHT_MM below the top of the scan (robust quantiles: a few stray points do not
+    move it). A cropped face scan is all face."""
+    face_pieces = _largest_pieces(mesh) if n_pieces > 2 else mesh  # a raw scan: neck, hair cap and islands aside
+    if axes is None:
+        axes = view_axes(face_pieces, min(n_pieces, 2))
+    toward, up = (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])) if axes is None else axes
+    toward = np.asarray(toward, dtype=float) / np.linalg.norm(toward)
+    up = np.asarray(up, dtype=float) - (np.asarray(up, dtype=float) @ toward) * toward
+    up /= np.linalg.norm(up)
+    right = np.cross(up, toward)
+    points = np.asarray(face_pieces.vertices, dtype=float)
+    height, depth, across = points @ up, points @ toward, points @ right
+    band = height >= np.quantile(height, 0.998) - FACE_HEIGHT_MM
+    face = band & (depth >= np.quantile(depth[band], 0.998) - FACE_DEPTH_MM)
+    if face.sum() < 4:
+        face = np.ones(len(points), dtype=bool)
+    low = np.array([np.quantile(v[face], 0.005) for v in (across, height)])
+    high = np.array([np.quantile(v[face], 0.995) for v in (across, height)])
+    middle = (low + high) / 2
+    centre = middle[0] * right + middle[1] * up + float(np.median(depth[face])) * toward
+    return FaceView(centre, toward, up, float(max(high - low)))

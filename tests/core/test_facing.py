@@ -1,4 +1,4 @@
-"""core.facing.view_axes: the camera axes that show a scan's face from the front, in any pose."""
+"""core.facing: the camera axes (view_axes) and the framing (face_view) that show a scan's face from the front, in any pose."""
 
 from __future__ import annotations
 
@@ -39,3 +39,29 @@ def test_no_axes_for_a_point_cloud_or_a_scan_of_many_pieces():
     assert view_axes(mesh, n_pieces=3) is None
     cloud = Mesh(np.asarray(template.vertices), np.zeros((0, 3), dtype=np.int64))
     assert view_axes(cloud) is None
+
+
+def test_the_face_of_a_raw_scan_in_a_random_pose_is_framed_not_its_neck_and_hair():
+    """core.facing.face_view on a simulated raw scan (two camera pieces, neck and shoulders, hair cap, islands) turned
+    at random: it looks at the face from the front, centred on it, and frames the face, not the whole scan."""
+    from scipy.spatial.transform import Rotation
+
+    from core.facing import face_view
+    from core.meshstats import mesh_stats
+    from core.synth.scan import ScanOptions, synthesize_scan
+
+    template = load_template("default")
+    scan = synthesize_scan(template.vertices, template, seed=1, options=ScanOptions(
+        target_vertices=30_000, max_rotation_deg=0.0, max_translation_mm=0.0))
+    rotation = Rotation.from_euler("xyz", [-30, 65, 20], degrees=True).as_matrix()
+    mesh = Mesh(np.asarray(scan.mesh.vertices) @ rotation.T + [40.0, -20.0, 300.0], scan.mesh.faces)
+    before = np.array(mesh.vertices)
+    face = (np.asarray(scan.truth_vertices) @ rotation.T + [40.0, -20.0, 300.0])[template.region("face")]
+    view = face_view(mesh, mesh_stats(mesh).n_pieces)
+    assert np.degrees(np.arccos(view.toward @ (rotation @ [0.0, 0.0, 1.0]))) < 15
+    offset = view.centre - (face.min(axis=0) + face.max(axis=0)) / 2
+    assert np.linalg.norm(offset - (offset @ view.toward) * view.toward) < 25  # centred on the face
+    height = np.ptp(face @ view.up)
+    assert 0.8 * height < view.size < 1.3 * height  # the face, not the 380 mm of scan with neck and hair
+    assert np.ptp(mesh.vertices @ view.up) > 1.8 * height
+    np.testing.assert_array_equal(mesh.vertices, before)
