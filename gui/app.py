@@ -18,8 +18,8 @@ With ``OMOTE_STARTUP_PROBE=1`` the app prints ``omote-startup <event> <time.time
 thread's stalls (``omote-stall``, from a 10 ms heartbeat timer; see ``gui.startup._install_startup_probe``).
 
 Panels never reach into the window: they read the Document and push commands; the window provides what they ask
-the Document for (``recovery_workspace_factory``, ``view_requested``, ``database_requested``). The jobs it runs
-are core.jobs generators.
+the Document for (``recovery_workspace_factory``, ``view_requested``, ``database_requested``,
+``workspace_requested``). The jobs it runs are core.jobs generators.
 
 Workspaces (core.workspace): File > Save writes the Document's state into the workspace's SQLite index; an autosave
 timer writes a snapshot (into the open workspace, or into a recovery workspace in the user cache for untitled
@@ -142,6 +142,7 @@ class MainWindow(WorkspaceActions, ScreenshotActions, QMainWindow):
         doc.status_message.connect(lambda text: self.statusBar().showMessage(text, 5000))
         doc.view_requested.connect(self.show_panel)
         doc.database_requested.connect(self.open_database)
+        doc.workspace_requested.connect(self.save_workspace_as_dialog)
         doc.model_params_changed.connect(self.schedule_model)
         doc.shape_set_changed.connect(self.schedule_model)
         self._model_timer = QTimer(self, singleShot=True, interval=120)

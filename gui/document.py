@@ -28,6 +28,8 @@ Signals (past-tense snake_case):
     annotation_changed(str)     the annotation changed; carries the changed line / landmark ("" for many)
     view_requested(str)         a panel asks for a panel's view to be shown (the main window shows it)
     database_requested(str)     a panel asks for a database folder to be (re)opened (the main window opens it)
+    workspace_requested()       a panel needs a workspace (the main window asks where to save one; connected
+                                directly, so ``workspace`` is set, or still None, when ``request_workspace`` returns)
     batch_changed()             another batch folder (or none) is open for review (``batch``, gui.commands.OpenBatch)
     batch_review_changed(str)   the review of one batch item changed in its table; carries "subject/posture"
 
@@ -171,6 +173,7 @@ class Document(QObject):
     annotation_changed = Signal(str)
     view_requested = Signal(str)
     database_requested = Signal(str)
+    workspace_requested = Signal()
     batch_changed = Signal()
     batch_review_changed = Signal(str)
 
@@ -238,6 +241,11 @@ class Document(QObject):
     def request_view(self, key: str) -> None:
         """Ask for panel `key`'s dock and view to be shown (panels never reach into the main window)."""
         self.view_requested.emit(key)
+
+    def request_workspace(self) -> None:
+        """Ask for a workspace to be made (the main window's Save Workspace As dialog); ``workspace`` is the new one
+        afterwards, or still None when the user cancelled."""
+        self.workspace_requested.emit()
 
     def request_database(self, path: str | Path) -> None:
         """Ask for the database folder `path` to be opened (again: a panel changed it on disk)."""

@@ -136,6 +136,10 @@ class MeshView(QWidget):
         up = up / np.linalg.norm(up)
         self._front = (np.asarray(centre, dtype=float), toward, up, size)
 
+    def clear_front(self) -> None:
+        """Forget the face (set_front): Front / Side / Reset frame everything drawn, seen along +z."""
+        self._front = None
+
     def look(self, direction: str = "reset", render: bool = True) -> None:
         """Point the camera at the face (set_front; else everything drawn, seen along +z with +y up) from the
         "front", its left "side", or "reset": the first view, from the front a little from the side. Plain VTK

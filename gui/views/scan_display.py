@@ -4,7 +4,8 @@ Level of detail: software OpenGL (llvmpipe) takes ~1.5 s to draw one frame of a 
 :data:`DISPLAY_FACES` faces without a texture is drawn as a decimated copy (vertex clustering to about 5/6 of
 DISPLAY_FACES faces; vertex colours and the mesh's vertex normals averaged per cluster; the few faces clustering
 folds over turned round). Smaller meshes, and textured ones (clustering would break their texture coordinates), are
-drawn in full with float32 area-weighted vertex normals.
+drawn in full with float32 area-weighted vertex normals. With it goes where the mesh's face is
+(core.facing.face_view), which gui.views.scan_view.ScanView frames.
 
 One place: :func:`display_of` computes that :class:`DisplayMesh` once per Mesh object (meshes are immutable) and keeps
 it as long as the mesh lives; a second caller (another worker, or the UI thread) waits for the first instead of
@@ -21,10 +22,11 @@ from __future__ import annotations
 
 import threading
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from core.facing import FaceView, face_view
 from core.mesh import vertex_normals as mesh_vertex_normals
 
 DISPLAY_FACES = 300_000  # untextured meshes with more faces are drawn decimated
@@ -42,6 +44,7 @@ class DisplayMesh:
         are per point, :meth:`core.mesh.Mesh.split_at_seams`): the mesh vertex each drawn vertex copies (the first n
         are the mesh's own, the faces are the mesh's faces); None otherwise.
     n_source_faces : faces of the mesh it stands for.  bounds : (2, 3) float, the mesh's (minimum, maximum) corner.
+    face : where the mesh's face is (core.facing.face_view), for the camera of gui.views.scan_view.ScanView.
     """
 
     vertices: np.ndarray
@@ -54,6 +57,7 @@ class DisplayMesh:
     n_source_faces: int = 0
     bounds: np.ndarray | None = None
     source_vertex: np.ndarray | None = None
+    face: FaceView | None = None
 
     @property
     def n_faces(self) -> int:
@@ -168,6 +172,10 @@ def _bounds(vertices: np.ndarray) -> np.ndarray:
 
 
 def _make_display(mesh) -> DisplayMesh:
+    return replace(_make_copy(mesh), face=face_view(mesh))
+
+
+def _make_copy(mesh) -> DisplayMesh:
     textured = mesh.uv is not None and mesh.texture is not None
     if mesh.n_faces > DISPLAY_FACES and not textured:
         copy = decimated_copy(mesh, DISPLAY_FACES * 5 // 6)

@@ -1,0 +1,1 @@
+"""Small reusable widgets (no panel logic): the cleanup steps' parameter editors."""
