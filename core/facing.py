@@ -64,12 +64,15 @@ def _largest_pieces(mesh, share: float = 0.3):
     return Mesh(np.asarray(mesh.vertices)[used], compact.reshape(kept.shape))
 
 
-def face_view(mesh, n_pieces: int = 1, axes: tuple | None = None) -> FaceView:
+def face_view(mesh, n_pieces: int | None = None, axes: tuple | None = None) -> FaceView:
     """The face of a scan in any pose (a cropped face, or a bust with neck, shoulders and hair): seen along `axes`
-    (view_axes(mesh, n_pieces) when None; +z / +y when that is None too), the face is the front
-    FACE_DEPTH_MM of the band FACE_HEIGHT_MM below the top of the scan (robust quantiles: a few stray points do not
-    move it). A cropped face scan is all face."""
-    face_pieces = _largest_pieces(mesh) if n_pieces > 2 else mesh  # a raw scan: neck, hair cap and islands aside
+    (view_axes of its face pieces when None; +z / +y when that is None too), the face is the front FACE_DEPTH_MM of
+    the band FACE_HEIGHT_MM below the top of its face pieces (robust quantiles: a few stray points do not move it).
+    The face pieces of a raw scan of more than two pieces (`n_pieces`, counted when None) are its largest; a cropped
+    face scan is all face. A point cloud is framed as one piece."""
+    if n_pieces is None:
+        n_pieces = face_components(np.asarray(mesh.faces), mesh.n_vertices)[0] if not mesh.is_point_cloud else 1
+    face_pieces = _largest_pieces(mesh) if n_pieces > 2 and not mesh.is_point_cloud else mesh  # a raw scan: neck, hair cap and islands aside
     if axes is None:
         axes = view_axes(face_pieces, min(n_pieces, 2))
     toward, up = (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])) if axes is None else axes

@@ -49,13 +49,13 @@ from core.annotation import (
     import_slicer, load_annotation, mirror_line, mirror_name, save_annotation, scan_hash, surface_of,
 )
 from core.errors import OmoteError
-from core.facing import view_axes
 from core.template import PRIMARY_LANDMARKS
 from gui.commands import SetAnnotation
 from gui.panels import Panel, register_panel
 from gui.templates import default_template
-from gui.views.mesh_view import FACE_COLOUR, MeshView
-from gui.views.scan_display import display_of, scan_polydata
+from gui.views.mesh_view import MeshView
+from gui.views.scan_display import display_of
+from gui.views.scan_view import ScanView
 from gui.workers import report_error, run_job
 
 log = logging.getLogger("omote.gui")
@@ -115,7 +115,6 @@ class AnnotatePanel(Panel):
         self.detection = None  # the last Detect's core.landmarks.Detection
         self._detected_landmarks: dict = {}  # name -> position that Detect placed (re-detected by the next Detect)
         self._workspace_scan_id: int | None = None
-        self._facing = None  # the scan's (toward the viewer, up) axes: core.facing.view_axes
         self._display = None  # what the view draws of the scan (gui.views.scan_display.display_of)
         self._scene_scan = None  # the scan the 3D scene was built for (drawn lazily, when the view is visible)
         self._index_job = None  # building the closest-point index of `_index_for` (see _build_index)
@@ -201,7 +200,7 @@ class AnnotatePanel(Panel):
     def _build_view(self) -> None:
         self._view = QSplitter(Qt.Orientation.Horizontal)
         self._view.setObjectName("annotate_view")
-        self.scan_view = MeshView(caption="scan", camera_buttons=True)
+        self.scan_view = ScanView(caption="scan")
         self.guide_view = MeshView(caption="template guide")
         self._view.addWidget(self.scan_view)
         self._view.addWidget(self.guide_view)
@@ -252,15 +251,14 @@ class AnnotatePanel(Panel):
 
         def prepare() -> tuple:
             digest = scan_hash(mesh)
-            display_of(mesh)
+            display_of(mesh)  # with where its face is (core.facing.face_view)
             if with_index:
                 surface_of(mesh)
-            return digest, view_axes(mesh)
+            return digest
 
-        def done(prepared: tuple) -> None:
-            digest, facing = prepared
+        def done(digest: str) -> None:
             if self.document.scan is mesh:  # still the current scan
-                self.open_scan(mesh, path, digest, build_index=False, facing=facing)
+                self.open_scan(mesh, path, digest, build_index=False)
 
         run_job(self, prepare, done, description="preparing the scan for annotation",
                 show_progress=with_index)  # without the index it is a hash and a cache look-up: no progress bar
@@ -275,13 +273,10 @@ class AnnotatePanel(Panel):
             except OmoteError as error:
                 report_error(self, "opening a scan", error)
 
-    def open_scan(self, mesh, path: str | None = None, digest: str | None = None, build_index: bool = True,
-                  facing: tuple | None = None) -> None:
+    def open_scan(self, mesh, path: str | None = None, digest: str | None = None, build_index: bool = True) -> None:
         """Annotate `mesh`; its annotation is restored from the workspace when it has one. With `build_index`, the
-        closest-point index is built now (else when the view needs it, in a worker). `facing`: the scan's
-        (toward the viewer, up) axes (core.facing.view_axes; found now when not given): the view looks at its face
-        from the front."""
-        self._facing = facing if facing is not None else view_axes(mesh)
+        closest-point index is built now (else when the view needs it, in a worker). The view looks at its face from
+        the front (gui.views.scan_view)."""
         self.detection = None
         self._detected_landmarks = {}
         if build_index:
@@ -347,18 +342,13 @@ class AnnotatePanel(Panel):
 
         plotter = self.scan_view.plotter
         plotter.clear_actors()
-        self._polydata = scan_polydata(self._display)
-        self._scan_actor = plotter.add_mesh(self._polydata, color=FACE_COLOUR, specular=0.2, name="scan",
-                                            reset_camera=False, pickable=True, render=False)
-        self._scan_actor.prop.interpolation = "phong"  # smooth, with the worker's normals
+        self._polydata, self._scan_actor = self.scan_view.draw_scan(self._display, pickable=True)  # with its texture
         self._picker = vtk.vtkCellPicker()
         self._picker.SetTolerance(0.0005)
         self._picker.PickFromListOn()
         self._picker.AddPickList(self._scan_actor)
         self._scene_scan = self.scan
-        toward, up = self._facing if self._facing is not None else ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0))
-        self.scan_view.set_front(np.mean(self._display.bounds, axis=0), toward, up)
-        self.scan_view.look("front", render=False)
+        self.scan_view.frame_face(self._display.face, "front", render=False)
 
     # -- workspace autosave --------------------------------------------------------------------------------------
 

@@ -85,8 +85,8 @@ from gui.panels import Panel, register_panel
 from gui.panels.fit_drawing import FitDrawing
 from gui.panels.fit_store import FitStore
 from gui.templates import default_template
-from gui.views.mesh_view import MeshView
 from gui.views.scan_display import display_of
+from gui.views.scan_view import ScanView
 from gui.workers import report_error, run_job
 
 log = logging.getLogger("omote.gui")
@@ -281,7 +281,7 @@ class FitPanel(FitDrawing, FitStore, Panel):
     def _build_view(self) -> None:
         self._view = QSplitter(Qt.Orientation.Vertical)
         self._view.setObjectName("fit_view")
-        self.mesh_view = MeshView(caption="fit", camera_buttons=True)
+        self.mesh_view = ScanView(caption="fit")
         self.histogram = pg.PlotWidget(background="#1e1e1e")
         self.histogram.setObjectName("residual_histogram")
         self.histogram.setLabel("bottom", "scan to fit distance (mm)")
@@ -423,6 +423,8 @@ class FitPanel(FitDrawing, FitStore, Panel):
                 subject, posture = record.subject or subject, record.posture or posture
             self.subject_edit.setText(subject)
             self.posture_combo.setCurrentIndex(max(0, self.posture_combo.findData(posture)))
+            if scan is not self._scan_shown:
+                self._show_scan(scan)  # the scan to fit, its face from the front, before the first fit
         self._update_input_label()
 
     def _drop_a_fit_of_another_scan(self) -> bool:

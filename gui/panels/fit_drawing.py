@@ -29,10 +29,10 @@ class FitDrawing:
         if new:  # the shared display mesh (a decimated copy of a big scan; made by the Annotate panel's worker)
             self._scan_poly = scan_polydata(display_of(scan))
             self._scan_shown = scan
+            self._framed = False
         self._draw_scan(render=False)
-        if new:
-            self.plotter.view_xy(render=False)
-            self.plotter.reset_camera(render=False)
+        if new:  # its face from the front until a fit frames the fitted face (_frame_face)
+            self.mesh_view.frame_face(display_of(scan).face, "reset", render=False)
         self.plotter.render()
 
     def _draw_scan(self, *_args, render: bool = True) -> None:
@@ -49,7 +49,8 @@ class FitDrawing:
             shown = self.review.shown_residual_mm
             if shown is None:  # a FitReview made elsewhere
                 shown = display_of(self.review.scan).vertex_values(self.review.residual_mm)
-        fit_scene.draw_scan(self.plotter, self._scan_poly, shown, self.limit_spin.value())
+        fit_scene.draw_scan(self.plotter, self._scan_poly, shown, self.limit_spin.value(),
+                            display=display_of(self._scan_shown))
         self._scalar_bar = heat
         self._update_visibility(render=render)
 

@@ -14,7 +14,8 @@ import html
 
 import numpy as np
 
-from gui.views.mesh_view import FACE_COLOUR, _faces_for_vtk
+from gui.views.mesh_view import _faces_for_vtk
+from gui.views.scan_view import add_scan_actor
 
 FIT_COLOUR = "#6fa8ff"
 FOLD_COLOUR = "#ff3030"
@@ -37,8 +38,9 @@ def remove_scalar_bar(plotter) -> None:
 
 
 def draw_scan(plotter, poly, residual_mm: np.ndarray | None = None, limit_mm: float = 1.0, name: str = "scan",
-              bar: dict | None = None):
-    """(Re)add the scan `poly` (gui.views.scan_display.scan_polydata) under `name`: plain, or coloured by
+              bar: dict | None = None, display=None):
+    """(Re)add the scan `poly` (gui.views.scan_display.scan_polydata of `display`) under `name`: as the scan views
+    draw it (its texture or colours when `display` has them: gui.views.scan_view.add_scan_actor), or coloured by
     `residual_mm` (one value per point of `poly`, NaN grey) from 0 to `limit_mm` with a colour bar (`bar`: its
     arguments, default :func:`residual_bar`). Returns the actor; does not render."""
     plotter.remove_actor(name, render=False)
@@ -47,11 +49,9 @@ def draw_scan(plotter, poly, residual_mm: np.ndarray | None = None, limit_mm: fl
         actor = plotter.add_mesh(poly, scalars="residual_mm", cmap=HEAT_MAP, clim=(0.0, limit_mm),
                                  nan_color=NO_DATA_COLOUR, name=name, reset_camera=False, render=False,
                                  scalar_bar_args=bar or residual_bar())
-    else:
-        actor = plotter.add_mesh(poly, color=FACE_COLOUR, specular=0.2, name=name, reset_camera=False, scalars=None,
-                                 render=False)
-    actor.prop.interpolation = "phong"  # smooth, with the display mesh's normals (no VTK normals filter)
-    return actor
+        actor.prop.interpolation = "phong"  # smooth, with the display mesh's normals (no VTK normals filter)
+        return actor
+    return add_scan_actor(plotter, poly, display, name=name)
 
 
 def fit_polydata(vertices: np.ndarray, faces: np.ndarray):

@@ -1,0 +1,104 @@
+"""The shared scan view (gui.views.scan_view.ScanView) of the Scan, Annotate and Fit panels: a raw scan in a random
+pose is seen from its face's front in each, and the face fills a good part of the view (not the whole scan with its
+neck, shoulders and hair cap); undo then redo of the import brings the face-oriented view back."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from core.io import write_mesh
+from core.mesh import Mesh
+
+POSE_DEGREES = (-30.0, 65.0, 20.0)  # about x, y, z: turned far from looking down z, y still roughly up
+SHIFT_MM = np.array([40.0, -20.0, 300.0])
+
+
+@pytest.fixture(scope="module")
+def turned(tmp_path_factory):
+    """A simulated raw scan (two camera pieces, neck and shoulders, hair cap, islands) in mm, turned and moved; the
+    truth face (the template's face region) in the same pose."""
+    from scipy.spatial.transform import Rotation
+
+    from core.synth.scan import ScanOptions, synthesize_scan
+    from core.template import load_template
+
+    template = load_template("default")
+    scan = synthesize_scan(template.vertices, template, seed=2, options=ScanOptions(
+        target_vertices=30_000, max_rotation_deg=0.0, max_translation_mm=0.0))
+    rotation = Rotation.from_euler("xyz", POSE_DEGREES, degrees=True).as_matrix()
+    mesh = Mesh(np.asarray(scan.mesh.vertices) @ rotation.T + SHIFT_MM, scan.mesh.faces)
+    face = (np.asarray(scan.truth_vertices) @ rotation.T + SHIFT_MM)[template.region("face")]
+    path = tmp_path_factory.mktemp("scans") / "turned_scan.ply"
+    write_mesh(path, mesh)
+    return path, face, rotation @ np.array([0.0, 0.0, 1.0])
+
+
+def _import(qtbot, window, path):
+    panel = window.panels["scan"]
+    with qtbot.waitSignal(panel.scan_shown, timeout=60_000):
+        panel.import_scans([path])
+    qtbot.waitUntil(lambda: not panel.is_busy(), timeout=60_000)
+    return panel
+
+
+def _direction(view) -> np.ndarray:
+    camera = view.plotter.renderer.GetActiveCamera()
+    d = np.subtract(camera.GetPosition(), camera.GetFocalPoint())
+    return d / np.linalg.norm(d)
+
+
+def _face_on_screen(view, face: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The face's (minimum, maximum) corner in display pixels and the viewport's size in pixels."""
+    renderer = view.plotter.renderer
+    view.plotter.render()
+    pixels = []
+    for point in face[:: max(1, len(face) // 400)]:
+        renderer.SetWorldPoint(*point, 1.0)
+        renderer.WorldToDisplay()
+        pixels.append(renderer.GetDisplayPoint()[:2])
+    pixels = np.array(pixels)
+    return pixels.min(axis=0), pixels.max(axis=0), np.array(renderer.GetSize(), dtype=float)
+
+
+def _assert_framed_from_the_front(view, face, facing, what: str) -> None:
+    angle = np.degrees(np.arccos(np.clip(_direction(view) @ facing, -1.0, 1.0)))
+    assert angle < 30, f"{what}: the camera is {angle:.0f} degrees off the face's front"
+    low, high, size = _face_on_screen(view, face)
+    assert (low >= -0.02 * size).all() and (high <= 1.02 * size).all(), f"{what}: the face is cut off"
+    filled = (high - low) / size
+    assert filled.max() > 0.55, f"{what}: the face fills only {filled} of the view"
+
+
+def test_scan_annotate_and_fit_look_at_the_face_of_a_turned_raw_scan_from_the_front(qtbot, main_window, turned):
+    path, face, facing = turned
+    doc = main_window.document
+    scan_panel = _import(qtbot, main_window, path)
+    _assert_framed_from_the_front(scan_panel.mesh_view, face, facing, "Scan")
+
+    annotate = main_window.panels["annotate"]
+    main_window.show_panel("annotate")
+    qtbot.waitUntil(lambda: annotate._scene_scan is doc.scan, timeout=60_000)
+    _assert_framed_from_the_front(annotate.scan_view, face, facing, "Annotate")
+
+    fit = main_window.panels["fit"]
+    main_window.show_panel("fit")
+    qtbot.waitUntil(lambda: fit._scan_shown is doc.scan, timeout=30_000)
+    _assert_framed_from_the_front(fit.mesh_view, face, facing, "Fit")
+    qtbot.waitUntil(lambda: not main_window.is_busy(), timeout=60_000)
+
+
+def test_undo_then_redo_of_an_import_restores_the_face_oriented_view(qtbot, main_window, turned):
+    path, face, facing = turned
+    doc = main_window.document
+    view = _import(qtbot, main_window, path).mesh_view
+    first = _direction(view)
+    view.camera_buttons["side"].click()
+    assert abs(_direction(view) @ facing) < 0.35  # looking at the face's side now
+    doc.undo_stack.undo()
+    assert doc.scan is None
+    doc.undo_stack.redo()
+    qtbot.waitUntil(lambda: doc.scan is not None, timeout=10_000)
+    np.testing.assert_allclose(_direction(view), first, atol=1e-6)
+    _assert_framed_from_the_front(view, face, facing, "Scan after undo and redo")
+    qtbot.waitUntil(lambda: not main_window.is_busy(), timeout=60_000)
