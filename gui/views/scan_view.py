@@ -20,6 +20,7 @@ from gui.views.mesh_view import FACE_COLOUR, MeshView, smooth_texture
 from gui.views.scan_display import DisplayMesh, scan_polydata
 
 SPECULAR = 0.2
+MARGIN = 1.15  # the view spans this many times the face (its edges, a raw scan's spikes and the turn of Reset)
 
 
 def add_scan_actor(plotter, poly, display: DisplayMesh | None, name: str = "scan", **options):
@@ -64,5 +65,5 @@ class ScanView(MeshView):
         if face is None:
             self.clear_front()
         else:
-            self.set_front(face.centre, face.toward, face.up, face.size)
+            self.set_front(face.centre, face.toward, face.up, MARGIN * face.size)
         self.look(direction, render=render)
