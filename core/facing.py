@@ -72,7 +72,8 @@ def face_view(mesh, n_pieces: int | None = None, axes: tuple | None = None) -> F
     face scan is all face. A point cloud is framed as one piece."""
     if n_pieces is None:
         n_pieces = face_components(np.asarray(mesh.faces), mesh.n_vertices)[0] if not mesh.is_point_cloud else 1
-    face_pieces = _largest_pieces(mesh) if n_pieces > 2 and not mesh.is_point_cloud else mesh  # a raw scan: neck, hair cap and islands aside
+    raw = n_pieces > 2 and not mesh.is_point_cloud
+    face_pieces = _largest_pieces(mesh) if raw else mesh  # a raw scan: neck, hair cap and islands aside
     if axes is None:
         axes = view_axes(face_pieces, min(n_pieces, 2))
     toward, up = (np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])) if axes is None else axes

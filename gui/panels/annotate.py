@@ -9,10 +9,10 @@ View (central tab): the scan, with every annotated line (its surface curve) and 
 thicker; beside it a small guide view of the template with the current line highlighted and its first vertex
 marked (a line's control points go in the template's direction, starting there).
 
-Mouse on the scan: a left click (the mouse moved less than :data:`CLICK_PIXELS` between press and release --
+Mouse on the scan: a left click (the mouse moved less than :data:`~gui.panels.annotate_scene.CLICK_PIXELS` between press and release --
 otherwise it was a camera drag) adds a control point where the VTK cell picker hits the scan, or places the current
 landmark; Shift+click inserts it into the nearest segment instead of appending. Pressing on a control point of the
-current line (within :data:`GRAB_PIXELS`) and dragging slides it over the surface; the camera does not move, and
+current line (within :data:`~gui.panels.annotate_scene.GRAB_PIXELS`) and dragging slides it over the surface; the camera does not move, and
 the whole drag is one undo step. Keys (on the view and the panel): N / P next / previous item, Delete or Backspace
 delete the selected (else the last) control point, M mirror; Ctrl+Z / Ctrl+Shift+Z undo / redo (main window).
 
@@ -27,6 +27,9 @@ annotation exactly.
 
 The scan to annotate is the Document's current scan (``document.scan`` / ``scan_changed``, from the Scan panel)
 when there is one; ``open_scan(mesh)`` sets it directly (tests, the Open Scan button).
+
+Modules: the picking, the mouse and the drawing are gui.panels.annotate_scene, the autosave and the files
+gui.panels.annotate_files (both mixed into the panel); the scan is drawn in the shared gui.views.scan_view.ScanView.
 """
 
 from __future__ import annotations
@@ -36,22 +39,22 @@ from pathlib import Path
 
 import numpy as np
 import pyvista as pv
-from PySide6.QtCore import QEvent, QObject, Qt, Signal
+from PySide6.QtCore import QObject, Qt, Signal
 from PySide6.QtGui import QBrush, QColor, QKeySequence, QShortcut
 from PySide6.QtWidgets import (
     QFileDialog, QGridLayout, QLabel, QPushButton, QSplitter, QTreeWidget, QTreeWidgetItem, QVBoxLayout,
     QWidget,
 )
 
-from core.alignment import closest_points_on_triangles
 from core.annotation import (
-    Annotation, FeatureLineAnnotation, SurfacePoint, cached_surface, curve, export_pp, export_slicer, import_pp,
-    import_slicer, load_annotation, mirror_line, mirror_name, save_annotation, scan_hash, surface_of,
+    Annotation, FeatureLineAnnotation, SurfacePoint, cached_surface, mirror_line, mirror_name, scan_hash, surface_of,
 )
 from core.errors import OmoteError
 from core.template import PRIMARY_LANDMARKS
 from gui.commands import SetAnnotation
 from gui.panels import Panel, register_panel
+from gui.panels.annotate_files import AnnotationFiles
+from gui.panels.annotate_scene import LANDMARK_COLOUR, LINE_COLOURS, AnnotateScene
 from gui.templates import default_template
 from gui.views.mesh_view import MeshView
 from gui.views.scan_display import display_of
@@ -59,15 +62,6 @@ from gui.views.scan_view import ScanView
 from gui.workers import report_error, run_job
 
 log = logging.getLogger("omote.gui")
-
-CLICK_PIXELS = 4
-GRAB_PIXELS = 10
-STATUS_COLOURS = {"missing": "#8a8a8a", "partial": "#f0a030", "complete": "#52c06a"}
-LINE_COLOURS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#46f0f0", "#f032e6", "#bcf60c",
-                "#fabebe", "#008080", "#ffe119", "#e6beff")
-LANDMARK_COLOUR = "#ffffff"
-FILE_FILTER = "Omote annotation (*.json);;MeshLab picked points (*.pp);;3D Slicer markups (*.mrk.json)"
-
 
 class AnnotationState(QObject):
     """The Annotate panel's view state: which item / control point is current. The annotation itself is the
@@ -103,7 +97,7 @@ class AnnotationState(QObject):
 
 
 @register_panel
-class AnnotatePanel(Panel):
+class AnnotatePanel(AnnotateScene, AnnotationFiles, Panel):
     key = "annotate"
     title = "Annotate"
     object_name = "annotate_panel"
@@ -350,28 +344,6 @@ class AnnotatePanel(Panel):
         self._scene_scan = self.scan
         self.scan_view.frame_face(self._display.face, "front", render=False)
 
-    # -- workspace autosave --------------------------------------------------------------------------------------
-
-    def autosave(self) -> bool:
-        """Write the annotation into the workspace (one transaction). Called after every change."""
-        annotation = self.state.annotation
-        workspace = self.document.workspace_or_recovery()
-        if annotation is None or workspace is None or self.scan is None:
-            return False
-        try:
-            with workspace.transaction():
-                if self._workspace_scan_id is None:
-                    name = Path(self.scan_path).name if self.scan_path else "annotated scan"
-                    self._workspace_scan_id = workspace.add_scan(
-                        name, self.scan, source=self.scan_path, metadata={"sha256": annotation.scan_hash})
-                workspace.set_annotation(self._workspace_scan_id, annotation.to_json())
-        except (OmoteError, OSError) as error:
-            self.last_autosave_error = str(error)
-            log.warning("annotation autosave failed: %s", error)
-            return False
-        self.autosave_count += 1
-        return True
-
     # -- editing -------------------------------------------------------------------------------------------------
 
     @property
@@ -526,303 +498,3 @@ class AnnotatePanel(Panel):
     def previous_item(self) -> None:
         index = self._names.index(self.state.current)
         self.select_item(self._names[(index - 1) % len(self._names)])
-
-    # -- files -----------------------------------------------------------------------------------------------------
-
-    def import_file(self, path: str | Path) -> None:
-        path = Path(path)
-        annotation = self.state.annotation
-        if annotation is None:
-            raise OmoteError("open a scan before importing an annotation")
-        name = path.name.lower()
-        if name.endswith(".pp"):
-            after = import_pp(path, self.scan, self.template, annotation)
-        elif name.endswith(".mrk.json"):
-            after = import_slicer(path, self.scan, self.template, annotation)
-        else:
-            loaded = load_annotation(path, self.template, self.scan)
-            after = Annotation(annotation.template_name, loaded.landmarks, {**annotation.lines, **loaded.lines},
-                               annotation.scan_id, annotation.scan_path, annotation.scan_hash, annotation.n_scan_faces)
-        self.push(after, f"import {path.name}")
-
-    def export_file(self, path: str | Path) -> Path:
-        path = Path(path)
-        annotation = self.state.annotation
-        if annotation is None:
-            raise OmoteError("nothing to export: open a scan first")
-        name = path.name.lower()
-        if name.endswith(".pp"):
-            return export_pp(path, annotation)
-        if name.endswith(".mrk.json"):
-            return export_slicer(path, annotation)
-        return save_annotation(path, annotation)
-
-    def _import_dialog(self) -> None:
-        path, _ = QFileDialog.getOpenFileName(self, "Import annotation", "", FILE_FILTER)
-        if path:
-            try:
-                self.import_file(path)
-            except OmoteError as error:
-                report_error(self, "importing an annotation", error)
-
-    def _export_dialog(self) -> None:
-        path, _ = QFileDialog.getSaveFileName(self, "Export annotation", "", FILE_FILTER)
-        if path:
-            try:
-                self.export_file(path)
-            except OmoteError as error:
-                report_error(self, "exporting the annotation", error)
-
-    # -- picking and the mouse -------------------------------------------------------------------------------------
-
-    def pick_at_display(self, x: float, y: float) -> SurfacePoint | None:
-        """The scan surface point under VTK display position (x, y) (pixels, origin bottom-left), or None.
-
-        The VTK cell picker hits what is drawn. When that is a decimated display copy, the view ray through (x, y)
-        is intersected with the full-resolution scan around the hit (ScanSurface.along_ray): the point is always on
-        the scan itself, where the ray meets it."""
-        if not self._ensure_scene() or self._picker is None:
-            return None
-        renderer = self.scan_view.plotter.renderer
-        if not self._picker.Pick(float(x), float(y), 0.0, renderer):
-            return None
-        face = int(self._picker.GetCellId())
-        if face < 0 or face >= self._display.n_faces:
-            return None
-        position = np.array(self._picker.GetPickPosition(), dtype=np.float64)
-        if self._display.decimated:
-            near, far = (self._display_to_world(x, y, depth) for depth in (0.0, 1.0))
-            return surface_of(self.scan).along_ray(near, far - near, position)
-        corners = self.scan.vertices[self.scan.faces[face]]
-        _, bary = closest_points_on_triangles(position[None], corners[None, 0], corners[None, 1], corners[None, 2])
-        bary = np.clip(bary[0], 0.0, None)
-        return SurfacePoint.on(self.scan, face, bary / bary.sum())
-
-    def _display_to_world(self, x: float, y: float, depth: float) -> np.ndarray:
-        """The world point at display (x, y) and depth (0: the near clipping plane, 1: the far one)."""
-        renderer = self.scan_view.plotter.renderer
-        renderer.SetDisplayPoint(float(x), float(y), float(depth))
-        renderer.DisplayToWorld()
-        point = np.array(renderer.GetWorldPoint(), dtype=np.float64)
-        return point[:3] / point[3]
-
-    @property
-    def shown_face_count(self) -> int:
-        """How many faces the 3D view draws of the scan (fewer than the scan has when a display copy is drawn)."""
-        return 0 if self._scene_scan is None or self._display is None else self._display.n_faces
-
-    def display_position(self, world) -> tuple[float, float]:
-        """VTK display coordinates (origin bottom-left) of a world point."""
-        renderer = self.scan_view.plotter.renderer
-        renderer.SetWorldPoint(*[float(v) for v in world], 1.0)
-        renderer.WorldToDisplay()
-        x, y, _ = renderer.GetDisplayPoint()
-        return x, y
-
-    def _grab(self, x: float, y: float) -> int | None:
-        """The control point of the current line under display (x, y), within GRAB_PIXELS."""
-        annotation, name = self.state.annotation, self.state.current
-        if annotation is None or not self._is_line(name):
-            return None
-        best, best_distance = None, GRAB_PIXELS
-        for k, point in enumerate(annotation.line(name).control_points):
-            px, py = self.display_position(point.position)
-            distance = float(np.hypot(px - x, py - y))
-            if distance <= best_distance:
-                best, best_distance = k, distance
-        return best
-
-    def click(self, x: float, y: float, insert: bool = False) -> bool:
-        """A click at display (x, y): select the control point there, else place a new point. True if it did."""
-        grabbed = self._grab(x, y)
-        if grabbed is not None:
-            self.state.selected_point = grabbed
-            self._redraw(self.state.current)
-            return True
-        point = self.pick_at_display(x, y)
-        if point is None:
-            return False
-        self.place(point, insert)
-        return True
-
-    def begin_drag(self, x: float, y: float) -> bool:
-        index = self._grab(x, y)
-        if index is None:
-            return False
-        self._drag = {"name": self.state.current, "index": index, "start": self.state.annotation, "moved": False}
-        self.state.selected_point = index
-        return True
-
-    def drag_to(self, x: float, y: float) -> None:
-        if self._drag is None:
-            return
-        point = self.pick_at_display(x, y)
-        if point is None:
-            return
-        name, index = self._drag["name"], self._drag["index"]
-        self._drag["moved"] = True
-        # a live preview, not an edit: the command is pushed once, at release
-        self.document.set_annotation(self.state.annotation.move_point(name, index, point), name)
-
-    def end_drag(self) -> None:
-        drag, self._drag = self._drag, None
-        if drag is None or not drag["moved"]:
-            return
-        after = self.document.annotation
-        self.document.annotation = drag["start"]  # silently: so the command records the state before the drag
-        self.push(after, f"move point {drag['index']} of {drag['name']}", drag["name"], drag["index"])
-        if self.document.annotation is not after:  # nothing changed after all
-            self.document.set_annotation(after, drag["name"])
-
-    def eventFilter(self, watched, event) -> bool:  # noqa: N802 - Qt API
-        kind = event.type()
-        if watched is self._view:
-            if kind == QEvent.Type.Show:
-                self._ensure_scene()
-            return False
-        if kind not in (QEvent.Type.MouseButtonPress, QEvent.Type.MouseMove, QEvent.Type.MouseButtonRelease):
-            return False
-        widget = self.scan_view.plotter.interactor
-        ratio = widget.devicePixelRatioF()
-        position = event.position()
-        x = position.x() * ratio
-        y = (widget.height() - position.y()) * ratio - 1
-        if kind == QEvent.Type.MouseButtonPress and event.button() == Qt.MouseButton.LeftButton:
-            self._press = (position.x(), position.y())
-            if self.begin_drag(x, y):
-                return True  # the camera must not move while a point slides
-            return False
-        if kind == QEvent.Type.MouseMove and self._drag is not None:
-            self.drag_to(x, y)
-            return True
-        if kind == QEvent.Type.MouseButtonRelease and event.button() == Qt.MouseButton.LeftButton:
-            press, self._press = self._press, None
-            if self._drag is not None:
-                self.end_drag()
-                return True
-            if press is not None and np.hypot(position.x() - press[0], position.y() - press[1]) < CLICK_PIXELS:
-                self.click(x, y, insert=bool(event.modifiers() & Qt.KeyboardModifier.ShiftModifier))
-        return False
-
-    # -- drawing -------------------------------------------------------------------------------------------------
-
-    def _on_annotation_changed(self, changed: str) -> None:
-        if self.state.annotation is not None and self._drag is None:
-            self.autosave()
-        self._refresh_checklist()
-        if changed and changed in self.template.feature_lines:
-            self._redraw(changed)
-        else:
-            self._redraw_all()
-
-    def _on_current_changed(self, name: str) -> None:
-        item = self._items.get(name)
-        if item is not None and self.checklist.currentItem() is not item:
-            self.checklist.blockSignals(True)
-            self.checklist.setCurrentItem(item)
-            self.checklist.blockSignals(False)
-        self._redraw_all()
-        self._draw_guide()
-
-    def _refresh_checklist(self) -> None:
-        annotation = self.state.annotation
-        for name, item in self._items.items():
-            status = "missing" if annotation is None else annotation.status(name)
-            count = "" if annotation is None or not self._is_line(name) else str(len(annotation.line(name)))
-            item.setText(1, status)
-            item.setForeground(1, QBrush(QColor(STATUS_COLOURS[status])))
-            item.setText(2, count)
-        if annotation is None:
-            self.ready_label.setText("")
-            return
-        missing = annotation.missing(self.template)
-        self.ready_label.setText("Ready to fit." if not missing else f"{len(missing)} items to do before fitting.")
-
-    def _curve(self, name: str) -> np.ndarray:
-        line = self.state.annotation.line(name)
-        cached = self._curve_cache.get(name)
-        if cached is not None and cached[0] is line:
-            return cached[1]
-        points = curve(self.scan, line, n_points=max(self.template.feature_lines[name].samples * 2, 8))
-        self._curve_cache[name] = (line, points)
-        return points
-
-    def _scene_current(self) -> bool:
-        """Whether the 3D scene shows the current scan and its curves can be drawn (else the annotation is drawn
-        when the view is shown and the closest-point index is ready)."""
-        return self.scan is not None and self._scene_scan is self.scan and not self.scan_view.closed \
-            and cached_surface(self.scan) is not None
-
-    def _redraw_all(self) -> None:
-        if not self._scene_current() or self.state.annotation is None:
-            return
-        for name in self.template.feature_lines:
-            self._redraw(name, render=False)
-        self._draw_landmarks()
-        self.scan_view.plotter.render()
-
-    def _redraw(self, name: str, render: bool = True) -> None:
-        if not self._scene_current() or self.state.annotation is None or name not in self.template.feature_lines:
-            return
-        plotter = self.scan_view.plotter
-        current = name == self.state.current
-        for actor in (f"line:{name}", f"points:{name}", "selected"):
-            if actor != "selected" or current:
-                plotter.remove_actor(actor, render=False)
-        line = self.state.annotation.line(name)
-        colour = self._colours[name]
-        if len(line) >= 2:
-            points = self._curve(name)
-            if line.closed and len(line) >= 3:
-                points = np.concatenate([points, points[:1]])
-            plotter.add_mesh(pv.lines_from_points(points), color=colour, line_width=5 if current else 2.5,
-                             name=f"line:{name}", pickable=False, reset_camera=False, render_lines_as_tubes=current,
-                             render=False)
-        if len(line):
-            plotter.add_mesh(pv.PolyData(line.positions), color=colour, point_size=13 if current else 7,
-                             render_points_as_spheres=True, name=f"points:{name}", pickable=False, reset_camera=False,
-                             render=False)
-            selected = self.state.selected_point
-            if current and selected is not None and selected < len(line):
-                plotter.add_mesh(pv.PolyData(line.positions[selected:selected + 1]), color="yellow", point_size=19,
-                                 render_points_as_spheres=True, name="selected", pickable=False, reset_camera=False,
-                                 render=False)
-        if render:
-            plotter.render()
-
-    def _draw_landmarks(self) -> None:
-        plotter = self.scan_view.plotter
-        plotter.remove_actor("landmarks", render=False)
-        plotter.remove_actor("landmark:current", render=False)
-        landmarks = self.state.annotation.landmarks
-        if landmarks:
-            plotter.add_mesh(pv.PolyData(np.array([p.position for p in landmarks.values()])), color=LANDMARK_COLOUR,
-                             point_size=11, render_points_as_spheres=True, name="landmarks", pickable=False,
-                             reset_camera=False, render=False)
-        current = landmarks.get(self.state.current)
-        if current is not None:
-            plotter.add_mesh(pv.PolyData(current.position[None]), color="yellow", point_size=18,
-                             render_points_as_spheres=True, name="landmark:current", pickable=False,
-                             reset_camera=False, render=False)
-
-    def _draw_guide(self) -> None:
-        plotter = self.guide_view.plotter
-        for actor in ("guide:line", "guide:start"):
-            plotter.remove_actor(actor, render=False)
-        name = self.state.current
-        if name in self.template.feature_lines:
-            line = self.template.feature_lines[name]
-            points = self.template.vertices[line.vertex_array()]
-            if line.closed:
-                points = np.concatenate([points, points[:1]])
-            plotter.add_mesh(pv.lines_from_points(points), color=self._colours[name], line_width=5,
-                             name="guide:line", render_lines_as_tubes=True, reset_camera=False, render=False)
-            start = points[:1]
-        else:
-            start = self.template.vertices[[self.template.landmarks[name]]]
-        plotter.add_mesh(pv.PolyData(start), color="yellow", point_size=14, render_points_as_spheres=True,
-                         name="guide:start", reset_camera=False, render=False)
-        self.guide_view.set_caption(f"template: {name.replace('_', ' ')}")
-        plotter.view_xy(render=False)
-        plotter.reset_camera(render=False)
-        plotter.render()

@@ -60,7 +60,9 @@ from gui.commands import SetScanState
 from gui.document import ScanState
 from gui.panels import Panel, register_panel
 from gui.panels.scan_cleanup import ScanCleanup
-from gui.panels.scan_jobs import ImportResult, ScanInfo, convert_job, describe, describe_job, import_job, reconstruct_job
+from gui.panels.scan_jobs import (
+    ImportResult, ScanInfo, convert_job, describe, describe_job, import_job, reconstruct_job,
+)
 from gui.views.cleanup_changes import clear_change_map
 from gui.views.scan_display import display_of
 from gui.views.scan_view import ScanView

@@ -33,7 +33,8 @@ PIPELINE_FILTER = "Cleanup pipelines (*.json)"
 
 class ScanCleanup:
     """Mixed into ScanPanel: needs its ``document``, ``mesh_view`` (a ScanView), ``plotter``, ``run_status``, ``_run``,
-    ``_update_enabled``, ``_show``, ``_show_current``, ``_cached``, ``_remember``, ``_fill_stats`` and ``_show_error``."""
+    ``_update_enabled``, ``_show``, ``_show_current``, ``_cached``, ``_remember``, ``_fill_stats`` and
+    ``_show_error``."""
 
     # -- construction ------------------------------------------------------------------------------------------
 
