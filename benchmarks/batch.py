@@ -1,12 +1,15 @@
 """omote batch throughput: Dask with 2 workers against 1 worker, and Dask's overhead against a plain loop.
 
 Simulated raw scans (core.synth.scan.write_scan_manifest, landmarks from their truth files) go through the same
-steps three ways, each into a fresh folder:
+steps four ways, each into a fresh folder:
 
 * a plain loop: :func:`core.batch.process_item` for each item, one after the other, in the main thread of a fresh
   interpreter (timed from its start: its imports count, as they do in each Dask worker's item process);
 * ``run_batch`` on a LocalCluster of 1 worker;
-* ``run_batch`` on a LocalCluster of 2 workers.
+* ``run_batch`` on a LocalCluster of 2 workers;
+* two plain loops side by side in two fresh interpreters, half the items each: what this machine itself gives from
+  a second core with no Dask at all (memory bandwidth, shared caches, a virtual machine's cores), the ceiling the
+  2-worker ratio is read against.
 
     python benchmarks/batch.py [--scans 20] [--vertices 20000] [--steps clean,fit] [--loop-blas-threads default]
                                [--keep DIR]  (DIR: a copy of the last Dask run's batch folder, summary.md included)
@@ -47,9 +50,10 @@ def _arguments() -> argparse.Namespace:
                                                   "batch.sqlite) to this new folder")
     parser.add_argument("--loop-blas-threads", choices=("1", "default"), default="1",
                         help="BLAS threads of the plain loop: 1 as in each Dask worker (fair), or the environment's")
-    parser.add_argument("--only", choices=("loop", "1", "2"), action="append",
+    parser.add_argument("--only", choices=("loop", "loops2", "1", "2"), action="append",
                         help="run only these of the three (repeatable; default all)")
     parser.add_argument("--loop-in", nargs=2, metavar=("MANIFEST", "OUT"), help=argparse.SUPPRESS)
+    parser.add_argument("--loop-part", nargs=2, type=int, default=(0, 1), metavar=("K", "N"), help=argparse.SUPPRESS)
     return parser.parse_args()
 
 
@@ -94,10 +98,11 @@ def _where_the_time_went(out: Path, start_wall: float, wall: float, workers: int
             f"{against(statistics.fmean(cpu), loop.get('cpu'))}, first {cpu[0]:.2f} s")
 
 
-def _loop(manifest: Path, out: Path, steps: tuple[str, ...]) -> None:
-    """The plain loop (``--loop-in``): each item's status row, as JSON on stdout."""
+def _loop(manifest: Path, out: Path, steps: tuple[str, ...], part: tuple[int, int]) -> None:
+    """The plain loop (``--loop-in``) over items K, K + N, ... (``--loop-part K N``): each item's status row, as JSON
+    on stdout."""
     rows = []
-    for item in read_batch_manifest(manifest):
+    for item in read_batch_manifest(manifest)[part[0]::part[1]]:
         rows.append(process_item(item, out / item.subject / item.posture, steps, None, None))
         assert rows[-1]["state"] == "done", rows[-1]
     print(json.dumps(rows))
@@ -106,11 +111,11 @@ def _loop(manifest: Path, out: Path, steps: tuple[str, ...]) -> None:
 def main() -> None:
     args = ARGS
     if args.loop_in:
-        _loop(Path(args.loop_in[0]), Path(args.loop_in[1]), check_steps(args.steps.split(",")))
+        _loop(Path(args.loop_in[0]), Path(args.loop_in[1]), check_steps(args.steps.split(",")), tuple(args.loop_part))
         return
     steps = check_steps(args.steps.split(","))
-    only = set(args.only or ("loop", "1", "2"))
-    loop = loop_means = None
+    only = set(args.only or ("loop", "loops2", "1", "2"))
+    loop = loop_means = loops2 = loops2_cpu = None
     times: dict[int, float] = {}
     notes: dict[int, str] = {}
     with tempfile.TemporaryDirectory() as folder:
@@ -127,6 +132,16 @@ def main() -> None:
             loop_means = {"wall": statistics.fmean(r["seconds"] for r in rows),
                           "cpu": statistics.fmean(r["cpu_seconds"] for r in rows),
                           "first wall": rows[0]["seconds"], "first cpu": rows[0]["cpu_seconds"]}
+        if "loops2" in only:  # the machine's own 2-core scaling: two plain loops side by side, half the items each
+            start = time.perf_counter()
+            children = [subprocess.Popen([sys.executable, __file__, "--steps", args.steps, "--loop-blas-threads",
+                                          args.loop_blas_threads, "--loop-in", str(manifest), str(root / "loops2"),
+                                          "--loop-part", str(k), "2"], stdout=subprocess.PIPE, text=True)
+                        for k in range(2)]
+            rows = [row for child in children for row in json.loads(child.communicate()[0])]
+            assert all(child.returncode == 0 for child in children)
+            loops2 = time.perf_counter() - start
+            loops2_cpu = statistics.fmean(r["cpu_seconds"] for r in rows)
         for workers in (1, 2):
             if str(workers) not in only:
                 continue
@@ -147,11 +162,17 @@ def main() -> None:
               f"{loop_means['wall']:.2f} s, first {loop_means['first wall']:.2f} s; CPU mean "
               f"{loop_means['cpu']:.2f} s, "
               f"first {loop_means['first cpu']:.2f} s)")
+    if loops2 is not None:
+        print(f"2 plain loops   {loops2:7.1f} s  (side by side, half the items each; item CPU mean {loops2_cpu:.2f} s)")
     for workers in sorted(times):
         print(f"dask, {workers} worker{'s' if workers > 1 else ' '} {times[workers]:7.1f} s")
         print(notes[workers])
     if 1 in times and 2 in times:
         print(f"throughput 2 workers / 1 worker: {times[1] / times[2]:.2f}x (target >= 1.7x)")
+    if loop is not None and loops2 is not None:
+        print(f"the machine's own scaling, 2 plain loops / 1 plain loop: {loop / loops2:.2f}x"
+              + (f"; Dask's 2 workers / 1 worker is {(times[1] / times[2]) / (loop / loops2) * 100:.0f}% of it"
+                 if 1 in times and 2 in times else ""))
     if 1 in times and loop is not None:
         print(f"dask overhead, 1 worker against the plain loop: {(times[1] / loop - 1) * 100:+.1f}% (target < 5%)")
 

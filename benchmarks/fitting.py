@@ -63,7 +63,8 @@ KEY_LANDMARKS = ("eye_outer_left", "eye_outer_right", "eye_inner_left", "eye_inn
 def user_annotation(scan, template, annotator, model=None):
     """What a user's path gives: `detected` (zero clicks: `omote annotate SCAN`) or `five` (the five primary truth
     landmarks given, the detection filling the rest: `omote annotate SCAN --landmarks L`), the proposal unreviewed.
-    Returns (landmarks, lines, key landmark errors in mm, detect + annotate seconds, closed openings)."""
+    Returns (landmarks, lines, key landmark errors in mm, detect + annotate seconds, closed openings, the
+    annotation's confidence per name: what `omote fit` reads from the file)."""
     from core.annotation import curves
     from core.assist import propose_from_detection_job
     from core.landmarks import detect_landmarks
@@ -80,7 +81,8 @@ def user_annotation(scan, template, annotator, model=None):
     errors = [float(np.linalg.norm(found[n] - scan.landmarks[n]) / scale) for n in KEY_LANDMARKS]
     raw = detection.landmarks()  # MediaPipe's points as detected
     raw_errors = [float(np.linalg.norm(raw[n] - scan.landmarks[n]) / scale) for n in KEY_LANDMARKS]
-    return found, curves(scan.mesh, proposal, template), (errors, raw_errors), elapsed, detection.closed
+    return (found, curves(scan.mesh, proposal, template), (errors, raw_errors), elapsed, detection.closed,
+            proposal.confidence)
 
 
 def perfect_annotation(scan, template):
@@ -145,12 +147,13 @@ def fit_scans(template, scans, trimesh_count, model=None, annotator="perfect"):
     header()
     for k, (seed, posture, scan) in enumerate(scans):
         extra = {}
-        closed = ()
+        closed, confidence = (), {}
         if annotator == "perfect":
             landmarks, lines = perfect_annotation(scan, template)
         else:
             try:
-                landmarks, lines, key_errors, detect_time, closed = user_annotation(scan, template, annotator, model)
+                landmarks, lines, key_errors, detect_time, closed, confidence = user_annotation(scan, template,
+                                                                                               annotator, model)
             except Exception as error:  # noqa: BLE001 - a scan the detection cannot read counts as a failure
                 print(f"{seed:4d} {posture:12} {scan.unit:4} detection/annotation FAILED: {error}", flush=True)
                 rows.append(dict(seed=seed, posture=posture, failed=True))
@@ -158,7 +161,7 @@ def fit_scans(template, scans, trimesh_count, model=None, annotator="perfect"):
             extra = dict(landmark_mean=float(np.mean(key_errors[0])), raw_landmark_mean=float(np.mean(key_errors[1])),
                          detect_time=detect_time)
         start = time.perf_counter()
-        options = FitOptions(closed_openings=tuple(closed), **FIT_OVERRIDES)
+        options = FitOptions(closed_openings=tuple(closed), confidence=confidence, **FIT_OVERRIDES)
         result = fit(scan.mesh, template, landmarks, lines, options, model=model)
         elapsed = time.perf_counter() - start
         transform = result.scan_to_template

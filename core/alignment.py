@@ -326,9 +326,10 @@ def fit_shape_model_job(
         region.
     n_components : how many leading components to use; all when None.
     prior_weight : scales the prior (larger: closer to the mean shape).
-    landmark_weight : weight of each landmark, in units of one surface sample.
+    landmark_weight : weight of each landmark, in units of one surface sample: one number, or (j,) one per landmark
+        of `landmark_targets` (in its order).
     rim : (n_scan_faces,) bool, triangles to reject matches on; default :func:`boundary_faces` of the scan.
-    extra_targets : (vertex ids (j,), target positions (j, 3) in scan coordinates, weight) point-to-point terms,
+    extra_targets : (vertex ids (j,), target positions (j, 3) in scan coordinates, weight: one or (j,)) point-to-point terms,
         e.g. a feature line matched to a curve seen on the scan; ids may repeat.
     starts : (j, <= k) float, extra starting coefficients besides the mean (e.g. each posture's mean in the
         model's training set): each start runs `scout_rounds` rounds, the one with the lowest robust energy (sum
@@ -353,12 +354,14 @@ def fit_shape_model_job(
         raise OmoteError(f"a shape-model fit needs at least 3 landmarks, got {len(names)}")
     targets = _points([landmark_targets[n] for n in names], "landmark targets")
     landmark_ids = np.array([template.landmarks[n] for n in names], dtype=np.int64)
+    landmark_weight = np.broadcast_to(np.asarray(landmark_weight, dtype=np.float64), (len(landmark_ids),))
     k_all = model.n_components if n_components is None else int(min(n_components, model.n_components))
     if samples is None:
         face = template.region("face")
         samples = face[:: max(1, len(face) // 1500)]
     samples = np.unique(np.asarray(samples, dtype=np.int64))
-    extras = [(np.asarray(ids, dtype=np.int64), _points(points, "extra targets"), float(weight))
+    extras = [(np.asarray(ids, dtype=np.int64), _points(points, "extra targets"),
+               np.broadcast_to(np.asarray(weight, dtype=np.float64), (len(ids),)))
               for ids, points, weight in extra_targets if len(ids)]
     # work on the vertices that matter: samples, their one-ring triangles (for normals), landmarks, extra ids
     incident = np.isin(template.faces, samples).any(axis=1)
@@ -427,10 +430,11 @@ def fit_shape_model_job(
         rhs += (point_rows * point_weight[:, None]).T @ (found - base[samples]).reshape(-1)
         blocks = [(landmark_ids, landmark_model, landmark_weight)]
         blocks += [(ids, ((points - translation) @ rotation) / scale, w) for ids, points, w in extras]
-        for ids, goal, w in blocks:
+        for ids, goal, w in blocks:  # w: (j,) per target
             rows = by_vertex[ids][:, :, :k].reshape(-1, k)
-            lhs += w * rows.T @ rows
-            rhs += w * rows.T @ (goal - base[ids]).reshape(-1)
+            row_weight = np.repeat(w, 3)[:, None]
+            lhs += rows.T @ (row_weight * rows)
+            rhs += rows.T @ (row_weight[:, 0] * (goal - base[ids]).reshape(-1))
         lhs[np.diag_indices(k)] += prior_weight / variances[:k]
         coefficients = coefficients.copy()
         coefficients[:k] = np.linalg.solve(lhs, rhs)
@@ -438,11 +442,11 @@ def fit_shape_model_job(
         shape = mean + (coefficients @ flat).reshape(-1, 3)
         source = [shape[samples][keep], shape[landmark_ids]]
         goal = [positions[keep], targets]
-        pair_weight = [weight[keep], np.full(len(landmark_ids), landmark_weight)]
+        pair_weight = [weight[keep], landmark_weight]
         for ids, points, w in extras:
             source.append(shape[ids])
             goal.append(points)
-            pair_weight.append(np.full(len(ids), w))
+            pair_weight.append(w)
         pose = similarity_transform(np.concatenate(source), np.concatenate(goal), np.concatenate(pair_weight))
         return coefficients, pose, energy
 

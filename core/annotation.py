@@ -62,7 +62,14 @@ from core.errors import AnnotationError, OmoteError
 from core.jsonfile import read_json
 from core.mesh import Mesh
 from core.safefile import read_text, write_text_atomic
-from core.template import CLOSED_FEATURE_LINES, FEATURE_LINE_NAMES, LANDMARK_NAMES, Template, checked_openings
+from core.template import (
+    CLOSED_FEATURE_LINES,
+    FEATURE_LINE_NAMES,
+    LANDMARK_NAMES,
+    Template,
+    checked_confidence,
+    checked_openings,
+)
 
 ANNOTATION_FORMAT = "omote-annotation"
 ANNOTATION_VERSION = 1
@@ -220,6 +227,10 @@ class Annotation:
     landmarks : name -> SurfacePoint. lines : name -> FeatureLineAnnotation (a line may be present and empty).
     closed_openings : the openings shown closed on the scan, among :data:`OPENING_NAMES` ("mouth", "eye_left",
         "eye_right"): the fit closes the template's hole there (its two rims meet). Kept in template order.
+    confidence : landmark or line name -> how far the fit is to trust it, in (0, 1]: set for the names a detection
+        placed (:data:`core.assist.DETECTED_CONFIDENCE`, the detector's measured accuracy per name) and dropped
+        as soon as a person places or edits that name (then it is trusted fully, as is every name not listed).
+        :class:`core.fitting.FitOptions` ``confidence``.
     """
 
     template_name: str = "default"
@@ -231,9 +242,11 @@ class Annotation:
     n_scan_faces: int = 0
     version: int = ANNOTATION_VERSION
     closed_openings: tuple[str, ...] = ()
+    confidence: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "landmarks", dict(self.landmarks))
+        object.__setattr__(self, "confidence", checked_confidence(self.confidence, AnnotationError))
         object.__setattr__(self, "closed_openings", checked_openings(self.closed_openings, AnnotationError))
         object.__setattr__(self, "lines", {k: v for k, v in self.lines.items()})
         if self.n_scan_faces:
@@ -255,7 +268,7 @@ class Annotation:
         lines_b = {k: v for k, v in other.lines.items() if len(v)}
         return (self.template_name == other.template_name and self.landmarks == other.landmarks and lines_a == lines_b
                 and self.scan_hash == other.scan_hash and self.n_scan_faces == other.n_scan_faces
-                and self.closed_openings == other.closed_openings)
+                and self.closed_openings == other.closed_openings and self.confidence == other.confidence)
 
     @classmethod
     def for_scan(cls, mesh: Mesh, template: Template | str = "default", scan_id: int | None = None,
@@ -296,15 +309,24 @@ class Annotation:
     # -- edits (each returns a new Annotation) -----------------------------------------------------------------
 
     def with_landmark(self, name: str, point: SurfacePoint | None) -> "Annotation":
+        """A copy with landmark `name` placed at `point` (None: removed), by a person: fully trusted."""
         landmarks = dict(self.landmarks)
         if point is None:
             landmarks.pop(name, None)
         else:
             landmarks[name] = point
-        return replace(self, landmarks=landmarks)
+        return replace(self, landmarks=landmarks, confidence=self._without_confidence(name))
 
     def with_line(self, line: FeatureLineAnnotation) -> "Annotation":
-        return replace(self, lines={**self.lines, line.name: line})
+        """A copy with `line` in place of the line of its name, placed by a person: fully trusted."""
+        return replace(self, lines={**self.lines, line.name: line}, confidence=self._without_confidence(line.name))
+
+    def with_confidence(self, confidence: dict[str, float]) -> "Annotation":
+        """A copy whose `confidence` (see the class) is `confidence` for the names it gives (a detection's)."""
+        return replace(self, confidence={**self.confidence, **confidence})
+
+    def _without_confidence(self, name: str) -> dict[str, float]:
+        return {n: value for n, value in self.confidence.items() if n != name}
 
     def with_closed(self, name: str, closed: bool = True) -> "Annotation":
         """A copy with opening `name` (``mouth``, ``eye_left``, ``eye_right``) marked closed or open."""
@@ -336,6 +358,7 @@ class Annotation:
             "lines": {name: {"closed": line.closed, "control_points": [p.to_json() for p in line.control_points]}
                       for name, line in self.lines.items()},
             "closed_openings": list(self.closed_openings),
+            "confidence": dict(self.confidence),
         }
 
     @classmethod
@@ -402,9 +425,14 @@ class Annotation:
             if not isinstance(closed, list) or not all(isinstance(name, str) for name in closed):
                 raise AnnotationError(f"{where}: closed_openings must be a list of opening names "
                                       f"({', '.join(OPENING_NAMES)}), got {closed!r}")
+            confidence = spec.get("confidence") or {}  # absent in older files: every name placed by hand
+            known = landmark_names | set(line_specs if line_specs is not None else FEATURE_LINE_NAMES)
+            if not isinstance(confidence, dict) or not all(name in known for name in confidence):
+                raise AnnotationError(f"{where}: confidence must map the template's landmark and line names to "
+                                      f"numbers in (0, 1], got {str(confidence)[:200]}")
             return cls(str(spec.get("template", "default")), landmarks, lines,
                        None if scan_id is None else int(scan_id), scan.get("path"), str(scan.get("sha256") or ""),
-                       n_faces, closed_openings=tuple(closed))
+                       n_faces, closed_openings=tuple(closed), confidence=confidence)
         except AnnotationError:
             raise
         except (KeyError, TypeError, ValueError, AttributeError, OverflowError, OmoteError) as error:

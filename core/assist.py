@@ -418,6 +418,18 @@ def _control_points(surface, to_scan, chain: np.ndarray, closed: bool, scale: fl
 DETECTED_CONSTRAINTS = PRIMARY_LANDMARKS + ("eye_inner_left", "eye_inner_right", "glabella", "upper_lip_mid",
                                             "lower_lip_mid")
 DETECTED_LINES = ("eye_left", "eye_right", "mouth", "upper_lip", "lower_lip")
+DETECTED_CONFIDENCE = {
+    "eye_outer_left": 0.97, "eye_outer_right": 0.97, "glabella": 0.76, "lower_lip_mid": 0.43,
+    "mouth_corner_left": 0.56, "mouth_corner_right": 0.56, "subnasale": 0.62, "upper_lip_mid": 0.48,
+    "brow_left": 0.52, "brow_right": 0.52, "jaw": 0.43, "lower_lip": 0.53, "midline": 0.7, "mouth": 0.79,
+    "nose_base": 0.94, "upper_lip": 0.46,
+}
+"""How far the fit trusts each name of an unreviewed detection's proposal (:attr:`Annotation.confidence`; names
+absent: 1). ``min(1, 2 mm / median error)`` of :func:`propose_from_detection_job`'s output against the truth, on 20
+simulated raw scans of held-out subjects over the nine postures (seeds 301-320, none used by the tests or the
+zero-click figures), a left / right pair sharing one value: measured by ``python benchmarks/detection_confidence.py``
+(median errors: lips' midpoints and lines 3.8-4.7 mm, jaw 4.7, brows 3.7-3.9, mouth corners 2.5-4.6, eye corners,
+alar, chin and nose tip 0.5-2.6 mm). A name a person places or edits is trusted fully."""
 
 
 def propose_from_detection_job(scan: Mesh, template: Template, detection, given: dict | None = None,
@@ -427,7 +439,8 @@ def propose_from_detection_job(scan: Mesh, template: Template, detection, given:
     The detected landmarks of :data:`DETECTED_CONSTRAINTS`, with `given` positions (scan coordinates) replacing
     them as hard constraints, drive :func:`propose_annotation`; the lines of :data:`DETECTED_LINES` are then the
     detected contours themselves, projected onto the scan (a closed mouth's inner lip loop runs along the line where
-    the lips meet, both halves on it). The annotation's ``closed_openings`` are the detection's.
+    the lips meet, both halves on it). The annotation's ``closed_openings`` are the detection's, and its
+    ``confidence`` :data:`DETECTED_CONFIDENCE` for every name but the `given` ones.
     """
     given = dict(given or {})
     detected = detection.landmarks()
@@ -453,7 +466,9 @@ def propose_from_detection_job(scan: Mesh, template: Template, detection, given:
         annotation = annotation.with_landmark(name, surface.snap(given[name]))
     for name in detection.closed:
         annotation = annotation.with_closed(name)
-    return annotation
+    return annotation.with_confidence({name: value for name, value in DETECTED_CONFIDENCE.items()
+                                       if name not in given and (name in annotation.landmarks
+                                                                 or name in annotation.lines)})
 
 
 OPENING_CORNERS = {"eye_left": ("eye_inner_left", "eye_outer_left"), "eye_right": ("eye_outer_right", "eye_inner_right"),

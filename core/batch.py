@@ -297,7 +297,7 @@ def _run_steps(item: BatchItem, staging: Path, steps, pipeline: dict | None, pri
         scan = logged(run_pipeline_measured(scan, chosen, landmarks or None)).mesh
         scan = dataclasses.replace(scan, metadata={**scan.metadata, "unit": "mm"})
         write_mesh(staging / "cleaned.ply", scan)
-    lines, closed, required = {}, (), {"required_landmarks": (), "required_lines": ()}
+    lines, closed, confidence, required = {}, (), {}, {"required_landmarks": (), "required_lines": ()}
     if "annotate" in steps:
         from core.annotation import curves, save_annotation
         from core.assist import propose_from_detection_job
@@ -309,10 +309,11 @@ def _run_steps(item: BatchItem, staging: Path, steps, pipeline: dict | None, pri
         save_annotation(staging / "annotation.json", annotation)
         landmarks = {name: point.position for name, point in annotation.landmarks.items()}
         lines, closed, required = curves(scan, annotation, template), annotation.closed_openings, {}
+        confidence = annotation.confidence
     if "fit" in steps:
         from core.fitting import FitOptions, fit_job
 
-        options = FitOptions(unit="mm", closed_openings=closed, **required)
+        options = FitOptions(unit="mm", closed_openings=closed, confidence=confidence, **required)
         result = logged(fit_job(scan, template, landmarks, lines, options, prior))
         write_mesh(staging / "fit.ply", result.mesh("template"))
         report.update(result.report)

@@ -610,8 +610,8 @@ def _add_fit(subparsers) -> None:
 
 
 def _read_fit_annotations(path: Path, scan, template):
-    """(landmarks, lines, closed openings) in scan coordinates from an Omote annotation file or the simple JSON
-    form (which may also give "closed_openings": ["mouth", ...])."""
+    """(landmarks, lines, closed openings, confidence) in scan coordinates from an Omote annotation file or the
+    simple JSON form (which may also give "closed_openings": ["mouth", ...] and "confidence": {name: 0..1})."""
     from core.jsonfile import read_json
 
     spec = read_json(path, "annotation file", UsageError)
@@ -620,7 +620,7 @@ def _read_fit_annotations(path: Path, scan, template):
 
         annotation = load_annotation(path, template, scan)
         landmarks = {name: point.position for name, point in annotation.landmarks.items()}
-        return landmarks, curves(scan, annotation, template), annotation.closed_openings
+        return landmarks, curves(scan, annotation, template), annotation.closed_openings, annotation.confidence
     if not isinstance(spec, dict) or not isinstance(spec.get("landmarks"), dict):
         raise UsageError(f'{path}: expected an Omote annotation or {{"landmarks": {{...}}, "lines": {{...}}}}')
     lines = spec.get("lines") or {}
@@ -629,7 +629,9 @@ def _read_fit_annotations(path: Path, scan, template):
     closed = spec.get("closed_openings") or []
     if not isinstance(closed, list) or not all(isinstance(name, str) for name in closed):
         raise UsageError(f'{path}: "closed_openings" must be a list of opening names (mouth, eye_left, eye_right)')
-    return spec["landmarks"], lines, tuple(closed)
+    from core.template import checked_confidence
+
+    return spec["landmarks"], lines, tuple(closed), checked_confidence(spec.get("confidence"), UsageError)
 
 
 def _fit(args) -> int:
@@ -640,9 +642,10 @@ def _fit(args) -> int:
     _check_fit_outputs(args)  # before any work: a bad --out or --report fails at once, leaving nothing
     template = load_template(args.template)
     scan = read_mesh(args.scan)
-    landmarks, lines, closed = _read_fit_annotations(args.annotations, scan, template)
+    landmarks, lines, closed, confidence = _read_fit_annotations(args.annotations, scan, template)
     required = dict(required_landmarks=(), required_lines=()) if args.partial else {}
-    options = FitOptions(unit=None if args.unit == "auto" else args.unit, closed_openings=closed, **required)
+    options = FitOptions(unit=None if args.unit == "auto" else args.unit, closed_openings=closed,
+                         confidence=confidence, **required)
     from core.assist import shape_prior_from_option
     from core.fitting import FittingError
 

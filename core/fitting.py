@@ -97,9 +97,10 @@ from core.fit_quality import face_triangles, fit_pose, fit_quality, folded_faces
 from core.mesh import Mesh, vertex_normals
 from core.meshstats import points_off_surface
 from core.progress import Job, Progress, run, scaled
-from core.template import CLOSED_FEATURE_LINES, PRIMARY_LANDMARKS, Template, checked_openings
+from core.template import CLOSED_FEATURE_LINES, PRIMARY_LANDMARKS, Template, checked_confidence, checked_openings
 
 UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
+PRIOR_LANDMARK_WEIGHT = 25.0  # a landmark's weight in the shape-model fit, in units of one surface sample
 
 
 class FittingError(OmoteError):
@@ -115,6 +116,10 @@ class FitOptions:
         (at least 3 landmarks, or landmarks and line points together at least 4 points not on one line).
     unit : the scan's unit ("mm", "cm", "m"), or None to take the one nearest the landmark similarity's scale.
     stiffness : the alpha schedule of the non-rigid ICP; iterations : solves per stiffness value.
+    confidence : landmark or feature-line name -> how far its annotation is trusted, a multiplier in (0, 1] of its
+        weight (``landmark_weight`` / ``line_weight`` here, and in the shape-model fit); absent names: 1, as placed
+        by hand. An unreviewed detected annotation carries the detector's measured accuracy per name
+        (``Annotation.confidence``, :data:`core.assist.DETECTED_CONFIDENCE`).
     closed_openings : the template openings ("mouth", "eye_left", "eye_right") the scan shows closed
         (``Annotation.closed_openings``): their two rims are made to meet (``closed_weight`` per rim vertex, in the
         warp, the NICP and the refinement) on the annotated line, and their rims take scan data like any vertex.
@@ -155,8 +160,10 @@ class FitOptions:
     prior_stiffness: tuple[float, ...] = (50.0, 20.0, 5.0, 2.0, 0.8)
     closed_openings: tuple[str, ...] = ()
     closed_weight: float = 30.0
+    confidence: dict[str, float] | None = None  # None or {}: every name trusted fully
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "confidence", checked_confidence(self.confidence, FittingError))
         object.__setattr__(self, "closed_openings", checked_openings(self.closed_openings, FittingError))
         if not (np.isfinite(self.closed_weight) and self.closed_weight > 0):
             raise FittingError(f"closed_weight must be > 0, got {self.closed_weight}")
@@ -681,6 +688,13 @@ def _line_targets(template: Template, current: np.ndarray, lines: dict, landmark
     return np.concatenate(ids), np.concatenate(targets)
 
 
+def _line_sample_confidence(template: Template, lines: dict, confidence: dict | None) -> np.ndarray:
+    """(c,) each sample of :func:`_line_targets` (same order): its line's confidence (FitOptions.confidence)."""
+    confidence = confidence or {}
+    return np.concatenate([np.zeros(0)] + [np.full(len(template.feature_lines[name].vertex_array()),
+                                                   float(confidence.get(name, 1.0))) for name in lines])
+
+
 def _closure_rows(template: Template, closed: tuple[str, ...]) -> sparse.csr_matrix:
     """(p, N) rows ``v_i - ((1 - w) v_a + w v_b)`` for every rim vertex of the `closed` openings and the point of
     the other rim at its arc fraction (:meth:`core.fit_quality.OpeningRims.pairs`); (0, N) when none is closed."""
@@ -756,6 +770,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     # 1. align: scan -> template frame (mm), the template scaled to the subject's size
     names = list(landmarks)
     landmark_ids = np.array([template.landmarks[name] for name in names])
+    landmark_confidence = np.array([float((options.confidence or {}).get(name, 1.0)) for name in names])
     template_points = template.vertices[landmark_ids]
     scan_points = np.stack([landmarks[name] for name in names])
     scale, rotation, translation = similarity_transform(scan_points, template_points)
@@ -809,9 +824,11 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
         extra = ()
         if options.prior_line_weight > 0 and work_lines:
             ids, targets = _line_targets(template, current, work_lines, work_landmarks)
-            extra = ((ids, targets, options.prior_line_weight),)
+            extra = ((ids, targets, options.prior_line_weight
+                      * _line_sample_confidence(template, work_lines, options.confidence) ** 2),)
         shape_fit = yield from scaled(fit_shape_model_job(
             prior.model, surface, work_landmarks, template, prior_weight=options.prior_weight,
+            landmark_weight=PRIOR_LANDMARK_WEIGHT * landmark_confidence ** 2,
             n_components=options.prior_components, extra_targets=extra,
             rim=surface.boundary[scan_faces].any(axis=1),
             starts=prior.starts if len(prior.starts) else None), 0.03, 0.05, preview=preview(current))
@@ -819,7 +836,10 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
         gaps = np.concatenate([np.linalg.norm(shape_fit.vertices[ids] - targets, axis=1),
                                np.linalg.norm(shape_fit.vertices[landmark_ids]
                                               - np.stack([work_landmarks[n] for n in names]), axis=1)])
-        prior_residual = float(np.sqrt(np.mean(gaps ** 2)))
+        # weighted by each name's confidence: a gap to a point the annotation is unsure of counts less
+        trust = np.concatenate([_line_sample_confidence(template, work_lines, options.confidence),
+                                landmark_confidence]) ** 2
+        prior_residual = float(np.sqrt(np.sum(trust * gaps ** 2) / np.sum(trust)))
         if prior_residual <= options.prior_max_residual_mm:
             current = shape_fit.vertices
         else:  # the model cannot reach this face's annotation (a statue, a doll, a face unlike its training set)
@@ -867,9 +887,11 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     sample_rows = d_matrix[line_ids]
     identity = np.zeros((4 * k, 3))
     identity[0::4, 0] = identity[1::4, 1] = identity[2::4, 2] = 1.0
-    beta_l, beta_c = options.landmark_weight, options.line_weight
-    constraint_normal = beta_l ** 2 * (landmark_rows.T @ landmark_rows) + beta_c ** 2 * (sample_rows.T @ sample_rows)
-    constraint_rhs = beta_l ** 2 * (landmark_rows.T @ landmark_targets) + beta_c ** 2 * (sample_rows.T @ sample_targets)
+    line_confidence = _line_sample_confidence(template, work_lines, options.confidence)
+    landmark_w2 = sparse.diags((options.landmark_weight * landmark_confidence) ** 2)
+    sample_w2 = sparse.diags((options.line_weight * line_confidence) ** 2)
+    constraint_normal = landmark_rows.T @ landmark_w2 @ landmark_rows + sample_rows.T @ sample_w2 @ sample_rows
+    constraint_rhs = landmark_rows.T @ (landmark_w2 @ landmark_targets) + sample_rows.T @ (sample_w2 @ sample_targets)
     if pairs.shape[0]:  # closed openings: the rims' differences pulled to zero (the rows sum to 0: no target)
         pair_rows = pairs @ d_matrix
         constraint_normal = constraint_normal + options.closed_weight ** 2 * (pair_rows.T @ pair_rows)
@@ -921,8 +943,8 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
                                           np.r_[edges[:, 0], edges[:, 1]])), shape=(m, n)).tocsr()
     membrane = (vertex_incidence.T @ vertex_incidence).tocsc()
     constrained = np.concatenate([landmark_ids, line_ids])
-    constraint_weights = np.r_[np.full(len(landmark_ids), options.landmark_weight ** 2),
-                               np.full(len(line_ids), options.line_weight ** 2)]
+    constraint_weights = np.r_[(options.landmark_weight * landmark_confidence) ** 2,
+                               (options.line_weight * line_confidence) ** 2]
     constraint_positions = np.concatenate([np.stack([work_landmarks[name] for name in names]), line_targets])
     select = sparse.csr_matrix((np.ones(len(constrained)), (np.arange(len(constrained)), constrained)),
                                shape=(len(constrained), n))
@@ -988,6 +1010,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     report["shape_prior"] = None if prior is None else (prior.source or "a shape model")
     report["shape_prior_residual_mm"] = prior_residual
     report["closed_openings"] = list(closed)
+    report["annotation_confidence"] = dict(options.confidence)  # the names weighed as less than placed by hand
     if prior_note:
         report["shape_prior_note"] = prior_note
     report["timings_s"] = dict(timings)

@@ -50,6 +50,7 @@ N_POINTS = 478
 VIEW_YAWS_DEG = (0.0, -30.0, 30.0)
 SIDE_VIEW_MARGIN = 0.15  # a side view's point replaces the frontal one when it sees it this much more frontally
 SIDE_VIEW_AGREEMENT = 0.03  # ... and only when that view's detection agrees with the frontal one
+TURN_MARGIN = 0.05  # a first view turned half round replaces it when its depth agreement is this much higher
 VIEW_SIZE = 640  # pixels, square, of every rendered view
 VIEW_ANGLE_DEG = 20.0
 FACE_FILL = 0.8  # the face's height (forehead to chin) as a fraction of the view's height
@@ -554,13 +555,19 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                     if found is None or found[0] is not None:
                         break
                 if found is not None and found[0] is not None:
+                    # MediaPipe also "finds" an upright face on an upside-down one (eyes on the mouth and nose):
+                    # the same view turned half round; the face is the one whose depths MediaPipe predicts best
+                    turned = _face_in(renderer.render(*_whole_camera(mesh, surface.size, side * towards, -up)),
+                                      landmarker, surface)
+                    if turned is not None and turned[0] is not None and turned[4] > found[4] + TURN_MARGIN:
+                        found = turned
                     first = found
                     break
             if first is None:
                 raise DetectionError("no face was found on the scan (rendered from its front, sides, top and "
                                      "bottom); place the five landmarks by hand (eye corners, nose tip, mouth "
                                      "corners)")
-            frame, view, points, orientation = first
+            frame, view, points, orientation, _ = first
             # the face's size and centre from eyes and mouth (a cut scan may lack the forehead or the chin)
             eyes, mouth = (points[263] + points[33]) / 2.0, (points[61] + points[291]) / 2.0
             height = 2.6 * float(np.linalg.norm(eyes - mouth))  # forehead to chin: ~2.6 x eyes to mouth
@@ -578,7 +585,7 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                 if pixels is None:
                     views.append(view)
                     continue
-                view = view.with_pixels(pixels)
+                view = view.with_pixels(pixels[:, :2])
                 views.append(view)
                 positions, facing = _cast(view, view.pixels, surface, orientation)
                 if k > 0 and not _agrees(positions, facing, best, best_facing, points):
@@ -616,29 +623,43 @@ def _whole_camera(mesh: Mesh, extent: float, towards: np.ndarray, up: np.ndarray
 
 def _face_in(view: View, landmarker: FaceLandmarker, surface: "_Surface"):
     """A face seen in `view`: None (no face), (None, ...) (a mirrored face: the surface's back), or
-    (frame, view with its pixels, surface points, winding orientation)."""
-    pixels = _detect_anywhere(view.image, landmarker)
-    if pixels is None:
+    (frame, view with its pixels, surface points, winding orientation, depth agreement: :func:`_depth_agreement`)."""
+    detected = _detect_anywhere(view.image, landmarker)
+    if detected is None:
         return None
-    view = view.with_pixels(pixels)
+    view = view.with_pixels(detected[:, :2])
     orientation = _orientation(view, view.pixels, surface)
     points, _ = _cast(view, view.pixels, surface, orientation)
+    agreement = _depth_agreement(view, points, detected[:, 2])
     points = _fill_openings(points, view, surface)
     frame = _frame_from_points(points)
     if frame is None:
         return None
     if frame[2] @ view.forward >= 0:  # the face looks away from the camera: seen from behind, mirrored
-        return (None, view, points, orientation)
-    return (frame, view, points, orientation)
+        return (None, view, points, orientation, agreement)
+    return (frame, view, points, orientation, agreement)
+
+
+def _depth_agreement(view: View, points: np.ndarray, predicted: np.ndarray) -> float:
+    """How well the depths MediaPipe predicts for its points (`predicted`, smaller: nearer) match the surface's
+    depths there in `view`: their correlation over the points on the surface (-1..1; 0 when too few). A face
+    MediaPipe makes up where there is none (an upright face over an upside-down one's mouth and nose) has its nose
+    forward where the surface is not."""
+    on = np.isfinite(points).all(axis=1)
+    if on.sum() < 50:
+        return 0.0
+    depths = (points[on] - view.position) @ view.forward
+    return float(np.corrcoef(depths, predicted[on])[0, 1])
 
 
 def _detect_anywhere(image: np.ndarray, landmarker: FaceLandmarker) -> np.ndarray | None:
-    """MediaPipe's points (478, 2) of a plausible face in `image` (pixels), or None. A face that fills little of
+    """MediaPipe's points (478, 3) of a plausible face in `image` (x, y in pixels, z its relative depth in the same
+    scale), or None. A face that fills little of
     the view (a head on shoulders, seen whole) is found in enlarged crops: halves, then thirds of the image, each
     where the scan covers enough of it."""
     faces = landmarker.detect(image)
     if faces and _plausible(image, _largest(faces)):
-        return _largest(faces)[:, :2]
+        return _largest(faces)
     from PIL import Image
 
     height, width = image.shape[:2]
@@ -655,8 +676,8 @@ def _detect_anywhere(image: np.ndarray, landmarker: FaceLandmarker) -> np.ndarra
                     (width, height), Image.Resampling.BICUBIC))
                 faces = landmarker.detect(crop)
                 if faces and _plausible(crop, _largest(faces)):
-                    points = _largest(faces)[:, :2] * (size / np.array([width, height]))
-                    return points + np.array([left, top])
+                    points = _largest(faces) * (size / np.array([width, height, width]))
+                    return points + np.array([left, top, 0.0])
     return None
 
 

@@ -40,6 +40,22 @@ def checked_openings(names, error: type[Exception]) -> tuple[str, ...]:
         raise error(f"closed openings must be among {', '.join(CLOSED_FEATURE_LINES)}, got "
                     f"{', '.join(map(repr, unknown))}")
     return tuple(name for name in CLOSED_FEATURE_LINES if name in names)
+
+
+def checked_confidence(values, error: type[Exception]) -> dict[str, float]:
+    """`values` (landmark or feature-line name -> how far it is trusted) as a dict of floats, each in (0, 1]; `error`
+    names any other value. Which names exist is the caller's to check (against its template)."""
+    if values is None:
+        return {}
+    if not isinstance(values, dict) or not all(isinstance(name, str) for name in values):
+        raise error(f"confidence must map landmark and line names to numbers in (0, 1], got {str(values)[:200]}")
+    bad = {name: value for name, value in values.items()
+           if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value <= 1}
+    if bad:
+        raise error(f"confidence must be a number in (0, 1] for every name, got {str(bad)[:200]}")
+    return {name: float(value) for name, value in values.items()}
+
+
 LANDMARK_NAMES = (
     "eye_outer_left", "eye_outer_right", "eye_inner_left", "eye_inner_right", "nose_tip", "subnasale",
     "alar_left", "alar_right", "mouth_corner_left", "mouth_corner_right", "upper_lip_mid", "lower_lip_mid",

@@ -46,16 +46,15 @@ from collections import OrderedDict
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
 from PySide6.QtCore import Qt, Signal
 from PySide6.QtWidgets import (
     QAbstractItemView, QComboBox, QFileDialog, QFormLayout, QGroupBox, QHBoxLayout, QHeaderView, QLabel, QPushButton,
     QScrollArea, QSpinBox, QTableWidget, QTableWidgetItem, QVBoxLayout, QWidget,
 )
 
+from core.cleanup import CleanupStep, default_pipeline
 from core.errors import OmoteError
 from core.io import READ_SUFFIXES, UNIT_SCALES, to_millimetres
-from core.cleanup import default_pipeline
 from gui.commands import SetScanState
 from gui.document import ScanState
 from gui.panels import Panel, register_panel

@@ -359,6 +359,33 @@ def test_closed_openings_persist_through_edits_and_files(annotated, scan, templa
         annotated.with_closed("nostril")
 
 
+def test_a_detection_s_confidence_persists_until_a_person_edits_that_name(annotated, scan, template, tmp_path):
+    """Annotation.confidence: saved as "confidence" and read back; an edit of a landmark or of a line (any point
+    of it) drops that name's confidence (a person placed it) and no other's; absent in an older file (every name
+    placed by hand); a value outside (0, 1] or an unknown name refused."""
+    detected = annotated.with_confidence({"chin": 0.3, "jaw": 0.4, "brow_left": 0.5})
+    assert detected.confidence == {"chin": 0.3, "jaw": 0.4, "brow_left": 0.5} and annotated.confidence == {}
+    assert detected != annotated
+    path = save_annotation(tmp_path / "detected.json", detected)
+    assert json.loads(path.read_text())["confidence"] == {"chin": 0.3, "jaw": 0.4, "brow_left": 0.5}
+    assert load_annotation(path, template, scan.mesh).confidence == detected.confidence
+    surface = surface_of(scan.mesh)
+    moved = detected.with_landmark("chin", surface.snap(scan.landmarks["chin"]))
+    assert moved.confidence == {"jaw": 0.4, "brow_left": 0.5}
+    edited = moved.add_point("jaw", surface.snap(scan.landmarks["chin"]))
+    assert edited.confidence == {"brow_left": 0.5}
+    assert edited.with_closed("mouth").confidence == {"brow_left": 0.5}  # marking an opening closed edits no name
+    spec = detected.to_json()
+    del spec["confidence"]  # a file written before the field existed
+    assert Annotation.from_json(spec, template, scan.mesh).confidence == {}
+    with pytest.raises(AnnotationError, match="confidence"):
+        Annotation.from_json({**spec, "confidence": {"chin": 2.0}}, template, scan.mesh)
+    with pytest.raises(AnnotationError, match="confidence"):
+        Annotation.from_json({**spec, "confidence": {"nostril": 0.5}}, template, scan.mesh)
+    with pytest.raises(AnnotationError, match="confidence"):
+        annotated.with_confidence({"chin": 0.0})
+
+
 def test_the_demo_prior_is_named_by_its_folder_and_date_and_rebuilt_when_the_database_changes(tmp_path, monkeypatch):
     """`--model auto` printed `demo database <path> (1797511919753799326)`: a number nobody can read."""
     import re

@@ -413,3 +413,33 @@ def test_reusing_solver_matches_a_direct_solve_and_reuses_its_factorisation():
     assert np.allclose(_ReusingSolver(rtol=1e-10, max_iterations=3).solve(far, rhs), _solve(far, rhs))
     solver.max_iterations = 2
     assert np.allclose(solver.solve(far, rhs, reuse=True), _solve(far, rhs)) and solver.factorisations == 2
+
+
+def test_a_line_annotated_wrongly_with_low_confidence_pulls_the_fit_less(template):
+    """An unreviewed detection's brows are typically 4 mm off (benchmarks/detection_confidence.py): with the
+    confidence the detection gives them, the fit follows the scan and the other lines there instead of the wrong
+    curve; trusted fully, it follows the wrong curve. The report names the names weighed less."""
+    scan = subject_scan(template, 12, "mm", target=40_000)
+    landmarks, lines = annotation(scan, template)
+    shift = np.array([0.0, 6.0, 0.0]) @ scan.pose[:3, :3].T  # 6 mm up the face, in the scan's frame
+    for name in ("brow_left", "brow_right"):
+        lines[name] = lines[name] + shift
+    brows = np.unique(np.concatenate([template.feature_lines[n].vertex_array() for n in ("brow_left", "brow_right")]))
+
+    def brow_error(confidence):
+        result = fit(scan.mesh, template, landmarks, lines, FitOptions(confidence=confidence))
+        error = np.linalg.norm(result.vertices_in_scan_frame() - scan.truth_vertices, axis=1)[brows]
+        return float(error.mean()), result.report
+
+    trusted, trusted_report = brow_error(None)
+    doubted, doubted_report = brow_error({"brow_left": 0.2, "brow_right": 0.2})
+    assert trusted > 4.0  # the wrong curve is followed (measured 5.6 mm)
+    assert doubted < 0.7 * trusted, (doubted, trusted)  # measured 3.0 mm
+    assert trusted_report["annotation_confidence"] == {}
+    assert doubted_report["annotation_confidence"] == {"brow_left": 0.2, "brow_right": 0.2}
+
+
+@pytest.mark.parametrize("confidence", [{"jaw": 0.0}, {"jaw": 1.5}, {"jaw": "high"}, {"jaw": float("nan")}, ["jaw"]])
+def test_a_confidence_outside_zero_to_one_is_refused(confidence):
+    with pytest.raises(FittingError, match="confidence"):
+        FitOptions(confidence=confidence)

@@ -82,6 +82,23 @@ def test_detects_the_landmarks_of_a_simulated_raw_scan(scan_mm, detection_mm):
     assert len(detection_mm.views) == 3 and detection_mm.views[0].pixels.shape == (N_POINTS, 2)
 
 
+def test_a_face_first_seen_upside_down_is_not_the_made_up_face_mediapipe_finds_on_it(template):
+    """Seen upside down (the first camera's up guessed the wrong way), MediaPipe "finds" an upright face over the
+    mouth and nose: on this simulated scan (a subject of benchmarks/fitting.py's recipe, seed 303) every key
+    landmark was 50-100 mm off and the eye span 61 mm. The view turned half round is also tried, and the face whose
+    depths MediaPipe predicts better kept (measured depth agreement 0.71 upside down, 0.83 upright)."""
+    seed = 303
+    rng = np.random.default_rng(seed)
+    identity = face.sample_identity(rng, "female" if seed % 2 else "male", ("asian", "white", "black")[seed % 3])
+    vertices = generate.generate_face(identity, "protrusion", generate.subject_style(identity, rng))
+    scan = synthesize_scan(vertices, template, seed=seed, unit="mm")
+    detection = detect_landmarks(scan.mesh)
+    found = detection.landmarks()
+    errors = {n: float(np.linalg.norm(found[n] - scan.landmarks[n])) for n in KEY_LANDMARKS}
+    assert max(errors.values()) < 10.0, errors  # measured 1.4-5.9 mm
+    assert 80 < detection.eye_span < 110
+
+
 @pytest.mark.parametrize("unit", ["cm", "m"])
 def test_the_unit_from_the_face_agrees_with_the_size_guess(template, detection_mm, unit):
     from core.io import guess_unit
