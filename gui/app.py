@@ -30,33 +30,27 @@ QSettings.
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 from PySide6.QtCore import QByteArray, QSettings, Qt, QTimer, Signal
-from PySide6.QtGui import QAction, QKeySequence, QShortcut
 from PySide6.QtWidgets import (
     QApplication,
     QDockWidget,
-    QFileDialog,
     QMainWindow,
     QMessageBox,
     QTabWidget,
-    QUndoView,
     QWidget,
 )
 
-from core.errors import OmoteError
-from core.jobs import build_model_job, demo_database_job, load_database_job, read_mesh_job
-from core.progress import Progress
 from gui.document import Document
 from gui.panels import WORKFLOW, panel_class, registered_panels
+from gui.window_database import DatabaseActions
+from gui.window_menus import MenuActions
 from gui.window_screenshot import ScreenshotActions
 from gui.window_workspace import APP_NAME, WorkspaceActions
-from gui.workers import JobProgress, active_jobs, report_error, run_job, set_default_progress, shutdown
+from gui.workers import JobProgress, run_job, set_default_progress, shutdown
 
 log = logging.getLogger("omote.gui")
 
-MESH_SUFFIXES = (".ply", ".obj", ".stl", ".off", ".vtk", ".vtp", ".gltf", ".glb", ".wrl")
 AUTOSAVE_INTERVAL_MS = 30_000
 
 
@@ -80,7 +74,7 @@ def preload() -> None:
 # -- the main window ---------------------------------------------------------------------------------------------
 
 
-class MainWindow(WorkspaceActions, ScreenshotActions, QMainWindow):
+class MainWindow(MenuActions, DatabaseActions, WorkspaceActions, ScreenshotActions, QMainWindow):
     """Omote's main window. ``settings=None`` with ``persist=False`` keeps nothing (screenshots, tests).
 
     first_panel : build only this panel now and the others with :meth:`build_remaining_panels` (after the window is
@@ -278,127 +272,6 @@ class MainWindow(WorkspaceActions, ScreenshotActions, QMainWindow):
         else:
             work()
 
-    def _build_undo_dock(self) -> None:
-        self.undo_view = QUndoView(self.document.undo_stack)
-        self.undo_view.setEmptyLabel("(opened)")
-        # whole entries ("approved fit 3: the chin is clipped, refit"), wrapped, never elided
-        self.undo_view.setWordWrap(True)
-        self.undo_view.setTextElideMode(Qt.TextElideMode.ElideNone)
-        self.undo_view.setResizeMode(QUndoView.ResizeMode.Adjust)
-        self.undo_view.setUniformItemSizes(False)
-        self.undo_dock = QDockWidget("Undo history", self)
-        self.undo_dock.setObjectName("undo_history_dock")
-        self.undo_dock.setWidget(self.undo_view)
-        self.addDockWidget(Qt.DockWidgetArea.RightDockWidgetArea, self.undo_dock)
-        self.undo_dock.hide()
-
-    def _action(self, text: str, slot, shortcut=None, tip: str = "") -> QAction:
-        action = QAction(text, self)
-        if shortcut is not None:
-            action.setShortcut(QKeySequence(shortcut))
-        if tip:
-            action.setStatusTip(tip)
-            action.setToolTip(tip)
-        action.triggered.connect(lambda checked=False: slot())
-        return action
-
-    def _build_actions(self) -> None:
-        keys = QKeySequence.StandardKey
-        self.new_action = self._action("&New Workspace", self.new_workspace, keys.New, "Start an empty workspace")
-        self.open_action = self._action("&Open Workspace…", self.open_workspace_dialog, keys.Open,
-                                        "Open a workspace folder")
-        self.save_action = self._action("&Save Workspace", self.save_workspace, keys.Save, "Save the workspace")
-        self.save_as_action = self._action("Save Workspace &As…", self.save_workspace_as_dialog, keys.SaveAs,
-                                           "Save the workspace into a new folder")
-        self.import_scan_action = self._action("&Import Scan…", self._import_scans_dialog, "Ctrl+I")
-        self._update_import_action()
-        self.open_database_action = self._action("Open &Database…", self.open_database_dialog, "Ctrl+Shift+O",
-                                                 "Open a face database folder")
-        self.open_demo_action = self._action("Open D&emo Database", self.open_demo, "Ctrl+Shift+D",
-                                             "Open Omote's generated demo database")
-        self.export_screenshot_action = self._action("Window &Screenshot…", self.export_screenshot_dialog, "Ctrl+E",
-                                                     "Save a PNG of the whole window")
-        self.export_model_action = self._action("PCA &Model…", self.export_model_dialog, None,
-                                                "Save the Database panel's PCA model as .npz")
-        self.quit_action = self._action("&Quit", self.close, keys.Quit, "Quit Omote")
-
-        stack = self.document.undo_stack
-        self.undo_action = stack.createUndoAction(self, "&Undo")
-        self.undo_action.setShortcut(QKeySequence(keys.Undo))
-        self.redo_action = stack.createRedoAction(self, "&Redo")
-        self.redo_action.setShortcuts([QKeySequence(keys.Redo), QKeySequence("Ctrl+Y")])
-        self.addAction(self.undo_action)
-        self.addAction(self.redo_action)
-
-        self.cancel_shortcut = QShortcut(QKeySequence(Qt.Key.Key_Escape), self)
-        self.cancel_shortcut.activated.connect(self.progress.cancel_current)
-        for index in range(9):  # (an index past the last tab does nothing)
-            shortcut = QShortcut(QKeySequence(f"Ctrl+{index + 1}"), self)
-            shortcut.activated.connect(lambda i=index: self.tabs.setCurrentIndex(i))
-
-    def _build_menus(self) -> None:
-        bar = self.menuBar()
-        file_menu = bar.addMenu("&File")
-        file_menu.addActions([self.new_action, self.open_action, self.save_action, self.save_as_action])
-        file_menu.addSeparator()
-        file_menu.addAction(self.import_scan_action)
-        file_menu.addAction(self.open_database_action)
-        file_menu.addAction(self.open_demo_action)
-        self.recent_menu = file_menu.addMenu("Open &Recent")
-        self.recent_menu.aboutToShow.connect(self._fill_recent_menu)
-        file_menu.addSeparator()
-        export_menu = file_menu.addMenu("E&xport")
-        export_menu.addActions([self.export_screenshot_action, self.export_model_action])
-        file_menu.addSeparator()
-        file_menu.addAction(self.quit_action)
-
-        edit_menu = bar.addMenu("&Edit")
-        edit_menu.addAction(self.undo_action)
-        edit_menu.addAction(self.redo_action)
-        edit_menu.addSeparator()
-        edit_menu.addAction(self._action("Select &None", self._select_none, "Ctrl+Shift+A",
-                                         "Clear the subject selection"))
-        edit_menu.addAction(self._action("&Cancel Running Job", self.progress.cancel_current, None,
-                                         "Stop the job shown in the status bar (Esc)"))
-
-        self.view_menu = bar.addMenu("&View")
-        self._view_actions: list[QAction] = []
-        self._fill_view_menu()
-
-        help_menu = bar.addMenu("&Help")
-        help_menu.addAction(self._action("&About Omote", self.show_about))
-        help_menu.addAction(self._action("About &Qt", QApplication.aboutQt))
-
-    def _fill_view_menu(self) -> None:
-        self.view_menu.clear()
-        for action in self._view_actions:
-            action.deleteLater()
-        self._view_actions = []
-        for key, dock in self.docks.items():
-            self.view_menu.addAction(dock.toggleViewAction())
-        self.view_menu.addAction(self.undo_dock.toggleViewAction())
-        self.view_menu.addSeparator()
-        for index, key in enumerate(self.views):
-            action = self._action(f"Show {self.tabs.tabText(index)} View", lambda key=key: self._show_view(key),
-                                  f"Ctrl+{index + 1}" if index < 9 else None)
-            action.setShortcutContext(Qt.ShortcutContext.WidgetShortcut)  # the QShortcut above handles the key
-            self._view_actions.append(action)
-        self._view_actions.append(self._action("&Reset Layout", self.reset_layout, None, "Restore the default layout"))
-        self.view_menu.addActions(self._view_actions[:-1])
-        self.view_menu.addSeparator()
-        self.view_menu.addAction(self._view_actions[-1])
-
-    def _update_import_action(self) -> None:
-        action = self.import_scan_action
-        action.setEnabled("scan" in self.panels)
-        if "scan" in self.panels:
-            action.setToolTip("Import range scans into the workspace")
-        elif self._deferred:
-            action.setToolTip("Importing scans: the Scan panel is still being built")
-        else:
-            action.setToolTip("Importing scans needs the Scan panel, which is not in this build yet")
-        action.setStatusTip(action.toolTip())
-
     # -- title, actions ------------------------------------------------------------------------------------------
 
     def window_title(self) -> str:
@@ -470,173 +343,6 @@ class MainWindow(WorkspaceActions, ScreenshotActions, QMainWindow):
             "databases, and the estimation of facial expressions from a neutral face following T. Kuratate, "
             "<i>Estimation of Face Expressions from Neutral 3D Faces Using a 3D Face Database</i>.</p>"
             "<p>Every face shown is generated by Omote's own synthetic face model unless you open your own data.</p>"))
-
-    # -- database and model ------------------------------------------------------------------------------------
-
-    def open_database(self, path: str | Path, then=None) -> None:
-        """Open a database folder in a worker; `then()` runs after it is in the Document."""
-        path = Path(path)
-        if self._database_job is not None and self._database_job.running:
-            self._database_job.cancel()
-
-        def done(result):
-            database, shape_set = result
-            self.document.set_database_loading(None)
-            self.document.set_database(database, path, shape_set)
-            self.add_recent("database", path)
-            self.document.status_message.emit(
-                f"opened {path.name}: {database.n_shapes} shapes of {len(database.subject_ids)} subjects")
-            if then is not None:
-                then()
-
-        self._start_database_job(lambda: load_database_job(path), done, f"opening database {path.name}")
-
-    def open_demo(self, then=None) -> None:
-        """Open the default demo database (generated the first time, then cached); `then()` runs after it is in the
-        Document."""
-        def use(result):
-            database, shape_set, path = result
-            self.document.set_database_loading(None)
-            self.document.set_database(database, path, shape_set)
-            self.document.status_message.emit(
-                f"demo database: {database.n_shapes} shapes of {len(database.subject_ids)} subjects")
-            self.show_panel("database")
-            if then is not None:
-                then()
-
-        def done(result):
-            self.after_panels(lambda: use(result))
-
-        # What the job imports is imported first, by the preload worker alone: a worker importing matplotlib
-        # (core.synth) while another thread imports it too (pyvista, for the panels built after the first paint) can
-        # meet a half-initialised module and fail ("cannot import name ... from partially initialized module").
-        self.after_preload(lambda: self._start_database_job(demo_database_job, done, "opening the demo database"))
-
-    def _start_database_job(self, job_factory, done, description: str) -> None:
-        """Run a database-opening job; the Document's ``database_loading`` follows its progress (the Database
-        panel shows it) until `done` hands the database over, or the job fails or is cancelled."""
-        self.document.set_database_loading(Progress(0.0, description))
-
-        def ended(job) -> None:
-            if job is self._database_job:
-                self.document.set_database_loading(None)
-
-        job = run_job(self, job_factory, done, description=description)
-        self._database_job = job
-        job.progressed.connect(lambda report: job is self._database_job and self.document.set_database_loading(report))
-        job.failed.connect(lambda _error: ended(job))
-        job.cancelled.connect(lambda: ended(job))
-
-    def set_database(self, database, path=None) -> None:
-        """Use an in-memory database (the ShapeSet is prepared in a worker)."""
-        from core.pca import ShapeSet
-
-        self.document.set_database(database, path)
-        self._database_job = run_job(self, lambda: ShapeSet(database.shapes),
-                                     lambda shape_set: database is self.document.database
-                                     and self.document.set_shape_set(shape_set),
-                                     description="preparing shapes for PCA")
-
-    def schedule_model(self) -> None:
-        self._model_timer.start()
-
-    def _build_model(self) -> None:
-        doc = self.document
-        if self._model_job is not None and self._model_job.running:
-            self._model_job.cancel()
-        if doc.database is None or doc.shape_set is None:
-            return
-        params, shape_set = doc.model_params, doc.shape_set
-        rows = params.rows(doc.database)
-
-        def done(result):
-            if doc.shape_set is not shape_set or doc.model_params != params:
-                return  # stale: a newer build is scheduled
-            model, model_rows, coefficients = result
-            doc.set_model(model, model_rows, coefficients, params)
-
-        def failed(error):
-            if doc.model_params != params:
-                return
-            doc.set_model(None, error=str(error))
-            if isinstance(error, OmoteError):
-                doc.status_message.emit(f"no model: {error}")
-            else:
-                report_error(self, "building the PCA model", error, self._model_job.traceback_text)
-
-        self._model_job = run_job(self, lambda: build_model_job(shape_set, rows, params.n_components), done,
-                                  on_error=failed, description="building the PCA model")
-
-    def is_busy(self) -> bool:
-        """Whether anything is still loading or computing (screenshots wait for this to be False)."""
-        return bool(active_jobs()) or self._deferred or self._model_timer.isActive() or any(
-            getattr(panel, "is_busy", lambda: False)() for panel in self.panels.values())
-
-    # -- other file actions --------------------------------------------------------------------------------------
-
-    def open_database_dialog(self) -> None:
-        folder = QFileDialog.getExistingDirectory(self, "Open face database folder")
-        if folder:
-            self.open_database(folder)
-
-    def _import_scans_dialog(self) -> None:
-        panel = self.panels.get("scan")
-        if panel is None:
-            return
-        files, _ = QFileDialog.getOpenFileNames(self, "Import scans", "",
-                                                "Meshes (" + " ".join(f"*{s}" for s in MESH_SUFFIXES) + ")")
-        if files:
-            panel.import_scans([Path(f) for f in files])
-
-    def export_screenshot_dialog(self) -> None:
-        path, _ = QFileDialog.getSaveFileName(self, "Save window screenshot", "omote.png", "PNG images (*.png)")
-        if path:
-            self.save_screenshot(path)
-
-    def export_model_dialog(self) -> None:
-        model = self.document.model
-        if model is None:
-            return
-        path, _ = QFileDialog.getSaveFileName(self, "Save PCA model", "model.npz", "Shape models (*.npz)")
-        if path:
-            saved = model.save(path)
-            self.document.status_message.emit(f"wrote {saved}")
-
-    # -- drag and drop -----------------------------------------------------------------------------------------
-
-    def dragEnterEvent(self, event) -> None:  # noqa: N802 - Qt API
-        if event.mimeData().hasUrls() and all(url.isLocalFile() for url in event.mimeData().urls()):
-            event.acceptProposedAction()
-
-    def dropEvent(self, event) -> None:  # noqa: N802 - Qt API
-        self.open_paths([Path(url.toLocalFile()) for url in event.mimeData().urls()])
-        event.acceptProposedAction()
-
-    def open_paths(self, paths: list[Path]) -> None:
-        """Open dropped files: a workspace or database folder, or mesh files (imported as scans when the Scan panel
-        exists, else shown in the Database panel's 3D view)."""
-        from core.workspace import is_workspace
-
-        meshes = [p for p in paths if p.is_file() and p.suffix.lower() in MESH_SUFFIXES]
-        for path in paths:
-            if path.is_dir() and is_workspace(path):
-                self.open_workspace(path)
-                return
-            if path.is_dir() and (path / "database.json").is_file():
-                self.open_database(path)
-                return
-        if meshes:
-            if "scan" in self.panels:
-                self.panels["scan"].import_scans(meshes)
-            elif "database" in self.panels:
-                path = meshes[0]
-                run_job(self, lambda: read_mesh_job(path),
-                        lambda mesh: self.panels["database"].show_mesh(mesh.vertices, mesh.faces, path.name),
-                        description=f"reading {path.name}")
-            return
-        names = ", ".join(p.name for p in paths)
-        self.show_error("Omote: cannot open", f"{names}: not a workspace, a database folder or a mesh file "
-                                              f"({', '.join(MESH_SUFFIXES)})")
 
     # -- layout --------------------------------------------------------------------------------------------------
 
