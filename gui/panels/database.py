@@ -353,7 +353,7 @@ class DatabasePanel(Panel):
             combo.blockSignals(True)
             combo.clear()
             for k in range(model.n_components):
-                combo.addItem(f"PC{k + 1}  ({ratio[k] * 100:.1f}%)", k)
+                combo.addItem(f"PC{k + 1}  (mm, {ratio[k] * 100:.1f}%)", k)
             combo.setCurrentIndex(current if 0 <= current < model.n_components else default)
             combo.blockSignals(False)
         self._point_rows = np.asarray(doc.model_rows, dtype=int)

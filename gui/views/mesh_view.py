@@ -92,6 +92,7 @@ class MeshView(QWidget):
         else:
             layout.addWidget(self.caption)
         self._front: tuple | None = None  # (centre, toward, up, size): see set_front
+        self._looked: tuple | None = None  # (direction, camera state) of the last look, see resizeEvent
         self._placeholder = QWidget()  # stands in for the plotter until it is created
         self._placeholder.setObjectName("mesh_view_placeholder")
         self._placeholder.setAutoFillBackground(True)
@@ -126,9 +127,10 @@ class MeshView(QWidget):
             self._placeholder = None
         return self._plotter
 
-    def set_front(self, centre, toward, up, size: float | None = None) -> None:
+    def set_front(self, centre, toward, up, size=None) -> None:
         """Where the face is: its centre (3,), the direction it faces (toward the viewer, (3,)), its up (3,) and
-        its size in mm (None: frame everything drawn). Front / Side / Reset look at it from there."""
+        its size in mm: one number (its larger extent), or (width, height) across and along up; None: frame
+        everything drawn. Front / Side / Reset look at it from there."""
         toward = np.asarray(toward, dtype=float)
         toward = toward / np.linalg.norm(toward)
         up = np.asarray(up, dtype=float)
@@ -155,11 +157,14 @@ class MeshView(QWidget):
         if direction == "side":
             toward = np.cross(up, toward)
         camera = renderer.GetActiveCamera()
-        distance = 500.0 if size is None else 0.55 * size / np.tan(np.radians(camera.GetViewAngle()) / 2)
-        left, bottom, right, top = renderer.GetViewport()  # (the widget's size: the render window's may lag)
-        width, height = self.width() * (right - left), self.height() * (top - bottom)
-        if height > 0 and width < height:  # a portrait viewport (one of several side by side): step back for the
-            distance *= np.sqrt(height / max(width, 1.0))  # face's width (narrower than the box `size` spans)
+        distance = 500.0
+        if size is not None:  # the face's height and width both inside the viewport (the view angle is vertical)
+            face_width, face_height = (size, size) if np.isscalar(size) else size
+            left, bottom, right, top = renderer.GetViewport()  # (the widget's size: the render window's may lag)
+            width, height = self.width() * (right - left), self.height() * (top - bottom)
+            extent = max(face_height, face_width * height / width) if width > 0 and height > 0 \
+                else max(face_width, face_height)
+            distance = 0.55 * extent / np.tan(np.radians(camera.GetViewAngle()) / 2)
         camera.SetFocalPoint(*centre)
         camera.SetPosition(*(centre + distance * toward))
         camera.SetViewUp(*up)
@@ -170,8 +175,21 @@ class MeshView(QWidget):
         if size is None:
             renderer.ResetCamera()
         renderer.ResetCameraClippingRange()
+        self._looked = (direction, self._camera_state())
         if render:
             self.plotter.render()
+
+    def _camera_state(self) -> tuple:
+        camera = self.plotter.renderer.GetActiveCamera()
+        return camera.GetPosition() + camera.GetFocalPoint() + camera.GetViewUp()
+
+    def resizeEvent(self, event) -> None:  # noqa: N802 - Qt API
+        """A new shape of the view frames the face again, unless the camera was moved since it was framed (the
+        first frame is often made before the window's layout gives the view its size)."""
+        super().resizeEvent(event)
+        if self._looked is not None and self._plotter is not None and not self._closed \
+                and np.allclose(self._camera_state(), self._looked[1]):
+            self.look(self._looked[0])
 
     @property
     def has_plotter(self) -> bool:
@@ -216,12 +234,10 @@ class MeshView(QWidget):
                                and template.n_vertices == len(vertices) else None)
         if caption is not None:
             self.set_caption(caption)
-        if reset_camera or (reset_camera is None and first):
-            self.plotter.view_xy()
-            self.plotter.camera.azimuth = -25
-            self.plotter.camera.elevation = 10
-            self.plotter.reset_camera()
-            self.plotter.camera.zoom(1.0)
+        if reset_camera or (reset_camera is None and first):  # the whole face, from the front a little from the side
+            low, high = vertices.min(axis=0), vertices.max(axis=0)
+            self.set_front((low + high) / 2, (0.0, 0.0, 1.0), (0.0, 1.0, 0.0), tuple(1.1 * (high - low)[:2]))
+            self.look("reset", render=False)
         self.plotter.render()
 
     def clear(self, caption: str = "") -> None:

@@ -248,14 +248,17 @@ class PCScatter(QWidget):
     # -- interaction ---------------------------------------------------------------------------------------------
 
     def index_at_scene(self, scene_pos: QPointF) -> int:
-        """The topmost point under a scene position, or -1."""
+        """The point under a scene position nearest to it on screen (in a dense cluster many are under the cursor;
+        the topmost is not the one the cursor is on), or -1."""
         if len(self.positions) == 0:
             return -1
-        view_pos = self.view_box.mapSceneToView(scene_pos)
-        points = self.scatter.pointsAt(view_pos)
+        points = self.scatter.pointsAt(self.view_box.mapSceneToView(scene_pos))
         if len(points) == 0:
             return -1
-        return int(points[0].data())
+        indices = np.array([int(p.data()) for p in points])
+        on_screen = [self.view_box.mapViewToScene(QPointF(*self.positions[k])) for k in indices]
+        distances = [np.hypot(q.x() - scene_pos.x(), q.y() - scene_pos.y()) for q in on_screen]
+        return int(indices[int(np.argmin(distances))])
 
     def _on_mouse_moved(self, scene_pos: QPointF) -> None:
         self.hover_at_scene(scene_pos)
@@ -278,8 +281,9 @@ class PCScatter(QWidget):
     def _on_clicked(self, item, points, event) -> None:
         if len(points) == 0:
             return
+        index = self.index_at_scene(event.scenePos()) if event is not None else -1  # the nearest to the cursor
         modifiers = event.modifiers() if event is not None else Qt.KeyboardModifier.NoModifier
-        self.point_clicked.emit(int(points[0].data()), modifiers)
+        self.point_clicked.emit(index if index >= 0 else int(points[0].data()), modifiers)
 
     def click_index(self, index: int, modifiers=Qt.KeyboardModifier.NoModifier) -> None:
         """Act as if point `index` was clicked (keyboard navigation, scripts)."""

@@ -204,3 +204,60 @@ def test_selection_command_round_trip(loaded_window):
     assert len(_panel(loaded_window).scatter.arrow_heads) == 16
     doc.undo_stack.undo()
     assert len(_panel(loaded_window).scatter.arrow_heads) == 0
+
+
+def test_a_click_in_a_dense_cluster_picks_the_point_under_the_cursor_not_the_topmost(qtbot, loaded_window):
+    """Zoomed out, the points overlap; a real mouse click at one point's own pixel selects that point (the one
+    nearest the cursor on screen), not the topmost of those under the cursor."""
+    from PySide6.QtTest import QTest
+
+    doc = loaded_window.document
+    panel = _panel(loaded_window)
+    scatter = panel.scatter
+    positions = scatter.positions
+    low, high = positions.min(axis=0), positions.max(axis=0)
+    span = high - low
+    scatter.view_box.setRange(xRange=(low[0] - 6 * span[0], high[0] + 6 * span[0]),
+                              yRange=(low[1] - 6 * span[1], high[1] + 6 * span[1]), padding=0)
+    qtbot.wait(50)
+    view = scatter.plot_widget
+    pixels = np.array([[q.x(), q.y()] for q in (view.mapFromScene(scatter.view_box.mapViewToScene(QPointF(*p)))
+                                                for p in positions)], dtype=float)
+    chosen = None
+    for k in range(len(positions)):  # a point on its own pixel, under which the topmost point is another one
+        nearest = np.argmin(np.hypot(*(pixels - pixels[k]).T))
+        under = scatter.scatter.pointsAt(scatter.view_box.mapSceneToView(view.mapToScene(*pixels[k].astype(int))))
+        if nearest == k and len(under) > 3 and int(under[0].data()) != k \
+                and np.hypot(*(pixels[int(under[0].data())] - pixels[k])) > 0:
+            chosen = k
+            break
+    assert chosen is not None, "no dense cluster to click in"
+    subject, posture = doc.database.subjects[chosen], doc.database.postures[chosen]
+    with qtbot.waitSignal(doc.selection_changed, timeout=2000):
+        QTest.mouseClick(view.viewport(), Qt.MouseButton.LeftButton, pos=view.mapFromScene(
+            view.mapToScene(*pixels[chosen].astype(int))))
+    assert doc.selected_subjects == (subject,)
+    qtbot.waitUntil(lambda: panel.shown_face == (subject, posture), timeout=2000)
+
+
+def test_the_face_view_frames_the_whole_face(qtbot, loaded_window):
+    """The Database panel's 3D view shows the whole face (forehead, chin and both cheeks inside the view)."""
+    panel = _panel(loaded_window)
+    doc = loaded_window.document
+    panel.show_face(doc.database.subjects[0], doc.database.postures[0])  # framed before the view has its size
+    loaded_window.show_panel("database")
+    qtbot.waitUntil(lambda: panel.mesh_view.plotter.renderer.GetSize()[0] > 100, timeout=5000)
+    qtbot.wait(50)
+    view = panel.mesh_view
+    renderer = view.plotter.renderer
+    view.plotter.render()
+    face = view.points  # the face drawn
+    pixels = []
+    for point in face:
+        renderer.SetWorldPoint(*point, 1.0)
+        renderer.WorldToDisplay()
+        pixels.append(renderer.GetDisplayPoint()[:2])
+    pixels = np.array(pixels)
+    size = np.array(renderer.GetSize(), dtype=float)
+    assert (pixels.min(axis=0) >= 0).all() and (pixels.max(axis=0) <= size).all(), "the face is cut off"
+    assert ((pixels.max(axis=0) - pixels.min(axis=0)) / size).max() > 0.6  # and fills the view

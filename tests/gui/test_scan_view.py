@@ -53,7 +53,7 @@ def _face_on_screen(view, face: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     renderer = view.plotter.renderer
     view.plotter.render()
     pixels = []
-    for point in face[:: max(1, len(face) // 400)]:
+    for point in face:
         renderer.SetWorldPoint(*point, 1.0)
         renderer.WorldToDisplay()
         pixels.append(renderer.GetDisplayPoint()[:2])
