@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pyqtgraph as pg
-from PySide6.QtCore import QItemSelection, QItemSelectionModel, QSortFilterProxyModel, Qt, QTimer
+from PySide6.QtCore import QItemSelection, QItemSelectionModel, QSortFilterProxyModel, Qt
 from PySide6.QtGui import QStandardItem, QStandardItemModel
 from PySide6.QtWidgets import (
     QAbstractItemView,
@@ -30,6 +30,7 @@ from PySide6.QtWidgets import (
     QVBoxLayout,
     QWidget,
 )
+from superqt.utils import qdebounced
 
 from core.database import POSTURES
 from gui.commands import SetModelParams, SetSelection
@@ -70,8 +71,7 @@ class DatabasePanel(Panel):
         # A click answers at once (selection in the table and scatter); the 3D face follows a frame later, after that
         # repaint (Qt paints widget updates on a ~5 ms timer; rendering the face costs tens of ms with software
         # OpenGL), and clicks in between show only the last face.
-        self._face_timer = QTimer(self, singleShot=True, interval=FACE_DELAY_MS)
-        self._face_timer.timeout.connect(self._show_pending_face)
+        self._show_face_later = qdebounced(self._show_pending_face, timeout=FACE_DELAY_MS, parent=self)
         self._build_controls()
         self._build_view()
         doc = document
@@ -230,12 +230,13 @@ class DatabasePanel(Panel):
         return self._view
 
     def close_views(self) -> None:
-        self._face_timer.stop()
+        self._show_face_later.cancel()
+        self._pending_face = None
         self.mesh_view.close()
 
     def is_busy(self) -> bool:
         """A clicked face is still to be shown (screenshots wait for it)."""
-        return self._face_timer.isActive()
+        return self._pending_face is not None
 
     # -- Document -> widgets ------------------------------------------------------------------------------------
 
@@ -516,7 +517,7 @@ class DatabasePanel(Panel):
         if subjects != current:
             self._push(SetSelection(self.document, subjects))
         self._pending_face = (subject, posture)
-        self._face_timer.start()
+        self._show_face_later()
 
     def _show_pending_face(self) -> None:
         if self._pending_face is not None:
@@ -549,7 +550,7 @@ class DatabasePanel(Panel):
         """Show any mesh (a dropped file) in the 3D view."""
         self._shown_face = None
         self._pending_face = None
-        self._face_timer.stop()
+        self._show_face_later.cancel()
         self.mesh_view.show_mesh(vertices, faces, caption, reset_camera=True)
         self.document.request_view("database")
 

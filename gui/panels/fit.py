@@ -64,12 +64,13 @@ from pathlib import Path
 import numpy as np
 import pyqtgraph as pg
 import pyvista as pv
-from PySide6.QtCore import Qt, QTimer, Signal
+from PySide6.QtCore import Qt, Signal
 from PySide6.QtWidgets import (
     QCheckBox, QComboBox, QFormLayout, QGroupBox, QHBoxLayout, QHeaderView,
     QLabel, QLineEdit, QPushButton, QSlider, QSplitter, QTableWidget, QVBoxLayout,
     QWidget, QDoubleSpinBox,
 )
+from superqt.utils import qthrottled
 
 from core.database import POSTURES
 from core.errors import OmoteError
@@ -147,7 +148,6 @@ class FitPanel(FitDrawing, FitStore, Panel):
         self.preview_count = 0
         self._job = None
         self._db_job = None
-        self._pending_preview: np.ndarray | None = None
         self._scan_shown = None
         self._scan_poly: pv.PolyData | None = None
         self._fit_poly: pv.PolyData | None = None
@@ -159,8 +159,9 @@ class FitPanel(FitDrawing, FitStore, Panel):
         self.histogram_counts = np.zeros(0, dtype=int)
         self._prior_wanted: str | None = None  # the user's shape prior choice; None: the default
         self._database_prior: tuple | None = None  # (database, ShapePrior): the last prior built from the open one
-        self._preview_timer = QTimer(self, singleShot=True, interval=PREVIEW_INTERVAL_MS)
-        self._preview_timer.timeout.connect(self._show_pending_preview)
+        # the worker's previews, the latest at most every PREVIEW_INTERVAL_MS (rendering is the slow part)
+        self._show_preview = qthrottled(self._show_preview_now, timeout=PREVIEW_INTERVAL_MS, leading=False,
+                                        parent=self)
         self._build_controls()
         self._build_view()
         document.annotated_scan_changed.connect(self._on_input_changed)
@@ -305,7 +306,7 @@ class FitPanel(FitDrawing, FitStore, Panel):
         return self._view
 
     def close_views(self) -> None:
-        self._preview_timer.stop()
+        self._show_preview.cancel()
         self.mesh_view.close()
 
     def is_busy(self) -> bool:
@@ -511,8 +512,7 @@ class FitPanel(FitDrawing, FitStore, Panel):
             if request.choice == "database" and not request.demo_folder and review.prior is not None \
                     and request.database is getattr(self.document, "database", None):
                 self._database_prior = (request.database, review.prior)  # the next fit need not build it again
-            self._preview_timer.stop()
-            self._pending_preview = None
+            self._show_preview.cancel()  # a preview still to come is older than the result
             if not self._drop_a_fit_of_another_scan():  # the input changed while it ran: not this scan's fit
                 self._show_review()
 
@@ -546,13 +546,10 @@ class FitPanel(FitDrawing, FitStore, Panel):
             self.cancel_button.setEnabled(False)
 
     def _on_preview(self, vertices) -> None:
-        self._pending_preview = vertices
-        if not self._preview_timer.isActive():
-            self._preview_timer.start()
+        self._show_preview(vertices)
 
-    def _show_pending_preview(self) -> None:
-        vertices, self._pending_preview = self._pending_preview, None
-        if vertices is None or self.mesh_view.closed or not (self._job is not None and self._job.running):
+    def _show_preview_now(self, vertices) -> None:
+        if self.mesh_view.closed or not (self._job is not None and self._job.running):
             return
         self._set_fit_points(vertices)
         self.preview_count += 1
