@@ -201,8 +201,8 @@ class AnnotatePanel(AnnotateScene, AnnotationFiles, Panel):
         self._view.setStretchFactor(0, 3)
         self._view.setStretchFactor(1, 1)
         self._view.setSizes([900, 300])
-        self.guide_view.show_mesh(self.template.vertices, self.template.faces)
-        self.scan_view.plotter.interactor.installEventFilter(self)
+        # both plotters are made when the view is first shown (_draw_guide, _show_scan): a QtInteractor and its
+        # first software-OpenGL frame take ~0.1-0.3 s of the UI thread, which start-up need not spend on a hidden tab
         self._view.installEventFilter(self)  # its Show event: draw a scan that came while the view was hidden
         for widget in (self._view, self):
             for keys, slot in (("N", self.next_item), ("P", self.previous_item), ("Delete", self.delete_point),
@@ -335,6 +335,7 @@ class AnnotatePanel(AnnotateScene, AnnotationFiles, Panel):
         import vtk
 
         plotter = self.scan_view.plotter
+        plotter.interactor.installEventFilter(self)  # the mouse on the scan (eventFilter; once per plotter in Qt)
         plotter.clear_actors()
         self._polydata, self._scan_actor = self.scan_view.draw_scan(self._display, pickable=True)  # with its texture
         self._picker = vtk.vtkCellPicker()

@@ -130,6 +130,7 @@ class AnnotateScene:
         kind = event.type()
         if watched is self._view:
             if kind == QEvent.Type.Show:
+                self._draw_guide()
                 self._ensure_scene()
             return False
         if kind not in (QEvent.Type.MouseButtonPress, QEvent.Type.MouseMove, QEvent.Type.MouseButtonRelease):
@@ -258,10 +259,20 @@ class AnnotateScene:
                              reset_camera=False, render=False)
 
     def _draw_guide(self) -> None:
+        """The template with the current item, its start in yellow (drawn when the view is on screen)."""
+        name = self.state.current
+        self.guide_view.set_caption(f"template: {name.replace('_', ' ')}")
+        if not self._view.isVisible() or self.guide_view.closed:
+            return
+        if self.guide_view.points is None:
+            self.guide_view.show_mesh(self.template.vertices, self.template.faces, reset_camera=False)
+            low, high = self.template.vertices.min(axis=0), self.template.vertices.max(axis=0)
+            self.guide_view.set_front((low + high) / 2, (0.0, 0.0, 1.0), (0.0, 1.0, 0.0),
+                                      tuple(1.1 * (high - low)[:2]))  # the whole template, any shape of view
+            self.guide_view.look("front", render=False)
         plotter = self.guide_view.plotter
         for actor in ("guide:line", "guide:start"):
             plotter.remove_actor(actor, render=False)
-        name = self.state.current
         if name in self.template.feature_lines:
             line = self.template.feature_lines[name]
             points = self.template.vertices[line.vertex_array()]
@@ -274,7 +285,4 @@ class AnnotateScene:
             start = self.template.vertices[[self.template.landmarks[name]]]
         plotter.add_mesh(pv.PolyData(start), color="yellow", point_size=14, render_points_as_spheres=True,
                          name="guide:start", reset_camera=False, render=False)
-        self.guide_view.set_caption(f"template: {name.replace('_', ' ')}")
-        plotter.view_xy(render=False)
-        plotter.reset_camera(render=False)
         plotter.render()

@@ -130,7 +130,11 @@ class ScanPanel(ScanCleanup, Panel):
     def _build_view(self) -> None:
         self.mesh_view = ScanView(caption="No scan. File > Import Scan…, or drop a mesh file on the window.")
         self.mesh_view.setObjectName("scan_view")
-        self.plotter = self.mesh_view.plotter
+
+    @property
+    def plotter(self):
+        """The view's QtInteractor, made on first use (not while start-up builds the hidden panel)."""
+        return self.mesh_view.plotter
 
     def _build_controls(self) -> None:
         outer = QVBoxLayout(self)

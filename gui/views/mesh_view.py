@@ -122,6 +122,9 @@ class MeshView(QWidget):
             if self._shape != (1, 1):
                 self._plotter.link_views()
             self.layout().replaceWidget(self._placeholder, self._plotter.interactor)
+            if self.isVisible():  # made after the view was shown (Qt shows such a child only when asked): its
+                self._plotter.interactor.show()  # size now, not at the next layout pass, so a first frame fits
+                self.layout().activate()
             self._placeholder.hide()
             self._placeholder.deleteLater()
             self._placeholder = None
