@@ -117,6 +117,20 @@ def main_window(qtbot, tmp_path):
         assert interactor._closed, "a plotter was left open"
 
 
+def on_screen(view, points) -> tuple:
+    """Where `points` ((n, 3) world) are drawn in a MeshView after a render: their (minimum, maximum) corner in display
+    pixels, and the viewport's size in pixels."""
+    renderer = view.plotter.renderer
+    view.plotter.render()
+    pixels = []
+    for point in np.asarray(points, dtype=float):
+        renderer.SetWorldPoint(*point, 1.0)
+        renderer.WorldToDisplay()
+        pixels.append(renderer.GetDisplayPoint()[:2])
+    pixels = np.array(pixels)
+    return pixels.min(axis=0), pixels.max(axis=0), np.array(renderer.GetSize(), dtype=float)
+
+
 def wait_idle(qtbot, window, timeout: int = 30_000) -> None:
     """Wait until every job is done and the model is built."""
     qtbot.waitUntil(lambda: not window.is_busy(), timeout=timeout)

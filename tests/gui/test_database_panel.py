@@ -7,7 +7,7 @@ from PySide6.QtCore import QPointF, Qt
 
 from gui.commands import SetInputSubject, SetSelection
 from gui.views.pc_scatter import points_in_polygon
-from tests.gui.conftest import wait_idle
+from tests.gui.conftest import on_screen, wait_idle
 
 
 def _panel(window):
@@ -248,16 +248,6 @@ def test_the_face_view_frames_the_whole_face(qtbot, loaded_window):
     loaded_window.show_panel("database")
     qtbot.waitUntil(lambda: panel.mesh_view.plotter.renderer.GetSize()[0] > 100, timeout=5000)
     qtbot.wait(50)
-    view = panel.mesh_view
-    renderer = view.plotter.renderer
-    view.plotter.render()
-    face = view.points  # the face drawn
-    pixels = []
-    for point in face:
-        renderer.SetWorldPoint(*point, 1.0)
-        renderer.WorldToDisplay()
-        pixels.append(renderer.GetDisplayPoint()[:2])
-    pixels = np.array(pixels)
-    size = np.array(renderer.GetSize(), dtype=float)
-    assert (pixels.min(axis=0) >= 0).all() and (pixels.max(axis=0) <= size).all(), "the face is cut off"
-    assert ((pixels.max(axis=0) - pixels.min(axis=0)) / size).max() > 0.6  # and fills the view
+    low, high, size = on_screen(panel.mesh_view, panel.mesh_view.points)  # the face drawn
+    assert (low >= 0).all() and (high <= size).all(), "the face is cut off"
+    assert ((high - low) / size).max() > 0.6  # and fills the view

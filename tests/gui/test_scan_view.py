@@ -9,6 +9,7 @@ import pytest
 
 from core.io import write_mesh
 from core.mesh import Mesh
+from tests.gui.conftest import on_screen
 
 POSE_DEGREES = (-30.0, 65.0, 20.0)  # about x, y, z: turned far from looking down z, y still roughly up
 SHIFT_MM = np.array([40.0, -20.0, 300.0])
@@ -48,23 +49,10 @@ def _direction(view) -> np.ndarray:
     return d / np.linalg.norm(d)
 
 
-def _face_on_screen(view, face: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The face's (minimum, maximum) corner in display pixels and the viewport's size in pixels."""
-    renderer = view.plotter.renderer
-    view.plotter.render()
-    pixels = []
-    for point in face:
-        renderer.SetWorldPoint(*point, 1.0)
-        renderer.WorldToDisplay()
-        pixels.append(renderer.GetDisplayPoint()[:2])
-    pixels = np.array(pixels)
-    return pixels.min(axis=0), pixels.max(axis=0), np.array(renderer.GetSize(), dtype=float)
-
-
 def _assert_framed_from_the_front(view, face, facing, what: str) -> None:
     angle = np.degrees(np.arccos(np.clip(_direction(view) @ facing, -1.0, 1.0)))
     assert angle < 30, f"{what}: the camera is {angle:.0f} degrees off the face's front"
-    low, high, size = _face_on_screen(view, face)
+    low, high, size = on_screen(view, face)
     assert (low >= -0.02 * size).all() and (high <= 1.02 * size).all(), f"{what}: the face is cut off"
     filled = (high - low) / size
     assert filled.max() > 0.55, f"{what}: the face fills only {filled} of the view"
