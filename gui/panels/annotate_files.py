@@ -4,13 +4,15 @@ Slicer .mrk.json annotations."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import logging
 from pathlib import Path
 
 from PySide6.QtWidgets import QFileDialog
 
 from core.annotation import (
-    Annotation, export_pp, export_slicer, import_pp, import_slicer, load_annotation, save_annotation,
+    export_pp, export_slicer, import_pp, import_slicer, load_annotation, save_annotation,
 )
 from core.errors import OmoteError
 from gui.workers import report_error
@@ -60,8 +62,11 @@ class AnnotationFiles:
             after = import_slicer(path, self.scan, self.template, annotation)
         else:
             loaded = load_annotation(path, self.template, self.scan)
-            after = Annotation(annotation.template_name, loaded.landmarks, {**annotation.lines, **loaded.lines},
-                               annotation.scan_id, annotation.scan_path, annotation.scan_hash, annotation.n_scan_faces)
+            # the file's landmarks, lines, closed openings and confidence, on this scan's own record
+            after = dataclasses.replace(loaded, lines={**annotation.lines, **loaded.lines},
+                                        template_name=annotation.template_name, scan_id=annotation.scan_id,
+                                        scan_path=annotation.scan_path, scan_hash=annotation.scan_hash,
+                                        n_scan_faces=annotation.n_scan_faces)
         self.push(after, f"import {path.name}")
 
     def export_file(self, path: str | Path) -> Path:

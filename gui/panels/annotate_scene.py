@@ -182,7 +182,11 @@ class AnnotateScene:
         for name, item in self._items.items():
             status = "missing" if annotation is None else annotation.status(name)
             count = "" if annotation is None or not self._is_line(name) else str(len(annotation.line(name)))
-            item.setText(1, status)
+            confidence = None if annotation is None else annotation.confidence.get(name)
+            item.setText(1, status if confidence is None else f"{status}, detected")
+            item.setToolTip(1, "" if confidence is None else (
+                f"placed by the detection, unreviewed: the fit weighs it {confidence:.2f} as much as a point placed "
+                "by hand (its measured accuracy); move or edit it to have it trusted fully"))
             item.setForeground(1, QBrush(QColor(STATUS_COLOURS[status])))
             item.setText(2, count)
         if annotation is None:

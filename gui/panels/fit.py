@@ -329,7 +329,8 @@ class FitPanel(FitInput, FitDrawing, FitStore, Panel):
             return
         try:
             scan, landmarks, annotation, name = self.fit_inputs()
-            options = replace(self.options(), closed_openings=annotation.closed_openings)
+            options = replace(self.options(), closed_openings=annotation.closed_openings,
+                              confidence=annotation.confidence)
             prior_request = self.prior_request()
         except OmoteError as error:
             self.last_error = str(error)

@@ -198,9 +198,10 @@ def test_reload_from_autosave_after_a_crash(qtbot, main_window, simulated, tmp_p
         second.close()
 
 
-def test_detect_annotates_with_zero_clicks_in_one_undo_step(qtbot, main_window, simulated):
+def test_detect_annotates_with_zero_clicks_in_one_undo_step(qtbot, main_window, simulated, tmp_path):
     """Detect: MediaPipe in the child process, the proposal in a worker; every line and landmark placed, the
-    detected points drawn, one undo step that undo removes."""
+    detected points drawn, one undo step that undo removes. The detected names carry their measured confidence,
+    which an edit by hand drops; an annotation file imported brings its own confidence and closed openings."""
     scan, template = simulated
     panel = _panel(qtbot, main_window, scan)
     count = main_window.document.undo_stack.count()
@@ -211,6 +212,14 @@ def test_detect_annotates_with_zero_clicks_in_one_undo_step(qtbot, main_window, 
     assert np.linalg.norm(found - scan.landmarks["nose_tip"]) < 6.0  # measured ~2 mm on simulated scans
     assert panel.detection is not None and panel.detection.found.mean() > 0.8
     assert "detection" in panel.scan_view.plotter.actors
+    from core.assist import DETECTED_CONFIDENCE
+
+    assert panel.annotation.confidence["jaw"] == DETECTED_CONFIDENCE["jaw"]  # unreviewed: weighed as measured
+    jaw = panel.annotation.lines["jaw"]
+    panel.push(panel.annotation.move_point("jaw", 0, jaw.control_points[0]), "touch the jaw")
+    assert "jaw" not in panel.annotation.confidence  # a person placed it
+    assert panel._items["jaw"].text(1) == "complete" and panel._items["upper_lip"].text(1) == "complete, detected"
+    assert panel.annotation.confidence["upper_lip"] == DETECTED_CONFIDENCE["upper_lip"]
     # a landmark moved by hand is kept by the next Detect; the ones Detect placed are detected again
     from core.annotation import surface_of
 
@@ -221,10 +230,22 @@ def test_detect_annotates_with_zero_clicks_in_one_undo_step(qtbot, main_window, 
     qtbot.waitUntil(lambda: main_window.document.undo_stack.count() == count + 1, timeout=180_000)
     assert np.allclose(panel.annotation.landmarks["chin"].position, moved.position)
     assert "chin" not in panel._detected_landmarks and "nose_tip" in panel._detected_landmarks
-    main_window.document.undo_stack.undo()
-    main_window.document.undo_stack.undo()
-    main_window.document.undo_stack.undo()
-    assert not panel.annotation.ready_to_fit(template)
+    from core.annotation import save_annotation
+
+    saved = save_annotation(tmp_path / "detected.json", panel.annotation.with_closed("mouth"))
+    for _ in range(4):
+        main_window.document.undo_stack.undo()
+    assert not panel.annotation.ready_to_fit(template) and not panel.annotation.confidence
+    panel.import_file(saved)
+    assert panel.annotation.confidence == load_annotation_confidence(saved)
+    assert panel.annotation.confidence["upper_lip"] == DETECTED_CONFIDENCE["upper_lip"]
+    assert panel.annotation.closed_openings == ("mouth",) and panel.annotation.ready_to_fit(template)
+
+
+def load_annotation_confidence(path):
+    import json
+
+    return json.loads(path.read_text())["confidence"]
 
 
 def _rotation_y(degrees: float) -> np.ndarray:
