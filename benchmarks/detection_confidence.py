@@ -1,33 +1,27 @@
-"""How far to trust each landmark and feature line of a zero-click annotation, and where it lies on average: the
-measurements behind :data:`core.assist.DETECTED_CONFIDENCE` and :data:`core.assist.DETECTED_BIAS_MM`.
+"""How far to trust each landmark and feature line of a zero-click annotation: the measurement behind
+:data:`core.assist.DETECTED_CONFIDENCE`.
 
 For simulated raw scans of held-out subjects (benchmarks/fitting.py's ``make_scan``: all nine postures, units mm /
-cm / m), ``omote annotate``'s path runs unreviewed (MediaPipe's detection, then the proposal, with the demo shape
-prior), and each name's error against the scan's truth is measured the way the fit uses it:
+cm / m; seeds 301.. by default, which neither the tests nor the zero-click figures of benchmarks/fitting.py use),
+``omote annotate``'s path runs unreviewed (MediaPipe's detection, then the proposal, with the demo shape prior), and
+each name's error against the scan's truth is measured the way the fit uses it:
 
 * a landmark: the proposed point minus the true one (mm, in the detected face's frame);
 * a feature line: where the fit would send each vertex of the template chain on the proposed curve
   (:func:`core.fitting.line_correspondence`, with the proposed landmarks on the line as anchors, from the true
-  chain) minus the true vertex: its mean (the line's bias) and the mean of its length (the line's error): the
-  correspondence error, not just the distance of the curve from the true line.
+  chain) minus the true vertex: the mean of its length is the line's error (the correspondence error, not just the
+  distance of the curve from the true line), its mean the line's offset.
 
-Two tables, each from its own scans (the zero-click figures of benchmarks/fitting.py use seeds 201-220, the tests
-none of these):
+The confidence of a name is ``min(1, REFERENCE_MM / error)``, the error its median over the scans (one scan whose
+face is found wrongly would otherwise set every name's weight): 1 for a name detected about as well as a careful
+hand annotation places it, less for one placed worse (a fit weighs it by the square: an error twice as large
+counts a quarter as much). A left / right pair shares one value. The median offset per name (x to the subject's
+left, y up, z out) is printed too; it is not corrected for (core.assist.DETECTED_CONFIDENCE says why).
 
-* the bias, ``--first-seed 401 --uncorrected``: each name's median signed error of the proposal without the
-  correction, which the proposal then subtracts;
-* the confidence, ``--first-seed 301`` (the corrected proposal): ``min(1, REFERENCE_MM / error)``, the error its
-  median over the scans (one scan whose face is found wrongly would otherwise set every name's weight): 1 for a
-  name detected about as well as a careful hand annotation places it, less for one placed worse (a fit weighs it by
-  the square: an error twice as large counts a quarter as much). Its bias column shows what is left of the bias
-  on scans the correction was not measured on.
+    python benchmarks/detection_confidence.py [--scans 20] [--first-seed 301]
 
-A left / right pair shares one value of each (the bias mirrored across x).
-
-    python benchmarks/detection_confidence.py [--scans 20] [--first-seed 301] [--uncorrected]
-
-Prints each scan's mean errors, then per name the median, mean and largest error, the confidence and the bias, and
-both tables as Python literals (paste them into core/assist.py when the detection or the proposal changes).
+Prints each scan's mean errors, then per name the median, mean and largest error, the confidence and the offset,
+and the table as a Python literal (paste it into core/assist.py when the detection or the proposal changes).
 """
 
 from __future__ import annotations
@@ -84,21 +78,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scans", type=int, default=20)
     parser.add_argument("--first-seed", type=int, default=301)
-    parser.add_argument("--uncorrected", action="store_true",
-                        help="the proposal without DETECTED_BIAS_MM (to measure that table)")
     args = parser.parse_args()
     template = load_template()
     prior = run(default_shape_prior_job(template))
-    print(f"shape prior: {'none (the demo database is not cached)' if prior is None else prior.source}; proposal "
-          f"{'uncorrected' if args.uncorrected else 'corrected by DETECTED_BIAS_MM'}")
+    print(f"shape prior: {'none (the demo database is not cached)' if prior is None else prior.source}")
     per_name: dict[str, list[np.ndarray]] = {}
     start = time.perf_counter()
     for seed in range(args.first_seed, args.first_seed + args.scans):
         posture, scan = make_scan(template, seed)
         try:
             detection = detect_landmarks(scan.mesh)
-            proposal = run(propose_from_detection_job(scan.mesh, template, detection, model=prior,
-                                                      correct=not args.uncorrected))
+            proposal = run(propose_from_detection_job(scan.mesh, template, detection, model=prior))
         except Exception as error:  # noqa: BLE001 - a scan the detection cannot read is reported, not measured
             print(f"{seed:4d} {posture:12} FAILED: {error}", flush=True)
             continue
@@ -112,25 +102,23 @@ def main() -> None:
               f"{np.mean([size[n] for n in size if n not in landmarks]):5.2f} mm", flush=True)
     count = len(next(iter(per_name.values()), []))
     print(f"\n{count} scans in {time.perf_counter() - start:.0f} s; confidence = min(1, {REFERENCE_MM:g} mm / "
-          "median error); bias = median signed error (x, y, z) in the face's frame")
-    print(f"{'name':20} {'median mm':>9} {'mean mm':>8} {'max mm':>7} {'confidence':>10}  bias (x, y, z) mm")
-    confidence, bias = {}, {}
+          "median error); offset = median signed error (x, y, z) in the face's frame")
+    print(f"{'name':20} {'median mm':>9} {'mean mm':>8} {'max mm':>7} {'confidence':>10}  offset (x, y, z) mm")
+    confidence, offset = {}, {}
     sizes = {name: np.array([np.linalg.norm(v[:3]) if len(v) == 3 else v[3] for v in values])
              for name, values in per_name.items()}
     medians = {name: float(np.median(values)) for name, values in sizes.items()}
     mirror = np.array([-1.0, 1.0, 1.0])
     for name in sorted(per_name, key=lambda n: (n not in template.landmarks, n)):
-        # a left / right pair shares one confidence (their mean median) and one bias (mirrored across x): a fit
+        # a left / right pair shares one confidence (their mean median) and one offset (mirrored across x): a fit
         # weighing one side's eye or mouth corner more than the other's would pull the face sideways
         pair = _pair(name, medians)
         confidence[name] = round(float(min(1.0, REFERENCE_MM / np.mean([medians[n] for n in pair]))), 2)
         signed = [np.median(np.stack(per_name[n])[:, :3], axis=0) * (mirror if n != name else 1.0) for n in pair]
-        bias[name] = np.round(np.mean(signed, axis=0), 1)
+        offset[name] = np.round(np.mean(signed, axis=0), 1)
         print(f"{name:20} {medians[name]:9.2f} {sizes[name].mean():8.2f} {sizes[name].max():7.2f} "
-              f"{confidence[name]:10.2f}  {bias[name].tolist()}")
+              f"{confidence[name]:10.2f}  {offset[name].tolist()}")
     print("\nDETECTED_CONFIDENCE = {" + ", ".join(f'"{n}": {v:g}' for n, v in confidence.items() if v < 1) + "}")
-    print("DETECTED_BIAS_MM = {" + ", ".join(f'"{n}": ({v[0]:g}, {v[1]:g}, {v[2]:g})' for n, v in bias.items()
-                                            if np.abs(v).max() >= 0.5) + "}")
 
 
 if __name__ == "__main__":

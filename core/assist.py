@@ -419,49 +419,32 @@ DETECTED_CONSTRAINTS = PRIMARY_LANDMARKS + ("eye_inner_left", "eye_inner_right",
                                             "lower_lip_mid")
 DETECTED_LINES = ("eye_left", "eye_right", "mouth", "upper_lip", "lower_lip")
 DETECTED_CONFIDENCE = {
-    "lower_lip_mid": 0.44, "mouth_corner_left": 0.55, "mouth_corner_right": 0.55, "subnasale": 0.61,
-    "upper_lip_mid": 0.75, "brow_left": 0.74, "brow_right": 0.74, "jaw": 0.44, "lower_lip": 0.54, "mouth": 0.85,
-    "nose_base": 0.92, "upper_lip": 0.53,
+    "eye_outer_left": 0.97, "eye_outer_right": 0.97, "glabella": 0.76, "lower_lip_mid": 0.43,
+    "mouth_corner_left": 0.56, "mouth_corner_right": 0.56, "subnasale": 0.62, "upper_lip_mid": 0.48,
+    "brow_left": 0.52, "brow_right": 0.52, "jaw": 0.43, "lower_lip": 0.53, "midline": 0.7, "mouth": 0.79,
+    "nose_base": 0.94, "upper_lip": 0.46,
 }
-DETECTED_BIAS_MM = {
-    "chin": (1.2, 0.1, 0.0), "eye_outer_left": (-1.2, -2.1, 0.2), "eye_outer_right": (1.2, -2.1, 0.2),
-    "glabella": (1.2, -2.4, -0.4), "lower_lip_mid": (1.5, -0.2, -0.4), "mouth_corner_left": (-0.7, 0.3, 1.3),
-    "mouth_corner_right": (0.7, 0.3, 1.3), "subnasale": (1.7, -0.1, 2.0), "upper_lip_mid": (1.3, -2.3, 0.3),
-    "brow_left": (-1.8, -2.7, -1.1), "brow_right": (1.8, -2.7, -1.1), "eye_left": (-0.4, -0.7, 0.3),
-    "eye_right": (0.4, -0.7, 0.3), "jaw": (0.6, 0.3, 1.0), "lower_lip": (1.3, 0.1, 0.7), "midline": (0.5, -1.5, 0.2),
-    "mouth": (0.9, 0.5, 0.7), "nose_base": (0.9, 0.4, 0.8), "nose_bridge": (0.5, -1.0, -0.2),
-    "upper_lip": (0.6, -1.2, 0.2),
-}
-"""Where :func:`propose_from_detection_job` puts each landmark and line of the default template, on average, relative to
-the truth: name -> (x, y, z) mm in the detected face's frame (:attr:`core.landmarks.Detection.frame`: x to the
-subject's left, y up, z out of the face); the proposal moves every name but the given ones back by it. The median
-over 20 simulated raw scans of held-out subjects over the nine postures (seeds 401-420, none used by the tests, by
-the confidence below or by the zero-click figures) of the uncorrected proposal's error, a left / right pair mirrored
-onto one value: ``python benchmarks/detection_confidence.py --first-seed 401 --uncorrected``: the proposal's brows
-lie 2.7 mm below and 1.8 mm inside the template's brow lines, its outer eye corners 2.1 mm low, its points on the
-midline 1.2-1.7 mm to the subject's left (a shift not looked into further)."""
-
 """How far the fit trusts each name of an unreviewed detection's proposal (:attr:`Annotation.confidence`; names
-absent: 1). ``min(1, 2 mm / median error)`` of :func:`propose_from_detection_job`'s output (corrected by
-:data:`DETECTED_BIAS_MM`) against the truth, on 20 simulated raw scans of held-out subjects over the nine postures
-(seeds 301-320, none used by the tests, the bias table or the zero-click figures), a left / right pair sharing one
-value: ``python benchmarks/detection_confidence.py --first-seed 301``. Median errors: the lips' midpoints, corners
-and lines 2.6-4.7 mm, the jaw line 4.6, the brows 2.4-3.0, subnasale 3.3; eye corners, alar, chin, glabella, nose
-tip and the eye, midline and nose-bridge lines 0.5-1.8 mm. A name a person places or edits is trusted fully."""
+absent: 1). ``min(1, 2 mm / median error)`` of :func:`propose_from_detection_job`'s output against the truth, on 20
+simulated raw scans of held-out subjects over the nine postures (seeds 301-320, none used by the tests or the
+zero-click figures), a left / right pair sharing one value: ``python benchmarks/detection_confidence.py``. Median
+errors: the lips' midpoints, corners and lines 2.5-4.7 mm, the jaw line 4.7, the brows 3.7-3.9, subnasale 3.2; eye
+corners, alar, chin, nose tip and the eye and nose-bridge lines 0.5-2.6 mm. A name a person places or edits is
+trusted fully. (The mean offset per name is measured too, but not corrected for: moved back by it, the zero-click
+fits of simulated scans improved, 5.9 -> 5.1 mm, but the real scan fran_cut's fit got worse, 0.12 -> 0.31 mm from
+its skin with 7 flipped triangles, and so did ICT-FaceKit faces' key landmarks, by 0.5 mm: it is the simulated
+scans' offset, not MediaPipe's.)"""
 
 
 def propose_from_detection_job(scan: Mesh, template: Template, detection, given: dict | None = None,
-                               model=None, correct: bool = True) -> Generator[Progress, None, Annotation]:
+                               model=None) -> Generator[Progress, None, Annotation]:
     """Propose every line and landmark of `template` on `scan` from a :class:`core.landmarks.Detection`.
 
     The detected landmarks of :data:`DETECTED_CONSTRAINTS`, with `given` positions (scan coordinates) replacing
     them as hard constraints, drive :func:`propose_annotation`; the lines of :data:`DETECTED_LINES` are then the
     detected contours themselves, projected onto the scan (a closed mouth's inner lip loop runs along the line where
     the lips meet, both halves on it). The annotation's ``closed_openings`` are the detection's, and its
-    ``confidence`` :data:`DETECTED_CONFIDENCE` for every name but the `given` ones. With `correct` (the default;
-    False only to measure it) and the default template every name but the given ones is then moved by its
-    :data:`DETECTED_BIAS_MM` (measured against that template's definitions of its landmarks and lines; another
-    template defines them otherwise: on ICT-FaceKit's the correction made the proposal worse).
+    ``confidence`` :data:`DETECTED_CONFIDENCE` for every name but the `given` ones.
     """
     given = dict(given or {})
     detected = detection.landmarks()
@@ -485,8 +468,6 @@ def propose_from_detection_job(scan: Mesh, template: Template, detection, given:
             name, tuple(surface.snap_many(curve)), template.feature_lines[name].closed))
     for name in given:
         annotation = annotation.with_landmark(name, surface.snap(given[name]))
-    if correct and template.name == "default":  # the offsets are from the default template's own landmarks
-        annotation = _without_bias(annotation, surface, detection, given)
     for name in detection.closed:
         annotation = annotation.with_closed(name)
     return annotation.with_confidence({name: value for name, value in DETECTED_CONFIDENCE.items()
@@ -549,26 +530,6 @@ def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str
         low, high = OPENING_CORNERS[name]
         found[name] = (ordered, {low: best[np.argmin(best @ x_axis)], high: best[np.argmax(best @ x_axis)]})
     return found
-
-
-def _without_bias(annotation: Annotation, surface, detection, given: dict) -> Annotation:
-    """`annotation` with each name but the `given` ones moved back by its :data:`DETECTED_BIAS_MM` (in the
-    detected face's frame and unit) and put back on the scan."""
-    from core.landmarks import UNIT_SCALES
-
-    to_scan = detection.frame.T / UNIT_SCALES[detection.unit]  # face-frame mm -> scan coordinates
-    for name, bias in DETECTED_BIAS_MM.items():
-        if name in given:
-            continue
-        shift = to_scan @ np.asarray(bias, dtype=np.float64)
-        if name in annotation.landmarks:
-            annotation = annotation.with_landmark(name, surface.snap(annotation.landmarks[name].position - shift))
-        elif name in annotation.lines and len(annotation.lines[name]):
-            line = annotation.lines[name]
-            positions = np.stack([point.position for point in line.control_points]) - shift
-            annotation = annotation.with_line(FeatureLineAnnotation(name, tuple(surface.snap_many(positions)),
-                                                                    line.closed))
-    return annotation
 
 
 NOSE_SEARCH = 0.15  # of the eye span: the radius around the detected nose tip searched for the pronasale

@@ -443,29 +443,3 @@ def test_a_truth_file_in_cm_annotates_the_scan_cleaned_to_mm(scan, template, tmp
     annotation = json.loads((tmp_path / "a.json").read_text())
     assert annotation["format"] == "omote-annotation"
 
-
-def test_a_proposal_is_moved_back_by_its_measured_bias_in_the_face_s_frame_and_unit(annotated, scan, template):
-    """core.assist._without_bias: each name but the given ones moves by -DETECTED_BIAS_MM[name] (face frame, mm)
-    in the scan's frame and unit, and stays on the scan (so a move into the skin is undone); a given name does not
-    move."""
-    from types import SimpleNamespace
-
-    from core.assist import DETECTED_BIAS_MM, _without_bias
-
-    frame = scan.pose[:3, :3] / np.cbrt(np.linalg.det(scan.pose[:3, :3]))  # the face's axes in the scan (cm)
-    detection = SimpleNamespace(frame=frame.T, unit="cm")
-    surface = surface_of(scan.mesh)
-    moved = _without_bias(annotated, surface, detection, given={"eye_outer_right": None})
-    shift = annotated.landmarks["eye_outer_left"].position - moved.landmarks["eye_outer_left"].position
-    expected = frame @ np.asarray(DETECTED_BIAS_MM["eye_outer_left"]) / 10.0  # mm -> cm
-    assert np.linalg.norm(shift - expected) < 0.05  # within 0.5 mm: the snap back onto the curved surface
-    assert moved.landmarks["eye_outer_right"] == annotated.landmarks["eye_outer_right"]
-    assert moved.landmarks["nose_tip"] == annotated.landmarks["nose_tip"]  # no bias measured for it
-    before = np.stack([p.position for p in annotated.lines["brow_left"].control_points])
-    after = np.stack([p.position for p in moved.lines["brow_left"].control_points])
-    along_face = frame.T @ (before - after).mean(axis=0) * 10.0  # mm in the face's frame
-    # up the face as measured, inwards less (where the brow turns back to the temple the snap to the scan takes
-    # part of a sideways move, measured 0.9 of 1.8 mm), and the depth part (1.1 mm into the brow) undone by it
-    assert abs(along_face[1] - DETECTED_BIAS_MM["brow_left"][1]) < 0.5, along_face
-    assert 0.3 < along_face[0] / DETECTED_BIAS_MM["brow_left"][0] <= 1.1, along_face
-    assert len(moved.lines["brow_left"]) == len(annotated.lines["brow_left"])
