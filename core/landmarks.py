@@ -589,7 +589,7 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                 if pixels is None:
                     views.append(view)
                     continue
-                view = view.with_pixels(pixels[:, :2])
+                view = view.with_pixels(pixels)
                 views.append(view)
                 positions, facing = _cast(view, view.pixels, surface, orientation)
                 if k > 0 and not _agrees(positions, facing, best, best_facing, points):
@@ -628,10 +628,10 @@ def _whole_camera(mesh: Mesh, extent: float, towards: np.ndarray, up: np.ndarray
 def _face_in(view: View, landmarker: FaceLandmarker, surface: "_Surface"):
     """A face seen in `view`: None (no face), (None, ...) (a mirrored face: the surface's back), or
     (frame, view with its pixels, surface points, winding orientation)."""
-    detected = _detect_anywhere(view.image, landmarker)
-    if detected is None:
+    pixels = _detect_anywhere(view.image, landmarker)
+    if pixels is None:
         return None
-    view = view.with_pixels(detected[:, :2])
+    view = view.with_pixels(pixels)
     orientation = _orientation(view, view.pixels, surface)
     points, _ = _cast(view, view.pixels, surface, orientation)
     points = _fill_openings(points, view, surface)
@@ -666,18 +666,17 @@ def _face_likeness(points: np.ndarray) -> float:
         return np.inf
     scale, rotation, translation = similarity_transform(template[ok], found[ok])
     placed = scale * template[ok] @ rotation.T + translation
-    span = float(np.linalg.norm(found[0] - found[1]))
+    span = float(np.linalg.norm(found[0] - found[1]))  # the outer eye corners: LANDMARK_POINTS' first two
     return float(np.sqrt(np.mean(np.sum((placed - found[ok]) ** 2, axis=1)))) / max(span, 1e-12)
 
 
 def _detect_anywhere(image: np.ndarray, landmarker: FaceLandmarker) -> np.ndarray | None:
-    """MediaPipe's points (478, 3) of a plausible face in `image` (x, y in pixels, z its relative depth in the same
-    scale), or None. A face that fills little of
+    """MediaPipe's points (478, 2) of a plausible face in `image` (pixels), or None. A face that fills little of
     the view (a head on shoulders, seen whole) is found in enlarged crops: halves, then thirds of the image, each
     where the scan covers enough of it."""
     faces = landmarker.detect(image)
     if faces and _plausible(image, _largest(faces)):
-        return _largest(faces)
+        return _largest(faces)[:, :2]
     from PIL import Image
 
     height, width = image.shape[:2]
@@ -694,8 +693,8 @@ def _detect_anywhere(image: np.ndarray, landmarker: FaceLandmarker) -> np.ndarra
                     (width, height), Image.Resampling.BICUBIC))
                 faces = landmarker.detect(crop)
                 if faces and _plausible(crop, _largest(faces)):
-                    points = _largest(faces) * (size / np.array([width, height, width]))
-                    return points + np.array([left, top, 0.0])
+                    points = _largest(faces)[:, :2] * (size / np.array([width, height]))
+                    return points + np.array([left, top])
     return None
 
 
