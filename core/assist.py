@@ -490,7 +490,10 @@ def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str
     the detected contour lies on average within a fifth of that width of it and no part of the loop lies farther
     than that from the contour (a rim that runs off into a scan's dropout is another hole). The matched loop (ordered
     around its centre in the face's plane) replaces the detected contour, its extremes along x the corners: the
-    scan's edge is where the opening is, a detector's points are an estimate of it. Closed openings are left alone.
+    scan's edge is where the opening is, a detector's points are an estimate of it. An opening no boundary loop
+    matches but whose rim the detection saw in the scan's depth (:attr:`core.landmarks.Detection.openings`: an open
+    mouth whose cavity is surface, or whose hole runs into the scan's outer edge) is that rim. Closed openings are
+    left alone.
     """
     from scipy.spatial import cKDTree
 
@@ -522,6 +525,8 @@ def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str
             if gap < 0.2 * width and stray < 0.2 * width and gap < best_gap:
                 near = cKDTree(dense).query(points)[0] < 0.1 * width  # the rim itself, not a stray vertex by it
                 best, best_gap = points[near], gap
+        if best is None:
+            best = detection.openings.get(name)  # the opening's rim seen in the frontal view's depth, if any
         if best is None:
             continue
         relative = best - best.mean(axis=0)

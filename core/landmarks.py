@@ -128,6 +128,14 @@ EYE_SPAN_MM = (80.0, 110.0)
 _TYPICAL_EYE_SPAN_MM = 92.0
 UNIT_SCALES = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 SPAN_DEPTH_MM = 3.0  # closed lips / lids: the surface between them lies no deeper than this behind them
+# an open mouth's cavity, in the frontal view: pixels inside the lips that see no surface (a scanner's hole) or one
+# at least this much deeper than the lips (the teeth, the tongue, the mouth's back wall, the inside of the head)
+CAVITY_DEPTH_MM = 8.0
+CAVITY_WIDTH = 0.8  # of the eye span: a wider region is not the mouth (it ran out past the face)
+# MediaPipe's points that lie in or on an open mouth (the inner lips, the lower lip, their midpoints): the cavity is
+# the region of see-through or deep pixels one of them falls in. Not the upper outer lip: it borders the nostrils.
+_CAVITY_SEEDS = _LIP_INNER_UPPER + _LIP_INNER_LOWER + _LIP_OUTER_LOWER
+_CAVITY_SEED_PAIRS = ((13, 14), (0, 17), (82, 87), (312, 317))
 
 
 class DetectionError(AnnotationError):
@@ -189,6 +197,8 @@ class Detection:
     frame : (3, 3) float, rows: the face's x (subject's left), y (up) and z (out of the face) in scan coordinates.
     unit : the unit the detected face implies ('mm', 'cm' or 'm'); eye_span : the outer eye-corner distance
         in scan units; closed : the openings that are closed ('mouth', 'eye_left', 'eye_right').
+    openings : name -> the rim of an opening seen in the scan's own geometry (:func:`mouth_cavity`: the open mouth's
+        inner lip contour), an ordered loop (k, 3) on the surface; it is the opening's contour, not MediaPipe's.
     """
 
     points: np.ndarray
@@ -200,6 +210,7 @@ class Detection:
     eye_span: float
     closed: tuple[str, ...] = ()
     gaps_mm: dict = field(default_factory=dict)
+    openings: dict = field(default_factory=dict)
 
     def point(self, spec) -> np.ndarray:
         """One table entry: an index, or a tuple of indices (their mean)."""
@@ -211,8 +222,11 @@ class Detection:
         return {name: self.point(ids) for name, ids in LANDMARK_POINTS.items()}
 
     def lines(self) -> dict[str, np.ndarray]:
-        """Each template feature line's detected curve, (k, 3) in order (scan coordinates)."""
-        return {name: np.stack([self.point(spec) for spec in specs]) for name, specs in LINE_POINTS.items()}
+        """Each template feature line's detected curve, (k, 3) in order (scan coordinates): an opening's rim seen in
+        the geometry (:attr:`openings`) where there is one, else MediaPipe's points."""
+        lines = {name: np.stack([self.point(spec) for spec in specs]) for name, specs in LINE_POINTS.items()}
+        lines.update(self.openings)
+        return lines
 
     def to_json(self) -> dict:
         return {
@@ -606,16 +620,25 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
         eye_span = float(np.linalg.norm(points[263] - points[33]))
         unit = unit_from_face(eye_span)
         scale = UNIT_SCALES[unit]
-        gaps, closed = {}, []
+        gaps, closed, openings = {}, [], {}
+        cavity = mouth_cavity(views[0], points, found, surface, frame, CAVITY_DEPTH_MM / scale)
+        if cavity is not None:
+            openings["mouth"] = cavity
         for name, (upper, lower) in _GAP_POINTS.items():
-            gaps[name] = float(np.median(np.linalg.norm(points[list(upper)] - points[list(lower)], axis=1)) * scale)
-            if gaps[name] < CLOSED_GAP_MM[name] or _surface_spans(views[0], upper, lower, surface, orientation,
-                                                                     points, SPAN_DEPTH_MM / scale):
+            if name in openings:  # the opening's own rim: its height at the middle
+                gaps[name] = _opening_height(openings[name], frame) * scale
+                spans = False
+            else:
+                gaps[name] = float(np.median(np.linalg.norm(points[list(upper)] - points[list(lower)], axis=1))
+                                   * scale)
+                spans = _surface_spans(views[0], upper, lower, surface, orientation, points, SPAN_DEPTH_MM / scale)
+            if gaps[name] < CLOSED_GAP_MM[name] or spans:
                 closed.append(name)
+                openings.pop(name, None)
     finally:
         renderer.close()
     yield Progress(1.0, "landmarks detected")
-    return Detection(points, found, view_of, tuple(views), frame, unit, eye_span, tuple(closed), gaps)
+    return Detection(points, found, view_of, tuple(views), frame, unit, eye_span, tuple(closed), gaps, openings)
 
 
 def _whole_camera(mesh: Mesh, extent: float, towards: np.ndarray, up: np.ndarray):
@@ -747,6 +770,69 @@ def _surface_spans(view: View, upper, lower, surface: "_Surface", orientation: f
         if np.any((positions - expected) @ view.forward > tolerance):
             return False
     return True
+
+
+def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_Surface", frame: np.ndarray,
+                 depth: float) -> np.ndarray | None:
+    """The open mouth's inner lip contour from the scan's geometry seen in the frontal `view`, or None (no cavity).
+
+    MediaPipe reads a dark cavity as closed lips at its upper rim; the depth buffer says where the mouth is open.
+    The cavity is the connected region of pixels that see no surface or one more than `depth` (scan units) behind
+    the lips (the depth of the lip points found on the surface, interpolated between them) which holds one of MediaPipe's inner- or
+    lower-lip points (:data:`_CAVITY_SEEDS`, and the midpoints of :data:`_CAVITY_SEED_PAIRS`), lies inside the face
+    (it does not reach the view's edge) and is narrower than :data:`CAVITY_WIDTH` eye spans. Its rim (the pixels
+    just outside it, on the lips) cast onto the surface is the contour, ordered around its centre in the face's
+    plane.
+    """
+    from scipy import ndimage
+
+    if view.pixels is None or view.depth is None:
+        return None
+    lips = [i for i in set(_LIP_OUTER_UPPER + _LIP_OUTER_LOWER + _LIP_INNER_UPPER + _LIP_INNER_LOWER) if found[i]]
+    if len(lips) < 8:
+        return None
+    from scipy.interpolate import LinearNDInterpolator
+
+    height, width = view.depth.shape
+    # the lips' depth across the mouth, interpolated between the lip points found on the surface (NaN outside them)
+    lips_depth = LinearNDInterpolator(view.pixels[lips], (points[lips] - view.position) @ view.forward)
+    rows, columns = np.mgrid[0:height, 0:width]
+    reference = lips_depth(columns, rows)
+    deep = np.isnan(view.depth) | (view.depth > reference + depth)  # no surface, or far behind the lips
+    labels, _ = ndimage.label(deep)
+    seeds = np.concatenate([view.pixels[list(_CAVITY_SEEDS)],
+                            [(view.pixels[a] + view.pixels[b]) / 2.0 for a, b in _CAVITY_SEED_PAIRS]])
+    seeds = seeds[np.isfinite(seeds).all(axis=1)]
+    columns = np.clip(np.round(seeds[:, 0]).astype(np.int64), 0, width - 1)
+    rows = np.clip(np.round(seeds[:, 1]).astype(np.int64), 0, height - 1)
+    hit = labels[rows, columns]
+    hit = hit[hit > 0]
+    edge = set(np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])))
+    candidates = [k for k in np.unique(hit) if k not in edge]
+    if not candidates:
+        return None
+    label = max(candidates, key=lambda k: int(np.sum(hit == k)))
+    cavity = labels == label
+    span_pixels = float(np.linalg.norm(view.pixels[263] - view.pixels[33]))
+    cavity_columns = np.flatnonzero(cavity.any(axis=0))
+    if np.ptp(cavity_columns) > CAVITY_WIDTH * span_pixels:
+        return None
+    rim = ndimage.binary_dilation(cavity) & ~cavity & ~deep
+    rim_rows, rim_columns = np.nonzero(rim)
+    if len(rim_rows) < 8:
+        return None
+    estimates = view.surface_points(np.column_stack([rim_columns, rim_rows]).astype(np.float64))
+    contour = surface.surface.project(estimates[np.isfinite(estimates).all(axis=1)])[0]
+    relative = contour - contour.mean(axis=0)
+    return contour[np.argsort(np.arctan2(relative @ frame[1], relative @ frame[0]))]
+
+
+def _opening_height(loop: np.ndarray, frame: np.ndarray) -> float:
+    """An opening's height at its middle (scan units): the rim's extent along the face's y within a tenth of its
+    width of the centre line between its extremes along x."""
+    x, y = loop @ frame[0], loop @ frame[1]
+    middle = np.abs(x - (x.min() + x.max()) / 2.0) < 0.1 * np.ptp(x)
+    return float(np.ptp(y[middle])) if middle.sum() >= 2 else 0.0
 
 
 def _largest(faces: list[np.ndarray]) -> np.ndarray:
