@@ -443,23 +443,28 @@ def propose_from_detection_job(scan: Mesh, template: Template, detection, given:
     The detected landmarks of :data:`DETECTED_CONSTRAINTS`, with `given` positions (scan coordinates) replacing
     them as hard constraints, drive :func:`propose_annotation`; the lines of :data:`DETECTED_LINES` are then the
     detected contours themselves, projected onto the scan (a closed mouth's inner lip loop runs along the line where
-    the lips meet, both halves on it). The annotation's ``closed_openings`` are the detection's, and its
+    the lips meet, both halves on it). A landmark or line with a point MediaPipe put inside an opening the scan's
+    geometry shows (:meth:`core.landmarks.Detection.misplaced`: the lower lip read over an open mouth's cavity) is
+    left to the warp. The annotation's ``closed_openings`` are the detection's, and its
     ``confidence`` :data:`DETECTED_CONFIDENCE` for every name but the `given` ones.
     """
     given = dict(given or {})
     detected = detection.landmarks()
     curves = detection.lines()
     yield Progress(0.0, "matching the scan's openings to the detected eyes and mouth")
+    misplaced = detection.misplaced()  # lips MediaPipe read over an open mouth's cavity: left to the warp
     for name, (loop, corners) in scan_openings(scan, detection).items():
         curves[name] = loop
         detected.update(corners)
+        misplaced -= set(corners)
     detected["nose_tip"] = nose_tip_on_scan(scan, detection)
-    landmarks = {n: p for n, p in detected.items() if n in DETECTED_CONSTRAINTS and n in template.landmarks}
+    landmarks = {n: p for n, p in detected.items()
+                 if n in DETECTED_CONSTRAINTS and n in template.landmarks and n not in misplaced}
     landmarks.update(given)
     annotation = yield from propose_annotation(scan, template, landmarks, model=model)
     surface = surface_of(scan)
     for name in DETECTED_LINES:
-        if name not in template.feature_lines:
+        if name not in template.feature_lines or name in misplaced:
             continue
         curve = curves[name]
         if name in detection.closed and name == "mouth":

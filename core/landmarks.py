@@ -199,6 +199,8 @@ class Detection:
         in scan units; closed : the openings that are closed ('mouth', 'eye_left', 'eye_right').
     openings : name -> the rim of an opening seen in the scan's own geometry (:func:`mouth_cavity`: the open mouth's
         inner lip contour), an ordered loop (k, 3) on the surface; it is the opening's contour, not MediaPipe's.
+    in_openings : (478,) bool, MediaPipe's points that the frontal view puts inside one of those openings (lips read
+        over the dark cavity); None: no opening seen.
     """
 
     points: np.ndarray
@@ -211,11 +213,21 @@ class Detection:
     closed: tuple[str, ...] = ()
     gaps_mm: dict = field(default_factory=dict)
     openings: dict = field(default_factory=dict)
+    in_openings: np.ndarray | None = None
 
     def point(self, spec) -> np.ndarray:
         """One table entry: an index, or a tuple of indices (their mean)."""
         ids = np.atleast_1d(np.asarray(spec, dtype=np.int64))
         return self.points[ids].mean(axis=0)
+
+    def misplaced(self) -> set[str]:
+        """The landmarks and lines (other than the openings themselves) with a point inside an opening the geometry
+        shows (:attr:`in_openings`): MediaPipe put them on lips that are not there."""
+        if self.in_openings is None:
+            return set()
+        inside = lambda specs: any(self.in_openings[np.atleast_1d(s)].any() for s in specs)  # noqa: E731
+        return ({name for name, ids in LANDMARK_POINTS.items() if inside([ids])}
+                | {name for name, specs in LINE_POINTS.items() if name not in self.openings and inside(specs)})
 
     def landmarks(self) -> dict[str, np.ndarray]:
         """The template's 14 landmarks (scan coordinates)."""
@@ -620,10 +632,10 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
         eye_span = float(np.linalg.norm(points[263] - points[33]))
         unit = unit_from_face(eye_span)
         scale = UNIT_SCALES[unit]
-        gaps, closed, openings = {}, [], {}
+        gaps, closed, openings, in_openings = {}, [], {}, None
         cavity = mouth_cavity(views[0], points, found, surface, frame, CAVITY_DEPTH_MM / scale)
         if cavity is not None:
-            openings["mouth"] = cavity
+            openings["mouth"], in_openings = cavity
         for name, (upper, lower) in _GAP_POINTS.items():
             if name in openings:  # the opening's own rim: its height at the middle
                 gaps[name] = _opening_height(openings[name], frame) * scale
@@ -634,11 +646,13 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                 spans = _surface_spans(views[0], upper, lower, surface, orientation, points, SPAN_DEPTH_MM / scale)
             if gaps[name] < CLOSED_GAP_MM[name] or spans:
                 closed.append(name)
-                openings.pop(name, None)
+                if openings.pop(name, None) is not None:
+                    in_openings = None
     finally:
         renderer.close()
     yield Progress(1.0, "landmarks detected")
-    return Detection(points, found, view_of, tuple(views), frame, unit, eye_span, tuple(closed), gaps, openings)
+    return Detection(points, found, view_of, tuple(views), frame, unit, eye_span, tuple(closed), gaps, openings,
+                     in_openings)
 
 
 def _whole_camera(mesh: Mesh, extent: float, towards: np.ndarray, up: np.ndarray):
@@ -773,8 +787,9 @@ def _surface_spans(view: View, upper, lower, surface: "_Surface", orientation: f
 
 
 def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_Surface", frame: np.ndarray,
-                 depth: float) -> np.ndarray | None:
-    """The open mouth's inner lip contour from the scan's geometry seen in the frontal `view`, or None (no cavity).
+                 depth: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """The open mouth's inner lip contour from the scan's geometry seen in the frontal `view`, and which of
+    MediaPipe's points the view puts inside the cavity ((478,) bool); None: no cavity.
 
     MediaPipe reads a dark cavity as closed lips at its upper rim; the depth buffer says where the mouth is open.
     The cavity is the connected region of pixels that see no surface or one more than `depth` (scan units) behind
@@ -824,7 +839,11 @@ def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_S
     estimates = view.surface_points(np.column_stack([rim_columns, rim_rows]).astype(np.float64))
     contour = surface.surface.project(estimates[np.isfinite(estimates).all(axis=1)])[0]
     relative = contour - contour.mean(axis=0)
-    return contour[np.argsort(np.arctan2(relative @ frame[1], relative @ frame[0]))]
+    pixels = np.round(np.nan_to_num(view.pixels, nan=-1.0)).astype(np.int64)
+    on_view = (pixels[:, 0] >= 0) & (pixels[:, 0] < width) & (pixels[:, 1] >= 0) & (pixels[:, 1] < height)
+    inside = np.zeros(len(pixels), dtype=bool)
+    inside[on_view] = cavity[pixels[on_view, 1], pixels[on_view, 0]]
+    return contour[np.argsort(np.arctan2(relative @ frame[1], relative @ frame[0]))], inside
 
 
 def _opening_height(loop: np.ndarray, frame: np.ndarray) -> float:
