@@ -132,6 +132,12 @@ SPAN_DEPTH_MM = 3.0  # closed lips / lids: the surface between them lies no deep
 # at least this much deeper than the lips (the teeth, the tongue, the mouth's back wall, the inside of the head)
 CAVITY_DEPTH_MM = 8.0
 CAVITY_WIDTH = 0.8  # of the eye span: a wider region is not the mouth (it ran out past the face)
+# ... and it replaces MediaPipe's mouth only when at least this fraction of the outer lower lip's points (between the
+# corners) lies inside it: MediaPipe read the cavity as closed lips. Measured: 0.67 and 0.78 on the wide-open seeds
+# 211 / 220, at most 0.11 on seeds 212-219 and ICT faces 1-6, where the cavity of a slit-open mouth does not reach its
+# corners, or joins a dropout beside a corner, and MediaPipe's contour is the better one (ICT: 4.47 -> 5.67 mm with
+# the cavity's rim taken on every open mouth)
+CAVITY_MISREAD = 0.5
 # MediaPipe's points that lie in or on an open mouth (the inner lips, the lower lip, their midpoints): the cavity is
 # the region of see-through or deep pixels one of them falls in. Not the upper outer lip: it borders the nostrils.
 _CAVITY_SEEDS = _LIP_INNER_UPPER + _LIP_INNER_LOWER + _LIP_OUTER_LOWER
@@ -793,11 +799,12 @@ def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_S
 
     MediaPipe reads a dark cavity as closed lips at its upper rim; the depth buffer says where the mouth is open.
     The cavity is the connected region of pixels that see no surface or one more than `depth` (scan units) behind
-    the lips (the depth of the lip points found on the surface, interpolated between them) which holds one of MediaPipe's inner- or
-    lower-lip points (:data:`_CAVITY_SEEDS`, and the midpoints of :data:`_CAVITY_SEED_PAIRS`), lies inside the face
-    (it does not reach the view's edge) and is narrower than :data:`CAVITY_WIDTH` eye spans. Its rim (the pixels
-    just outside it, on the lips) cast onto the surface is the contour, ordered around its centre in the face's
-    plane.
+    the lips (the depth of the lip points found on the surface, interpolated between them) which holds one of
+    MediaPipe's inner- or lower-lip points (:data:`_CAVITY_SEEDS`, and the midpoints of :data:`_CAVITY_SEED_PAIRS`),
+    lies inside the face (it does not reach the view's edge), is narrower than :data:`CAVITY_WIDTH` eye spans and
+    holds most of MediaPipe's outer lower lip (:data:`CAVITY_MISREAD`: the lips were read over the cavity; otherwise
+    MediaPipe's contour stands). Its rim (the pixels just outside it, on the lips) cast onto the surface is the
+    contour, ordered around its centre in the face's plane.
     """
     from scipy import ndimage
 
@@ -843,6 +850,8 @@ def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_S
     on_view = (pixels[:, 0] >= 0) & (pixels[:, 0] < width) & (pixels[:, 1] >= 0) & (pixels[:, 1] < height)
     inside = np.zeros(len(pixels), dtype=bool)
     inside[on_view] = cavity[pixels[on_view, 1], pixels[on_view, 0]]
+    if inside[list(_LIP_OUTER_LOWER[1:-1])].mean() < CAVITY_MISREAD:
+        return None  # MediaPipe's lips lie around the cavity: its contour stands
     return contour[np.argsort(np.arctan2(relative @ frame[1], relative @ frame[0]))], inside
 
 
