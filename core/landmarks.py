@@ -138,6 +138,7 @@ CAVITY_WIDTH = 0.8  # of the eye span: a wider region is not the mouth (it ran o
 # corners, or joins a dropout beside a corner, and MediaPipe's contour is the better one (ICT: 4.47 -> 5.67 mm with
 # the cavity's rim taken on every open mouth)
 CAVITY_MISREAD = 0.5
+CAVITY_OPENING_PIXELS = 4  # the cavity's morphological opening (pixels of the frontal view, about 1.5 mm)
 # MediaPipe's points that lie in or on an open mouth (the inner lips, the lower lip, their midpoints): the cavity is
 # the region of see-through or deep pixels one of them falls in. Not the upper outer lip: it borders the nostrils.
 _CAVITY_SEEDS = _LIP_INNER_UPPER + _LIP_INNER_LOWER + _LIP_OUTER_LOWER
@@ -834,7 +835,11 @@ def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_S
     if not candidates:
         return None
     label = max(candidates, key=lambda k: int(np.sum(hit == k)))
-    cavity = labels == label
+    # cut thin channels off it (a dropout by the lips joined to the cavity): an opening, then its largest piece
+    pieces, count = ndimage.label(ndimage.binary_opening(labels == label, iterations=CAVITY_OPENING_PIXELS))
+    if count == 0:
+        return None
+    cavity = pieces == 1 + int(np.argmax(ndimage.sum_labels(np.ones_like(pieces), pieces, range(1, count + 1))))
     span_pixels = float(np.linalg.norm(view.pixels[263] - view.pixels[33]))
     cavity_columns = np.flatnonzero(cavity.any(axis=0))
     if np.ptp(cavity_columns) > CAVITY_WIDTH * span_pixels:

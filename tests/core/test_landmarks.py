@@ -99,6 +99,38 @@ def test_a_face_first_seen_upside_down_is_not_the_made_up_face_mediapipe_finds_o
     assert 80 < detection.eye_span < 110
 
 
+def test_a_wide_open_mouth_is_read_from_its_cavity(template):
+    """MediaPipe reads the dark cavity of a wide-open mouth as closed lips at its upper rim (on this simulated scan,
+    benchmarks/fitting.py's recipe, seed 112: the mouth was called closed, gap 0.9 mm, its inner-lip line 28 mm on
+    average from the truth's). The frontal view's depth shows the cavity (core.landmarks.mouth_cavity): the mouth is
+    open, its inner-lip line the cavity's rim (measured: truth to rim 1.0 mm mean, 2.7 mm max), its height the gap
+    (36 mm, the truth's 31 mm), and the lower lip MediaPipe put over the cavity is left to the warp."""
+    from scipy.spatial import cKDTree
+
+    from core.assist import propose_from_detection_job
+    from core.progress import run
+
+    seed = 112
+    rng = np.random.default_rng(seed)
+    identity = face.sample_identity(rng, "female" if seed % 2 else "male", ("asian", "white", "black")[seed % 3])
+    vertices = generate.generate_face(identity, "wide_open", generate.subject_style(identity, rng))
+    scan = synthesize_scan(vertices, template, seed=seed, unit="mm")
+    detection = detect_landmarks(scan.mesh)
+    assert "mouth" not in detection.closed and "mouth" in detection.openings
+    truth = scan.truth_vertices[template.feature_lines["mouth"].vertex_array()]
+    rim = detection.lines()["mouth"]
+    to_rim = cKDTree(rim).query(truth)[0]
+    assert to_rim.mean() < 2.0 and to_rim.max() < 5.0, to_rim
+    assert np.median(cKDTree(truth).query(rim)[0]) < 2.5
+    height = np.ptp(truth @ detection.frame[1])
+    assert 0.7 * height < detection.gaps_mm["mouth"] < 1.4 * height
+    assert {"lower_lip", "lower_lip_mid"} <= detection.misplaced()
+    proposal = run(propose_from_detection_job(scan.mesh, template, detection))
+    assert "mouth" not in proposal.closed_openings
+    for name in ("mouth_corner_left", "mouth_corner_right"):
+        assert np.linalg.norm(proposal.landmarks[name].position - scan.landmarks[name]) < 5.0
+
+
 @pytest.mark.parametrize("unit", ["cm", "m"])
 def test_the_unit_from_the_face_agrees_with_the_size_guess(template, detection_mm, unit):
     from core.io import guess_unit
