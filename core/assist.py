@@ -502,6 +502,7 @@ def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str
     """
     from scipy.spatial import cKDTree
 
+    from core.landmarks import around_centre
     from core.meshstats import boundary_loop_labels, edge_face_counts
 
     edges, counts = edge_face_counts(scan.faces, scan.n_vertices)
@@ -512,7 +513,7 @@ def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str
         members = np.unique(boundary[labels == label])
         if len(members) >= 8:
             loops.append(scan.vertices[members])
-    x_axis, y_axis, _ = detection.frame
+    x_axis = detection.frame[0]
     found = {}
     for name, contour in detection.lines().items():
         if name not in OPENING_CORNERS or name in detection.closed:
@@ -534,9 +535,7 @@ def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str
             best = detection.openings.get(name)  # the opening's rim seen in the frontal view's depth, if any
         if best is None:
             continue
-        relative = best - best.mean(axis=0)
-        order = np.argsort(np.arctan2(relative @ y_axis, relative @ x_axis))
-        ordered = best[order]
+        ordered = around_centre(best, detection.frame)
         low, high = OPENING_CORNERS[name]
         found[name] = (ordered, {low: best[np.argmin(best @ x_axis)], high: best[np.argmax(best @ x_axis)]})
     return found

@@ -21,7 +21,9 @@ runs it to the end):
 3. **Read the face.** :data:`LANDMARK_POINTS` and :data:`LINE_POINTS` (the one table mapping MediaPipe's indices to
    the template's 14 landmarks and 11 feature lines) give the landmarks and the feature-line curves; the outer
    eye-corner distance gives the unit (:func:`unit_from_face`); the inner-lip and eyelid gaps say whether the mouth
-   and the eyes are closed (:data:`CLOSED_GAP`).
+   and the eyes are closed (:data:`CLOSED_GAP_MM`). MediaPipe reads the dark cavity of a wide-open mouth as closed
+   lips along its upper rim: where the frontal view's depth shows the cavity under its lower lip
+   (:func:`mouth_cavity`), the cavity's rim is the mouth's inner-lip contour and its height the mouth's gap.
 
 MediaPipe's model bundle is shipped in ``resources/models/face_landmarker.task`` (Apache-2.0, see the NOTICE
 there): nothing is downloaded. MediaPipe's native logging goes to file descriptor 2; it is silenced while the
@@ -808,30 +810,25 @@ def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_S
     contour, ordered around its centre in the face's plane.
     """
     from scipy import ndimage
+    from scipy.interpolate import LinearNDInterpolator
 
     if view.pixels is None or view.depth is None:
         return None
     lips = [i for i in set(_LIP_OUTER_UPPER + _LIP_OUTER_LOWER + _LIP_INNER_UPPER + _LIP_INNER_LOWER) if found[i]]
     if len(lips) < 8:
         return None
-    from scipy.interpolate import LinearNDInterpolator
-
     height, width = view.depth.shape
     # the lips' depth across the mouth, interpolated between the lip points found on the surface (NaN outside them)
     lips_depth = LinearNDInterpolator(view.pixels[lips], (points[lips] - view.position) @ view.forward)
-    rows, columns = np.mgrid[0:height, 0:width]
-    reference = lips_depth(columns, rows)
-    deep = np.isnan(view.depth) | (view.depth > reference + depth)  # no surface, or far behind the lips
+    grid_rows, grid_columns = np.mgrid[0:height, 0:width]
+    deep = np.isnan(view.depth) | (view.depth > lips_depth(grid_columns, grid_rows) + depth)  # no surface, or far
     labels, _ = ndimage.label(deep)
-    seeds = np.concatenate([view.pixels[list(_CAVITY_SEEDS)],
-                            [(view.pixels[a] + view.pixels[b]) / 2.0 for a, b in _CAVITY_SEED_PAIRS]])
-    seeds = seeds[np.isfinite(seeds).all(axis=1)]
-    columns = np.clip(np.round(seeds[:, 0]).astype(np.int64), 0, width - 1)
-    rows = np.clip(np.round(seeds[:, 1]).astype(np.int64), 0, height - 1)
-    hit = labels[rows, columns]
-    hit = hit[hit > 0]
-    edge = set(np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])))
-    candidates = [k for k in np.unique(hit) if k not in edge]
+    seeds = _pixel_indices(np.concatenate([view.pixels[list(_CAVITY_SEEDS)],
+                                           [(view.pixels[a] + view.pixels[b]) / 2.0 for a, b in _CAVITY_SEED_PAIRS]]),
+                           deep.shape)
+    hit = labels[seeds[:, 1], seeds[:, 0]][seeds[:, 0] >= 0]
+    edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    candidates = [k for k in np.unique(hit) if k > 0 and k not in edge]
     if not candidates:
         return None
     label = max(candidates, key=lambda k: int(np.sum(hit == k)))
@@ -839,25 +836,33 @@ def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_S
     pieces, count = ndimage.label(ndimage.binary_opening(labels == label, iterations=CAVITY_OPENING_PIXELS))
     if count == 0:
         return None
-    cavity = pieces == 1 + int(np.argmax(ndimage.sum_labels(np.ones_like(pieces), pieces, range(1, count + 1))))
-    span_pixels = float(np.linalg.norm(view.pixels[263] - view.pixels[33]))
-    cavity_columns = np.flatnonzero(cavity.any(axis=0))
-    if np.ptp(cavity_columns) > CAVITY_WIDTH * span_pixels:
+    cavity = pieces == 1 + int(np.argmax(np.bincount(pieces.ravel())[1:]))
+    if np.ptp(np.flatnonzero(cavity.any(axis=0))) > CAVITY_WIDTH * np.linalg.norm(view.pixels[263] - view.pixels[33]):
         return None
-    rim = ndimage.binary_dilation(cavity) & ~cavity & ~deep
-    rim_rows, rim_columns = np.nonzero(rim)
+    pixels = _pixel_indices(view.pixels, deep.shape)
+    inside = (pixels[:, 0] >= 0) & cavity[pixels[:, 1], pixels[:, 0]]
+    if inside[list(_LIP_OUTER_LOWER[1:-1])].mean() < CAVITY_MISREAD:
+        return None  # MediaPipe's lips lie around the cavity: its contour stands
+    rim_rows, rim_columns = np.nonzero(ndimage.binary_dilation(cavity) & ~cavity & ~deep)  # on the lips
     if len(rim_rows) < 8:
         return None
     estimates = view.surface_points(np.column_stack([rim_columns, rim_rows]).astype(np.float64))
     contour = surface.surface.project(estimates[np.isfinite(estimates).all(axis=1)])[0]
-    relative = contour - contour.mean(axis=0)
-    pixels = np.round(np.nan_to_num(view.pixels, nan=-1.0)).astype(np.int64)
-    on_view = (pixels[:, 0] >= 0) & (pixels[:, 0] < width) & (pixels[:, 1] >= 0) & (pixels[:, 1] < height)
-    inside = np.zeros(len(pixels), dtype=bool)
-    inside[on_view] = cavity[pixels[on_view, 1], pixels[on_view, 0]]
-    if inside[list(_LIP_OUTER_LOWER[1:-1])].mean() < CAVITY_MISREAD:
-        return None  # MediaPipe's lips lie around the cavity: its contour stands
-    return contour[np.argsort(np.arctan2(relative @ frame[1], relative @ frame[0]))], inside
+    return around_centre(contour, frame), inside
+
+
+def _pixel_indices(pixels: np.ndarray, shape) -> np.ndarray:
+    """(k, 2) int (column, row) of pixel positions (k, 2) in an image of `shape`; (-1, -1) where off it or NaN."""
+    indices = np.round(np.nan_to_num(pixels, nan=-1.0)).astype(np.int64)
+    off = (indices[:, 0] < 0) | (indices[:, 0] >= shape[1]) | (indices[:, 1] < 0) | (indices[:, 1] >= shape[0])
+    indices[off] = -1
+    return indices
+
+
+def around_centre(points: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """An opening's rim points (k, 3) ordered around their centre in the face's plane (`frame`'s x and y)."""
+    relative = points - points.mean(axis=0)
+    return points[np.argsort(np.arctan2(relative @ frame[1], relative @ frame[0]))]
 
 
 def _opening_height(loop: np.ndarray, frame: np.ndarray) -> float:
