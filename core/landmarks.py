@@ -16,7 +16,13 @@ runs it to the end):
    :data:`VIEW_YAWS_DEG` (about +/-30 degrees of yaw). MediaPipe's 478 points in each view are cast back onto the
    surface along their pixels' rays (exact ray/triangle intersection, the first crossing). A crossing on a
    back-facing triangle is rejected: a ray through a see-through eye or mouth opening hits the inside of the head.
-   Each point is taken from the view that sees its surface most frontally. A point no view puts on the surface
+   In the frontal view MediaPipe also runs on the image mirrored left to right; its points, mapped back (x
+   mirrored, each point to its partner: :func:`mediapipe_mirror`) and cast, are averaged with the direct ones on
+   the surface: MediaPipe's own left-right lean cancels (on the 20 held-out simulated scans of the zero-click
+   benchmark, seeds 201-220, the key landmarks' error went from 5.57 to 4.91 mm as detected, 4.24 to 3.82 mm
+   proposed; in the side views, a mirrored image is a face turned the other way, and averaging it in changed
+   nothing on 19 of those scans and moved an inner eye corner of another 3 mm off). Each point is taken from the
+   view that sees its surface most frontally. A point no view puts on the surface
    (over an opening) is placed on its ray at the depth of its found neighbours and snapped to the surface.
 3. **Read the face.** :data:`LANDMARK_POINTS` and :data:`LINE_POINTS` (the one table mapping MediaPipe's indices to
    the template's 14 landmarks and 11 feature lines) give the landmarks and the feature-line curves; the outer
@@ -589,9 +595,14 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                 if pixels is None:
                     views.append(view)
                     continue
+                mirrored = _mirrored_points(view.image, pixels, landmarker) if k == 0 else None
+                positions, facing = _cast(view, pixels, surface, orientation)
+                if mirrored is not None:
+                    positions, facing = _averaged_casts((positions, facing),
+                                                        _cast(view, mirrored, surface, orientation))
+                    pixels = 0.5 * (pixels + mirrored)
                 view = view.with_pixels(pixels)
                 views.append(view)
-                positions, facing = _cast(view, view.pixels, surface, orientation)
                 if k > 0 and not _agrees(positions, facing, best, best_facing, points):
                     continue  # a side view whose detection slid off the face the frontal view saw
                 better = facing > best_facing + (SIDE_VIEW_MARGIN if k > 0 else 0.0)
@@ -616,6 +627,75 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
         renderer.close()
     yield Progress(1.0, "landmarks detected")
     return Detection(points, found, view_of, tuple(views), frame, unit, eye_span, tuple(closed), gaps)
+
+
+def _mirrored_points(image: np.ndarray, pixels: np.ndarray, landmarker: FaceLandmarker) -> np.ndarray | None:
+    """MediaPipe's points (478, 2) of the face in `image` found in the image mirrored left to right, mapped back
+    (x mirrored, each point to its partner). None when it finds no face there, or one elsewhere (its points a tenth
+    of the face's width or more from `pixels`, the direct ones, in the median)."""
+    flipped = _detect_anywhere(np.ascontiguousarray(image[:, ::-1]), landmarker)
+    if flipped is None:
+        return None
+    back = flipped[mediapipe_mirror(landmarker)]
+    back[:, 0] = image.shape[1] - back[:, 0]
+    if np.median(np.linalg.norm(back - pixels, axis=1)) > 0.1 * np.ptp(pixels[:, 0]):
+        return None
+    return back
+
+
+def _averaged_casts(direct, mirrored):
+    """The mean of two casts (positions, facing) of the same points (the direct and the mirrored detection's), each
+    point where both reached the surface; the one that did where only one did (a point on an opening's rim may
+    fall into it in one of the two)."""
+    (positions, facing), (other, other_facing) = direct, mirrored
+    both = np.isfinite(positions).all(axis=1) & np.isfinite(other).all(axis=1)
+    only_other = ~np.isfinite(positions).all(axis=1) & np.isfinite(other).all(axis=1)
+    positions, facing = positions.copy(), facing.copy()
+    positions[both] = 0.5 * (positions[both] + other[both])
+    facing[both] = 0.5 * (facing[both] + other_facing[both])
+    positions[only_other], facing[only_other] = other[only_other], other_facing[only_other]
+    return positions, facing
+
+
+def mirror_points(points: np.ndarray) -> np.ndarray:
+    """(478,) int: MediaPipe's left-right pairing of its points, from `points` (478, 2 or 3) detected on a frontal,
+    left-right symmetric face: each point's nearest mirrored point, as a one-to-one assignment."""
+    from scipy.optimize import linear_sum_assignment
+
+    points = np.asarray(points, dtype=np.float64)
+    middle = float(np.median(points[[1, 4, 6, 168, 10, 152], 0]))
+    mirrored = points.copy()
+    mirrored[:, 0] = 2.0 * middle - mirrored[:, 0]
+    rows, columns = linear_sum_assignment(((points[:, None, :] - mirrored[None, :, :]) ** 2).sum(axis=-1))
+    pairing = np.empty(len(points), dtype=np.int64)
+    pairing[rows] = columns
+    return pairing
+
+
+_MIRROR: list[np.ndarray] = []  # mediapipe_mirror's pairing, once found
+
+
+def mediapipe_mirror(landmarker: FaceLandmarker) -> np.ndarray:
+    """(478,) int: each MediaPipe point's left-right partner (a midline point its own), from MediaPipe's points on
+    the default template (a left-right symmetric face) rendered from the front; found once per process."""
+    if not _MIRROR:
+        from core.template import load_template
+
+        template = load_template()
+        centre = template.vertices.mean(axis=0)
+        distance = 3.0 * float(np.ptp(template.vertices, axis=0).max())
+        renderer = ScanRenderer(Mesh(template.vertices, template.faces))
+        try:
+            view = renderer.render(centre + np.array([0.0, 0.0, distance]), centre, np.array([0.0, 1.0, 0.0]))
+        finally:
+            renderer.close()
+        faces = landmarker.detect(view.image)
+        pairing = mirror_points(faces[0][:, :2]) if faces else None
+        if pairing is None or not np.array_equal(pairing[pairing], np.arange(N_POINTS)):
+            raise DetectionError("MediaPipe's points on the default template do not pair left with right; the "
+                                 "template or the shipped landmark model is damaged")
+        _MIRROR.append(pairing)
+    return _MIRROR[0]
 
 
 def _whole_camera(mesh: Mesh, extent: float, towards: np.ndarray, up: np.ndarray):

@@ -237,21 +237,6 @@ def averaged_points(landmarker, image: np.ndarray, points: np.ndarray, mirror: n
     return np.mean(found, axis=0)
 
 
-def mirror_points(points: np.ndarray) -> np.ndarray:
-    """(478,) int: MediaPipe's left-right pairing of its points, from `points` (478, 3) detected on a frontal,
-    left-right symmetric face: each point's nearest mirrored point, as a one-to-one assignment."""
-    from scipy.optimize import linear_sum_assignment
-
-    points = np.asarray(points, dtype=np.float64)
-    middle = float(np.median(points[[1, 4, 6, 168, 10, 152], 0]))
-    mirrored = points.copy()
-    mirrored[:, 0] = 2.0 * middle - mirrored[:, 0]
-    rows, columns = linear_sum_assignment(((points[:, None, :] - mirrored[None, :, :]) ** 2).sum(axis=-1))
-    pairing = np.empty(len(points), dtype=np.int64)
-    pairing[rows] = columns
-    return pairing
-
-
 # -- MediaPipe points -> template points ---------------------------------------------------------------------------
 
 
@@ -459,7 +444,7 @@ def _measure_detector(model, template, calibration: dict) -> Generator[Progress,
     """
     import contextlib
 
-    from core.landmarks import FaceLandmarker, ScanRenderer
+    from core.landmarks import FaceLandmarker, ScanRenderer, mirror_points
     from core.mesh import Mesh, vertex_normals
 
     ids = calibration["ids"]

@@ -15,9 +15,10 @@ import numpy as np
 import pytest
 
 from core.cli import main
+import core.landmarks
 from core.landmarks import (
-    LANDMARK_POINTS, LINE_POINTS, N_POINTS, DetectionError, check_unit, detect_landmarks, model_path,
-    unit_from_face,
+    LANDMARK_POINTS, LINE_POINTS, N_POINTS, DetectionError, FaceLandmarker, check_unit, detect_landmarks,
+    mediapipe_mirror, model_path, unit_from_face,
 )
 from core.mesh import Mesh
 from core.synth import face, generate
@@ -80,6 +81,43 @@ def test_detects_the_landmarks_of_a_simulated_raw_scan(scan_mm, detection_mm):
     assert nose_out > 10.0  # z points out of the face
     assert detection_mm.found.mean() > 0.85
     assert len(detection_mm.views) == 3 and detection_mm.views[0].pixels.shape == (N_POINTS, 2)
+
+
+def test_mediapipe_points_pair_left_with_right():
+    with FaceLandmarker() as landmarker:
+        pairing = mediapipe_mirror(landmarker)
+    assert np.array_equal(pairing[pairing], np.arange(N_POINTS))
+    for left, right in ((33, 263), (133, 362), (61, 291), (70, 300), (234, 454), (468, 473)):
+        assert pairing[left] == right and pairing[right] == left
+    for midline in (1, 4, 6, 10, 13, 14, 152, 168):
+        assert pairing[midline] == midline
+
+
+def test_a_detector_biased_to_one_side_is_averaged_with_its_mirrored_run(monkeypatch):
+    """A detector that puts every point 3 px to the image's right (as MediaPipe leans to one side) finds the face
+    mirrored 3 px to the mirrored image's right, i.e. to the left once mapped back: the average has no bias."""
+    with FaceLandmarker() as landmarker:
+        pairing = mediapipe_mirror(landmarker)
+    width = 200
+    rng = np.random.default_rng(0)
+    half = rng.uniform([10.0, 20.0], [90.0, 180.0], size=(N_POINTS, 2))
+    truth = half.copy()
+    right = pairing > np.arange(N_POINTS)  # one of each pair: its partner mirrored about x = 100
+    truth[pairing[right]] = np.c_[width - half[right, 0], half[right, 1]]
+    truth[pairing == np.arange(N_POINTS), 0] = width / 2
+    image = np.zeros((200, width, 3), np.uint8)
+    image[:, : width // 2] = 255  # bright on the left: the detector sees which way round the image is
+
+    def biased(seen, _landmarker):
+        unflipped = seen[0, 0, 0] == 255
+        points = truth if unflipped else np.c_[width - truth[pairing, 0], truth[pairing, 1]]
+        return points + np.array([3.0, 0.0])
+
+    monkeypatch.setattr(core.landmarks, "_detect_anywhere", biased)
+    with FaceLandmarker() as landmarker:
+        direct = biased(image, None)
+        mirrored = core.landmarks._mirrored_points(image, direct, landmarker)
+    np.testing.assert_allclose(0.5 * (direct + mirrored), truth, atol=1e-9)
 
 
 def test_a_face_first_seen_upside_down_is_not_the_made_up_face_mediapipe_finds_on_it(template):
