@@ -419,17 +419,18 @@ DETECTED_CONSTRAINTS = PRIMARY_LANDMARKS + ("eye_inner_left", "eye_inner_right",
                                             "lower_lip_mid")
 DETECTED_LINES = ("eye_left", "eye_right", "mouth", "upper_lip", "lower_lip")
 DETECTED_CONFIDENCE = {
-    "eye_outer_left": 0.97, "eye_outer_right": 0.97, "glabella": 0.76, "lower_lip_mid": 0.43,
-    "mouth_corner_left": 0.56, "mouth_corner_right": 0.56, "subnasale": 0.62, "upper_lip_mid": 0.48,
-    "brow_left": 0.52, "brow_right": 0.52, "jaw": 0.43, "lower_lip": 0.53, "midline": 0.7, "mouth": 0.79,
-    "nose_base": 0.94, "upper_lip": 0.46,
+    "eye_outer_left": 0.86, "eye_outer_right": 0.86, "glabella": 0.8, "lower_lip_mid": 0.55,
+    "mouth_corner_left": 0.66, "mouth_corner_right": 0.66, "subnasale": 0.64, "upper_lip_mid": 0.6,
+    "brow_left": 0.52, "brow_right": 0.52, "jaw": 0.48, "lower_lip": 0.64, "midline": 0.84, "mouth": 0.96,
+    "upper_lip": 0.62,
 }
 """How far the fit trusts each name of an unreviewed detection's proposal (:attr:`Annotation.confidence`; names
 absent: 1). ``min(1, 2 mm / median error)`` of :func:`propose_from_detection_job`'s output against the truth, on 20
 simulated raw scans of held-out subjects over the nine postures (seeds 301-320, none used by the tests or the
 zero-click figures), a left / right pair sharing one value: ``python benchmarks/detection_confidence.py``. Median
-errors: the lips' midpoints, corners and lines 2.5-4.7 mm, the jaw line 4.7, the brows 3.7-3.9, subnasale 3.2; eye
-corners, alar, chin, nose tip and the eye and nose-bridge lines 0.5-2.6 mm. A name a person places or edits is
+errors (the detection with its mirrored frontal run and the mouth cavity): the lips' midpoints, corners and lines
+2.9-3.6 mm, the jaw line 4.2, the brows 3.7-4.0, subnasale 3.2, glabella 2.5; the eye corners, alar, chin, nose tip
+and the eye, nose-base and nose-bridge lines 0.4-2.6 mm. A name a person places or edits is
 trusted fully. (The mean offset per name is measured too, but not corrected for: moved back by it, the zero-click
 fits of simulated scans improved, 5.9 -> 5.1 mm, but the real scan fran_cut's fit got worse, 0.12 -> 0.31 mm from
 its skin with 7 flipped triangles, and so did ICT-FaceKit faces' key landmarks, by 0.5 mm: it is the simulated
