@@ -395,11 +395,13 @@ def _control_points(surface, to_scan, chain: np.ndarray, closed: bool, scale: fl
     vertex_arc = arc[:-1] if closed else arc
     spacing = length / count
     chosen: list[int] = []
-    for target in targets:
+    for index, target in enumerate(targets):
         gap = np.abs(vertex_arc - target)
         if closed:
             gap = np.minimum(gap, length - gap)
         candidates = np.flatnonzero(good & (gap < spacing / 2))
+        if len(candidates) == 0 and not closed and index in (0, count - 1):
+            candidates = np.array([int(np.argmin(gap))])  # an open line's end: its projection, wherever it lands
         if len(candidates) == 0:
             continue
         k = int(candidates[np.argmin(gap[candidates])])

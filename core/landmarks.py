@@ -635,7 +635,6 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                 if mirrored is not None:
                     positions, facing = _averaged_casts((positions, facing),
                                                         _cast(view, mirrored, surface, orientation))
-                    pixels = 0.5 * (pixels + mirrored)
                 view = view.with_pixels(pixels)
                 views.append(view)
                 if k > 0 and not _agrees(positions, facing, best, best_facing, points):
@@ -690,16 +689,15 @@ def _mirrored_points(image: np.ndarray, pixels: np.ndarray, landmarker: FaceLand
 
 
 def _averaged_casts(direct, mirrored):
-    """The mean of two casts (positions, facing) of the same points (the direct and the mirrored detection's), each
-    point where both reached the surface; the one that did where only one did (a point on an opening's rim may
-    fall into it in one of the two)."""
+    """The direct detection's cast (positions, facing), each point that both casts put on the surface moved to the
+    mean of the two. A point only the mirrored detection placed stays unplaced: the mirrored run corrects where the
+    direct one put its points, it does not add points (mixing the two detections' lips where each found only some
+    of them opened closed mouths: 0.6 -> 3.2 mm on a held-out neutral face, seed 207)."""
     (positions, facing), (other, other_facing) = direct, mirrored
     both = np.isfinite(positions).all(axis=1) & np.isfinite(other).all(axis=1)
-    only_other = ~np.isfinite(positions).all(axis=1) & np.isfinite(other).all(axis=1)
     positions, facing = positions.copy(), facing.copy()
     positions[both] = 0.5 * (positions[both] + other[both])
     facing[both] = 0.5 * (facing[both] + other_facing[both])
-    positions[only_other], facing[only_other] = other[only_other], other_facing[only_other]
     return positions, facing
 
 
