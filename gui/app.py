@@ -69,6 +69,40 @@ def preload() -> None:
     for name in PRELOAD_MODULES:
         importlib.import_module(name)
     default_template()
+    from gui.views.mesh_view import check_gl_backend
+
+    check_gl_backend()  # (here, not on the UI thread under a shown window: see check_gl_backend)
+    for key in WORKFLOW:  # the panels' modules too (50-100 ms each on the UI thread as it built them)
+        try:
+            importlib.import_module(f"gui.panels.{key}")
+        except ModuleNotFoundError as error:
+            if error.name != f"gui.panels.{key}":
+                raise
+
+
+def use_vtk_surface_format() -> None:
+    """Make VTK's OpenGL format (desktop OpenGL 3.2 core, RGBA8, no multisampling: pyvistaqt.rwi._default_format)
+    the process default before the window exists. pyvistaqt sets it when it makes its first QtInteractor, which is
+    too late when every plotter is made on first use, after the window is on screen: the window's OpenGL compositor
+    then starts with another format, and it crashed (QPlatformBackingStore::rhiFlush) when the first plotter showed."""
+    from PySide6.QtGui import QSurfaceFormat
+
+    current = QSurfaceFormat.defaultFormat()
+    if current.renderableType() == QSurfaceFormat.RenderableType.OpenGL \
+            and current.profile() == QSurfaceFormat.OpenGLContextProfile.CoreProfile \
+            and (current.majorVersion(), current.minorVersion()) >= (3, 2):
+        return  # (what pyvistaqt keeps too)
+    fmt = QSurfaceFormat()
+    fmt.setRenderableType(QSurfaceFormat.RenderableType.OpenGL)
+    fmt.setProfile(QSurfaceFormat.OpenGLContextProfile.CoreProfile)
+    fmt.setVersion(3, 2)
+    fmt.setSwapBehavior(QSurfaceFormat.SwapBehavior.DoubleBuffer)
+    for size in (fmt.setRedBufferSize, fmt.setGreenBufferSize, fmt.setBlueBufferSize, fmt.setDepthBufferSize,
+                 fmt.setAlphaBufferSize):
+        size(8)
+    fmt.setStencilBufferSize(0)
+    fmt.setSamples(0)
+    QSurfaceFormat.setDefaultFormat(fmt)
 
 
 # -- the main window ---------------------------------------------------------------------------------------------
@@ -86,6 +120,7 @@ class MainWindow(MenuActions, DatabaseActions, WorkspaceActions, ScreenshotActio
 
     def __init__(self, settings: QSettings | None = None, persist: bool = True, autosave: bool = True,
                  first_panel: str | None = None) -> None:
+        use_vtk_surface_format()
         super().__init__()
         self.setObjectName("omote_main_window")
         self.setWindowTitle(APP_NAME)
@@ -157,6 +192,9 @@ class MainWindow(MenuActions, DatabaseActions, WorkspaceActions, ScreenshotActio
     def _build_panels(self, first_panel: str | None = None) -> None:
         first = panel_class(first_panel) if first_panel is not None else None
         if first is None:
+            from gui.views.mesh_view import check_gl_backend
+
+            check_gl_backend()  # before the window is shown (the plotters are made on first use, after)
             for cls in registered_panels():
                 self._add_panel(cls)
             if self.docks:
@@ -195,8 +233,8 @@ class MainWindow(MenuActions, DatabaseActions, WorkspaceActions, ScreenshotActio
         if self._closing:
             return
         if self._pending_panels and self._preload != "done":
-            # the 3D and plot stack (VTK, pyvista, pyvistaqt, pyqtgraph: ~3.5 s) and the template are loaded in a
-            # worker first, not on the UI thread by the first panel that needs them
+            # the 3D and plot stack (VTK, pyvista, pyvistaqt, pyqtgraph: ~3.5 s), the panels' modules and the
+            # template are loaded in a worker first, not on the UI thread by the first panel that needs them
             self.after_preload(self.build_remaining_panels)
             return
         if self._pending_panels:

@@ -36,7 +36,7 @@ from gui.export import AnimationWriter
 from gui.panels import Panel, register_panel
 from gui.views.expression_grid import FACE_COLOUR, _vtk_faces, vertex_normals
 from gui.views.face_props import FaceProps
-from gui.views.mesh_view import enable_fxaa
+from gui.views.mesh_view import enable_fxaa, placeholder, swap_in
 from gui.workers import report_error
 
 log = logging.getLogger("omote.gui")
@@ -47,29 +47,49 @@ SLIDER_RANGE = 3.0  # standard deviations either side
 
 
 class AnimationView(QWidget):
-    """One QtInteractor showing the animated face; points and normals are updated in place."""
+    """One QtInteractor showing the animated face; points and normals are updated in place. The plotter is made on
+    first use (``plotter``): start-up builds this panel hidden, and an empty view looks the same without it."""
 
     def __init__(self, parent: QWidget | None = None) -> None:
         super().__init__(parent)
         layout = QVBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
-        self.plotter = QtInteractor(self, multi_samples=0)
-        self.plotter.ren_win.SetMultiSamples(0)
-        enable_fxaa(self.plotter)
-        self.plotter.set_background("white")
-        layout.addWidget(self.plotter)
-        self.label = self.plotter.add_text("", position="upper_left", font_size=10, color="black")
+        self._placeholder = placeholder("white")
+        layout.addWidget(self._placeholder)
+        self._plotter: QtInteractor | None = None
+        self.label = None  # the corner text, made with the plotter
         self.mesh: pv.PolyData | None = None
         self._faces: np.ndarray | None = None
         self.template = None
-        self.props = FaceProps(self.plotter.renderer)  # eyeballs and the mouth interior behind the openings
+        self.props: FaceProps | None = None  # eyeballs and the mouth interior behind the openings
         self._closed = False
+
+    @property
+    def plotter(self) -> QtInteractor:
+        if self._plotter is None:
+            if self._closed:
+                raise RuntimeError("AnimationView is closed")
+            plotter = QtInteractor(self, multi_samples=0)
+            plotter.ren_win.SetMultiSamples(0)
+            enable_fxaa(plotter)
+            plotter.set_background("white")
+            self.label = plotter.add_text("", position="upper_left", font_size=10, color="black")
+            self.props = FaceProps(plotter.renderer)
+            self._plotter = plotter
+            swap_in(self, self._placeholder, plotter)
+            self._placeholder = None
+        return self._plotter
+
+    @property
+    def has_plotter(self) -> bool:
+        return self._plotter is not None
 
     def show_shape(self, vertices: np.ndarray, faces: np.ndarray, text: str | None = None) -> None:
         """Show a face; the eyes and mouth props follow it when ``template`` (its core.template.Template) is set."""
         if self._closed:
             return
         vertices = np.asarray(vertices, dtype=np.float64)
+        self.plotter  # noqa: B018 - made on first use (with its label and props)
         if self.mesh is None or self._faces is None or not np.array_equal(faces, self._faces) \
                 or self.mesh.n_points != len(vertices):
             self.plotter.remove_actor("face", render=False)
@@ -98,7 +118,8 @@ class AnimationView(QWidget):
     def close_plotter(self) -> None:
         if not self._closed:
             self._closed = True
-            self.plotter.close()
+            if self._plotter is not None:
+                self._plotter.close()
 
 
 @register_panel

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pyqtgraph as pg
-from PySide6.QtCore import QItemSelection, QItemSelectionModel, QSortFilterProxyModel, Qt
+from PySide6.QtCore import QItemSelection, QItemSelectionModel, QSortFilterProxyModel, Qt, QTimer
 from PySide6.QtGui import QStandardItem, QStandardItemModel
 from PySide6.QtWidgets import (
     QAbstractItemView,
@@ -279,7 +279,10 @@ class DatabasePanel(DatabaseFigure, Panel):
         self._on_model_params_changed()
         self.model_label.setText("building the model…")
         first = database.subject_ids[0]
-        self.show_face(first, "neutral" if database.has(first, "neutral") else database.postures_of(first)[0])
+        # the face a turn later (as a clicked point's): filling the table and rendering the face are two stalls of
+        # the UI thread, not one twice as long
+        self._pending_face = (first, "neutral" if database.has(first, "neutral") else database.postures_of(first)[0])
+        self._show_face_later()
 
     def _fill_shapes_combo(self) -> None:
         database = self.document.database
@@ -432,6 +435,12 @@ class DatabasePanel(DatabaseFigure, Panel):
         self._show_face_later()
 
     def _show_pending_face(self) -> None:
+        if self._pending_face is not None and not self.mesh_view.has_plotter and not self.mesh_view.closed:
+            # the view's first face: its QtInteractor in this turn, the face and its first frame in the next (each
+            # costs ~0.1-0.3 s of the UI thread with software OpenGL; not both in one stall)
+            self.mesh_view.plotter  # noqa: B018 - made on first use
+            QTimer.singleShot(0, self._show_pending_face)
+            return
         if self._pending_face is not None:
             subject, posture = self._pending_face
             self._pending_face = None

@@ -31,7 +31,7 @@ from core.database import POSTURES
 from core.template import Template
 from gui.views.colour_bar import ColourBar
 from gui.views.face_props import FaceProps
-from gui.views.mesh_view import enable_fxaa, smooth_texture
+from gui.views.mesh_view import enable_fxaa, placeholder, smooth_texture, swap_in
 from gui.views.scan_display import vertex_normals
 
 FACE_COLOUR = (0.87, 0.75, 0.62)
@@ -72,17 +72,15 @@ class ExpressionGrid(QWidget):
     def __init__(self, parent: QWidget | None = None, lod: bool = True, lod_faces: int = 2500,
                  fxaa: bool = True) -> None:
         super().__init__(parent)
-        # No multisampling: on software OpenGL 4x MSAA costs about 3x the frame time; FXAA smooths edges for much less.
-        self.plotter = QtInteractor(self, shape=(3, 3), border=True, border_color="lightgray", multi_samples=0)
-        self.plotter.ren_win.SetMultiSamples(0)
         self._fxaa = bool(fxaa)
-        if fxaa:
-            enable_fxaa(self.plotter, all_renderers=True)
-        self.plotter.set_background("white")
         layout = QHBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
         layout.setSpacing(0)
-        layout.addWidget(self.plotter, 1)
+        # the QtInteractor and its nine viewports are made on first use (`plotter`): ~0.2 s of the UI thread that
+        # start-up need not spend on a hidden tab; until then a plain widget of its background colour stands in
+        self._plotter: QtInteractor | None = None
+        self._placeholder = placeholder("white")
+        layout.addWidget(self._placeholder, 1)
         self.colour_bar = ColourBar(self)  # one titled bar for all nine viewports, outside the grid
         self.colour_bar.setVisible(False)
         layout.addWidget(self.colour_bar)
@@ -115,23 +113,53 @@ class ExpressionGrid(QWidget):
         self._colours: np.ndarray | None = None  # (N, 3) uint8 per-vertex colours (a photograph's), for "texture"
         self._camera_set = False
         self._closed = False
-        for row in range(3):
-            for col in range(3):
-                self.plotter.subplot(row, col)
-                label = self.plotter.add_text("", position="upper_left", font_size=9, color="black")
-                label.SetMinimumFontSize(8)  # corner text that does not fit at the minimum is dropped
-                label.SetMaximumFontSize(13)
-                self._labels.append(label)
-                truth = self.plotter.add_text("", position="upper_right", font_size=9, color="#2f4f7f")
-                truth.SetMinimumFontSize(8)
-                truth.SetMaximumFontSize(13)
-                self._reference_labels.append(truth)
-        self._props = [FaceProps(renderer) for renderer in self.plotter.renderers]
-        self._reference_props = [FaceProps(renderer) for renderer in self.plotter.renderers]
-        self.plotter.link_views()
-        interactor = self.plotter.iren.interactor
-        interactor.AddObserver("StartInteractionEvent", self._on_interaction_started)
-        interactor.AddObserver("EndInteractionEvent", self._on_interaction_ended)
+
+    @property
+    def plotter(self) -> QtInteractor:
+        """The one QtInteractor with the nine linked viewports, their corner labels and props; made on first use."""
+        if self._plotter is None:
+            if self._closed:
+                raise RuntimeError("ExpressionGrid is closed")
+            # No multisampling: on software OpenGL 4x MSAA costs about 3x the frame time; FXAA smooths edges for less.
+            plotter = QtInteractor(self, shape=(3, 3), border=True, border_color="lightgray", multi_samples=0)
+            plotter.ren_win.SetMultiSamples(0)
+            if self._fxaa:
+                enable_fxaa(plotter, all_renderers=True)
+            plotter.set_background("white")
+            for row in range(3):
+                for col in range(3):
+                    plotter.subplot(row, col)
+                    label = plotter.add_text("", position="upper_left", font_size=9, color="black")
+                    label.SetMinimumFontSize(8)  # corner text that does not fit at the minimum is dropped
+                    label.SetMaximumFontSize(13)
+                    self._labels.append(label)
+                    truth = plotter.add_text("", position="upper_right", font_size=9, color="#2f4f7f")
+                    truth.SetMinimumFontSize(8)
+                    truth.SetMaximumFontSize(13)
+                    self._reference_labels.append(truth)
+            self._props = [FaceProps(renderer) for renderer in plotter.renderers]
+            self._reference_props = [FaceProps(renderer) for renderer in plotter.renderers]
+            plotter.link_views()
+            interactor = plotter.iren.interactor
+            interactor.AddObserver("StartInteractionEvent", self._on_interaction_started)
+            interactor.AddObserver("EndInteractionEvent", self._on_interaction_ended)
+            self._plotter = plotter
+            swap_in(self, self._placeholder, plotter)
+            self._placeholder = None
+        return self._plotter
+
+    @property
+    def has_plotter(self) -> bool:
+        return self._plotter is not None
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _render(self) -> None:
+        """Render the grid when its plotter exists (nothing drawn yet: nothing to render)."""
+        if self._plotter is not None and not self._closed:
+            self._plotter.render()
 
     # -- topology and shapes ---------------------------------------------------------------------------------------
 
@@ -265,13 +293,13 @@ class ExpressionGrid(QWidget):
         self._reference_normals = {}
         self._update_references()
         if render:
-            self.plotter.render()
+            self._render()
 
     def show_references(self, visible: bool) -> None:
         self._show_references = bool(visible)
         self._update_references()
         self.reset_camera()
-        self.plotter.render()
+        self._render()
 
     def _update_references(self) -> None:
         if not self._reference_meshes:
@@ -375,7 +403,7 @@ class ExpressionGrid(QWidget):
             self.colour_bar.set_range(self.lookup_table.values, clim, title)
         self.colour_bar.setVisible(colouring == "scalars" and bool(scalars))
         if render:
-            self.plotter.render()
+            self._render()
 
     @property
     def colour_range(self) -> tuple[float, float]:
@@ -398,8 +426,8 @@ class ExpressionGrid(QWidget):
     def set_interacting(self, interacting: bool) -> None:
         """Show the coarse faces (True) or the full ones (False); what the mouse interaction does."""
         self._interacting = bool(interacting)
-        if self._fxaa:  # anti-aliasing only on still frames: during a drag the frame rate matters more
-            for renderer in self.plotter.renderers:
+        if self._fxaa and self._plotter is not None:  # anti-aliasing only on still frames: during a drag the
+            for renderer in self._plotter.renderers:  # frame rate matters more
                 renderer.SetUseFXAA(not self._interacting)
         if not self._coarse_actors:
             return
@@ -426,7 +454,8 @@ class ExpressionGrid(QWidget):
     def close_plotter(self) -> None:
         if not self._closed:
             self._closed = True
-            self.plotter.close()
+            if self._plotter is not None:
+                self._plotter.close()
 
     def closeEvent(self, event) -> None:  # noqa: N802 (Qt)
         self.close_plotter()

@@ -39,6 +39,14 @@ def _uses_egl() -> bool:
     return uses_egl()
 
 
+def check_gl_backend() -> bool:
+    """Whether VTK renders through EGL / OSMesa (pyvista's check, made once per process). Call it off the UI thread
+    or before the window is shown: the check makes and destroys a VTK render window, which on the UI thread of a
+    window on screen left Qt's compositor without its OpenGL context (the first plotter made after the window was
+    shown crashed it: "QBackingStoreDefaultCompositor: Failed to build graphics pipeline", then a segfault)."""
+    return _uses_egl()
+
+
 def smooth_texture(image: np.ndarray) -> "pv.Texture":
     """A VTK texture of `image` ((h, w, 3|4) uint8, rows from the top) drawn smoothly: linear interpolation and
     mipmaps (VTK's default, nearest texel, shows a photograph's or a scan's texture as blocks up close)."""
@@ -61,6 +69,27 @@ def enable_fxaa(plotter, all_renderers: bool = False) -> None:
         else:
             renderer.SetUseFXAA(True)
             renderer.Modified()
+
+
+def placeholder(background: str = BACKGROUND) -> QWidget:
+    """A plain widget of the plotter's background colour that stands in for a QtInteractor not made yet."""
+    widget = QWidget()
+    widget.setObjectName("mesh_view_placeholder")
+    widget.setAutoFillBackground(True)
+    widget.setStyleSheet(f"background-color: {background};")
+    return widget
+
+
+def swap_in(owner: QWidget, stand_in: QWidget, widget: QWidget) -> None:
+    """Put `widget` (a QtInteractor made on first use) where `stand_in` is in `owner`'s layout, and drop the stand-in.
+    Made after `owner` was shown (Qt shows such a child only when asked), it is shown and given its size now, not at
+    the next layout pass, so a first frame fits."""
+    owner.layout().replaceWidget(stand_in, widget)
+    if owner.isVisible():
+        widget.show()
+        owner.layout().activate()
+    stand_in.hide()
+    stand_in.deleteLater()
 
 
 class MeshView(QWidget):
@@ -93,10 +122,7 @@ class MeshView(QWidget):
             layout.addWidget(self.caption)
         self._front: tuple | None = None  # (centre, toward, up, size): see set_front
         self._looked: tuple | None = None  # (direction, camera state) of the last look, see resizeEvent
-        self._placeholder = QWidget()  # stands in for the plotter until it is created
-        self._placeholder.setObjectName("mesh_view_placeholder")
-        self._placeholder.setAutoFillBackground(True)
-        self._placeholder.setStyleSheet(f"background-color: {BACKGROUND};")
+        self._placeholder = placeholder()  # stands in for the plotter until it is created
         layout.addWidget(self._placeholder, 1)
         self._plotter: QtInteractor | None = None
         self._mesh: pv.PolyData | None = None
@@ -121,12 +147,7 @@ class MeshView(QWidget):
             self._plotter.set_background(BACKGROUND)
             if self._shape != (1, 1):
                 self._plotter.link_views()
-            self.layout().replaceWidget(self._placeholder, self._plotter.interactor)
-            if self.isVisible():  # made after the view was shown (Qt shows such a child only when asked): its
-                self._plotter.interactor.show()  # size now, not at the next layout pass, so a first frame fits
-                self.layout().activate()
-            self._placeholder.hide()
-            self._placeholder.deleteLater()
+            swap_in(self, self._placeholder, self._plotter.interactor)
             self._placeholder = None
         return self._plotter
 
@@ -226,7 +247,7 @@ class MeshView(QWidget):
             self._mesh = pv.PolyData(vertices.copy(), _faces_for_vtk(faces))
             self._faces_key = key
             self.plotter.add_mesh(self._mesh, color=FACE_COLOUR, smooth_shading=True, specular=0.2,
-                                  name="face", reset_camera=False)
+                                  name="face", reset_camera=False, render=False)  # (one render, at the end)
             first = True
         if self._props is None and template is not None:
             from gui.views.face_props import FaceProps

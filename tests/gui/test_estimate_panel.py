@@ -43,7 +43,7 @@ def panel(qtbot, database):
 
     qtbot.waitUntil(lambda: not active_jobs(), timeout=60_000)  # no job of this test outlives it
     panel.close_views()
-    assert panel.grid.plotter._closed
+    assert panel.grid.closed and (not panel.grid.has_plotter or panel.grid.plotter._closed)
 
 
 def _run(qtbot, panel, subject="S002"):

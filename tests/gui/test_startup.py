@@ -1,0 +1,98 @@
+"""The demo's start-up keeps the UI thread free: hidden views make no plotter, the panels' modules are imported by
+the preload worker, the Database view's first face is drawn in a turn of its own with one render."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tests.gui.conftest import use_fake_demo_generator
+
+
+@pytest.fixture
+def demo_window(qtbot, monkeypatch, database_folder):
+    """A window started as `omote demo` starts it: the Database panel alone, painted, then the others built."""
+    from gui.app import MainWindow
+    from gui.workers import active_jobs
+
+    use_fake_demo_generator(monkeypatch, database_folder)
+    window = MainWindow(settings=None, persist=False, autosave=False, first_panel="database")
+    window.ask_save_changes = lambda: "discard"
+    qtbot.addWidget(window)
+    window.resize(1400, 900)
+    with qtbot.waitSignal(window.first_painted, timeout=10_000):
+        window.show()
+    window.open_demo()
+    window.build_remaining_panels()
+    qtbot.waitUntil(lambda: window.document.model is not None and not window.is_busy(), timeout=60_000)
+    yield window
+    window._closing = True
+    window.close()
+    qtbot.waitUntil(lambda: not active_jobs(), timeout=60_000)
+
+
+def test_start_up_makes_only_the_shown_views_plotter(qtbot, demo_window):
+    """The Estimate grid (nine viewports) and the Animate view are hidden tabs at start-up: their QtInteractors are
+    made when first used, and then show what they did."""
+    from pyvistaqt import QtInteractor
+
+    database_panel = demo_window.panels["database"]
+    interactors = demo_window.findChildren(QtInteractor)
+    assert interactors == [database_panel.mesh_view.plotter]
+    assert database_panel.shown_face == (demo_window.document.database.subject_ids[0], "neutral")
+
+    estimate, animate = demo_window.panels["estimate"], demo_window.panels["animate"]
+    assert not estimate.grid.has_plotter and not animate.view_widget.has_plotter
+    demo_window.show_panel("estimate")
+    estimate.choose_subject(demo_window.document.database.subject_ids[1])
+    qtbot.waitUntil(lambda: animate.model is not None and not estimate.is_busy(), timeout=30_000)
+    assert estimate.grid.has_plotter and len(estimate.grid.meshes()) == 9
+    assert estimate.grid.plotter.interactor.isVisible()  # in the placeholder's place, on screen
+    assert estimate.grid._labels[0].GetText(2) == "neutral (input)"
+    demo_window.show_panel("animate")
+    qtbot.waitUntil(lambda: animate.view_widget.plotter.interactor.isVisible(), timeout=5000)
+    assert np.allclose(animate.view_widget.mesh.points, demo_window.document.estimate.shapes["neutral"], atol=1e-3)
+
+
+def test_the_databases_first_face_is_a_turn_of_its_own_with_one_render(qtbot, main_window, database_folder):
+    """Filling the table, making the 3D view's QtInteractor and drawing the face are three event-loop turns, and
+    the face's first frame is one render (add_mesh rendered once more before the camera was set)."""
+    panel = main_window.panels["database"]
+    main_window.show_panel("database")
+    calls = []
+    show_mesh = panel.mesh_view.show_mesh
+
+    def spy(*args, **kwargs):
+        calls.append(panel.mesh_view.has_plotter)
+        plotter = panel.mesh_view.plotter
+        renders = []
+        tag = plotter.ren_win.AddObserver("EndEvent", lambda *_: renders.append(1))
+        try:
+            show_mesh(*args, **kwargs)
+        finally:
+            plotter.ren_win.RemoveObserver(tag)
+        calls.append(len(renders))
+
+    panel.mesh_view.show_mesh = spy
+    with qtbot.waitSignal(main_window.document.database_changed, timeout=30_000):
+        main_window.open_database(database_folder)
+    assert panel.table_model.rowCount() == 14 and panel.shown_face is None  # the table now, the face later
+    assert not panel.mesh_view.has_plotter
+    qtbot.waitUntil(lambda: panel.shown_face is not None, timeout=10_000)
+    assert calls == [True, 1]  # the plotter was made in an earlier turn; the new face rendered once
+
+
+def test_the_preload_worker_imports_the_panels_modules():
+    """gui.app.preload (the start-up worker) imports every panel's module, so building a panel after the first
+    paint does not import it on the UI thread."""
+    code = ("import sys, gui.app\n"
+            "gui.app.preload()\n"
+            "from gui.panels import WORKFLOW\n"
+            "missing = [k for k in WORKFLOW if 'gui.panels.' + k not in sys.modules]\n"
+            "print('missing', missing)\n"
+            "sys.exit(1 if missing else 0)\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout + result.stderr[-2000:]
