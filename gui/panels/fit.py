@@ -81,7 +81,7 @@ from core.fitting import UNIT_TO_MM, FitOptions, fit_job
 from core.mesh import Mesh
 from core.progress import Progress, scaled
 from gui.panels import Panel, register_panel
-from gui.panels.fit_drawing import FitDrawing
+from gui.panels.fit_drawing import NO_FIT, FitDrawing
 from gui.panels.fit_input import FitInput
 from gui.panels.fit_store import FitStore
 from gui.templates import default_template
@@ -274,6 +274,7 @@ class FitPanel(FitInput, FitDrawing, FitStore, Panel):
         self.opacity_slider.valueChanged.connect(self._update_visibility)
         self.colour_combo.currentIndexChanged.connect(self._draw_scan)
         self.limit_spin.valueChanged.connect(self._draw_scan)
+        self.limit_spin.valueChanged.connect(self._on_limit_changed)
         self.approve_button.clicked.connect(lambda: self.set_verdict("accepted"))
         self.reject_button.clicked.connect(lambda: self.set_verdict("rejected"))
         self.database_button.clicked.connect(self.add_subject_dialog)
@@ -295,6 +296,9 @@ class FitPanel(FitInput, FitDrawing, FitStore, Panel):
                                         label="p95", labelOpts={"color": "#ffcc55", "position": 0.9})
         self.histogram.addItem(self.p95_line)
         self.p95_line.setVisible(False)
+        self.histogram_message = pg.TextItem("", color="#aaaaaa", anchor=(0.5, 0.5))
+        self.histogram.addItem(self.histogram_message, ignoreBounds=True)
+        self._clear_histogram()  # before the first fit
         self._view.addWidget(self.mesh_view)
         self._view.addWidget(self.histogram)
         self._view.setStretchFactor(0, 4)
@@ -345,6 +349,7 @@ class FitPanel(FitInput, FitDrawing, FitStore, Panel):
         self._framed = scan is self._scan_shown and self._framed
         self._show_scan(scan)
         self.summary_label.setText("fitting…")
+        self._clear_histogram("fitting…")  # not the residuals of the fit it replaces
         self.qa_label.setVisible(False)
         self.verdict_label.setText("")
         template = self.template
@@ -369,6 +374,8 @@ class FitPanel(FitInput, FitDrawing, FitStore, Panel):
             if outcome == "cancelled":
                 self.summary_label.setText("fit cancelled")
                 self._remove_fit_actor()
+            if self.review is None:
+                self._clear_histogram("the fit failed" if outcome == "error" else NO_FIT)
             self._update_buttons()
             self.fit_finished.emit(outcome or "cancelled")
 

@@ -15,6 +15,7 @@ from gui.views import fit_scene
 from gui.views.scan_display import display_of, scan_polydata
 
 HISTOGRAM_BINS = 40
+NO_FIT = "no fit yet"
 
 
 class FitDrawing:
@@ -131,12 +132,35 @@ class FitDrawing:
         self.mesh_view.look("reset")
         self._framed = True
 
+    def _clear_histogram(self, message: str = NO_FIT) -> None:
+        """The histogram with nothing to count: an empty 0..colour-max mm axis, no counts on the other, and
+        `message` in the middle (not a flat line at 0 on a -0.5..0.5 count axis)."""
+        limit = self.limit_spin.value()
+        self.histogram_curve.setData([0.0, limit], [0])
+        self.histogram_curve.setVisible(False)
+        self.p95_line.setVisible(False)
+        self.histogram.setTitle(None)
+        self.histogram.getAxis("left").setTicks([[], []])  # no counts: no count ticks
+        self.histogram.setXRange(0.0, limit, padding=0.02)
+        self.histogram.setYRange(0.0, 1.0, padding=0)
+        self.histogram_message.setText(message)
+        self.histogram_message.setPos(limit / 2, 0.5)
+        self.histogram_message.setVisible(True)
+        self.histogram_counts = np.zeros(0, dtype=int)
+
+    def _on_limit_changed(self, *_args) -> None:
+        if self.histogram_message.isVisible():  # the empty axis follows the colour scale
+            self._clear_histogram(self.histogram_message.toPlainText())
+
     def _draw_histogram(self, measured: np.ndarray, p95: float) -> None:
         """Residual histogram up to three times the p95 (at least the colour scale); larger values in the last bin."""
         if not len(measured):
-            self.histogram_curve.setData([0.0, 1.0], [0.0])
-            self.p95_line.setVisible(False)
+            self._clear_histogram("no scan vertices on the skin the fit covers")
             return
+        self.histogram_message.setVisible(False)
+        self.histogram_curve.setVisible(True)
+        self.histogram.getAxis("left").setTicks(None)
+        self.histogram.enableAutoRange()
         top = max(min(float(measured.max()), max(3 * p95, self.limit_spin.value())), 1e-3)
         counts, edges = np.histogram(np.minimum(measured, top), bins=HISTOGRAM_BINS, range=(0.0, top))
         beyond = int((measured > top).sum())

@@ -131,6 +131,7 @@ class FitInput:
             return False
         self.review, self.fit_id = None, None
         self._remove_fit_actor()
+        self._clear_histogram()
         self.qa_label.setVisible(False)
         self.verdict_label.setText("")
         self.summary_label.setText(f"The fit of {self._scan_name} was closed: the input is another scan now "

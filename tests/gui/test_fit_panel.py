@@ -355,3 +355,31 @@ def test_fit_with_the_open_database_then_set_aside_then_the_demo_prior(qtbot, ma
     fit_id = panel.set_verdict("accepted")
     record = next(f for f in window.workspace.fits() if f.id == fit_id)
     assert record.parameters["shape_prior"] == {"choice": "demo", "database": None, "source": report["shape_prior"]}
+
+
+def test_the_histogram_before_the_first_fit_is_an_empty_mm_axis(qtbot, main_window):
+    """Before a fit there is nothing to count: the histogram shows 0..colour max mm, no count axis below zero (it ran
+    -0.5..0.5 with a flat line at 0), and says so; a fit's residuals bring the counts, losing them the empty state."""
+    window = main_window
+    window.show_panel("fit")
+    panel = window.panels["fit"]
+    qtbot.waitUntil(lambda: panel.histogram.isVisible(), timeout=5000)
+    qtbot.wait(200)  # painted: pyqtgraph applies its auto range before the first paint
+    (x_low, x_high), (y_low, y_high) = panel.histogram.getViewBox().viewRange()
+    limit = panel.limit_spin.value()
+    assert y_low >= 0.0, "a count axis below zero"
+    assert x_low <= 0.0 < limit <= x_high < 1.1 * limit
+    assert panel.histogram_message.isVisible() and panel.histogram_message.toPlainText() == "no fit yet"
+    assert not panel.histogram_curve.isVisible() and not panel.p95_line.isVisible()
+    panel.limit_spin.setValue(2.5)  # the empty axis follows the colour scale
+    assert panel.histogram.getViewBox().viewRange()[0][1] == pytest.approx(2.5, rel=0.05)
+
+    measured = np.random.default_rng(0).gamma(2.0, 0.1, size=5000)
+    panel._draw_histogram(measured, float(np.percentile(measured, 95)))
+    qtbot.wait(50)
+    (_x_low, x_high), (y_low, y_high) = panel.histogram.getViewBox().viewRange()
+    assert not panel.histogram_message.isVisible() and panel.histogram_curve.isVisible()
+    assert panel.histogram_counts.sum() == len(measured)
+    assert y_low <= 0.0 and y_high >= panel.histogram_counts.max()  # the counts, autoscaled
+    panel._clear_histogram()  # a fit dropped or replaced: empty again
+    assert panel.histogram_message.isVisible() and panel.histogram.getViewBox().viewRange()[1][0] >= 0.0
