@@ -41,7 +41,7 @@ def _add_face(plotter: pv.Plotter, vertices: np.ndarray, colour, generic) -> Non
                      specular_power=12, ambient=0.12, diffuse=0.85)
     for prop in face_props(vertices, template):  # eyeballs and the mouth interior (core.face_props)
         ball = pv.Sphere(radius=1.0, theta_resolution=32, phi_resolution=32)
-        ball.points = np.asarray(ball.points) * prop.radii + prop.centre
+        ball.points = prop.points(np.asarray(ball.points) / np.linalg.norm(ball.points, axis=1, keepdims=True))
         plotter.add_mesh(ball, color=prop.colour, smooth_shading=True,
                          specular=0.5 if prop.name.startswith("eye") else 0.0)
 

@@ -42,9 +42,8 @@ class FaceProps:
             self._build()
         shift = np.zeros(3) if offset is None else np.asarray(offset, dtype=np.float64)
         for prop, mesh in zip(props, self._meshes):
-            mesh.points = _UNIT_POINTS * prop.radii + prop.centre + shift
-            normals = _UNIT_POINTS / prop.radii
-            mesh.point_data["normals"] = (normals / np.linalg.norm(normals, axis=1, keepdims=True)).astype(np.float32)
+            mesh.points = prop.points(_UNIT_POINTS) + shift
+            mesh.point_data["normals"] = prop.normals(_UNIT_POINTS).astype(np.float32)
         for actor in self._actors:
             actor.SetVisibility(self._visible)
 

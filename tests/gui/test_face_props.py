@@ -78,3 +78,44 @@ def test_the_grid_draws_an_input_texture_interpolated(qtbot):
         assert grid._actors[0].texture is not None and grid._actors[0].texture.interpolate
     finally:
         grid.close_plotter()
+
+
+def test_the_eyeballs_show_only_through_the_eye_openings(qtbot):
+    """Seen from the front, the white of the eyes lies inside the openings (the lids' outlines on screen): the
+    eyeballs sit behind the lids and the skin around them (they came through the skin by up to 4.6 mm around the
+    template's openings and showed as white bulges larger than the eyes)."""
+    from matplotlib.path import Path as PolygonPath
+    from scipy.ndimage import binary_dilation
+
+    from gui.views.mesh_view import MeshView
+
+    template = default_generic_mesh().template
+    view = MeshView()
+    qtbot.addWidget(view)
+    view.resize(700, 800)
+    view.show()
+    qtbot.waitExposed(view)
+    try:
+        view.show_mesh(template.vertices, template.faces, template=template)
+        view.look("front")
+        image = np.asarray(view.plotter.screenshot(return_img=True)).astype(int)
+        height, width = image.shape[:2]
+        renderer = view.plotter.renderer
+        openings = np.zeros((height, width), dtype=bool)
+        rows, columns = np.mgrid[0:height, 0:width]
+        pixels = np.column_stack([columns.ravel(), rows.ravel()])
+        for side in ("left", "right"):
+            rim = template.vertices[list(template.feature_lines[f"eye_{side}"].vertices)]
+            outline = []
+            for point in rim:
+                x, y = _display_point(renderer, point)
+                outline.append((x, height - 1 - y))
+            openings |= PolygonPath(np.array(outline)).contains_points(pixels).reshape(height, width)
+        white = (image.min(axis=2) > 150) & (np.ptp(image, axis=2) < 30)  # the sclera, not the skin (#d9b99b)
+        inside = white & openings
+        around = binary_dilation(openings, iterations=25) & ~binary_dilation(openings, iterations=2)  # not the teeth
+        outside = white & around
+        assert inside.sum() > 200  # the eyes are drawn
+        assert outside.sum() < 0.02 * inside.sum(), f"{outside.sum()} white pixels outside the openings"
+    finally:
+        view.close()
