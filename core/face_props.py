@@ -77,11 +77,7 @@ def _eyeball(vertices: np.ndarray, rim: np.ndarray) -> tuple[np.ndarray, np.ndar
     rim_local = (rim - origin) @ axes
     radii = np.array([np.ptp(rim_local[:, 0]) / 2 + EYE_MARGIN_MM, np.ptp(rim_local[:, 1]) / 2 + EYE_MARGIN_MM,
                       EYE_DEPTH_MM])
-    inside = 1.0 - ((local[:, :2] / radii[:2]) ** 2).sum(axis=1)  # > 0: in front of (or behind) the ball
-    ahead = (inside > 0) & (local[:, 2] > -2 * EYE_DEPTH_MM)  # the face in front of it, not the back of the head
-    depth = float(np.min(local[ahead, 2] - EYE_CLEARANCE_MM - radii[2] * np.sqrt(inside[ahead]))) if ahead.any() \
-        else -1.0 - radii[2]  # (no face around the opening: its front 1 mm behind the rim's middle)
-    centre = origin + axes @ np.array([0.0, 0.0, depth])
+    centre = origin + axes @ np.array([0.0, 0.0, _depth_behind(local, radii)])
     # the iris: in the middle of the opening, on the ball (a cap of a sphere centred under its surface there)
     front = _ellipsoid_front(centre, radii, axes, origin[:2])
     surface = np.array([origin[0], origin[1], front])
@@ -95,6 +91,16 @@ def _eyeball(vertices: np.ndarray, rim: np.ndarray) -> tuple[np.ndarray, np.ndar
         if back > 0:
             centre, iris = centre - [0.0, 0.0, back], iris - [0.0, 0.0, back]
     return centre, radii, axes, iris
+
+
+def _depth_behind(local: np.ndarray, radii: np.ndarray) -> float:
+    """How far along its own z an ellipsoid of `radii` goes from the origin of `local` (the face's vertices in its
+    frame, (n, 3)) for its front to lie EYE_CLEARANCE_MM behind every vertex in front of its outline."""
+    inside = 1.0 - ((local[:, :2] / radii[:2]) ** 2).sum(axis=1)  # > 0: in front of (or behind) it
+    ahead = (inside > 0) & (local[:, 2] > -2 * EYE_DEPTH_MM)  # the face in front of it, not the back of the head
+    if not ahead.any():  # (no face around the opening: its front 1 mm behind the rim's middle)
+        return -1.0 - float(radii[2])
+    return float(np.min(local[ahead, 2] - EYE_CLEARANCE_MM - radii[2] * np.sqrt(inside[ahead])))
 
 
 def _ellipsoid_front(centre: np.ndarray, radii: np.ndarray, axes: np.ndarray, xy: np.ndarray) -> float:
@@ -132,10 +138,13 @@ def face_props(vertices: np.ndarray, template: Template) -> tuple[Prop, ...]:
     for side in ("left", "right"):
         rim = vertices[list(template.feature_lines[f"eye_{side}"].vertices)]
         centre, radii, axes, iris = _eyeball(vertices, rim)
-        # a flat shadow through the ball's middle, as wide as it: hidden behind the ball, and behind the skin as
-        # it is, but seen past the ball into the opening from the side (it was a disc 9 mm behind the lids' mean
-        # as wide as the opening, which came through the skin at the outer corners, 9-17 mm behind the inner)
-        props.append(Prop(f"socket_{side}", centre.copy(), np.array([radii[0], radii[1], 3.0]), SOCKET, axes))
+        # a flat shadowed socket behind the lids fills what the turned ball leaves open at the outer corner (seen
+        # from the front); it too lies behind the skin in front of it (9 mm behind the lids' mean, it came through
+        # the skin at the outer corners, which lie up to 17 mm behind the inner ones)
+        origin = rim.mean(axis=0)
+        socket = np.array([np.ptp(rim[:, 0]) / 2 + 0.5, np.ptp(rim[:, 1]) / 2 + 2.0, 3.0])
+        props.append(Prop(f"socket_{side}", origin + [0.0, 0.0, _depth_behind(vertices - origin, socket)], socket,
+                          SOCKET))
         props.append(Prop(f"eye_{side}", centre, radii, SCLERA, axes))
         props.append(Prop(f"iris_{side}", iris, np.full(3, IRIS_RADIUS_MM), IRIS))
     lips = vertices[list(template.feature_lines["mouth"].vertices)]
