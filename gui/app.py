@@ -82,9 +82,9 @@ def preload() -> None:
 
 def use_vtk_surface_format() -> None:
     """Make VTK's OpenGL format (desktop OpenGL 3.2 core, RGBA8, no multisampling: pyvistaqt.rwi._default_format)
-    the process default before the window exists. pyvistaqt sets it when it makes its first QtInteractor, which is
-    too late when every plotter is made on first use, after the window is on screen: the window's OpenGL compositor
-    then starts with another format, and it crashed (QPlatformBackingStore::rhiFlush) when the first plotter showed."""
+    the process default before the window exists, as pyvistaqt asks (a later one composites black on Wayland, its
+    comment says). pyvistaqt sets it with its first QtInteractor, which a fully built window used to make before it
+    was shown; every plotter is now made on first use, after the window is on screen."""
     from PySide6.QtGui import QSurfaceFormat
 
     current = QSurfaceFormat.defaultFormat()

@@ -14,6 +14,9 @@ Colouring (``set_colouring``): "plain", "texture" (the input's texture, when it 
 all viewports, so equal colours mean equal millimetres in every view.
 
 Optionally a second copy per viewport shows a reference shape (the true posture) to the right of the estimate.
+
+The QtInteractor and its nine viewports are made on first use (``plotter``; the first ``set_shapes``): start-up builds
+the Estimate panel as a hidden tab, and until then a plain white widget stands in for it.
 """
 
 from __future__ import annotations

@@ -15,9 +15,9 @@ import functools
 from typing import TYPE_CHECKING
 
 import numpy as np
-from PySide6.QtCore import Qt
+from PySide6.QtCore import QSize, Qt
 from PySide6.QtGui import QImage
-from PySide6.QtWidgets import QHBoxLayout, QLabel, QToolButton, QVBoxLayout, QWidget
+from PySide6.QtWidgets import QHBoxLayout, QLabel, QSizePolicy, QToolButton, QVBoxLayout, QWidget
 
 if TYPE_CHECKING:
     import pyvista as pv
@@ -71,12 +71,20 @@ def enable_fxaa(plotter, all_renderers: bool = False) -> None:
             renderer.Modified()
 
 
+class _Placeholder(QWidget):
+    def sizeHint(self) -> QSize:  # noqa: N802 - Qt API
+        return QSize(400, 400)  # as pyvistaqt's QtInteractor (without it a splitter gave the Estimate grid no width
+        # beside the photograph)
+
+
 def placeholder(background: str = BACKGROUND) -> QWidget:
-    """A plain widget of the plotter's background colour that stands in for a QtInteractor not made yet."""
-    widget = QWidget()
+    """A plain widget of the plotter's background colour that stands in for a QtInteractor not made yet: its size
+    hint and size policy are the QtInteractor's, so layouts and splitters give it the same room."""
+    widget = _Placeholder()
     widget.setObjectName("mesh_view_placeholder")
     widget.setAutoFillBackground(True)
     widget.setStyleSheet(f"background-color: {background};")
+    widget.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Expanding)
     return widget
 
 
