@@ -140,6 +140,7 @@ class MainWindow(MenuActions, DatabaseActions, WorkspaceActions, ScreenshotActio
         self._after_preload: list = []
         self._adding_panels = False
         self._pending_panels: list[str] = []  # keys of the panels still to build (first_panel startup)
+        self._views_prepared = first_panel is None  # Panel.prepare_view called (first_panel startup)
         self._after_panels: list = []  # callables waiting for every panel
 
         self.tabs = QTabWidget()
@@ -236,6 +237,12 @@ class MainWindow(MenuActions, DatabaseActions, WorkspaceActions, ScreenshotActio
             # the 3D and plot stack (VTK, pyvista, pyvistaqt, pyqtgraph: ~3.5 s), the panels' modules and the
             # template are loaded in a worker first, not on the UI thread by the first panel that needs them
             self.after_preload(self.build_remaining_panels)
+            return
+        if not self._views_prepared:  # the shown view's plotter, in a turn of its own (Panel.prepare_view)
+            self._views_prepared = True
+            for panel in list(self.panels.values()):
+                panel.prepare_view()
+            QTimer.singleShot(0, self.build_remaining_panels)
             return
         if self._pending_panels:
             key = self._pending_panels.pop(0)

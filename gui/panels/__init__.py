@@ -59,6 +59,10 @@ class Panel(QWidget):
         """The big widget for the central tab area, or None when the panel has only controls."""
         return None
 
+    def prepare_view(self) -> None:
+        """Make what the shown view will need first (a plotter) ahead of its first use; a deferred start-up calls it
+        once, in an event-loop turn of its own, after the 3D stack is loaded. Default: nothing."""
+
     def close_views(self) -> None:
         """Close plotters and other resources; called once when the main window closes."""
 

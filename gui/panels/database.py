@@ -216,6 +216,11 @@ class DatabasePanel(DatabaseFigure, Panel):
     def view(self) -> QWidget:
         return self._view
 
+    def prepare_view(self) -> None:
+        """The 3D view's QtInteractor while the database is still opening, when the view is on screen."""
+        if self._view.isVisible() and not self.mesh_view.closed:
+            self.mesh_view.plotter  # noqa: B018 - made on first use
+
     def close_views(self) -> None:
         self._show_face_later.cancel()
         self._pending_face = None

@@ -1,5 +1,6 @@
-"""The demo's start-up keeps the UI thread free: hidden views make no plotter, the panels' modules are imported by
-the preload worker, the Database view's first face is drawn in a turn of its own with one render."""
+"""The demo's start-up keeps the UI thread free: hidden views make no plotter, the shown one makes it while the
+database opens, the panels' modules are imported by the preload worker, the Database view's first face is drawn in
+a turn of its own with one render."""
 
 from __future__ import annotations
 
@@ -25,6 +26,10 @@ def demo_window(qtbot, monkeypatch, database_folder):
     window.resize(1400, 900)
     with qtbot.waitSignal(window.first_painted, timeout=10_000):
         window.show()
+    mesh_view = window.panels["database"].mesh_view
+    window.plotter_when_the_database_came = None
+    window.document.database_changed.connect(
+        lambda: setattr(window, "plotter_when_the_database_came", mesh_view.has_plotter))
     window.open_demo()
     window.build_remaining_panels()
     qtbot.waitUntil(lambda: window.document.model is not None and not window.is_busy(), timeout=60_000)
@@ -40,6 +45,8 @@ def test_start_up_makes_only_the_shown_views_plotter(qtbot, demo_window):
     from pyvistaqt import QtInteractor
 
     database_panel = demo_window.panels["database"]
+    # the shown view's plotter was made while the database opened (Panel.prepare_view), not with its first face
+    assert demo_window.plotter_when_the_database_came is True
     interactors = demo_window.findChildren(QtInteractor)
     assert interactors == [database_panel.mesh_view.plotter]
     assert database_panel.shown_face == (demo_window.document.database.subject_ids[0], "neutral")
