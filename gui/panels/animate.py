@@ -36,7 +36,7 @@ from gui.export import AnimationWriter
 from gui.panels import Panel, register_panel
 from gui.views.expression_grid import FACE_COLOUR, _vtk_faces, vertex_normals
 from gui.views.face_props import FaceProps
-from gui.views.mesh_view import enable_fxaa, placeholder, swap_in
+from gui.views.mesh_view import LazyPlotter, enable_fxaa
 from gui.workers import report_error
 
 log = logging.getLogger("omote.gui")
@@ -46,7 +46,7 @@ SLIDER_STEPS = 100  # slider units per standard deviation
 SLIDER_RANGE = 3.0  # standard deviations either side
 
 
-class AnimationView(QWidget):
+class AnimationView(LazyPlotter, QWidget):
     """One QtInteractor showing the animated face; points and normals are updated in place. The plotter is made on
     first use (``plotter``): start-up builds this panel hidden, and an empty view looks the same without it."""
 
@@ -54,35 +54,21 @@ class AnimationView(QWidget):
         super().__init__(parent)
         layout = QVBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
-        self._placeholder = placeholder("white")
-        layout.addWidget(self._placeholder)
-        self._plotter: QtInteractor | None = None
+        self._add_placeholder(layout, "white")
         self.label = None  # the corner text, made with the plotter
         self.mesh: pv.PolyData | None = None
         self._faces: np.ndarray | None = None
         self.template = None
         self.props: FaceProps | None = None  # eyeballs and the mouth interior behind the openings
-        self._closed = False
 
-    @property
-    def plotter(self) -> QtInteractor:
-        if self._plotter is None:
-            if self._closed:
-                raise RuntimeError("AnimationView is closed")
-            plotter = QtInteractor(self, multi_samples=0)
-            plotter.ren_win.SetMultiSamples(0)
-            enable_fxaa(plotter)
-            plotter.set_background("white")
-            self.label = plotter.add_text("", position="upper_left", font_size=10, color="black")
-            self.props = FaceProps(plotter.renderer)
-            self._plotter = plotter
-            swap_in(self, self._placeholder, plotter)
-            self._placeholder = None
-        return self._plotter
-
-    @property
-    def has_plotter(self) -> bool:
-        return self._plotter is not None
+    def _make_plotter(self) -> QtInteractor:
+        plotter = QtInteractor(self, multi_samples=0)
+        plotter.ren_win.SetMultiSamples(0)
+        enable_fxaa(plotter)
+        plotter.set_background("white")
+        self.label = plotter.add_text("", position="upper_left", font_size=10, color="black")
+        self.props = FaceProps(plotter.renderer)
+        return plotter
 
     def show_shape(self, vertices: np.ndarray, faces: np.ndarray, text: str | None = None) -> None:
         """Show a face; the eyes and mouth props follow it when ``template`` (its core.template.Template) is set."""
@@ -115,11 +101,6 @@ class AnimationView(QWidget):
         self.plotter.render()
         return self.plotter.screenshot(None, return_img=True)
 
-    def close_plotter(self) -> None:
-        if not self._closed:
-            self._closed = True
-            if self._plotter is not None:
-                self._plotter.close()
 
 
 @register_panel

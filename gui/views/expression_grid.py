@@ -34,7 +34,7 @@ from core.database import POSTURES
 from core.template import Template
 from gui.views.colour_bar import ColourBar
 from gui.views.face_props import FaceProps
-from gui.views.mesh_view import enable_fxaa, placeholder, smooth_texture, swap_in
+from gui.views.mesh_view import LazyPlotter, enable_fxaa, smooth_texture
 from gui.views.scan_display import vertex_normals
 
 FACE_COLOUR = (0.87, 0.75, 0.62)
@@ -69,7 +69,7 @@ class _Lod:
         self.faces = np.asarray(coarse.regular_faces, dtype=np.int64)
 
 
-class ExpressionGrid(QWidget):
+class ExpressionGrid(LazyPlotter, QWidget):
     """Nine linked viewports, one per posture (neutral first, in the canonical order)."""
 
     def __init__(self, parent: QWidget | None = None, lod: bool = True, lod_faces: int = 2500,
@@ -81,9 +81,7 @@ class ExpressionGrid(QWidget):
         layout.setSpacing(0)
         # the QtInteractor and its nine viewports are made on first use (`plotter`): ~0.2 s of the UI thread that
         # start-up need not spend on a hidden tab; until then a plain widget of its background colour stands in
-        self._plotter: QtInteractor | None = None
-        self._placeholder = placeholder("white")
-        layout.addWidget(self._placeholder, 1)
+        self._add_placeholder(layout, "white", stretch=1)
         self.colour_bar = ColourBar(self)  # one titled bar for all nine viewports, outside the grid
         self.colour_bar.setVisible(False)
         layout.addWidget(self.colour_bar)
@@ -115,49 +113,33 @@ class ExpressionGrid(QWidget):
         self._uv: np.ndarray | None = None
         self._colours: np.ndarray | None = None  # (N, 3) uint8 per-vertex colours (a photograph's), for "texture"
         self._camera_set = False
-        self._closed = False
 
-    @property
-    def plotter(self) -> QtInteractor:
-        """The one QtInteractor with the nine linked viewports, their corner labels and props; made on first use."""
-        if self._plotter is None:
-            if self._closed:
-                raise RuntimeError("ExpressionGrid is closed")
-            # No multisampling: on software OpenGL 4x MSAA costs about 3x the frame time; FXAA smooths edges for less.
-            plotter = QtInteractor(self, shape=(3, 3), border=True, border_color="lightgray", multi_samples=0)
-            plotter.ren_win.SetMultiSamples(0)
-            if self._fxaa:
-                enable_fxaa(plotter, all_renderers=True)
-            plotter.set_background("white")
-            for row in range(3):
-                for col in range(3):
-                    plotter.subplot(row, col)
-                    label = plotter.add_text("", position="upper_left", font_size=9, color="black")
-                    label.SetMinimumFontSize(8)  # corner text that does not fit at the minimum is dropped
-                    label.SetMaximumFontSize(13)
-                    self._labels.append(label)
-                    truth = plotter.add_text("", position="upper_right", font_size=9, color="#2f4f7f")
-                    truth.SetMinimumFontSize(8)
-                    truth.SetMaximumFontSize(13)
-                    self._reference_labels.append(truth)
-            self._props = [FaceProps(renderer) for renderer in plotter.renderers]
-            self._reference_props = [FaceProps(renderer) for renderer in plotter.renderers]
-            plotter.link_views()
-            interactor = plotter.iren.interactor
-            interactor.AddObserver("StartInteractionEvent", self._on_interaction_started)
-            interactor.AddObserver("EndInteractionEvent", self._on_interaction_ended)
-            self._plotter = plotter
-            swap_in(self, self._placeholder, plotter)
-            self._placeholder = None
-        return self._plotter
-
-    @property
-    def has_plotter(self) -> bool:
-        return self._plotter is not None
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
+    def _make_plotter(self) -> QtInteractor:
+        """The one QtInteractor with the nine linked viewports, their corner labels and props."""
+        # No multisampling: on software OpenGL 4x MSAA costs about 3x the frame time; FXAA smooths edges for less.
+        plotter = QtInteractor(self, shape=(3, 3), border=True, border_color="lightgray", multi_samples=0)
+        plotter.ren_win.SetMultiSamples(0)
+        if self._fxaa:
+            enable_fxaa(plotter, all_renderers=True)
+        plotter.set_background("white")
+        for row in range(3):
+            for col in range(3):
+                plotter.subplot(row, col)
+                label = plotter.add_text("", position="upper_left", font_size=9, color="black")
+                label.SetMinimumFontSize(8)  # corner text that does not fit at the minimum is dropped
+                label.SetMaximumFontSize(13)
+                self._labels.append(label)
+                truth = plotter.add_text("", position="upper_right", font_size=9, color="#2f4f7f")
+                truth.SetMinimumFontSize(8)
+                truth.SetMaximumFontSize(13)
+                self._reference_labels.append(truth)
+        self._props = [FaceProps(renderer) for renderer in plotter.renderers]
+        self._reference_props = [FaceProps(renderer) for renderer in plotter.renderers]
+        plotter.link_views()
+        interactor = plotter.iren.interactor
+        interactor.AddObserver("StartInteractionEvent", self._on_interaction_started)
+        interactor.AddObserver("EndInteractionEvent", self._on_interaction_ended)
+        return plotter
 
     def _render(self) -> None:
         """Render the grid when its plotter exists (nothing drawn yet: nothing to render)."""
@@ -454,11 +436,6 @@ class ExpressionGrid(QWidget):
         self.plotter.render()
         return self.plotter.screenshot(path, return_img=True, scale=scale)
 
-    def close_plotter(self) -> None:
-        if not self._closed:
-            self._closed = True
-            if self._plotter is not None:
-                self._plotter.close()
 
     def closeEvent(self, event) -> None:  # noqa: N802 (Qt)
         self.close_plotter()

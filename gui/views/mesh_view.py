@@ -100,7 +100,50 @@ def swap_in(owner: QWidget, stand_in: QWidget, widget: QWidget) -> None:
     stand_in.deleteLater()
 
 
-class MeshView(QWidget):
+class LazyPlotter:
+    """A view (a QWidget mixin) whose QtInteractor is made on first use, by :meth:`_make_plotter`: start-up builds
+    hidden panels, and an empty view looks the same without one. Until then :func:`placeholder` stands in for it in
+    the view's layout (:meth:`_add_placeholder`). ``close_plotter`` closes it for good."""
+
+    _plotter = None
+    _placeholder = None
+    _closed = False
+
+    def _add_placeholder(self, layout, background: str = BACKGROUND, stretch: int = 0) -> None:
+        self._placeholder = placeholder(background)
+        layout.addWidget(self._placeholder, stretch)
+
+    def _make_plotter(self):
+        raise NotImplementedError
+
+    @property
+    def plotter(self):
+        """The pyvistaqt QtInteractor, made on first use."""
+        if self._plotter is None:
+            if self._closed:
+                raise RuntimeError(f"{type(self).__name__} is closed")
+            plotter = self._make_plotter()
+            self._plotter = plotter
+            swap_in(self, self._placeholder, plotter)
+            self._placeholder = None
+        return self._plotter
+
+    @property
+    def has_plotter(self) -> bool:
+        return self._plotter is not None
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close_plotter(self) -> None:
+        if not self._closed:
+            self._closed = True
+            if self._plotter is not None:
+                self._plotter.close()
+
+
+class MeshView(LazyPlotter, QWidget):
     """One 3D view of a face mesh, with an optional caption above it."""
 
     def __init__(self, parent: QWidget | None = None, caption: str = "", camera_buttons: bool = False,
@@ -130,34 +173,23 @@ class MeshView(QWidget):
             layout.addWidget(self.caption)
         self._front: tuple | None = None  # (centre, toward, up, size): see set_front
         self._looked: tuple | None = None  # (direction, camera state) of the last look, see resizeEvent
-        self._placeholder = placeholder()  # stands in for the plotter until it is created
-        layout.addWidget(self._placeholder, 1)
-        self._plotter: QtInteractor | None = None
+        self._add_placeholder(layout, stretch=1)  # stands in for the plotter until it is made
         self._mesh: pv.PolyData | None = None
         self._faces_key: tuple[int, int] | None = None
         self._props = None  # gui.views.face_props.FaceProps, made for the first face shown with its template
-        self._closed = False
 
-    @property
-    def plotter(self) -> QtInteractor:
-        """The pyvistaqt QtInteractor, created on first use."""
-        if self._plotter is None:
-            if self._closed:
-                raise RuntimeError("MeshView is closed")
-            from pyvistaqt import QtInteractor
+    def _make_plotter(self) -> QtInteractor:
+        from pyvistaqt import QtInteractor
 
-            # No multisampling (as the expression grid): on software OpenGL 4x MSAA costs ~3x the frame time (~350
-            # instead of ~140 ms for a 250k-face display copy, what a scan panel draws); FXAA smooths edges for less.
-            self._plotter = QtInteractor(self, auto_update=False, multi_samples=0, shape=self._shape,
-                                         border=False)
-            self._plotter.ren_win.SetMultiSamples(0)
-            enable_fxaa(self._plotter, all_renderers=self._shape != (1, 1))
-            self._plotter.set_background(BACKGROUND)
-            if self._shape != (1, 1):
-                self._plotter.link_views()
-            swap_in(self, self._placeholder, self._plotter.interactor)
-            self._placeholder = None
-        return self._plotter
+        # No multisampling (as the expression grid): on software OpenGL 4x MSAA costs ~3x the frame time (~350
+        # instead of ~140 ms for a 250k-face display copy, what a scan panel draws); FXAA smooths edges for less.
+        plotter = QtInteractor(self, auto_update=False, multi_samples=0, shape=self._shape, border=False)
+        plotter.ren_win.SetMultiSamples(0)
+        enable_fxaa(plotter, all_renderers=self._shape != (1, 1))
+        plotter.set_background(BACKGROUND)
+        if self._shape != (1, 1):
+            plotter.link_views()
+        return plotter
 
     def set_front(self, centre, toward, up, size=None) -> None:
         """Where the face is: its centre (3,), the direction it faces (toward the viewer, (3,)), its up (3,) and
@@ -222,14 +254,6 @@ class MeshView(QWidget):
         if self._looked is not None and self._plotter is not None and not self._closed \
                 and np.allclose(self._camera_state(), self._looked[1]):
             self.look(self._looked[0])
-
-    @property
-    def has_plotter(self) -> bool:
-        return self._plotter is not None
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
 
     def set_caption(self, text: str) -> None:
         self.caption.setText(text)
@@ -297,8 +321,5 @@ class MeshView(QWidget):
         return qimage.copy()
 
     def close(self) -> bool:
-        if not self._closed:
-            self._closed = True
-            if self._plotter is not None:
-                self._plotter.close()
+        self.close_plotter()
         return super().close()
