@@ -383,6 +383,13 @@ def propose_annotation(scan: Mesh, template: Template, landmarks: dict[str, np.n
     return annotation
 
 
+# An open line's end that the warp puts off the scan, but within this distance of it, is placed on the scan all the
+# same (its projection): dropped, the line would end short and the fit stretch the whole chain over the rest (seed
+# 216's jaw, 2.6 mm off the scan's edge: its lower face slid 10-30 mm). Farther, the scan is cut short of it (the
+# real scan fran_cut: the jaw's ends 22-34 mm beyond its edge) and the line is annotated as far as the scan goes.
+LINE_END_MM = 6.0
+
+
 def _control_points(surface, to_scan, chain: np.ndarray, closed: bool, scale: float) -> list[SurfacePoint]:
     """Control points along a warped chain (template frame mm): evenly by arc length, skipping hole positions."""
     path = np.concatenate([chain, chain[:1]]) if closed else chain
@@ -401,7 +408,9 @@ def _control_points(surface, to_scan, chain: np.ndarray, closed: bool, scale: fl
             gap = np.minimum(gap, length - gap)
         candidates = np.flatnonzero(good & (gap < spacing / 2))
         if len(candidates) == 0 and not closed and index in (0, count - 1):
-            candidates = np.array([int(np.argmin(gap))])  # an open line's end: its projection, wherever it lands
+            nearest = int(np.argmin(gap))  # an open line's end just off the scan: its projection (see LINE_END_MM)
+            if distances[nearest] / scale < LINE_END_MM:
+                candidates = np.array([nearest])
         if len(candidates) == 0:
             continue
         k = int(candidates[np.argmin(gap[candidates])])

@@ -443,3 +443,21 @@ def test_a_truth_file_in_cm_annotates_the_scan_cleaned_to_mm(scan, template, tmp
     annotation = json.loads((tmp_path / "a.json").read_text())
     assert annotation["format"] == "omote-annotation"
 
+
+
+@pytest.mark.parametrize("beyond, placed", [(5.8, True), (25.0, False)])
+def test_an_open_lines_end_just_off_the_scan_is_placed_one_far_beyond_its_edge_is_not(beyond, placed):
+    """An open chain on the scan running past its edge: its end 5.8 mm beyond (no chain point within 1.5 mm of the edge near it) is put on the edge (dropped, the line would
+    end short and the fit stretch the whole chain over the rest); 25 mm beyond, the scan is cut short of it and the
+    line ends where the scan does."""
+    from core.assist import CONTROL_RANGE, CONTROL_SPACING_MM, _control_points
+
+    sheet = _bumpy_sheet()  # x from -30 to 30 mm
+    right = float(sheet.vertices[:, 0].max())
+    x = np.linspace(-20.0, right + beyond, 200)
+    chain = np.column_stack([x, np.zeros_like(x), 4 * np.sin(x / 7)])  # on the sheet as far as it goes
+    points = _control_points(surface_of(sheet), lambda p: p, chain, closed=False, scale=1.0)
+    count = int(np.clip(round((x[-1] - x[0]) / CONTROL_SPACING_MM), *CONTROL_RANGE))  # one point per target
+    ends = [point.position[0] for point in points]
+    assert (len(points) == count) == placed, (len(points), count, ends)  # far beyond: the targets off it skipped
+    assert max(ends) > right - 1.0  # either way the line reaches the scan's edge
