@@ -186,20 +186,6 @@ class View:
         directions = self.rays(pixels)
         return self.position + directions * (depth / (directions @ self.forward))[:, None]
 
-    def project(self, points: np.ndarray) -> np.ndarray:
-        """Pixel positions (k, 2) of points (k, 3) in front of the camera (the inverse of :meth:`rays`)."""
-        height, width = self.image.shape[:2]
-        forward = self.forward
-        up = self.up - (self.up @ forward) * forward
-        up = up / np.linalg.norm(up)
-        right = np.cross(forward, up)
-        half = np.tan(np.radians(self.view_angle_deg) / 2.0)
-        relative = np.asarray(points, dtype=np.float64) - self.position
-        depth = relative @ forward
-        x = (relative @ right) / depth / (half * width / height)
-        y = (relative @ up) / depth / half
-        return np.column_stack([(x + 1.0) * width / 2.0 - 0.5, (1.0 - y) * height / 2.0 - 0.5])
-
     def rays(self, pixels: np.ndarray) -> np.ndarray:
         """Unit ray directions (k, 3) through pixel positions (k, 2) (x right, y down, in pixels)."""
         height, width = self.image.shape[:2]
@@ -639,8 +625,6 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                 yield Progress(0.3 + 0.6 * k / len(yaws_deg), f"detecting landmarks (view {k + 1}/{len(yaws_deg)})")
                 view = renderer.render(*_face_camera(frame, face_centre, height, yaw))
                 pixels = _detect_anywhere(view.image, landmarker)
-                if pixels is None and k == 0:  # a face where the first view found it, though over many holes
-                    pixels = _face_where_expected(view, landmarker, points)
                 if pixels is None and k == 0:  # the close-up lost the face: keep the view it was found in
                     view, pixels = first[1], first[1].pixels
                 if pixels is None:
@@ -688,22 +672,6 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
     yield Progress(1.0, "landmarks detected")
     return Detection(points, found, view_of, tuple(views), frame, unit, eye_span, tuple(closed), gaps, openings,
                      in_openings)
-
-
-def _face_where_expected(view: View, landmarker: FaceLandmarker, points: np.ndarray) -> np.ndarray | None:
-    """MediaPipe's points (478, 2) of the face in `view` that lies where `points` (478, 3: the face as first found,
-    NaN where not placed) project: their median distance under a tenth of the face's width. For the close-up of a
-    face :func:`_plausible` turns down because many of its points fall on holes (brows, eyes and mouth of a raw
-    scan: seed 217's close-up had 69% of them on the scan) although it is the face already found; None otherwise."""
-    faces = landmarker.detect(view.image)
-    placed = np.isfinite(points).all(axis=1)
-    if not faces or placed.sum() < 100:
-        return None
-    expected = view.project(points[placed])
-    pixels = _largest(faces)[:, :2]
-    if np.median(np.linalg.norm(pixels[placed] - expected, axis=1)) > 0.1 * np.ptp(expected[:, 0]):
-        return None
-    return pixels
 
 
 def _mirrored_points(image: np.ndarray, pixels: np.ndarray, landmarker: FaceLandmarker) -> np.ndarray | None:
