@@ -16,12 +16,14 @@ runs it to the end):
    :data:`VIEW_YAWS_DEG` (about +/-30 degrees of yaw). MediaPipe's 478 points in each view are cast back onto the
    surface along their pixels' rays (exact ray/triangle intersection, the first crossing). A crossing on a
    back-facing triangle is rejected: a ray through a see-through eye or mouth opening hits the inside of the head.
-   In the frontal view MediaPipe also runs on the image mirrored left to right; its points, mapped back (x
-   mirrored, each point to its partner: :func:`mediapipe_mirror`) and cast, are averaged with the direct ones on
-   the surface: MediaPipe's own left-right lean cancels (on the 20 held-out simulated scans of the zero-click
-   benchmark, seeds 201-220, the key landmarks' error went from 5.57 to 4.91 mm as detected, 4.24 to 3.82 mm
-   proposed; in the side views, a mirrored image is a face turned the other way, and averaging it in changed
-   nothing on 19 of those scans and moved an inner eye corner of another 3 mm off). Each point is taken from the
+   In the frontal view MediaPipe also runs on the image mirrored left to right; its points, mapped back
+   (:func:`unmirrored`) and cast, are averaged with the direct ones on the surface where both reached it:
+   MediaPipe's own left-right lean cancels (the proposal's midline 1.2-1.7 mm to the subject's left before, 0.4 mm
+   after, benchmarks/detection_confidence.py). On the 20 held-out simulated scans of the zero-click benchmark
+   (seeds 201-220) a first version, which also kept points only the mirrored run placed and averaged the views' 2D
+   points, took the key landmarks' error from 5.57 to 4.91 mm as detected and 4.24 to 3.82 mm proposed; in the side
+   views, where a mirrored image is a face turned the other way, averaging it in changed nothing on 19 of those
+   scans and moved an inner eye corner of test seed 101 3 mm off. Each point is taken from the
    view that sees its surface most frontally. A point no view puts on the surface
    (over an opening) is placed on its ray at the depth of its found neighbours and snapped to the surface.
 3. **Read the face.** :data:`LANDMARK_POINTS` and :data:`LINE_POINTS` (the one table mapping MediaPipe's indices to
@@ -681,8 +683,7 @@ def _mirrored_points(image: np.ndarray, pixels: np.ndarray, landmarker: FaceLand
     flipped = _detect_anywhere(np.ascontiguousarray(image[:, ::-1]), landmarker)
     if flipped is None:
         return None
-    back = flipped[mediapipe_mirror(landmarker)]
-    back[:, 0] = image.shape[1] - back[:, 0]
+    back = unmirrored(flipped, image.shape[1], mediapipe_mirror(landmarker))
     if np.median(np.linalg.norm(back - pixels, axis=1)) > 0.1 * np.ptp(pixels[:, 0]):
         return None
     return back
@@ -699,6 +700,14 @@ def _averaged_casts(direct, mirrored):
     positions[both] = 0.5 * (positions[both] + other[both])
     facing[both] = 0.5 * (facing[both] + other_facing[both])
     return positions, facing
+
+
+def unmirrored(points: np.ndarray, width: int, pairing: np.ndarray) -> np.ndarray:
+    """MediaPipe's points (478, 2 or 3) found in an image mirrored left to right, in the unmirrored image of `width`
+    pixels: x mirrored back, and each point where its partner (`pairing`: :func:`mediapipe_mirror`) was found."""
+    back = np.array(points, dtype=np.float64)[pairing]
+    back[:, 0] = width - back[:, 0]
+    return back
 
 
 def mirror_points(points: np.ndarray) -> np.ndarray:

@@ -195,6 +195,8 @@ def averaged_points(landmarker, image: np.ndarray, points: np.ndarray, mirror: n
     In each, the face nearest `points` is used; a detection that finds none is left out. z is MediaPipe's, averaged."""
     from PIL import Image
 
+    from core.landmarks import unmirrored
+
     count = AUGMENTATIONS if count is None else int(count)
     points = np.asarray(points, dtype=np.float64)
     if count <= 1 or mirror is None:
@@ -225,10 +227,7 @@ def averaged_points(landmarker, image: np.ndarray, points: np.ndarray, mirror: n
             continue
         back = []
         for face in faces:
-            face = face.copy()
-            if mirrored:
-                face[:, 0] = width - face[:, 0]
-                face = face[mirror]
+            face = unmirrored(face, width, mirror) if mirrored else face.copy()
             face[:, :2] = (face[:, :2] - centre - shift) @ (rotation / zoom) + centre  # q -> p: R^T (q-c-s)/z + c
             back.append(face)
         nearest = min(back, key=lambda face: float(np.abs(face[:, :2] - points[:, :2]).mean()))

@@ -42,6 +42,14 @@ def neutral_scan(template, seed: int, unit: str = "mm", posture: str = "neutral"
     return synthesize_scan(vertices, template, seed=seed, unit=unit, options=ScanOptions(target_vertices=60_000))
 
 
+def recipe_scan(template, seed: int, posture: str):
+    """A simulated raw scan in mm by benchmarks/fitting.py's recipe (the subject's own posture style)."""
+    rng = np.random.default_rng(seed)
+    identity = face.sample_identity(rng, "female" if seed % 2 else "male", ("asian", "white", "black")[seed % 3])
+    vertices = generate.generate_face(identity, posture, generate.subject_style(identity, rng))
+    return synthesize_scan(vertices, template, seed=seed, unit="mm")
+
+
 @pytest.fixture(scope="module")
 def scan_mm(template):
     return neutral_scan(template, 101)
@@ -125,11 +133,7 @@ def test_a_face_first_seen_upside_down_is_not_the_made_up_face_mediapipe_finds_o
     mouth and nose: on this simulated scan (a subject of benchmarks/fitting.py's recipe, seed 303) every key
     landmark was 50-100 mm off and the eye span 61 mm. The view turned half round is also tried, and its face kept
     when it is clearly more like a face (core.landmarks._face_likeness: 0.11 eye spans upside down, 0.045 upright)."""
-    seed = 303
-    rng = np.random.default_rng(seed)
-    identity = face.sample_identity(rng, "female" if seed % 2 else "male", ("asian", "white", "black")[seed % 3])
-    vertices = generate.generate_face(identity, "protrusion", generate.subject_style(identity, rng))
-    scan = synthesize_scan(vertices, template, seed=seed, unit="mm")
+    scan = recipe_scan(template, 303, "protrusion")
     detection = detect_landmarks(scan.mesh)
     found = detection.landmarks()
     errors = {n: float(np.linalg.norm(found[n] - scan.landmarks[n])) for n in KEY_LANDMARKS}
@@ -148,11 +152,7 @@ def test_a_wide_open_mouth_is_read_from_its_cavity(template):
     from core.assist import propose_from_detection_job
     from core.progress import run
 
-    seed = 112
-    rng = np.random.default_rng(seed)
-    identity = face.sample_identity(rng, "female" if seed % 2 else "male", ("asian", "white", "black")[seed % 3])
-    vertices = generate.generate_face(identity, "wide_open", generate.subject_style(identity, rng))
-    scan = synthesize_scan(vertices, template, seed=seed, unit="mm")
+    scan = recipe_scan(template, 112, "wide_open")
     detection = detect_landmarks(scan.mesh)
     assert "mouth" not in detection.closed and "mouth" in detection.openings
     truth = scan.truth_vertices[template.feature_lines["mouth"].vertex_array()]
