@@ -143,6 +143,11 @@ class FaceDatabase:
         object.__setattr__(self, "postures", postures)
         object.__setattr__(self, "metadata", metadata)
         object.__setattr__(self, "_index", {key: i for i, key in enumerate(zip(subjects, postures))})
+        present: dict[str, set[str]] = {}
+        for subject, posture in zip(subjects, postures):
+            present.setdefault(subject, set()).add(posture)
+        object.__setattr__(self, "_postures_of", {  # (a scan of all shapes per subject was 0.1 s per panel at start)
+            subject: tuple(p for p in POSTURES if p in names) for subject, names in present.items()})
 
     # -- queries ---------------------------------------------------------------------------------------------------
 
@@ -185,8 +190,8 @@ class FaceDatabase:
         return np.array(self.shapes[self.index(subject, posture)], dtype=np.float64)
 
     def postures_of(self, subject: str) -> tuple[str, ...]:
-        present = {p for s, p in zip(self.subjects, self.postures) if s == subject}
-        return tuple(p for p in POSTURES if p in present)
+        """The subject's postures in the canonical order (none for an unknown subject)."""
+        return self._postures_of.get(subject, ())
 
     def select(
         self,

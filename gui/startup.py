@@ -22,7 +22,8 @@ log = logging.getLogger("omote.gui")
 
 HEARTBEAT_MS = 10  # the start-up probe's heartbeat (see _install_startup_probe)
 STALL_REPORT_MS = 20  # gaps between heartbeats longer than this are stalls of the UI thread
-STALL_SETTLE_MS = 500  # after the model: the views' redraw still counts
+STALL_SETTLE_MS = 500
+STALL_TRACE_MS = 60  # OMOTE_STALL_TRACES: a stall this long has its stacks written  # after the model: the views' redraw still counts
 
 
 def parse_size(text: str | None) -> tuple[int, int] | None:
@@ -152,13 +153,26 @@ def _install_startup_probe(window: MainWindow, exit_when_ready: bool) -> None:
             reported.append(event)
             print(f"omote-startup {event} {time.time():.4f}", flush=True)
 
+    traces = os.environ.get("OMOTE_STALL_TRACES")  # a file: every thread's stack during each stall (diagnosis)
+    trace_file = None
+    if traces:
+        import faulthandler
+
+        trace_file = open(traces, "w", encoding="utf-8")  # noqa: SIM115 - open for the process's life
+        window.destroyed.connect(faulthandler.cancel_dump_traceback_later)
+
     def beat() -> None:
         now = time.perf_counter()
         if last_beat["at"] is not None:
             gap_ms = (now - last_beat["at"]) * 1000 - HEARTBEAT_MS
             if gap_ms > STALL_REPORT_MS:
                 stalls.append((gap_ms, time.time(), reported[-1] if reported else "start"))
+                if trace_file is not None:  # the stacks above this line were taken during this stall
+                    trace_file.write(f"omote-stall-end {gap_ms:.1f} {time.time():.4f}\n")
+                    trace_file.flush()
         last_beat["at"] = now
+        if trace_file is not None:  # faulthandler's watchdog needs no GIL: it sees a UI thread stuck in C++ too
+            faulthandler.dump_traceback_later((HEARTBEAT_MS + STALL_TRACE_MS) / 1000, repeat=True, file=trace_file)
 
     heartbeat = QTimer(window, interval=HEARTBEAT_MS)
     heartbeat.setTimerType(Qt.TimerType.PreciseTimer)

@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from PySide6.QtCore import QSize, Qt
-from PySide6.QtGui import QImage
+from PySide6.QtGui import QColor, QImage
+from PySide6.QtOpenGLWidgets import QOpenGLWidget
 from PySide6.QtWidgets import QHBoxLayout, QLabel, QSizePolicy, QToolButton, QVBoxLayout, QWidget
 
 if TYPE_CHECKING:
@@ -25,6 +26,7 @@ if TYPE_CHECKING:
 
 FACE_COLOUR = "#d9b99b"
 BACKGROUND = "#2b2b2b"
+GL_COLOR_BUFFER_BIT = 0x4000
 
 
 def _faces_for_vtk(faces: np.ndarray) -> np.ndarray:
@@ -71,19 +73,31 @@ def enable_fxaa(plotter, all_renderers: bool = False) -> None:
             renderer.Modified()
 
 
-class _Placeholder(QWidget):
+class _Placeholder(QOpenGLWidget):
+    """An OpenGL surface cleared to the plotter's background. It is a QOpenGLWidget as the QtInteractor is, so a
+    window that shows one composites through OpenGL from its first paint: the first QOpenGLWidget shown in a window
+    painted without one switches the whole window to OpenGL composition (~140 ms on the UI thread under software
+    OpenGL, on top of the plotter's own first frame)."""
+
+    def __init__(self, background: str) -> None:
+        super().__init__()
+        self._background = QColor(background)
+
     def sizeHint(self) -> QSize:  # noqa: N802 - Qt API
         return QSize(400, 400)  # as pyvistaqt's QtInteractor (without it a splitter gave the Estimate grid no width
         # beside the photograph)
 
+    def paintGL(self) -> None:  # noqa: N802 - Qt API
+        gl = self.context().functions()
+        gl.glClearColor(self._background.redF(), self._background.greenF(), self._background.blueF(), 1.0)
+        gl.glClear(GL_COLOR_BUFFER_BIT)
+
 
 def placeholder(background: str = BACKGROUND) -> QWidget:
-    """A plain widget of the plotter's background colour that stands in for a QtInteractor not made yet: its size
-    hint and size policy are the QtInteractor's, so layouts and splitters give it the same room."""
-    widget = _Placeholder()
+    """A widget of the plotter's background colour that stands in for a QtInteractor not made yet: its size hint
+    and size policy are the QtInteractor's, so layouts and splitters give it the same room."""
+    widget = _Placeholder(background)
     widget.setObjectName("mesh_view_placeholder")
-    widget.setAutoFillBackground(True)
-    widget.setStyleSheet(f"background-color: {background};")
     widget.setSizePolicy(QSizePolicy.Policy.Expanding, QSizePolicy.Policy.Expanding)
     return widget
 

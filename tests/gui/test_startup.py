@@ -84,10 +84,12 @@ def test_the_databases_first_face_is_a_turn_of_its_own_with_one_render(qtbot, ma
         calls.append(len(renders))
 
     panel.mesh_view.show_mesh = spy
+    seen = []  # when the database came (read then: a loaded machine may run the next turns before waitSignal returns)
+    main_window.document.database_changed.connect(
+        lambda: seen.append((panel.table_model.rowCount(), panel.shown_face, panel.mesh_view.has_plotter)))
     with qtbot.waitSignal(main_window.document.database_changed, timeout=30_000):
         main_window.open_database(database_folder)
-    assert panel.table_model.rowCount() == 14 and panel.shown_face is None  # the table now, the face later
-    assert not panel.mesh_view.has_plotter
+    assert seen == [(14, None, False)]  # the table now; the plotter and the face later
     qtbot.waitUntil(lambda: panel.shown_face is not None, timeout=10_000)
     assert calls == [True, 1]  # the plotter was made in an earlier turn; the new face rendered once
 
@@ -103,3 +105,25 @@ def test_the_preload_worker_imports_the_panels_modules():
             "sys.exit(1 if missing else 0)\n")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr[-2000:]
+
+
+def test_a_plotters_stand_in_is_an_opengl_surface_of_the_plotters_background(qtbot):
+    """The stand-in is a QOpenGLWidget, as the QtInteractor that replaces it: a window painted with it composites
+    through OpenGL from its first paint, so the first plotter does not switch the whole window over (measured: the
+    longest start-up stall 386 -> 252 ms, benchmarks/gui_latency.py). It is cleared to the plotter's colour."""
+    from PySide6.QtGui import QColor
+    from PySide6.QtOpenGLWidgets import QOpenGLWidget
+
+    from gui.views.mesh_view import BACKGROUND, MeshView
+
+    view = MeshView(caption="a face")
+    qtbot.addWidget(view)
+    view.resize(300, 300)
+    view.show()
+    qtbot.waitExposed(view)
+    stand_in = view._placeholder
+    assert isinstance(stand_in, QOpenGLWidget) and not view.has_plotter
+    qtbot.waitUntil(lambda: stand_in.isValid(), timeout=5000)
+    image = stand_in.grabFramebuffer()
+    centre = QColor(image.pixel(image.width() // 2, image.height() // 2))
+    assert centre.name() == QColor(BACKGROUND).name()
