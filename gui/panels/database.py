@@ -217,9 +217,15 @@ class DatabasePanel(DatabaseFigure, Panel):
         return self._view
 
     def prepare_view(self) -> None:
-        """The 3D view's QtInteractor while the database is still opening, when the view is on screen."""
+        """The 3D view's QtInteractor while the database is still opening, when the view is on screen: made in this
+        turn, shown (its first frame) in the next."""
         if self._view.isVisible() and not self.mesh_view.closed:
-            self.mesh_view.plotter  # noqa: B018 - made on first use
+            self.mesh_view.make_plotter()
+            QTimer.singleShot(0, self._show_plotter)
+
+    def _show_plotter(self) -> None:
+        if not self.mesh_view.closed:
+            self.mesh_view.plotter  # noqa: B018 - shown on first use
 
     def close_views(self) -> None:
         self._show_face_later.cancel()

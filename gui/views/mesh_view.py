@@ -27,6 +27,7 @@ if TYPE_CHECKING:
 FACE_COLOUR = "#d9b99b"
 BACKGROUND = "#2b2b2b"
 GL_COLOR_BUFFER_BIT = 0x4000
+SOFTWARE_RENDERERS = ("llvmpipe", "softpipe", "swrast")  # Mesa's software rasterisers (renderer strings)
 
 
 def _faces_for_vtk(faces: np.ndarray) -> np.ndarray:
@@ -41,11 +42,33 @@ def _uses_egl() -> bool:
     return uses_egl()
 
 
+@functools.cache
+def software_gl() -> bool:
+    """Whether VTK's OpenGL is a software rasteriser (Mesa's llvmpipe or softpipe, swrast): the renderer string of
+    a small off-screen render window (made once per process, see :func:`check_gl_backend`)."""
+    import vtk
+
+    window = vtk.vtkRenderWindow()
+    window.SetOffScreenRendering(1)
+    window.SetSize(8, 8)
+    window.AddRenderer(vtk.vtkRenderer())
+    try:
+        window.Render()
+        capabilities = window.ReportCapabilities() or ""
+    finally:
+        window.Finalize()
+    renderer = next((line.split(":", 1)[1] for line in capabilities.splitlines()
+                     if line.lower().startswith("opengl renderer string")), "")
+    return any(name in renderer.lower() for name in SOFTWARE_RENDERERS)
+
+
 def check_gl_backend() -> bool:
-    """Whether VTK renders through EGL / OSMesa (pyvista's check, made once per process). Call it off the UI thread
-    or before the window is shown: the check makes and destroys a VTK render window, which on the UI thread of a
-    window on screen left Qt's compositor without its OpenGL context (the first plotter made after the window was
-    shown crashed it: "QBackingStoreDefaultCompositor: Failed to build graphics pipeline", then a segfault)."""
+    """Whether VTK renders through EGL / OSMesa (pyvista's check), and whether its OpenGL is software
+    (:func:`software_gl`), each made once per process. Call it off the UI thread or before the window is shown:
+    each check makes and destroys a VTK render window, which on the UI thread of a window on screen left Qt's
+    compositor without its OpenGL context (the first plotter made after the window was shown crashed it:
+    "QBackingStoreDefaultCompositor: Failed to build graphics pipeline", then a segfault)."""
+    software_gl()
     return _uses_egl()
 
 
@@ -63,8 +86,15 @@ def smooth_texture(image: np.ndarray) -> "pv.Texture":
 def enable_fxaa(plotter, all_renderers: bool = False) -> None:
     """FXAA on the plotter's renderer (or all of them), as ``plotter.enable_anti_aliasing("fxaa")`` does, but with
     pyvista's check for an EGL / OSMesa build of VTK (SSAA there) made once per process: it makes and destroys a
-    render window each time (~0.1 s per renderer; ~0.9 s for the 3x3 expression grid, at start-up)."""
+    render window each time (~0.1 s per renderer; ~0.9 s for the 3x3 expression grid, at start-up).
+
+    None on software OpenGL (:func:`software_gl`): there FXAA's pass costs more than the frame it smooths
+    (measured under Xvfb with llvmpipe, one face at 500 x 800 pixels: a frame 40 -> 104 ms, and its first frame,
+    the FXAA shader's compilation, 176 -> 368 ms of the UI thread), so a view turned with the mouse would run at
+    half the rate; the edges are left as they are drawn."""
     plotter.render_window.SetMultiSamples(0)
+    if software_gl():
+        return
     for renderer in (plotter.renderers if all_renderers else [plotter.renderer]):
         if _uses_egl():
             renderer.enable_anti_aliasing("ssaa")
@@ -130,13 +160,22 @@ class LazyPlotter:
     def _make_plotter(self):
         raise NotImplementedError
 
+    _made = None  # a QtInteractor made by make_plotter, not yet in the layout
+
+    def make_plotter(self) -> None:
+        """Make the QtInteractor now, hidden; the first use of :attr:`plotter` shows it. Start-up makes it and
+        shows it (its first OpenGL frame) in two event-loop turns: each costs ~0.1-0.2 s of the UI thread under
+        software OpenGL."""
+        if self._plotter is None and self._made is None and not self._closed:
+            self._made = self._make_plotter()
+
     @property
     def plotter(self):
         """The pyvistaqt QtInteractor, made on first use."""
         if self._plotter is None:
             if self._closed:
                 raise RuntimeError(f"{type(self).__name__} is closed")
-            plotter = self._make_plotter()
+            plotter, self._made = self._made or self._make_plotter(), None
             self._plotter = plotter
             swap_in(self, self._placeholder, plotter)
             self._placeholder = None
@@ -153,8 +192,10 @@ class LazyPlotter:
     def close_plotter(self) -> None:
         if not self._closed:
             self._closed = True
-            if self._plotter is not None:
-                self._plotter.close()
+            for plotter in (self._plotter, self._made):
+                if plotter is not None:
+                    plotter.close()
+            self._made = None
 
 
 class MeshView(LazyPlotter, QWidget):

@@ -27,6 +27,16 @@ def pytest_collection_modifyitems(config, items):
                 item.add_marker(pytest.mark.skip(reason="GUI tests need a display: run them under xvfb-run -a"))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def gl_backend_known():
+    """The OpenGL checks made once, before any window, as the app makes them (gui.views.mesh_view.check_gl_backend:
+    each makes a VTK render window, which a window on screen must not see made on the UI thread)."""
+    if HAVE_DISPLAY:
+        from gui.views.mesh_view import check_gl_backend
+
+        check_gl_backend()
+
+
 def _template() -> Template:
     from core.resources import resources_dir
 
