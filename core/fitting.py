@@ -94,12 +94,12 @@ from core.alignment import SurfaceIndex, ThinPlateWarp, apply_similarity, closes
     fit_shape_model_job, similarity_transform
 from core.errors import OmoteError
 from core.fit_quality import face_triangles, fit_pose, fit_quality, folded_faces, opening_rims, template_openings
+from core.io.units import UNIT_SCALES
 from core.mesh import Mesh, vertex_normals
 from core.meshstats import points_off_surface
 from core.progress import Job, Progress, run, scaled
 from core.template import CLOSED_FEATURE_LINES, PRIMARY_LANDMARKS, Template, checked_confidence, checked_openings
 
-UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 PRIOR_LANDMARK_WEIGHT = 25.0  # a landmark's weight in the shape-model fit, in units of one surface sample
 
 
@@ -167,8 +167,8 @@ class FitOptions:
         object.__setattr__(self, "closed_openings", checked_openings(self.closed_openings, FittingError))
         if not (np.isfinite(self.closed_weight) and self.closed_weight > 0):
             raise FittingError(f"closed_weight must be > 0, got {self.closed_weight}")
-        if self.unit is not None and self.unit not in UNIT_TO_MM:
-            raise FittingError(f"unknown scan unit {self.unit!r}; use one of {', '.join(UNIT_TO_MM)}")
+        if self.unit is not None and self.unit not in UNIT_SCALES:
+            raise FittingError(f"unknown scan unit {self.unit!r}; use one of {', '.join(UNIT_SCALES)}")
         for name in ("stiffness", "prior_stiffness"):
             value = getattr(self, name)
             if not value or any(not np.isfinite(a) or a <= 0 for a in value):
@@ -777,8 +777,8 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     if options.unit is not None:
         unit = options.unit
     else:
-        unit = min(UNIT_TO_MM, key=lambda u: abs(np.log(scale / UNIT_TO_MM[u])))
-    unit_scale = UNIT_TO_MM[unit]
+        unit = min(UNIT_SCALES, key=lambda u: abs(np.log(scale / UNIT_SCALES[u])))
+    unit_scale = UNIT_SCALES[unit]
     relative_size = unit_scale / scale  # subject size / template size
     _, rotation, _ = similarity_transform(scan_points * unit_scale, template_points, allow_scale=False)
     centre_scan = scan_points.mean(axis=0) * unit_scale

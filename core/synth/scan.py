@@ -36,12 +36,14 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import OmoteError
+from core.io.units import UNIT_SCALES
 from core.jsonfile import read_json
 from core.mesh import Mesh
 from core.safefile import write_text_atomic
 from core.template import Template
 
-UNIT_SCALE = {"mm": 1.0, "cm": 0.1, "m": 0.001}  # scan coordinate = UNIT_SCALE[unit] * millimetres
+# scan coordinate = UNIT_SCALE[unit] * millimetres (the inverse of core.io.units.UNIT_SCALES, mm per unit)
+UNIT_SCALE = {unit: 1.0 / mm for unit, mm in UNIT_SCALES.items()}
 TRUTH_FORMAT = "omote-scan-truth"
 TRUTH_VERSION = 1
 

@@ -77,7 +77,8 @@ from core.fit_quality import face_triangles, flipped_faces
 from core.fit_review import (
     PRIOR_LABELS, RESIDUAL_LIMIT_MM, FitReview, PriorRequest, resolve_prior_job, scan_residuals,
 )
-from core.fitting import UNIT_TO_MM, FitOptions, fit_job
+from core.fitting import FitOptions, fit_job
+from core.io.units import UNIT_SCALES
 from core.mesh import Mesh
 from core.progress import Progress, scaled
 from gui.panels import Panel, register_panel
@@ -186,7 +187,7 @@ class FitPanel(FitInput, FitDrawing, FitStore, Panel):
         for posture in POSTURES:
             self.posture_combo.addItem(posture, posture)
         self.unit_combo = QComboBox(objectName="fit_unit")
-        for unit in ("auto", *UNIT_TO_MM):
+        for unit in ("auto", *UNIT_SCALES):
             self.unit_combo.addItem(unit, None if unit == "auto" else unit)
         self.unit_combo.setToolTip("The scan's unit; auto takes the one nearest the landmarks' scale")
         self.prior_combo = QComboBox(objectName="fit_prior")
