@@ -32,6 +32,20 @@ first-use: the same, each run on an empty user cache (OMOTE_CACHE_DIR), so the d
        `--root DIR` runs another checkout of Omote (an older commit, for before/after) with this script.
 
     xvfb-run -a -s "-screen 0 1600x1200x24" python benchmarks/gui_latency.py --only first-use --first-use-runs 2
+
+Where a stall comes from: ``OMOTE_STALL_TRACES=FILE`` with ``OMOTE_STARTUP_PROBE=exit`` on one ``omote demo`` run
+writes every thread's Python stack each 70 ms of a stall (faulthandler's watchdog, which needs no GIL, so a UI
+thread inside Qt or VTK is seen too), each stall closed by an ``omote-stall-end <ms> <time>`` line.
+
+Measured on a quiet machine (2 cores, Xvfb, Mesa llvmpipe; `--only startup --startup-runs 5`): the longest stall
+median 227 ms, p95 289 ms (target 100 ms: NOT met; 320 ms the session before, 1084 ms at first); first paint 1.26 s,
+model 6.5 s. What is left, from the traces: the window's repaints, each composited through OpenGL in software
+(the 3D views are QOpenGLWidgets): the first one after the first paint (~150-180 ms), the first tabbed dock
+(~200-250 ms), the database's table with the window repainted (~130 ms: the handler itself is 15 ms), the
+scatter's first paint once the model is built (~150-190 ms), and the Database view's first face (~120-140 ms,
+its shaders compiled by llvmpipe). Removed this session: the switch of the whole window to OpenGL composition when
+the first plotter appeared (its stand-in is now an OpenGL surface), FXAA on software OpenGL, and the plotter's
+creation and first frame in one turn. Click to face: median 98 ms (107 ms with FXAA).
 """
 
 from __future__ import annotations
