@@ -140,6 +140,7 @@ class MainWindow(MenuActions, DatabaseActions, WorkspaceActions, ScreenshotActio
         self._after_preload: list = []
         self._adding_panels = False
         self._pending_panels: list[str] = []  # keys of the panels still to build (first_panel startup)
+        self._stand_ins: dict[str, QDockWidget] = {}  # their docks, empty until each is built
         self._views_prepared = first_panel is None  # Panel.prepare_view called (first_panel startup)
         self._after_panels: list = []  # callables waiting for every panel
 
@@ -203,20 +204,49 @@ class MainWindow(MenuActions, DatabaseActions, WorkspaceActions, ScreenshotActio
         else:
             self._add_panel(first)
             self._pending_panels = [key for key in WORKFLOW if key != first.key]  # imported one per turn later
+            self._stand_in_docks(first.key)
         self.tabs.currentChanged.connect(self._on_tab_changed)
+
+    def _stand_in_docks(self, first: str) -> None:
+        """The docks of the panels still to build, empty, tabified in workflow order beside the first panel's before
+        the window is shown: its first paint has its final dock layout, so building a panel later fills a hidden
+        dock (the first tabbed dock, made on screen, relaid and repainted the whole window: ~0.2 s)."""
+        for key in self._pending_panels:
+            dock = self._new_dock(key, key.capitalize())  # (the panel's title when it is built)
+            dock.setWidget(QWidget())
+            self.addDockWidget(Qt.DockWidgetArea.LeftDockWidgetArea, dock)
+            self._stand_ins[key] = dock
+        docks = [self.docks[key] if key == first else self._stand_ins[key] for key in WORKFLOW
+                 if key == first or key in self._stand_ins]
+        for previous, dock in zip(docks, docks[1:]):
+            self.tabifyDockWidget(previous, dock)
+        self.docks[first].raise_()
+
+    def _new_dock(self, key: str, title: str) -> QDockWidget:
+        dock = QDockWidget(title, self)
+        dock.setObjectName(f"{key}_panel_dock")
+        dock.setFeatures(QDockWidget.DockWidgetFeature.DockWidgetMovable
+                         | QDockWidget.DockWidgetFeature.DockWidgetFloatable
+                         | QDockWidget.DockWidgetFeature.DockWidgetClosable)
+        dock.visibilityChanged.connect(
+            lambda visible, key=key: visible and not self._adding_panels and self._show_view(key))
+        return dock
 
     def _add_panel(self, cls: type) -> None:
         """Build one panel: its dock (tabified in workflow order) and its view's tab (at its workflow position)."""
         panel = cls(self.document, self)
-        dock = QDockWidget(cls.title, self)
-        dock.setObjectName(f"{cls.object_name}_dock")
-        dock.setWidget(panel)
-        dock.setFeatures(QDockWidget.DockWidgetFeature.DockWidgetMovable
-                         | QDockWidget.DockWidgetFeature.DockWidgetFloatable
-                         | QDockWidget.DockWidgetFeature.DockWidgetClosable)
-        self.addDockWidget(Qt.DockWidgetArea.LeftDockWidgetArea, dock)
-        if self.docks:
-            self.tabifyDockWidget(list(self.docks.values())[-1], dock)
+        dock = self._stand_ins.pop(cls.key, None)
+        if dock is not None:  # (already tabified in its place)
+            stand_in = dock.widget()
+            dock.setWidget(panel)
+            dock.setWindowTitle(cls.title)
+            stand_in.deleteLater()
+        else:
+            dock = self._new_dock(cls.key, cls.title)
+            dock.setWidget(panel)
+            self.addDockWidget(Qt.DockWidgetArea.LeftDockWidgetArea, dock)
+            if self.docks:
+                self.tabifyDockWidget(list(self.docks.values())[-1], dock)
         self.panels[cls.key] = panel
         self.docks[cls.key] = dock
         view = panel.view()
@@ -224,8 +254,6 @@ class MainWindow(MenuActions, DatabaseActions, WorkspaceActions, ScreenshotActio
             position = sum(WORKFLOW.index(key) < WORKFLOW.index(cls.key) for key in self.views)
             self.views[cls.key] = view
             self.tabs.insertTab(position, view, cls.title)
-        dock.visibilityChanged.connect(
-            lambda visible, key=cls.key: visible and not self._adding_panels and self._show_view(key))
 
     def build_remaining_panels(self) -> None:
         """Build the panels a ``first_panel`` startup left out, one per event-loop turn (the window stays responsive

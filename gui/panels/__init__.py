@@ -73,6 +73,8 @@ def register_panel(cls: type) -> type:
         raise ValueError(f"panel key {cls.key!r} is not one of {WORKFLOW}")
     if not cls.title or not cls.object_name:
         raise ValueError(f"panel {cls.__name__} needs a title and an object_name")
+    if cls.object_name != f"{cls.key}_panel":  # its dock is "<key>_panel_dock", made before the panel at start-up
+        raise ValueError(f"panel {cls.__name__}'s object_name must be {cls.key}_panel")
     _REGISTRY[cls.key] = cls
     return cls
 

@@ -127,3 +127,40 @@ def test_a_plotters_stand_in_is_an_opengl_surface_of_the_plotters_background(qtb
     image = stand_in.grabFramebuffer()
     centre = QColor(image.pixel(image.width() // 2, image.height() // 2))
     assert centre.name() == QColor(BACKGROUND).name()
+
+
+def test_the_first_paint_has_every_panels_dock_in_workflow_order(qtbot, monkeypatch, database_folder):
+    """A `first_panel` start-up tabifies the docks of the panels still to build before the window is shown (empty,
+    titled), so building them later fills hidden docks instead of relaying the window out on screen."""
+    from PySide6.QtWidgets import QDockWidget, QTabBar
+
+    from gui.app import MainWindow
+    from gui.panels import WORKFLOW
+    from gui.workers import active_jobs
+
+    use_fake_demo_generator(monkeypatch, database_folder)
+    window = MainWindow(settings=None, persist=False, autosave=False, first_panel="database")
+    window.ask_save_changes = lambda: "discard"
+    qtbot.addWidget(window)
+    window.resize(1400, 900)
+    with qtbot.waitSignal(window.first_painted, timeout=10_000):
+        window.show()
+
+    def dock_tabs() -> list[str]:
+        bars = [bar for bar in window.findChildren(QTabBar) if bar.isVisible() and bar.count() > 1]
+        assert len(bars) == 1
+        return [bars[0].tabText(i) for i in range(bars[0].count())]
+
+    titles = [key.capitalize() for key in WORKFLOW]
+    assert list(window.panels) == ["database"] and dock_tabs() == titles
+    before = {dock.objectName() for dock in window.findChildren(QDockWidget)}
+    assert window.docks["database"].isVisible() and not window.docks["database"].visibleRegion().isEmpty()
+    window.open_demo()
+    window.build_remaining_panels()
+    qtbot.waitUntil(lambda: not window._deferred and window.document.model is not None, timeout=60_000)
+    assert list(window.panels) == list(WORKFLOW) and dock_tabs() == [window.panels[k].title for k in WORKFLOW]
+    assert {dock.objectName() for dock in window.findChildren(QDockWidget)} == before  # filled, not made again
+    assert all(window.docks[key].widget() is window.panels[key] for key in WORKFLOW)
+    window._closing = True
+    window.close()
+    qtbot.waitUntil(lambda: not active_jobs(), timeout=60_000)
