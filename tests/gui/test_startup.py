@@ -13,11 +13,9 @@ import pytest
 from tests.gui.conftest import use_fake_demo_generator
 
 
-@pytest.fixture
-def demo_window(qtbot, monkeypatch, database_folder):
-    """A window started as `omote demo` starts it: the Database panel alone, painted, then the others built."""
+def _painted_demo_window(qtbot, monkeypatch, database_folder):
+    """A window as `omote demo` makes it, painted with its Database panel alone (nothing else started yet)."""
     from gui.app import MainWindow
-    from gui.workers import active_jobs
 
     use_fake_demo_generator(monkeypatch, database_folder)
     window = MainWindow(settings=None, persist=False, autosave=False, first_panel="database")
@@ -26,6 +24,15 @@ def demo_window(qtbot, monkeypatch, database_folder):
     window.resize(1400, 900)
     with qtbot.waitSignal(window.first_painted, timeout=10_000):
         window.show()
+    return window
+
+
+@pytest.fixture
+def demo_window(qtbot, monkeypatch, database_folder):
+    """A window started as `omote demo` starts it: the Database panel alone, painted, then the others built."""
+    from gui.workers import active_jobs
+
+    window = _painted_demo_window(qtbot, monkeypatch, database_folder)
     mesh_view = window.panels["database"].mesh_view
     window.plotter_when_the_database_came = None
     window.document.database_changed.connect(
@@ -134,17 +141,10 @@ def test_the_first_paint_has_every_panels_dock_in_workflow_order(qtbot, monkeypa
     titled), so building them later fills hidden docks instead of relaying the window out on screen."""
     from PySide6.QtWidgets import QDockWidget, QTabBar
 
-    from gui.app import MainWindow
     from gui.panels import WORKFLOW
     from gui.workers import active_jobs
 
-    use_fake_demo_generator(monkeypatch, database_folder)
-    window = MainWindow(settings=None, persist=False, autosave=False, first_panel="database")
-    window.ask_save_changes = lambda: "discard"
-    qtbot.addWidget(window)
-    window.resize(1400, 900)
-    with qtbot.waitSignal(window.first_painted, timeout=10_000):
-        window.show()
+    window = _painted_demo_window(qtbot, monkeypatch, database_folder)
 
     def dock_tabs() -> list[str]:
         bars = [bar for bar in window.findChildren(QTabBar) if bar.isVisible() and bar.count() > 1]
