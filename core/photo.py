@@ -57,6 +57,16 @@ MAX_YAW_DEG = 45.0
 DEFAULT_COMPONENTS = 30
 FILL_WEIGHT = 0.1  # texture: the mean skin colour's weight where neither a vertex nor its mirror is seen well
 FULL_FRAME_DIAGONAL_MM = 43.27  # of a 36 x 24 mm film frame: what FocalLengthIn35mmFilm refers to
+# the shading refinement (refine_with_shading)
+SHADING_WEIGHT = 300.0  # the shading term's weight (its residuals' sum counts as this many landmark points)
+SHADING_ROUNDS = 2  # visibility chosen again this many times
+SHADING_VERTICES = 3000  # at most this many face-region vertices, evenly spread over the visible ones
+SHADING_MIN_COSINE = 0.3  # vertices seen more grazingly than this are left out
+SHADING_LIGHT_TERMS = 4  # spherical harmonics of the lighting per colour channel: 4 (ambient + one direction) or 9
+SHADING_BLUR_PX = 1.0  # the photograph is smoothed (Gaussian, sigma in pixels) before it is sampled
+SHADING_NOISE = 0.02  # of the grey range: the shading residual's expected size
+SHADING_ITERATIONS = 15  # Levenberg-Marquardt steps per round
+SHADING_HUBER = 3.0  # noise levels beyond which a shading residual counts less (Huber)
 
 
 class PhotoError(OmoteError):
@@ -106,6 +116,8 @@ class PhotoFit:
     landmarks_px : (478, 2) float, MediaPipe's points on the photograph (the face used).
     colours : (N, 3) uint8 per-vertex colours from the photograph (None before texturing).
     warnings : sentences for the user (several faces: the largest was used).
+    landmark_coefficients : (k,) float, the landmark fit's coefficients before the shading refinement (None when
+    it was off).
     """
 
     neutral: np.ndarray
@@ -117,6 +129,7 @@ class PhotoFit:
     warnings: tuple[str, ...] = ()
     n_faces: int = 1
     timings: dict = field(default_factory=dict)
+    landmark_coefficients: np.ndarray | None = None
 
     def to_json(self) -> dict:
         return {
@@ -575,14 +588,8 @@ def fit_camera_and_shape(model, corr: Correspondence, pixels: np.ndarray, image_
     Returns (coefficients (k,), Camera).
     """
     k = model.n_components if n_components is None else int(min(n_components, model.n_components))
-    mean = corr.points(model.mean.reshape(-1, 3))  # (p, 3)
-    basis = corr.points(model.components[:k].reshape(k, -1, 3))  # (k, p, 3)
-    inverse_sd = 1.0 / np.sqrt(np.asarray(model.variances[:k], dtype=np.float64))
-    pixels = np.asarray(pixels, dtype=np.float64)
-    span = _eye_span(pixels[:, :2])
-    noise = corr.sigma if corr.sigma is not None else np.full(len(corr.ids), NOISE_OF_EYE_SPAN)
-    scale = np.sqrt(corr.weights) / (noise * span)
-    targets = pixels[corr.ids, :2]
+    mean, basis, inverse_sd, targets, scale = _landmark_terms(model, corr, pixels, k)
+    span = _eye_span(np.asarray(pixels, dtype=np.float64)[:, :2])
     start = (span, _eye_span(mean, corr.ids))
     if corr.offsets is not None:  # the pose first, to know which of MediaPipe's learned displacements apply
         _, camera = fit_points(mean + corr.offset(0.0), basis, inverse_sd, targets, scale, image_size, focal_px,
@@ -590,6 +597,19 @@ def fit_camera_and_shape(model, corr: Correspondence, pixels: np.ndarray, image_
         mean = mean + corr.offset(camera.yaw_deg)
     return fit_points(mean, basis, inverse_sd, targets, scale, image_size, focal_px,
                       prior_weight, rounds, start_span=start)
+
+
+def _landmark_terms(model, corr: Correspondence, pixels: np.ndarray, k: int):
+    """The landmark term of the fit: (mean (p, 3) the mean shape's points, basis (k, p, 3) their change per
+    coefficient, inverse_sd (k,), targets (p, 2) the detected pixels, scale (p,) each point's residual weight)."""
+    mean = corr.points(model.mean.reshape(-1, 3))  # (p, 3)
+    basis = corr.points(model.components[:k].reshape(k, -1, 3))  # (k, p, 3)
+    inverse_sd = 1.0 / np.sqrt(np.asarray(model.variances[:k], dtype=np.float64))
+    pixels = np.asarray(pixels, dtype=np.float64)
+    span = _eye_span(pixels[:, :2])
+    noise = corr.sigma if corr.sigma is not None else np.full(len(corr.ids), NOISE_OF_EYE_SPAN)
+    scale = np.sqrt(corr.weights) / (noise * span)
+    return mean, basis, inverse_sd, pixels[corr.ids, :2], scale
 
 
 def fit_points(mean: np.ndarray, basis: np.ndarray, inverse_sd: np.ndarray, targets: np.ndarray,
@@ -670,6 +690,228 @@ def _eye_span(points: np.ndarray, ids: np.ndarray | None = None) -> float:
     return max(float(np.linalg.norm(left - right)), 1e-6)
 
 
+# -- the shading refinement ----------------------------------------------------------------------------------------
+
+
+def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence, pixels: np.ndarray,
+                        coefficients: np.ndarray, camera: Camera, prior_weight: float = PRIOR_WEIGHT,
+                        weight: float | None = None, rounds: int | None = None):
+    """Refine a landmark fit (`coefficients`, `camera`) by the photograph's shading (see the module docstring).
+
+    image : (h, w, 3) uint8 RGB; pixels : (478, 2+) MediaPipe's points of the face; coefficients : (k,) the landmark
+    fit's, camera its :class:`Camera` (the focal length is kept). weight : the shading term's weight
+    (:data:`SHADING_WEIGHT`); rounds : :data:`SHADING_ROUNDS`.
+    Returns (coefficients (k,), Camera).
+    """
+    from scipy import sparse
+    from scipy.ndimage import gaussian_filter
+    from scipy.spatial.transform import Rotation
+
+    weight = SHADING_WEIGHT if weight is None else float(weight)
+    rounds = SHADING_ROUNDS if rounds is None else int(rounds)
+    coefficients = np.asarray(coefficients, dtype=np.float64)
+    if weight <= 0 or rounds <= 0:
+        return coefficients.copy(), camera
+    k = len(coefficients)
+    height, width = image.shape[:2]
+    pixels = np.asarray(pixels, dtype=np.float64)
+    mean_points, basis_points, inverse_sd, targets, scale = _landmark_terms(model, corr, pixels, k)
+    mean_points = mean_points + corr.offset(camera.yaw_deg)
+    basis_points = np.ascontiguousarray(basis_points)
+    basis_flat = basis_points.reshape(k, -1)
+    root_prior = np.sqrt(prior_weight)
+    mean = model.mean.reshape(-1, 3)
+    components = model.components[:k].reshape(k, -1, 3)
+    faces = template.faces
+    region = np.zeros(template.n_vertices, dtype=bool)
+    region[template.region("face")] = True
+    rgb = image[..., :3].astype(np.float64)
+    if SHADING_BLUR_PX > 0:
+        rgb = np.stack([gaussian_filter(rgb[..., c], SHADING_BLUR_PX) for c in range(3)], axis=-1)
+    gradient_y, gradient_x = np.gradient(rgb, axis=(0, 1))
+    focal, principal = camera.focal_px, camera.principal
+    noise = SHADING_NOISE * 255.0
+
+    def projection(points, rotation, translation):
+        """(n, 2) pixels and (n, 2, 6 + k) their derivative, of model points whose change per coefficient is
+        `change` (k, n, 3) (set by the caller)."""
+        camera_points = points @ rotation.T + translation
+        depth = np.maximum(camera_points[:, 2], 1e-6)
+        uv = focal * camera_points[:, :2] / depth[:, None] + principal
+        d_uv = np.zeros((len(points), 2, 3))  # d pixel / d camera point
+        d_uv[:, 0, 0] = d_uv[:, 1, 1] = focal / depth
+        d_uv[:, :, 2] = -focal * camera_points[:, :2] / depth[:, None] ** 2
+        return uv, d_uv, camera_points - translation
+
+    def jacobian_points(d_uv, rotated, change, rotation):
+        """(n, 2, 6 + k): pixels per (rotation vector, translation, coefficients)."""
+        d_rot = -_skew(rotated)  # d (R x) / d rotation vector (a left perturbation)
+        d_coef = np.einsum("ij,knj->nik", rotation, change)  # (n, 3, k)
+        d_point = np.concatenate([d_rot, np.broadcast_to(np.eye(3), d_rot.shape), d_coef], axis=2)
+        return np.einsum("nab,nbp->nap", d_uv, d_point)
+
+    rotation, translation, b = camera.rotation.copy(), camera.translation.copy(), coefficients.copy()
+    for _ in range(rounds):
+        shape = mean + np.tensordot(b, components, axes=1)
+        current = Camera(focal, principal, rotation, translation, camera.focal_source)
+        visible, cosine = visible_vertices(shape, faces, current, (width, height), pixels[:, :2])
+        chosen = np.flatnonzero(visible & region & (cosine > SHADING_MIN_COSINE))
+        if len(chosen) < 50:
+            break
+        if len(chosen) > SHADING_VERTICES:
+            chosen = chosen[np.linspace(0, len(chosen) - 1, SHADING_VERTICES).astype(np.int64)]
+        around = np.flatnonzero(np.isin(faces, chosen).any(axis=1))
+        triangles = faces[around]
+        # the chosen vertices' rows of the vertex-triangle incidence: a normal is the sum of its triangles' normals
+        lookup = np.full(len(mean), -1)
+        lookup[chosen] = np.arange(len(chosen))
+        corner_of = lookup[triangles]  # (t, 3): the chosen vertex at each corner, or -1
+        rows, cols = corner_of[corner_of >= 0], np.nonzero(corner_of >= 0)[0]
+        incidence = sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(chosen), len(around)))
+        frontal = np.clip((cosine[chosen] - SHADING_MIN_COSINE) / 0.3, 0.0, 1.0)[:, None]
+        root_weight = np.sqrt(weight / (3 * len(chosen)))
+        tri_mean = mean[triangles]  # (t, 3, 3)
+        tri_basis = np.ascontiguousarray(components[:, triangles])  # (k, t, 3, 3)
+        tri_flat = tri_basis.reshape(k, -1)
+        edge_a_basis = tri_basis[:, :, 1] - tri_basis[:, :, 0]
+        edge_b_basis = tri_basis[:, :, 2] - tri_basis[:, :, 0]
+        chosen_mean = mean[chosen]
+        chosen_basis = np.ascontiguousarray(components[:, chosen])  # (k, m, 3)
+        chosen_flat = chosen_basis.reshape(k, -1)
+
+        def evaluate(rotation, translation, b, with_jacobian):
+            # landmarks and prior
+            points = mean_points + (b @ basis_flat).reshape(mean_points.shape)
+            uv, d_uv, rotated = projection(points, rotation, translation)
+            landmark = ((uv - targets) * scale[:, None]).ravel()
+            prior = root_prior * b * inverse_sd
+            # shading
+            tri = tri_mean + (b @ tri_flat).reshape(tri_mean.shape)
+            edge_a, edge_b = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+            summed = incidence @ np.cross(edge_a, edge_b)  # (m, 3) unnormalised normals
+            length = np.maximum(np.linalg.norm(summed, axis=1, keepdims=True), 1e-12)
+            normal = summed / length
+            normal_camera = normal @ rotation.T
+            vertex = chosen_mean + (b @ chosen_flat).reshape(chosen_mean.shape)
+            uv_v, d_uv_v, rotated_v = projection(vertex, rotation, translation)
+            at = uv_v - 0.5  # MediaPipe's pixels (edges at integers) -> the image's (centres at integers)
+            sampled = _bilinear_float(rgb, at)
+            design = _sh_basis(normal_camera, SHADING_LIGHT_TERMS)
+            light, *_ = np.linalg.lstsq(design * frontal, sampled * frontal, rcond=None)  # (terms, 3)
+            shading = (sampled - design @ light) * frontal / noise  # (m, 3)
+            residual = np.concatenate([landmark, prior, root_weight * shading.ravel()])
+            if not with_jacobian:
+                return residual, shading
+            j_landmark = (jacobian_points(d_uv, rotated, basis_points, rotation) * scale[:, None, None]).reshape(
+                -1, 6 + k)
+            j_prior = np.zeros((k, 6 + k))
+            j_prior[:, 6:] = np.diag(root_prior * inverse_sd)
+            # the image term: d sampled / d params through the projection
+            j_pixel = jacobian_points(d_uv_v, rotated_v, chosen_basis, rotation)  # (m, 2, p)
+            grad = np.stack([_bilinear_float(gradient_x, at), _bilinear_float(gradient_y, at)], axis=2)  # (m, 3, 2)
+            j_image = np.einsum("mca,map->mcp", grad, j_pixel)
+            # the shading model's: through the camera-frame normal (lighting held at its optimum)
+            d_design = _sh_gradient(normal_camera, SHADING_LIGHT_TERMS)  # (m, terms, 3)
+            d_light = np.einsum("tc,mtj->mcj", light, d_design)  # (m, 3 channels, 3)
+            d_normal = np.zeros((len(chosen), 3, 6 + k))
+            d_normal[:, :, :3] = -_skew(normal_camera)
+            d_summed = np.cross(edge_a_basis, edge_b[None]) + np.cross(edge_a[None], edge_b_basis)  # (k, t, 3)
+            d_summed = (incidence @ d_summed.transpose(1, 2, 0).reshape(len(around), -1)).reshape(-1, 3, k)
+            projector = (np.eye(3)[None] - normal[:, :, None] * normal[:, None, :]) / length[:, :, None]
+            d_normal[:, :, 6:] = np.einsum("ij,mjl,mlk->mik", rotation, projector, d_summed)
+            j_model = np.einsum("mcj,mjp->mcp", d_light, d_normal)
+            j_shading = (j_image - j_model) * frontal[:, :, None]
+            # the lighting is solved again at every step: what it absorbs leaves the residual (Kaufman's
+            # variable projection: the Jacobian projected off the weighted lighting design)
+            weighted = design * frontal
+            j_shading -= np.einsum("mt,tcp->mcp", weighted, np.einsum("tm,mcp->tcp", np.linalg.pinv(weighted),
+                                                                       j_shading))
+            j_shading = j_shading.reshape(-1, 6 + k) * (root_weight / noise)
+            return residual, shading, np.concatenate([j_landmark, j_prior, j_shading])
+
+        def step(params):
+            return (Rotation.from_rotvec(params[:3]).as_matrix() @ rotation, translation + params[3:6],
+                    b + params[6:])
+
+        damping = 1e-3
+        residual, shading, jacobian = evaluate(rotation, translation, b, True)
+        n_fixed = len(targets) * 2 + k
+        for _ in range(SHADING_ITERATIONS):
+            robust = _huber_weights(shading, SHADING_HUBER)
+            weights = np.concatenate([np.ones(n_fixed), np.sqrt(robust).ravel()])
+            r, j = residual * weights, jacobian * weights[:, None]
+            cost = r @ r
+            normal_matrix, gradient = j.T @ j, j.T @ r
+            improved = False
+            for _ in range(8):
+                delta = np.linalg.solve(normal_matrix + damping * np.diag(np.diag(normal_matrix) + 1e-9), -gradient)
+                trial = step(delta)
+                trial_residual, trial_shading = evaluate(*trial, False)
+                trial_r = trial_residual * np.concatenate([np.ones(n_fixed),
+                                                           np.sqrt(_huber_weights(trial_shading, SHADING_HUBER)).ravel()])
+                if trial_r @ trial_r < cost:
+                    rotation, translation, b = trial
+                    damping = max(damping / 3.0, 1e-6)
+                    improved = True
+                    break
+                damping *= 4.0
+            if not improved or np.abs(delta[6:] * inverse_sd).max() < 1e-3:
+                break
+            residual, shading, jacobian = evaluate(rotation, translation, b, True)
+    return b, Camera(focal, principal, rotation, translation, camera.focal_source)
+
+
+def _skew(vectors: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) the cross-product matrices of (n, 3) vectors: ``_skew(a) @ v == cross(a, v)``."""
+    out = np.zeros(vectors.shape[:-1] + (3, 3))
+    x, y, z = vectors[..., 0], vectors[..., 1], vectors[..., 2]
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -z, y, -x
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = z, -y, x
+    return out
+
+
+def _huber_weights(residual: np.ndarray, threshold: float) -> np.ndarray:
+    """IRLS weights of Huber's loss: 1 within `threshold`, threshold / |r| beyond."""
+    size = np.abs(residual)
+    return np.where(size > threshold, threshold / np.maximum(size, 1e-12), 1.0)
+
+
+def _sh_gradient(normals: np.ndarray, terms: int) -> np.ndarray:
+    """(n, terms, 3) the derivative of :func:`_sh_basis` with respect to the normal."""
+    x, y, z = normals[:, 0], normals[:, 1], normals[:, 2]
+    out = np.zeros((len(normals), terms, 3))
+    out[:, 1, 0] = out[:, 2, 1] = out[:, 3, 2] = 1.0
+    if terms > 4:
+        out[:, 4, 0], out[:, 4, 1] = y, x
+        out[:, 5, 0], out[:, 5, 2] = z, x
+        out[:, 6, 1], out[:, 6, 2] = z, y
+        out[:, 7, 0], out[:, 7, 1] = 2 * x, -2 * y
+        out[:, 8, 2] = 6 * z
+    return out
+
+
+def _sh_basis(normals: np.ndarray, terms: int) -> np.ndarray:
+    """(n, terms) the first 4 or 9 real spherical harmonics (unnormalised) of (n, 3) unit normals."""
+    x, y, z = normals[:, 0], normals[:, 1], normals[:, 2]
+    columns = [np.ones_like(x), x, y, z]
+    if terms > 4:
+        columns += [x * y, x * z, y * z, x * x - y * y, 3.0 * z * z - 1.0]
+    return np.stack(columns, axis=1)
+
+
+def _bilinear_float(rgb: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """(n, c) values of a float (h, w, c) image at (n, 2) sub-pixel positions (pixel centres at integers), clamped
+    to the image."""
+    height, width = rgb.shape[:2]
+    x = np.clip(pixels[:, 0], 0.0, width - 1.0)
+    y = np.clip(pixels[:, 1], 0.0, height - 1.0)
+    x0 = np.minimum(np.floor(x).astype(np.int64), width - 2)
+    y0 = np.minimum(np.floor(y).astype(np.int64), height - 2)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    return ((1 - fx) * (1 - fy) * rgb[y0, x0] + fx * (1 - fy) * rgb[y0, x0 + 1]
+            + (1 - fx) * fy * rgb[y0 + 1, x0] + fx * fy * rgb[y0 + 1, x0 + 1])
+
+
 # -- texture -------------------------------------------------------------------------------------------------------
 
 
@@ -685,9 +927,39 @@ def vertex_colours(image: np.ndarray, vertices: np.ndarray, faces: np.ndarray, c
     the hidden side takes the seen side's colour, and with the mean colour of the seen skin at weight
     :data:`FILL_WEIGHT`, which is what neither side sees well takes.
     """
+    height, width = image.shape[:2]
+    pixels = camera.project(vertices)
+    visible, cosine = visible_vertices(vertices, faces, camera, (width, height), face_points)
+    weight = np.where(visible, np.clip((cosine - 0.3) / 0.4, 0.0, 1.0), 0.0)
+    sampled = _bilinear(image, np.clip(pixels, 0, [width - 1, height - 1]))
+    if symmetry is None:
+        symmetry = np.arange(len(vertices))
+    mirror_weight = weight[symmetry]
+    total = weight + mirror_weight
+    seen = weight > 0
+    fallback = sampled[seen].mean(axis=0) if seen.any() else np.full(3, 128.0)
+    blended = ((weight[:, None] * sampled + mirror_weight[:, None] * sampled[symmetry] + FILL_WEIGHT * fallback)
+               / (total + FILL_WEIGHT)[:, None])
+    # where a vertex sees itself well, keep its own colour (the mirror only fills what is poorly seen)
+    own = np.clip(weight * 2.0, 0.0, 1.0)[:, None]
+    colours = own * sampled + (1.0 - own) * blended
+    return np.clip(np.round(colours), 0, 255).astype(np.uint8)
+
+
+def visible_vertices(vertices: np.ndarray, faces: np.ndarray, camera: Camera, image_size: tuple[int, int],
+                     face_points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Which vertices of a fitted face the camera sees, and how frontally.
+
+    vertices : (N, 3) float, model frame; faces : (m, 3) int; image_size : (width, height) pixels;
+    face_points : (k, 2) pixels (MediaPipe's points of the face), or None.
+    Returns (visible (N,) bool, cosine (N,) float): a vertex is visible when it projects inside the image (and inside
+    the convex hull of `face_points` when given), faces the camera (cosine, between its normal and the direction to
+    the camera, above 0) and no nearer part of the face covers it (a depth buffer of the projected vertices at
+    about a fortieth of the face's size, a twentieth of the face's width of tolerance).
+    """
     from core.mesh import vertex_normals
 
-    height, width = image.shape[:2]
+    width, height = image_size
     pixels = camera.project(vertices)
     camera_points = vertices @ camera.rotation.T + camera.translation
     normals = vertex_normals(vertices, faces) @ camera.rotation.T
@@ -706,20 +978,7 @@ def vertex_colours(image: np.ndarray, vertices: np.ndarray, faces: np.ndarray, c
         from scipy.spatial import Delaunay
 
         visible &= Delaunay(np.asarray(face_points, dtype=np.float64)[:, :2]).find_simplex(pixels) >= 0
-    weight = np.where(visible, np.clip((cosine - 0.3) / 0.4, 0.0, 1.0), 0.0)
-    sampled = _bilinear(image, np.clip(pixels, 0, [width - 1, height - 1]))
-    if symmetry is None:
-        symmetry = np.arange(len(vertices))
-    mirror_weight = weight[symmetry]
-    total = weight + mirror_weight
-    seen = weight > 0
-    fallback = sampled[seen].mean(axis=0) if seen.any() else np.full(3, 128.0)
-    blended = ((weight[:, None] * sampled + mirror_weight[:, None] * sampled[symmetry] + FILL_WEIGHT * fallback)
-               / (total + FILL_WEIGHT)[:, None])
-    # where a vertex sees itself well, keep its own colour (the mirror only fills what is poorly seen)
-    own = np.clip(weight * 2.0, 0.0, 1.0)[:, None]
-    colours = own * sampled + (1.0 - own) * blended
-    return np.clip(np.round(colours), 0, 255).astype(np.uint8)
+    return visible, cosine
 
 
 def _bilinear(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
@@ -758,7 +1017,7 @@ def neutral_model(source, n_components: int | float | None = DEFAULT_COMPONENTS)
 
 def photo_job(image: np.ndarray, source, focal_px: float | None = None,
               n_components: int | float | None = DEFAULT_COMPONENTS, texture: bool = True,
-              prior_weight: float = PRIOR_WEIGHT) -> Generator[Progress, None, PhotoFit]:
+              prior_weight: float = PRIOR_WEIGHT, shading: bool = True) -> Generator[Progress, None, PhotoFit]:
     """Fit a neutral face to a photograph (see the module docstring).
 
     image : (h, w, 3) uint8 RGB, not modified.
@@ -766,6 +1025,7 @@ def photo_job(image: np.ndarray, source, focal_px: float | None = None,
     focal_px : the focal length in pixels when known (EXIF, :func:`read_photo`); else a default, refined.
     n_components : components of the neutral model (count or variance fraction).
     texture : also compute the per-vertex colours.
+    shading : refine the landmark fit by the photograph's shading (:func:`refine_with_shading`).
 
     Raises PhotoError: no face found; the face turned more than MAX_YAW_DEG.
     """
@@ -811,6 +1071,14 @@ def photo_job(image: np.ndarray, source, focal_px: float | None = None,
     if abs(camera.yaw_deg) > MAX_YAW_DEG:
         raise PhotoError(f"the face is turned {abs(camera.yaw_deg):.0f} degrees from the camera (at most "
                          f"{MAX_YAW_DEG:.0f}); use a photograph taken from the front")
+    landmark_coefficients = None
+    if shading:
+        yield Progress(0.6, "refining the face by the photograph's shading")
+        clock = time.perf_counter()
+        landmark_coefficients = coefficients
+        coefficients, camera = refine_with_shading(image, model, template, corr, points, coefficients, camera,
+                                                   prior_weight)
+        timings["shading"] = time.perf_counter() - clock
     neutral = model.instance(coefficients)
     fitted = corr.points(neutral) + corr.offset(camera.yaw_deg)  # where MediaPipe would put them
     errors = np.linalg.norm(camera.project(fitted) - points[corr.ids, :2], axis=1)
@@ -822,7 +1090,7 @@ def photo_job(image: np.ndarray, source, focal_px: float | None = None,
         timings["texture"] = time.perf_counter() - clock
     yield Progress(1.0, "face fitted to the photograph")
     return PhotoFit(neutral, coefficients, camera, (float(errors.mean()), float(np.percentile(errors, 95))),
-                    points[:, :2].copy(), colours, tuple(warnings), len(faces), timings)
+                    points[:, :2].copy(), colours, tuple(warnings), len(faces), timings, landmark_coefficients)
 
 
 def _check_turn(points: np.ndarray) -> None:
