@@ -53,8 +53,9 @@ def face_errors(fitted: np.ndarray, truth: np.ndarray, face: np.ndarray) -> np.n
     return np.linalg.norm(apply_similarity(fitted[face], scale, rotation, translation) - truth[face], axis=1)
 
 
-def measure(database, held_out, components: int, label: str) -> None:
-    """Fit every held-out neutral at every pose and focal length; print the table against the mean face."""
+def measure(database, held_out, components: int, label: str, shading: bool = True) -> None:
+    """Fit every held-out neutral at every pose and focal length; print the table against the mean face (and,
+    with the shading refinement on, the landmark fit it started from)."""
     template = database.template
     face = template.region("face")
     model, _ = neutral_model(database, components)
@@ -71,18 +72,21 @@ def measure(database, held_out, components: int, label: str) -> None:
                 image, _ = render_photo(Mesh(truth, template.faces), yaw, view_angle)
                 clock = time.perf_counter()
                 try:
-                    fit = run(photo_job(image, (model, template), n_components=None))
+                    fit = run(photo_job(image, (model, template), n_components=None, shading=shading))
                 except Exception as error:  # noqa: BLE001 - a failed photograph is a row of the table
-                    rows.setdefault((yaw, view_angle), []).append((None, baseline, time.perf_counter() - clock))
+                    rows.setdefault((yaw, view_angle), []).append((None, baseline, time.perf_counter() - clock,
+                                                                   None))
                     print(f"{subject} yaw {yaw:+.0f} fov {view_angle:.0f}: {error}")
                     continue
                 seconds = time.perf_counter() - clock
+                landmarks = (None if fit.landmark_coefficients is None else
+                             face_errors(model.instance(fit.landmark_coefficients), truth, face))
                 rows.setdefault((yaw, view_angle), []).append((face_errors(fit.neutral, truth, face), baseline,
-                                                               seconds))
+                                                               seconds, landmarks))
     print(f"\n{label}: {model.n_components} components; {len(held_out.subject_ids)} held-out faces; calibration "
           f"{calibration:.1f} s (once per model, then from the user cache)")
     print(f"{'yaw':>5} {'fov':>4} {'fitted':>6} | {'fit mean':>8} {'fit p95':>8} | {'mean-face':>9} {'p95':>6} | "
-          f"{'ratio':>5} {'better':>6} | {'s/photo':>7}")
+          f"{'ratio':>5} {'better':>6} | {'s/photo':>7} | {'landmarks only':>14}")
     pooled = []
     for (yaw, view_angle), entries in sorted(rows.items(), key=lambda item: (item[0][1], abs(item[0][0]), item[0][0])):
         fitted = [e for e in entries if e[0] is not None]
@@ -93,8 +97,10 @@ def measure(database, held_out, components: int, label: str) -> None:
         seconds = np.mean([e[2] for e in entries])
         ratio = fit_mean / base_mean
         pooled.append((yaw, fit_mean, base_mean, seconds))
+        landmarks = [e[3].mean() for e in fitted if e[3] is not None]
+        before = f"{np.mean(landmarks):8.2f} ({100 * (1 - np.mean(landmarks) / base_mean):3.0f}%)" if landmarks else ""
         print(f"{yaw:+5.0f} {view_angle:4.0f} {len(fitted):>3}/{len(entries):<2} | {fit_mean:8.2f} {fit_p95:8.2f} | "
-              f"{base_mean:9.2f} {base_p95:6.2f} | {ratio:5.2f} {100 * (1 - ratio):5.0f}% | {seconds:7.2f}")
+              f"{base_mean:9.2f} {base_p95:6.2f} | {ratio:5.2f} {100 * (1 - ratio):5.0f}% | {seconds:7.2f} | {before}")
     frontal = [p for p in pooled if p[0] == 0.0]
     print(f"targets: frontal mean {np.mean([p[1] for p in frontal]):.2f} mm (<= 2.0); worst pose "
           f"{100 * (1 - max(p[1] / p[2] for p in pooled)):.0f}% better than the mean face (>= 40%); "
@@ -152,6 +158,8 @@ def main() -> None:
     parser.add_argument("--components", type=int, default=30)
     parser.add_argument("--ict", metavar="DIR", help="also ICT-FaceKit identities (prior: 40 of seed 0, held-out "
                                                      "--faces of seed 1), e.g. ../shared/data/ict-facekit")
+    parser.add_argument("--no-shading", action="store_true",
+                        help="the landmark fit alone (photo_job(shading=False))")
     parser.add_argument("--detector-errors", type=int, metavar="N",
                         help="instead: MediaPipe's error on N rendered training faces (bias and noise)")
     args = parser.parse_args()
@@ -161,13 +169,15 @@ def main() -> None:
         detector_errors(database, args.detector_errors, args.components)
         return
     held_out = generate_database(args.faces, seed=1, postures=("neutral",))
-    measure(database, held_out, args.components, f"generated faces: model of {args.subjects} subjects (seed 0)")
+    measure(database, held_out, args.components, f"generated faces: model of {args.subjects} subjects (seed 0)",
+            not args.no_shading)
     if args.ict:
         from core.synth.ict import import_ict_database
 
         prior = import_ict_database(args.ict, 40, seed=0)
         held_out = import_ict_database(args.ict, args.faces, seed=1)
-        measure(prior, held_out, args.components, "ICT-FaceKit identities: prior of 40 ICT identities (seed 0)")
+        measure(prior, held_out, args.components, "ICT-FaceKit identities: prior of 40 ICT identities (seed 0)",
+                not args.no_shading)
 
 
 if __name__ == "__main__":

@@ -58,7 +58,7 @@ DEFAULT_COMPONENTS = 30
 FILL_WEIGHT = 0.1  # texture: the mean skin colour's weight where neither a vertex nor its mirror is seen well
 FULL_FRAME_DIAGONAL_MM = 43.27  # of a 36 x 24 mm film frame: what FocalLengthIn35mmFilm refers to
 # the shading refinement (refine_with_shading)
-SHADING_WEIGHT = 300.0  # the shading term's weight (its residuals' sum counts as this many landmark points)
+SHADING_WEIGHT = 1000.0  # the shading term's weight (its residuals' sum counts as this many landmark points)
 SHADING_ROUNDS = 2  # visibility chosen again this many times
 SHADING_VERTICES = 3000  # at most this many face-region vertices, evenly spread over the visible ones
 SHADING_MIN_COSINE = 0.3  # vertices seen more grazingly than this are left out
@@ -66,7 +66,8 @@ SHADING_LIGHT_TERMS = 4  # spherical harmonics of the lighting per colour channe
 SHADING_BLUR_PX = 1.0  # the photograph is smoothed (Gaussian, sigma in pixels) before it is sampled
 SHADING_NOISE = 0.02  # of the grey range: the shading residual's expected size
 SHADING_ITERATIONS = 15  # Levenberg-Marquardt steps per round
-SHADING_HUBER = 3.0  # noise levels beyond which a shading residual counts less (Huber)
+SHADING_ROBUST_LIGHT = True  # the lighting solved with the Huber weights too
+SHADING_HUBER = 1.0  # noise levels beyond which a shading residual counts less (Huber)
 
 
 class PhotoError(OmoteError):
@@ -779,6 +780,8 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
         chosen_basis = np.ascontiguousarray(components[:, chosen])  # (k, m, 3)
         chosen_flat = chosen_basis.reshape(k, -1)
 
+        light_weight = np.ones((len(chosen), 1))  # the lighting's own robust weights (updated per step)
+
         def evaluate(rotation, translation, b, with_jacobian):
             # landmarks and prior
             points = mean_points + (b @ basis_flat).reshape(mean_points.shape)
@@ -797,7 +800,8 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
             at = uv_v - 0.5  # MediaPipe's pixels (edges at integers) -> the image's (centres at integers)
             sampled = _bilinear_float(rgb, at)
             design = _sh_basis(normal_camera, SHADING_LIGHT_TERMS)
-            light, *_ = np.linalg.lstsq(design * frontal, sampled * frontal, rcond=None)  # (terms, 3)
+            weighted = design * (frontal * light_weight)
+            light, *_ = np.linalg.lstsq(weighted, sampled * (frontal * light_weight), rcond=None)  # (terms, 3)
             shading = (sampled - design @ light) * frontal / noise  # (m, 3)
             residual = np.concatenate([landmark, prior, root_weight * shading.ravel()])
             if not with_jacobian:
@@ -823,7 +827,6 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
             j_shading = (j_image - j_model) * frontal[:, :, None]
             # the lighting is solved again at every step: what it absorbs leaves the residual (Kaufman's
             # variable projection: the Jacobian projected off the weighted lighting design)
-            weighted = design * frontal
             j_shading -= np.einsum("mt,tcp->mcp", weighted, np.einsum("tm,mcp->tcp", np.linalg.pinv(weighted),
                                                                        j_shading))
             j_shading = j_shading.reshape(-1, 6 + k) * (root_weight / noise)
@@ -837,6 +840,9 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
         residual, shading, jacobian = evaluate(rotation, translation, b, True)
         n_fixed = len(targets) * 2 + k
         for _ in range(SHADING_ITERATIONS):
+            if SHADING_ROBUST_LIGHT:
+                light_weight = np.sqrt(_huber_weights(shading, SHADING_HUBER).mean(axis=1, keepdims=True))
+                residual, shading, jacobian = evaluate(rotation, translation, b, True)
             robust = _huber_weights(shading, SHADING_HUBER)
             weights = np.concatenate([np.ones(n_fixed), np.sqrt(robust).ravel()])
             r, j = residual * weights, jacobian * weights[:, None]
