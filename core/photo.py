@@ -699,9 +699,10 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
                         weight: float | None = None, rounds: int | None = None):
     """Refine a landmark fit (`coefficients`, `camera`) by the photograph's shading (see the module docstring).
 
-    image : (h, w, 3) uint8 RGB; pixels : (478, 2+) MediaPipe's points of the face; coefficients : (k,) the landmark
-    fit's, camera its :class:`Camera` (the focal length is kept). weight : the shading term's weight
-    (:data:`SHADING_WEIGHT`); rounds : :data:`SHADING_ROUNDS`.
+    image : (h, w, 3) uint8 RGB, not modified; pixels : (478, 2+) MediaPipe's points of the face; coefficients :
+    (k,) the landmark fit's, camera its :class:`Camera` (an EXIF focal length is kept, a default one refined
+    further under the same prior). weight : the shading term's weight (:data:`SHADING_WEIGHT`); rounds :
+    :data:`SHADING_ROUNDS` (either 0: the landmark fit, unchanged).
     Returns (coefficients (k,), Camera).
     """
     from scipy import sparse
@@ -730,29 +731,37 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
     if SHADING_BLUR_PX > 0:
         rgb = np.stack([gaussian_filter(rgb[..., c], SHADING_BLUR_PX) for c in range(3)], axis=-1)
     gradient_y, gradient_x = np.gradient(rgb, axis=(0, 1))
-    focal, principal = camera.focal_px, camera.principal
+    principal = camera.principal
+    focal_free = camera.focal_source != "exif"
+    log_default = np.log(default_focal_px(width, height))
     noise = SHADING_NOISE * 255.0
+    n_pose = 7  # rotation vector (a left perturbation), translation, log focal length
+    free = np.ones(n_pose + k, dtype=bool)
+    free[6] = focal_free
 
-    def projection(points, rotation, translation):
-        """(n, 2) pixels and (n, 2, 6 + k) their derivative, of model points whose change per coefficient is
-        `change` (k, n, 3) (set by the caller)."""
+    def projection(points, rotation, translation, focal):
+        """(n, 2) pixels, (n, 2, 3) their derivative by the camera-frame point, and the rotated points."""
         camera_points = points @ rotation.T + translation
         depth = np.maximum(camera_points[:, 2], 1e-6)
         uv = focal * camera_points[:, :2] / depth[:, None] + principal
-        d_uv = np.zeros((len(points), 2, 3))  # d pixel / d camera point
+        d_uv = np.zeros((len(points), 2, 3))
         d_uv[:, 0, 0] = d_uv[:, 1, 1] = focal / depth
         d_uv[:, :, 2] = -focal * camera_points[:, :2] / depth[:, None] ** 2
         return uv, d_uv, camera_points - translation
 
-    def jacobian_points(d_uv, rotated, change, rotation):
-        """(n, 2, 6 + k): pixels per (rotation vector, translation, coefficients)."""
-        d_rot = -_skew(rotated)  # d (R x) / d rotation vector (a left perturbation)
+    def jacobian_points(uv, d_uv, rotated, change, rotation):
+        """(n, 2, 7 + k): pixels per (rotation vector, translation, log focal length, coefficients) of points
+        whose change per coefficient is `change` (k, n, 3)."""
+        d_rot = -_skew(rotated)  # d (R x) / d rotation vector
         d_coef = np.einsum("ij,knj->nik", rotation, change)  # (n, 3, k)
-        d_point = np.concatenate([d_rot, np.broadcast_to(np.eye(3), d_rot.shape), d_coef], axis=2)
-        return np.einsum("nab,nbp->nap", d_uv, d_point)
+        d_point = np.concatenate([d_rot, np.broadcast_to(np.eye(3), d_rot.shape)], axis=2)
+        return np.concatenate([np.einsum("nab,nbp->nap", d_uv, d_point), (uv - principal)[:, :, None],
+                               np.einsum("nab,nbp->nap", d_uv, d_coef)], axis=2)
 
     rotation, translation, b = camera.rotation.copy(), camera.translation.copy(), coefficients.copy()
+    log_focal = float(np.log(camera.focal_px))
     for _ in range(rounds):
+        focal = float(np.exp(log_focal))
         shape = mean + np.tensordot(b, components, axes=1)
         current = Camera(focal, principal, rotation, translation, camera.focal_source)
         visible, cosine = visible_vertices(shape, faces, current, (width, height), pixels[:, :2])
@@ -769,7 +778,7 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
         corner_of = lookup[triangles]  # (t, 3): the chosen vertex at each corner, or -1
         rows, cols = corner_of[corner_of >= 0], np.nonzero(corner_of >= 0)[0]
         incidence = sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(chosen), len(around)))
-        frontal = np.clip((cosine[chosen] - SHADING_MIN_COSINE) / 0.3, 0.0, 1.0)[:, None]
+        frontal = np.clip((cosine[chosen] - SHADING_MIN_COSINE) / 0.3, 0.0, 1.0)[:, None]  # grazing: less
         root_weight = np.sqrt(weight / (3 * len(chosen)))
         tri_mean = mean[triangles]  # (t, 3, 3)
         tri_basis = np.ascontiguousarray(components[:, triangles])  # (k, t, 3, 3)
@@ -779,16 +788,15 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
         chosen_mean = mean[chosen]
         chosen_basis = np.ascontiguousarray(components[:, chosen])  # (k, m, 3)
         chosen_flat = chosen_basis.reshape(k, -1)
-
         light_weight = np.ones((len(chosen), 1))  # the lighting's own robust weights (updated per step)
 
-        def evaluate(rotation, translation, b, with_jacobian):
-            # landmarks and prior
+        def evaluate(rotation, translation, log_focal, b, with_jacobian):
+            focal = np.exp(log_focal)
             points = mean_points + (b @ basis_flat).reshape(mean_points.shape)
-            uv, d_uv, rotated = projection(points, rotation, translation)
+            uv, d_uv, rotated = projection(points, rotation, translation, focal)
             landmark = ((uv - targets) * scale[:, None]).ravel()
             prior = root_prior * b * inverse_sd
-            # shading
+            focal_prior = np.array([(log_focal - log_default) / FOCAL_LOG_SIGMA]) if focal_free else np.zeros(0)
             tri = tri_mean + (b @ tri_flat).reshape(tri_mean.shape)
             edge_a, edge_b = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
             summed = incidence @ np.cross(edge_a, edge_b)  # (m, 3) unnormalised normals
@@ -796,75 +804,79 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
             normal = summed / length
             normal_camera = normal @ rotation.T
             vertex = chosen_mean + (b @ chosen_flat).reshape(chosen_mean.shape)
-            uv_v, d_uv_v, rotated_v = projection(vertex, rotation, translation)
+            uv_v, d_uv_v, rotated_v = projection(vertex, rotation, translation, focal)
             at = uv_v - 0.5  # MediaPipe's pixels (edges at integers) -> the image's (centres at integers)
             sampled = _bilinear_float(rgb, at)
             design = _sh_basis(normal_camera, SHADING_LIGHT_TERMS)
             weighted = design * (frontal * light_weight)
             light, *_ = np.linalg.lstsq(weighted, sampled * (frontal * light_weight), rcond=None)  # (terms, 3)
             shading = (sampled - design @ light) * frontal / noise  # (m, 3)
-            residual = np.concatenate([landmark, prior, root_weight * shading.ravel()])
+            residual = np.concatenate([landmark, prior, focal_prior, root_weight * shading.ravel()])
             if not with_jacobian:
                 return residual, shading
-            j_landmark = (jacobian_points(d_uv, rotated, basis_points, rotation) * scale[:, None, None]).reshape(
-                -1, 6 + k)
-            j_prior = np.zeros((k, 6 + k))
-            j_prior[:, 6:] = np.diag(root_prior * inverse_sd)
-            # the image term: d sampled / d params through the projection
-            j_pixel = jacobian_points(d_uv_v, rotated_v, chosen_basis, rotation)  # (m, 2, p)
+            j_landmark = (jacobian_points(uv, d_uv, rotated, basis_points, rotation)
+                          * scale[:, None, None]).reshape(-1, n_pose + k)
+            j_prior = np.zeros((k, n_pose + k))
+            j_prior[:, n_pose:] = np.diag(root_prior * inverse_sd)
+            j_focal = np.zeros((len(focal_prior), n_pose + k))
+            j_focal[:, 6] = 1.0 / FOCAL_LOG_SIGMA
+            # the photograph at the moving projections
+            j_pixel = jacobian_points(uv_v, d_uv_v, rotated_v, chosen_basis, rotation)  # (m, 2, 7 + k)
             grad = np.stack([_bilinear_float(gradient_x, at), _bilinear_float(gradient_y, at)], axis=2)  # (m, 3, 2)
             j_image = np.einsum("mca,map->mcp", grad, j_pixel)
-            # the shading model's: through the camera-frame normal (lighting held at its optimum)
-            d_design = _sh_gradient(normal_camera, SHADING_LIGHT_TERMS)  # (m, terms, 3)
-            d_light = np.einsum("tc,mtj->mcj", light, d_design)  # (m, 3 channels, 3)
-            d_normal = np.zeros((len(chosen), 3, 6 + k))
+            # the shading model through the camera-frame normal (lighting held at its optimum)
+            d_light = np.einsum("tc,mtj->mcj", light, _sh_gradient(normal_camera, SHADING_LIGHT_TERMS))
+            d_normal = np.zeros((len(chosen), 3, n_pose + k))
             d_normal[:, :, :3] = -_skew(normal_camera)
             d_summed = np.cross(edge_a_basis, edge_b[None]) + np.cross(edge_a[None], edge_b_basis)  # (k, t, 3)
             d_summed = (incidence @ d_summed.transpose(1, 2, 0).reshape(len(around), -1)).reshape(-1, 3, k)
             projector = (np.eye(3)[None] - normal[:, :, None] * normal[:, None, :]) / length[:, :, None]
-            d_normal[:, :, 6:] = np.einsum("ij,mjl,mlk->mik", rotation, projector, d_summed)
-            j_model = np.einsum("mcj,mjp->mcp", d_light, d_normal)
-            j_shading = (j_image - j_model) * frontal[:, :, None]
+            d_normal[:, :, n_pose:] = np.einsum("ij,mjl,mlk->mik", rotation, projector, d_summed)
+            j_shading = (j_image - np.einsum("mcj,mjp->mcp", d_light, d_normal)) * frontal[:, :, None]
             # the lighting is solved again at every step: what it absorbs leaves the residual (Kaufman's
             # variable projection: the Jacobian projected off the weighted lighting design)
             j_shading -= np.einsum("mt,tcp->mcp", weighted, np.einsum("tm,mcp->tcp", np.linalg.pinv(weighted),
                                                                        j_shading))
-            j_shading = j_shading.reshape(-1, 6 + k) * (root_weight / noise)
-            return residual, shading, np.concatenate([j_landmark, j_prior, j_shading])
+            j_shading = j_shading.reshape(-1, n_pose + k) * (root_weight / noise)
+            return residual, shading, np.concatenate([j_landmark, j_prior, j_focal, j_shading])[:, free]
 
-        def step(params):
-            return (Rotation.from_rotvec(params[:3]).as_matrix() @ rotation, translation + params[3:6],
-                    b + params[6:])
+        def moved(step):
+            full = np.zeros(n_pose + k)
+            full[free] = step
+            return (Rotation.from_rotvec(full[:3]).as_matrix() @ rotation, translation + full[3:6],
+                    log_focal + full[6], b + full[n_pose:])
+
+        def robust_residual(residual, shading):
+            weights = np.ones(len(residual))
+            weights[len(residual) - shading.size:] = np.sqrt(_huber_weights(shading, SHADING_HUBER)).ravel()
+            return residual * weights, weights
 
         damping = 1e-3
-        residual, shading, jacobian = evaluate(rotation, translation, b, True)
-        n_fixed = len(targets) * 2 + k
+        _, shading = evaluate(rotation, translation, log_focal, b, False)
         for _ in range(SHADING_ITERATIONS):
             if SHADING_ROBUST_LIGHT:
                 light_weight = np.sqrt(_huber_weights(shading, SHADING_HUBER).mean(axis=1, keepdims=True))
-                residual, shading, jacobian = evaluate(rotation, translation, b, True)
-            robust = _huber_weights(shading, SHADING_HUBER)
-            weights = np.concatenate([np.ones(n_fixed), np.sqrt(robust).ravel()])
-            r, j = residual * weights, jacobian * weights[:, None]
+            residual, shading, jacobian = evaluate(rotation, translation, log_focal, b, True)
+            r, weights = robust_residual(residual, shading)
+            j = jacobian * weights[:, None]
             cost = r @ r
             normal_matrix, gradient = j.T @ j, j.T @ r
             improved = False
             for _ in range(8):
-                delta = np.linalg.solve(normal_matrix + damping * np.diag(np.diag(normal_matrix) + 1e-9), -gradient)
-                trial = step(delta)
+                step = np.linalg.solve(normal_matrix + damping * np.diag(np.diag(normal_matrix) + 1e-9), -gradient)
+                trial = moved(step)
                 trial_residual, trial_shading = evaluate(*trial, False)
-                trial_r = trial_residual * np.concatenate([np.ones(n_fixed),
-                                                           np.sqrt(_huber_weights(trial_shading, SHADING_HUBER)).ravel()])
+                trial_r, _ = robust_residual(trial_residual, trial_shading)
                 if trial_r @ trial_r < cost:
-                    rotation, translation, b = trial
+                    rotation, translation, log_focal, b = trial
+                    shading = trial_shading
                     damping = max(damping / 3.0, 1e-6)
                     improved = True
                     break
                 damping *= 4.0
-            if not improved or np.abs(delta[6:] * inverse_sd).max() < 1e-3:
+            if not improved or np.abs(step[-k:] * inverse_sd).max() < 1e-3:
                 break
-            residual, shading, jacobian = evaluate(rotation, translation, b, True)
-    return b, Camera(focal, principal, rotation, translation, camera.focal_source)
+    return b, Camera(float(np.exp(log_focal)), principal, rotation, translation, camera.focal_source)
 
 
 def _skew(vectors: np.ndarray) -> np.ndarray:
