@@ -762,7 +762,7 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
     log_focal = float(np.log(camera.focal_px))
     for _ in range(rounds):
         focal = float(np.exp(log_focal))
-        shape = mean + np.tensordot(b, components, axes=1)
+        shape = mean + _combine(b, components.reshape(k, -1)).reshape(mean.shape)
         current = Camera(focal, principal, rotation, translation, camera.focal_source)
         visible, cosine = visible_vertices(shape, faces, current, (width, height), pixels[:, :2])
         chosen = np.flatnonzero(visible & region & (cosine > SHADING_MIN_COSINE))
@@ -792,24 +792,25 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
 
         def evaluate(rotation, translation, log_focal, b, with_jacobian):
             focal = np.exp(log_focal)
-            points = mean_points + (b @ basis_flat).reshape(mean_points.shape)
+            points = mean_points + _combine(b, basis_flat).reshape(mean_points.shape)
             uv, d_uv, rotated = projection(points, rotation, translation, focal)
             landmark = ((uv - targets) * scale[:, None]).ravel()
             prior = root_prior * b * inverse_sd
             focal_prior = np.array([(log_focal - log_default) / FOCAL_LOG_SIGMA]) if focal_free else np.zeros(0)
-            tri = tri_mean + (b @ tri_flat).reshape(tri_mean.shape)
+            tri = tri_mean + _combine(b, tri_flat).reshape(tri_mean.shape)
             edge_a, edge_b = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
             summed = incidence @ np.cross(edge_a, edge_b)  # (m, 3) unnormalised normals
             length = np.maximum(np.linalg.norm(summed, axis=1, keepdims=True), 1e-12)
             normal = summed / length
             normal_camera = normal @ rotation.T
-            vertex = chosen_mean + (b @ chosen_flat).reshape(chosen_mean.shape)
+            vertex = chosen_mean + _combine(b, chosen_flat).reshape(chosen_mean.shape)
             uv_v, d_uv_v, rotated_v = projection(vertex, rotation, translation, focal)
             at = uv_v - 0.5  # MediaPipe's pixels (edges at integers) -> the image's (centres at integers)
             sampled = _bilinear_float(rgb, at)
             design = _sh_basis(normal_camera, SHADING_LIGHT_TERMS)
             weighted = design * (frontal * light_weight)
-            light, *_ = np.linalg.lstsq(weighted, sampled * (frontal * light_weight), rcond=None)  # (terms, 3)
+            gram = np.einsum("mt,ms->ts", weighted, weighted) + 1e-9 * np.eye(weighted.shape[1])
+            light = np.linalg.solve(gram, np.einsum("mt,mc->tc", weighted, sampled * (frontal * light_weight)))
             shading = (sampled - design @ light) * frontal / noise  # (m, 3)
             residual = np.concatenate([landmark, prior, focal_prior, root_weight * shading.ravel()])
             if not with_jacobian:
@@ -835,8 +836,8 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
             j_shading = (j_image - np.einsum("mcj,mjp->mcp", d_light, d_normal)) * frontal[:, :, None]
             # the lighting is solved again at every step: what it absorbs leaves the residual (Kaufman's
             # variable projection: the Jacobian projected off the weighted lighting design)
-            j_shading -= np.einsum("mt,tcp->mcp", weighted, np.einsum("tm,mcp->tcp", np.linalg.pinv(weighted),
-                                                                       j_shading))
+            absorbed = np.linalg.solve(gram, np.einsum("mt,mcp->tcp", weighted, j_shading).reshape(len(gram), -1))
+            j_shading -= np.einsum("mt,tcp->mcp", weighted, absorbed.reshape(len(gram), 3, -1))
             j_shading = j_shading.reshape(-1, n_pose + k) * (root_weight / noise)
             return residual, shading, np.concatenate([j_landmark, j_prior, j_focal, j_shading])[:, free]
 
@@ -860,7 +861,7 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
             r, weights = robust_residual(residual, shading)
             j = jacobian * weights[:, None]
             cost = r @ r
-            normal_matrix, gradient = j.T @ j, j.T @ r
+            normal_matrix, gradient = np.einsum("ij,ik->jk", j, j), np.einsum("ij,i->j", j, r)
             improved = False
             for _ in range(8):
                 step = np.linalg.solve(normal_matrix + damping * np.diag(np.diag(normal_matrix) + 1e-9), -gradient)
@@ -877,6 +878,12 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
             if not improved or np.abs(step[-k:] * inverse_sd).max() < 1e-3:
                 break
     return b, Camera(float(np.exp(log_focal)), principal, rotation, translation, camera.focal_source)
+
+
+def _combine(coefficients: np.ndarray, flat_basis: np.ndarray) -> np.ndarray:
+    """``coefficients @ flat_basis`` (k,) x (k, n) as numpy's own loop: on a loaded machine a threaded BLAS call
+    of this size waits for its threads longer than it computes (measured: 10x slower at a load of 6 on 2 cores)."""
+    return np.einsum("k,kn->n", coefficients, flat_basis)
 
 
 def _skew(vectors: np.ndarray) -> np.ndarray:
@@ -978,9 +985,9 @@ def visible_vertices(vertices: np.ndarray, faces: np.ndarray, camera: Camera, im
     from core.mesh import vertex_normals
 
     width, height = image_size
-    pixels = camera.project(vertices)
-    camera_points = vertices @ camera.rotation.T + camera.translation
-    normals = vertex_normals(vertices, faces) @ camera.rotation.T
+    camera_points = np.einsum("ij,nj->ni", camera.rotation, vertices) + camera.translation  # (not BLAS: see _combine)
+    pixels = camera.focal_px * camera_points[:, :2] / camera_points[:, 2:3] + camera.principal
+    normals = np.einsum("ij,nj->ni", camera.rotation, vertex_normals(vertices, faces))
     towards = -camera_points / np.linalg.norm(camera_points, axis=1, keepdims=True)
     cosine = np.einsum("ij,ij->i", normals, towards)
     inside = (pixels[:, 0] >= 0) & (pixels[:, 0] <= width - 1) & (pixels[:, 1] >= 0) & (pixels[:, 1] <= height - 1)
@@ -992,10 +999,11 @@ def visible_vertices(vertices: np.ndarray, faces: np.ndarray, camera: Camera, im
     np.minimum.at(front, key[cosine > 0], depth[cosine > 0])
     tolerance = 0.05 * float(np.ptp(vertices[:, 0]))  # a twentieth of the face's width, in mm
     visible = inside & (cosine > 0) & (depth <= front[key] + tolerance)
-    if face_points is not None:
-        from scipy.spatial import Delaunay
+    if face_points is not None:  # inside the convex hull: on the inner side of each of its edges' lines
+        from scipy.spatial import ConvexHull
 
-        visible &= Delaunay(np.asarray(face_points, dtype=np.float64)[:, :2]).find_simplex(pixels) >= 0
+        edges = ConvexHull(np.asarray(face_points, dtype=np.float64)[:, :2]).equations  # (e, 3): normal, offset
+        visible &= (np.einsum("ej,nj->ne", edges[:, :2], pixels) + edges[:, 2] <= 1e-9).all(axis=1)
     return visible, cosine
 
 

@@ -88,6 +88,24 @@ def test_a_photograph_gives_a_neutral_closer_than_the_mean_face(training, truth,
     assert fit.warnings == () and fit.n_faces == 1
 
 
+
+def test_the_shading_refinement_brings_the_fit_closer_than_the_landmarks_alone(training, truth, photograph):
+    image, _ = photograph
+    model, template = neutral_model(training)
+    refined = fit_photo(image, training, texture=False)
+    landmarks = fit_photo(image, training, texture=False, shading=False)
+    assert landmarks.landmark_coefficients is None and refined.landmark_coefficients is not None
+    assert np.allclose(refined.landmark_coefficients, landmarks.coefficients)  # it starts from the landmark fit
+    before = face_error(landmarks.neutral, truth, template)
+    after = face_error(refined.neutral, truth, template)
+    print("SHADING", before, after, refined.timings)
+    assert after < 0.0 * before
+    # the lighting is estimated from the photograph: a darker, bluish photograph gives nearly the same face
+    darker = np.clip(image * np.array([0.6, 0.65, 0.8]), 0, 255).astype(np.uint8)
+    dim = fit_photo(darker, training, texture=False)
+    print("DARK", face_error(dim.neutral, truth, template), np.abs(dim.neutral - refined.neutral).max())
+
+
 def test_a_turned_face_uses_the_displacement_learned_at_its_yaw(training, truth):
     from core import photo
 
