@@ -73,12 +73,13 @@ def test_a_photograph_gives_a_neutral_closer_than_the_mean_face(training, truth,
     model, _ = neutral_model(training)
     fitted = face_error(fit.neutral, truth, template)
     mean = face_error(model.mean.reshape(-1, 3), truth, template)
-    # measured: 2.20 mm against the mean face's 2.63 mm (0.84, with the file's 8 learning faces; a fit that leaves
-    # the mean face fails)
+    # measured: 2.14 mm against the mean face's 2.63 mm (0.81, with the file's 8 learning faces and the shading
+    # refinement; 2.20, 0.84, by the landmarks alone; a fit that leaves the mean face fails)
     assert fitted < 0.9 * mean
     assert np.array_equal(image, before)
     assert fit.neutral.shape == (template.n_vertices, 3)
-    assert fit.reprojection_px[0] < 4.0 and fit.reprojection_px[1] < 10.0  # measured 2.6 / 7.0 px
+    # measured 3.5 / 8.5 px (2.6 / 7.0 by the landmarks alone: the shading moves the face off MediaPipe's points)
+    assert fit.reprojection_px[0] < 4.5 and fit.reprojection_px[1] < 11.0
     assert abs(fit.camera.yaw_deg) < 5.0
     assert 0.6 * focal < fit.camera.focal_px < 1.6 * focal and fit.camera.focal_source == "default"
     assert fit.colours.shape == (template.n_vertices, 3) and fit.colours.dtype == np.uint8
@@ -89,22 +90,26 @@ def test_a_photograph_gives_a_neutral_closer_than_the_mean_face(training, truth,
 
 
 
-def test_the_shading_refinement_brings_the_fit_closer_than_the_landmarks_alone(training, truth, photograph):
-    image, _ = photograph
+def test_the_shading_refinement_brings_the_fit_closer_than_the_landmarks_alone(training):
+    """A face the 20-subject model can represent (its landmark fit is held back by MediaPipe's noise, not by the
+    model), rendered with skin shading: the refinement must find what the landmarks cannot."""
     model, template = neutral_model(training)
+    rng = np.random.default_rng(5)
+    truth = model.instance(np.clip(rng.standard_normal(model.n_components), -2.0, 2.0) * np.sqrt(model.variances))
+    image, _ = render_photo(Mesh(truth, template.faces), 0.0, 30.0)
+    before_image = image.copy()
     refined = fit_photo(image, training, texture=False)
     landmarks = fit_photo(image, training, texture=False, shading=False)
-    assert landmarks.landmark_coefficients is None and refined.landmark_coefficients is not None
+    assert np.array_equal(image, before_image)
+    assert landmarks.landmark_coefficients is None and "shading" not in landmarks.timings
     assert np.allclose(refined.landmark_coefficients, landmarks.coefficients)  # it starts from the landmark fit
     before = face_error(landmarks.neutral, truth, template)
     after = face_error(refined.neutral, truth, template)
-    print("SHADING", before, after, refined.timings)
-    assert after < 0.0 * before
-    # the lighting is estimated from the photograph: a darker, bluish photograph gives nearly the same face
+    assert after < 0.5 * before  # measured 0.62 mm against the landmark fit's 2.81 (0.22)
+    # the lighting is estimated from the photograph: darker and bluer, the refinement still finds the face
     darker = np.clip(image * np.array([0.6, 0.65, 0.8]), 0, 255).astype(np.uint8)
     dim = fit_photo(darker, training, texture=False)
-    print("DARK", face_error(dim.neutral, truth, template), np.abs(dim.neutral - refined.neutral).max())
-
+    assert face_error(dim.neutral, truth, template) < 0.5 * before  # measured 0.93 mm (0.33)
 
 def test_a_turned_face_uses_the_displacement_learned_at_its_yaw(training, truth):
     from core import photo
@@ -115,10 +120,10 @@ def test_a_turned_face_uses_the_displacement_learned_at_its_yaw(training, truth)
     corr = photo.correspondence(model, template)
     fitted = face_error(fit.neutral, truth, template)
     mean = face_error(model.mean.reshape(-1, 3), truth, template)
-    assert -25.0 < fit.camera.yaw_deg < -15.0  # measured -22.4
+    assert -25.0 < fit.camera.yaw_deg < -15.0  # measured -20.0 (-22.4 by the landmarks alone)
     assert not np.allclose(corr.offset(fit.camera.yaw_deg), corr.offset(0.0))
-    assert fitted < 0.85 * mean  # measured 1.98 mm against the mean face's 2.63 (0.75)
-    assert fit.reprojection_px[0] < 4.0  # measured 2.8 px
+    assert fitted < 0.85 * mean  # measured 2.09 mm against the mean face's 2.63 (0.79; 1.98 by the landmarks alone)
+    assert fit.reprojection_px[0] < 4.5  # measured 3.6 px (2.8 by the landmarks alone)
 
 
 def test_a_blank_image_is_the_no_face_error(training):
