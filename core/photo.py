@@ -139,6 +139,7 @@ class PhotoFit:
             "reprojection_error_px": {"mean": self.reprojection_px[0], "p95": self.reprojection_px[1]},
             "mediapipe_points_px": self.landmarks_px.round(3).tolist(),
             "faces_found": self.n_faces,
+            "shading_refined": self.landmark_coefficients is not None,
             "warnings": list(self.warnings),
             "timings_s": {k: round(v, 4) for k, v in self.timings.items()},
         }
@@ -1217,6 +1218,9 @@ def add_photo_command(subparsers) -> None:
                    help=f"components of the neutral shape model fitted to the photograph (default {DEFAULT_COMPONENTS})")
     p.add_argument("--keep-detail", action="store_true",
                    help="estimate the postures as the fitted neutral plus the estimated change")
+    p.add_argument("--no-shading", action="store_true",
+                   help="fit the landmarks alone, without the refinement by the photograph's shading (faster; "
+                        "less accurate on rendered faces, see benchmarks/photo.py)")
     p.set_defaults(handler=_photo_command)
 
 
@@ -1242,7 +1246,8 @@ def _photo_command(args) -> int:
     else:
         folder = args.db
     database = FaceDatabase.load(folder)
-    fit = _run_job(photo_job(image, database, focal_px=focal, n_components=args.components))
+    fit = _run_job(photo_job(image, database, focal_px=focal, n_components=args.components,
+                             shading=not args.no_shading))
     meshes, estimate = photo_postures(database, fit, args.keep_detail)
     with atomic_folder(args.out) as staging:
         for posture, mesh in meshes.items():

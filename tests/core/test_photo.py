@@ -178,13 +178,13 @@ def test_cli_writes_the_folder(tmp_path, training, photograph, capsys):
     Image.fromarray(photograph[0]).save(tmp_path / "face.png")
     out = tmp_path / "out"
     assert main(["photo", str(tmp_path / "face.png"), "--out", str(out), "--db", str(tmp_path / "db"),
-                 "--keep-detail"]) == 0
+                 "--keep-detail", "--no-shading"]) == 0
     names = sorted(p.name for p in out.iterdir())
     assert names == sorted(["neutral.ply", "photo.json"] + [f"{p}.ply" for p in database.posture_names
                                                             if p != "neutral"])
     summary = json.loads((out / "photo.json").read_text())
     assert len(summary["mediapipe_points_px"]) == 478 and summary["camera"]["focal_source"] == "default"
-    assert summary["estimate"]["keep_detail"] is True
+    assert summary["estimate"]["keep_detail"] is True and summary["shading_refined"] is False
     assert main(["photo", str(tmp_path / "nothing.png"), "--out", str(out), "--db", str(tmp_path / "db")]) == 2
     assert "omote: error:" in capsys.readouterr().err
     assert (out / "photo.json").is_file()  # a failed run leaves the folder as it was
