@@ -28,7 +28,40 @@
    least_squares, restarted up to three times until it stops moving). The focal length comes from EXIF
    (``FocalLengthIn35mmFilm``, :func:`read_photo`) and is kept; without it a :data:`DEFAULT_FOV_DEG` field of view
    (over the image's diagonal) starts and the fit refines it. MediaPipe's relative depth is not used.
-4. **Texture.** :func:`vertex_colours`: each vertex the camera sees (front-facing, not behind nearer surface in a
+4. **Refine by shading** (:func:`refine_with_shading`; off: ``photo_job(shading=False)``, ``omote photo
+   --no-shading``). MediaPipe's points keep about 3.4 px of face-specific noise after the learned displacement,
+   as much as true faces' differences project to (1.6-4.5 px, ``benchmarks/photo.py --detector-errors``); the
+   photograph's shading carries what they lack (analysis by synthesis, as Blanz and Vetter's). From the landmark
+   fit, rotation, translation, the focal length (when not from EXIF; under the same prior) and b minimise the
+   landmark term and prior above plus
+
+       SHADING_WEIGHT / (3 m) * sum_i sum_c huber(w_i (I_c(project(x_i)) - L_c . Y(R n_i)) / noise)
+
+   over m (at most :data:`SHADING_VERTICES`, evenly spread) face-region vertices the camera sees
+   (:func:`visible_vertices`: front-facing, not behind nearer surface in a coarse depth buffer, inside the hull of
+   MediaPipe's points) more frontally than :data:`SHADING_MIN_COSINE` (w_i ramps from 0 to 1 over the next 0.3):
+   I_c a colour channel of the photograph smoothed by :data:`SHADING_BLUR_PX` and sampled bilinearly, n_i the
+   vertex normal, Y the first :data:`SHADING_LIGHT_TERMS` real spherical harmonics, L_c the lighting times a global
+   albedo, ESTIMATED from the photograph by linear least squares at every evaluation (a real photograph's light
+   is unknown; the renderer's is never read), weighted by the Huber weights too so that dark brows, lashes and lips
+   pull it less; noise is :data:`SHADING_NOISE` of the grey range and Huber's threshold :data:`SHADING_HUBER`
+   noise levels (the rendered eye and mouth openings and occluded lip vertices are 2% of the residuals, up to 90
+   grey levels). Levenberg-Marquardt with an analytic Jacobian (the image gradient through the projection, the
+   normals' change through the model, the lighting projected out: Kaufman's variable projection), Huber by
+   reweighting, :data:`SHADING_ROUNDS` rounds choosing the vertices again. The settings were chosen on faces of
+   another seed (2) than the benchmark's held-out one (1): 4 faces x 4 poses (yaw 0 and 20 at a 20-degree field
+   of view, -20 and 0 at 45) with the 187-subject model, the mean face 3.34 mm, the landmark fit 2.77 mm; step by
+   step, each against the one before: Huber at 3 noise levels, weight 100 / 300 / 600: 2.03 / 1.84 / 1.90 mm; at
+   1 level, weight 300 / 1000 / 2000: 1.87 / 1.76 / 1.87; the lighting robust too: 1.75; the default focal length
+   refined too: 1.71 (the landmark fit's is 0.65-1.47 times the true one); 9 lighting terms, twice the vertices,
+   more smoothing, coarse-to-fine smoothing, a weaker prior: within 0.05 mm or worse. The same faces painted with
+   dark brows, lashes, red lips and skin blotches (an albedo the model does not know): landmark fit 2.79 mm,
+   refined 2.45 with the plain lighting, 2.13 with the robust one, 2.26 with the focal length refined too (2 of the
+   16 worse than their landmark fit). ICT identities (seed 2, their 40-identity model, untextured as in the
+   benchmark): 2.97 -> 1.65. Started from the truth's own coefficients and camera it drifts to 1.5 mm (the truth's
+   model projection is 0.39 mm away): what the shading model still gets wrong. The benchmark's figures and times:
+   ``benchmarks/photo.py``.
+5. **Texture.** :func:`vertex_colours`: each vertex the camera sees (front-facing, not behind nearer surface in a
    coarse depth buffer) takes the photograph's colour, weighted by how frontally it is seen; the hidden side is
    filled from its mirror vertex (the template's ``symmetry``), blended by those weights.
 
@@ -58,7 +91,7 @@ DEFAULT_COMPONENTS = 30
 FILL_WEIGHT = 0.1  # texture: the mean skin colour's weight where neither a vertex nor its mirror is seen well
 FULL_FRAME_DIAGONAL_MM = 43.27  # of a 36 x 24 mm film frame: what FocalLengthIn35mmFilm refers to
 # the shading refinement (refine_with_shading)
-SHADING_WEIGHT = 1000.0  # the shading term's weight (its residuals' sum counts as this many landmark points)
+SHADING_WEIGHT = 1000.0  # the shading term: this times its mean squared residual (in noise levels, after Huber)
 SHADING_ROUNDS = 2  # visibility chosen again this many times
 SHADING_VERTICES = 3000  # at most this many face-region vertices, evenly spread over the visible ones
 SHADING_MIN_COSINE = 0.3  # vertices seen more grazingly than this are left out
