@@ -898,7 +898,11 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
             normal_matrix, gradient = np.einsum("ij,ik->jk", j, j), np.einsum("ij,i->j", j, r)
             improved = False
             for _ in range(8):
-                step = np.linalg.solve(normal_matrix + damping * np.diag(np.diag(normal_matrix) + 1e-9), -gradient)
+                try:
+                    step = np.linalg.solve(normal_matrix + damping * np.diag(np.diag(normal_matrix) + 1e-9),
+                                           -gradient)
+                except np.linalg.LinAlgError:  # a degenerate system: keep what was reached
+                    break
                 trial = moved(step)
                 trial_residual, trial_shading = evaluate(*trial, False)
                 trial_r, _ = robust_residual(trial_residual, trial_shading)
