@@ -12,7 +12,11 @@ Targets (issue 18): frontal held-out generated faces <= 2.0 mm mean; at least 40
 every pose; under 5 s per photograph.
 
     python benchmarks/photo.py [--subjects 60] [--faces 6] [--components 30] [--ict ../shared/data/ict-facekit]
+    python benchmarks/photo.py --no-shading   # the landmark fit alone (photo_job(shading=False))
     python benchmarks/photo.py --subjects 187 --detector-errors 40   # where MediaPipe's error comes from
+
+The last column, "landmarks only", is the same photographs' landmark fit before the shading refinement
+(PhotoFit.landmark_coefficients; its error and, in brackets, how much better than the mean face it is).
 
 --detector-errors N renders the first N subjects of the model's own database (training faces, never the held-out
 seed) at each yaw (vertical field of view 30 degrees) and compares MediaPipe's points with the true projections of
@@ -20,15 +24,23 @@ the calibrated points (after the best 2D similarity, which a camera fit absorbs)
 square, the part shared by every face (bias: what the calibration's learned displacement removes) and the rest
 (noise).
 
-Measured (2 cores shared with other sessions, load 6-9; --subjects 187 --faces 6 --ict): the targets are NOT met.
-Generated faces: fitted 2.48-2.63 mm mean against the mean face's 2.70 (2-8% better; before MediaPipe's
-displacements were learned 2.60-2.91, -8% to +4%). ICT identities: 3.40-3.50 against 3.23 (5-9% worse).
-3-6 s per photograph at that load. Why (--detector-errors 40, frontal): MediaPipe's eye, nose and lip
-points on these renders are 6.8 px (rms) from the true projections after the best 2D similarity, 5.9 px of it the
-same on every face (learned now, see core.photo) and 3.4 px not (3.5-3.8 on the brows, 7-8 on the outline; noise
-that no linear function of the true shape predicts on held-out training faces); the true faces' 2D displacement
-from the mean face at those points is only 1.6-4.5 px. Fitted to the exact projections instead
-(an oracle), the same fit gives 1.0-1.4 mm.
+Measured (2 cores shared with other sessions; --subjects 187 --faces 6 --ict), with the shading refinement
+(core.photo.refine_with_shading, its settings chosen on seed-2 faces, never on this seed 1): the accuracy targets
+are met on these renders. Generated faces: fitted 1.23-1.40 mm mean (frontal 1.27-1.28) against the mean face's
+2.70, 48-54% better; the landmark fit alone, in the same run, 2.48-2.63 (3-8% better; before MediaPipe's
+displacements were learned 2.60-2.91). ICT identities: 1.77-1.92 against 3.23 (41-45% better; the landmarks
+alone 2.48-2.80, 13-23%). 1.7-6.4 s per photograph (4.3-6.4 on the generated faces while the photo
+and GUI tests ran beside it on the 2 cores, load near 10; 1.7-2.3 on the ICT ones after them; the landmark fit
+alone 1.9-4.2 s in the run before).
+Why the landmarks alone fall short (--detector-errors 40, frontal): MediaPipe's eye, nose and lip points on these
+renders are 6.8 px (rms) from the true projections after the best 2D similarity, 5.9 px of it the same on every
+face (learned, see core.photo) and 3.4 px not (3.5-3.8 on the brows, 7-8 on the outline; noise that no linear
+function of the true shape predicts on held-out training faces); the true faces' 2D displacement from the mean
+face at those points is only 1.6-4.5 px. Fitted to the exact projections instead (an oracle), the landmark fit
+gives 1.0-1.4 mm. The shading carries what the points lack; but these renders are what the shading model
+assumes (one uniform skin colour, a headlight, no shadows): on the same seed-2 faces painted with dark brows,
+lashes, red lips and blotches the refinement took 2.79 mm to 2.26 (core.photo's docstring), and a real
+photograph (texture, hair, specularity, cast shadows, unknown camera response) is untested here.
 """
 
 from __future__ import annotations
