@@ -29,9 +29,11 @@ Measured (2 cores shared with other sessions; --subjects 187 --faces 6 --ict), w
 are met on these renders. Generated faces: fitted 1.23-1.40 mm mean (frontal 1.27-1.28) against the mean face's
 2.70, 48-54% better; the landmark fit alone, in the same run, 2.48-2.63 (3-8% better; before MediaPipe's
 displacements were learned 2.60-2.91). ICT identities: 1.77-1.92 against 3.23 (41-45% better; the landmarks
-alone 2.48-2.80, 13-23%). 1.7-6.4 s per photograph (4.3-6.4 on the generated faces while the photo
-and GUI tests ran beside it on the 2 cores, load near 10; 1.7-2.3 on the ICT ones after them; the landmark fit
-alone 1.9-4.2 s in the run before).
+alone 2.48-2.80, 13-23%). Time per photograph, two runs of the same command (the figures
+above are the same in both): generated 1.3-1.9 s and 4.3-6.4 s, ICT 6.8-12.7 s and 1.7-2.3 s (the landmark fit
+alone, the run before: 1.9-2.8 and 2.0-4.2). The spread is the machine's load: timed apart at a load of 5
+(PhotoFit.timings, 4 photographs), the refinement took 0.7-1.7 s and the landmark fit before it 0.3-20 s (scipy's
+least_squares with threaded BLAS calls; the refinement avoids them, core.photo._combine).
 Why the landmarks alone fall short (--detector-errors 40, frontal): MediaPipe's eye, nose and lip points on these
 renders are 6.8 px (rms) from the true projections after the best 2D similarity, 5.9 px of it the same on every
 face (learned, see core.photo) and 3.4 px not (3.5-3.8 on the brows, 7-8 on the outline; noise that no linear
