@@ -12,7 +12,11 @@ Targets (issue 18): frontal held-out generated faces <= 2.0 mm mean; at least 40
 every pose; under 5 s per photograph.
 
     python benchmarks/photo.py [--subjects 60] [--faces 6] [--components 30] [--ict ../shared/data/ict-facekit]
+    python benchmarks/photo.py --no-shading   # the landmark fit alone (photo_job(shading=False))
     python benchmarks/photo.py --subjects 187 --detector-errors 40   # where MediaPipe's error comes from
+
+The last column, "landmarks only", is the same photographs' landmark fit before the shading refinement
+(PhotoFit.landmark_coefficients; its error and, in brackets, how much better than the mean face it is).
 
 --detector-errors N renders the first N subjects of the model's own database (training faces, never the held-out
 seed) at each yaw (vertical field of view 30 degrees) and compares MediaPipe's points with the true projections of
@@ -20,15 +24,25 @@ the calibrated points (after the best 2D similarity, which a camera fit absorbs)
 square, the part shared by every face (bias: what the calibration's learned displacement removes) and the rest
 (noise).
 
-Measured (2 cores shared with other sessions, load 6-9; --subjects 187 --faces 6 --ict): the targets are NOT met.
-Generated faces: fitted 2.48-2.63 mm mean against the mean face's 2.70 (2-8% better; before MediaPipe's
-displacements were learned 2.60-2.91, -8% to +4%). ICT identities: 3.40-3.50 against 3.23 (5-9% worse).
-3-6 s per photograph at that load. Why (--detector-errors 40, frontal): MediaPipe's eye, nose and lip
-points on these renders are 6.8 px (rms) from the true projections after the best 2D similarity, 5.9 px of it the
-same on every face (learned now, see core.photo) and 3.4 px not (3.5-3.8 on the brows, 7-8 on the outline; noise
-that no linear function of the true shape predicts on held-out training faces); the true faces' 2D displacement
-from the mean face at those points is only 1.6-4.5 px. Fitted to the exact projections instead
-(an oracle), the same fit gives 1.0-1.4 mm.
+Measured (2 cores shared with other sessions; --subjects 187 --faces 6 --ict), with the shading refinement
+(core.photo.refine_with_shading, its settings chosen on seed-2 faces, never on this seed 1): the accuracy targets
+are met on these renders. Generated faces: fitted 1.23-1.40 mm mean (frontal 1.27-1.28) against the mean face's
+2.70, 48-54% better; the landmark fit alone, in the same run, 2.48-2.63 (3-8% better; before MediaPipe's
+displacements were learned 2.60-2.91). ICT identities: 1.77-1.92 against 3.23 (41-45% better; the landmarks
+alone 2.48-2.80, 13-23%). Time per photograph, two runs of the same command (the figures
+above are the same in both): generated 1.3-1.9 s and 4.3-6.4 s, ICT 6.8-12.7 s and 1.7-2.3 s (the landmark fit
+alone, the run before: 1.9-2.8 and 2.0-4.2). The spread is the machine's load: timed apart at a load of 5
+(PhotoFit.timings, 4 photographs), the refinement took 0.7-1.7 s and the landmark fit before it 0.3-20 s (scipy's
+least_squares with threaded BLAS calls; the refinement avoids them, core.photo._combine).
+Why the landmarks alone fall short (--detector-errors 40, frontal): MediaPipe's eye, nose and lip points on these
+renders are 6.8 px (rms) from the true projections after the best 2D similarity, 5.9 px of it the same on every
+face (learned, see core.photo) and 3.4 px not (3.5-3.8 on the brows, 7-8 on the outline; noise that no linear
+function of the true shape predicts on held-out training faces); the true faces' 2D displacement from the mean
+face at those points is only 1.6-4.5 px. Fitted to the exact projections instead (an oracle), the landmark fit
+gives 1.0-1.4 mm. The shading carries what the points lack; but these renders are what the shading model
+assumes (one uniform skin colour, a headlight, no shadows): on the same seed-2 faces painted with dark brows,
+lashes, red lips and blotches the refinement took 2.79 mm to 2.26 (core.photo's docstring), and a real
+photograph (texture, hair, specularity, cast shadows, unknown camera response) is untested here.
 """
 
 from __future__ import annotations
@@ -53,8 +67,9 @@ def face_errors(fitted: np.ndarray, truth: np.ndarray, face: np.ndarray) -> np.n
     return np.linalg.norm(apply_similarity(fitted[face], scale, rotation, translation) - truth[face], axis=1)
 
 
-def measure(database, held_out, components: int, label: str) -> None:
-    """Fit every held-out neutral at every pose and focal length; print the table against the mean face."""
+def measure(database, held_out, components: int, label: str, shading: bool = True) -> None:
+    """Fit every held-out neutral at every pose and focal length; print the table against the mean face (and,
+    with the shading refinement on, the landmark fit it started from)."""
     template = database.template
     face = template.region("face")
     model, _ = neutral_model(database, components)
@@ -71,18 +86,21 @@ def measure(database, held_out, components: int, label: str) -> None:
                 image, _ = render_photo(Mesh(truth, template.faces), yaw, view_angle)
                 clock = time.perf_counter()
                 try:
-                    fit = run(photo_job(image, (model, template), n_components=None))
+                    fit = run(photo_job(image, (model, template), n_components=None, shading=shading))
                 except Exception as error:  # noqa: BLE001 - a failed photograph is a row of the table
-                    rows.setdefault((yaw, view_angle), []).append((None, baseline, time.perf_counter() - clock))
+                    rows.setdefault((yaw, view_angle), []).append((None, baseline, time.perf_counter() - clock,
+                                                                   None))
                     print(f"{subject} yaw {yaw:+.0f} fov {view_angle:.0f}: {error}")
                     continue
                 seconds = time.perf_counter() - clock
+                landmarks = (None if fit.landmark_coefficients is None else
+                             face_errors(model.instance(fit.landmark_coefficients), truth, face))
                 rows.setdefault((yaw, view_angle), []).append((face_errors(fit.neutral, truth, face), baseline,
-                                                               seconds))
+                                                               seconds, landmarks))
     print(f"\n{label}: {model.n_components} components; {len(held_out.subject_ids)} held-out faces; calibration "
           f"{calibration:.1f} s (once per model, then from the user cache)")
     print(f"{'yaw':>5} {'fov':>4} {'fitted':>6} | {'fit mean':>8} {'fit p95':>8} | {'mean-face':>9} {'p95':>6} | "
-          f"{'ratio':>5} {'better':>6} | {'s/photo':>7}")
+          f"{'ratio':>5} {'better':>6} | {'s/photo':>7} | {'landmarks only':>14}")
     pooled = []
     for (yaw, view_angle), entries in sorted(rows.items(), key=lambda item: (item[0][1], abs(item[0][0]), item[0][0])):
         fitted = [e for e in entries if e[0] is not None]
@@ -93,8 +111,10 @@ def measure(database, held_out, components: int, label: str) -> None:
         seconds = np.mean([e[2] for e in entries])
         ratio = fit_mean / base_mean
         pooled.append((yaw, fit_mean, base_mean, seconds))
+        landmarks = [e[3].mean() for e in fitted if e[3] is not None]
+        before = f"{np.mean(landmarks):8.2f} ({100 * (1 - np.mean(landmarks) / base_mean):3.0f}%)" if landmarks else ""
         print(f"{yaw:+5.0f} {view_angle:4.0f} {len(fitted):>3}/{len(entries):<2} | {fit_mean:8.2f} {fit_p95:8.2f} | "
-              f"{base_mean:9.2f} {base_p95:6.2f} | {ratio:5.2f} {100 * (1 - ratio):5.0f}% | {seconds:7.2f}")
+              f"{base_mean:9.2f} {base_p95:6.2f} | {ratio:5.2f} {100 * (1 - ratio):5.0f}% | {seconds:7.2f} | {before}")
     frontal = [p for p in pooled if p[0] == 0.0]
     print(f"targets: frontal mean {np.mean([p[1] for p in frontal]):.2f} mm (<= 2.0); worst pose "
           f"{100 * (1 - max(p[1] / p[2] for p in pooled)):.0f}% better than the mean face (>= 40%); "
@@ -152,6 +172,8 @@ def main() -> None:
     parser.add_argument("--components", type=int, default=30)
     parser.add_argument("--ict", metavar="DIR", help="also ICT-FaceKit identities (prior: 40 of seed 0, held-out "
                                                      "--faces of seed 1), e.g. ../shared/data/ict-facekit")
+    parser.add_argument("--no-shading", action="store_true",
+                        help="the landmark fit alone (photo_job(shading=False))")
     parser.add_argument("--detector-errors", type=int, metavar="N",
                         help="instead: MediaPipe's error on N rendered training faces (bias and noise)")
     args = parser.parse_args()
@@ -161,13 +183,15 @@ def main() -> None:
         detector_errors(database, args.detector_errors, args.components)
         return
     held_out = generate_database(args.faces, seed=1, postures=("neutral",))
-    measure(database, held_out, args.components, f"generated faces: model of {args.subjects} subjects (seed 0)")
+    measure(database, held_out, args.components, f"generated faces: model of {args.subjects} subjects (seed 0)",
+            not args.no_shading)
     if args.ict:
         from core.synth.ict import import_ict_database
 
         prior = import_ict_database(args.ict, 40, seed=0)
         held_out = import_ict_database(args.ict, args.faces, seed=1)
-        measure(prior, held_out, args.components, "ICT-FaceKit identities: prior of 40 ICT identities (seed 0)")
+        measure(prior, held_out, args.components, "ICT-FaceKit identities: prior of 40 ICT identities (seed 0)",
+                not args.no_shading)
 
 
 if __name__ == "__main__":
