@@ -29,11 +29,9 @@ Measured (2 cores shared with other sessions; --subjects 187 --faces 6 --ict), w
 are met on these renders. Generated faces: fitted 1.23-1.40 mm mean (frontal 1.27-1.28) against the mean face's
 2.70, 48-54% better; the landmark fit alone, in the same run, 2.48-2.63 (3-8% better; before MediaPipe's
 displacements were learned 2.60-2.91). ICT identities: 1.77-1.92 against 3.23 (41-45% better; the landmarks
-alone 2.48-2.80, 13-23%). Time per photograph, two runs of the same command (the figures
-above are the same in both): generated 1.3-1.9 s and 4.3-6.4 s, ICT 6.8-12.7 s and 1.7-2.3 s (the landmark fit
-alone, the run before: 1.9-2.8 and 2.0-4.2). The spread is the machine's load: timed apart at a load of 5
-(PhotoFit.timings, 4 photographs), the refinement took 0.7-1.7 s and the landmark fit before it 0.3-20 s (scipy's
-least_squares with threaded BLAS calls; the refinement avoids them, core.photo._combine).
+alone 2.48-2.80, 13-23%). Time per photograph on a quiet machine (the same command, nothing else running, same
+errors): generated 1.3-2.1 s, ICT 1.1-1.4 s. Under load (other sessions) the landmark fit before the refinement
+took up to 20 s (scipy's least_squares with threaded BLAS calls; the refinement avoids them, core.photo._combine).
 Why the landmarks alone fall short (--detector-errors 40, frontal): MediaPipe's eye, nose and lip points on these
 renders are 6.8 px (rms) from the true projections after the best 2D similarity, 5.9 px of it the same on every
 face (learned, see core.photo) and 3.4 px not (3.5-3.8 on the brows, 7-8 on the outline; noise that no linear
@@ -41,8 +39,13 @@ function of the true shape predicts on held-out training faces); the true faces'
 face at those points is only 1.6-4.5 px. Fitted to the exact projections instead (an oracle), the landmark fit
 gives 1.0-1.4 mm. The shading carries what the points lack; but these renders are what the shading model
 assumes (one uniform skin colour, a headlight, no shadows): on the same seed-2 faces painted with dark brows,
-lashes, red lips and blotches the refinement took 2.79 mm to 2.26 (core.photo's docstring), and a real
-photograph (texture, hair, specularity, cast shadows, unknown camera response) is untested here.
+lashes, red lips and blotches the refinement took 2.79 mm to 2.26 (core.photo's docstring). On a photograph of
+a real textured face it does not help: --real-scan ../shared/data/scans/fran_cut.vtk (a scan with its own texture,
+smiling, cut at the cheeks; --subjects 187) gives, after the similarity ICP, the landmark fit 4.22 mm mean (p95
+8.46, 89% of the face region within 10 mm of the scan) and the refined one 4.40 mm (p95 8.72, 87%). Real
+photographs (hair, specularity, cast shadows, an unknown camera response) are not measured.
+
+    python benchmarks/photo.py --subjects 187 --faces 1 --real-scan ../shared/data/scans/fran_cut.vtk
 """
 
 from __future__ import annotations
@@ -164,6 +167,52 @@ def _similar(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.stack([moved.real, moved.imag], axis=1) + target.mean(axis=0)
 
 
+def real_scan(path: str, database, components: int) -> None:
+    """A photograph of a real textured face: the scan at `path` rendered from the front with its own texture (VTK,
+    as core.landmarks renders a scan; its face found by core.facing), fitted with and without the shading
+    refinement. No correspondence is known: the fitted face region is aligned to the scan by a similarity ICP
+    (closest scan vertices, the nearest 70% or those within 10 mm), and its distance to the nearest scan vertex is
+    reported over the vertices within 10 mm (the scan is cut: the rest lies beyond its edge)."""
+    from scipy.spatial import cKDTree
+
+    from core.facing import face_view
+    from core.io import read_scan_in_mm
+    from core.landmarks import VIEW_SIZE, ScanRenderer
+
+    mesh, _, _ = read_scan_in_mm(path)
+    view_angle = 20.0
+    framing = face_view(mesh)
+    distance = 0.5 * framing.size / 0.7 / np.tan(np.radians(view_angle) / 2)
+    renderer = ScanRenderer(mesh)
+    try:
+        view = renderer.render(framing.centre + distance * framing.toward, framing.centre, framing.up, view_angle)
+    finally:
+        renderer.close()
+    focal = VIEW_SIZE / 2 / np.tan(np.radians(view_angle) / 2)
+    scan_points = np.asarray(mesh.vertices, dtype=np.float64)
+    tree = cKDTree(scan_points)
+    face = database.template.region("face")
+    towards_camera = np.stack([np.cross(framing.up, framing.toward), framing.up, framing.toward], axis=1)
+    print(f"\na real textured face: {path} rendered from the front ({'textured' if mesh.texture is not None else 'grey'}),"
+          f" the model of the generated faces' table ({components} components)")
+    for shading in (False, True):
+        started = time.perf_counter()
+        fit = run(photo_job(view.image, database, focal_px=focal, n_components=components, shading=shading))
+        seconds = time.perf_counter() - started
+        points = np.asarray(fit.neutral, dtype=np.float64)[face]
+        aligned = (points - points.mean(axis=0)) @ towards_camera.T + framing.centre
+        for _ in range(40):
+            gap, nearest = tree.query(aligned)
+            kept = gap < max(10.0, float(np.quantile(gap, 0.7)))
+            scale, rotation, translation = similarity_transform(points[kept], scan_points[nearest[kept]])
+            aligned = apply_similarity(points, scale, rotation, translation)
+        gap, _ = tree.query(aligned)
+        near = gap < 10.0
+        print(f"  {'shading-refined' if shading else 'landmarks only'}: {near.mean():.0%} of the face region within "
+              f"10 mm of the scan, mean {gap[near].mean():.2f} mm, p95 {np.quantile(gap[near], 0.95):.2f} mm; "
+              f"{seconds:.1f} s")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--subjects", type=int, default=60,
@@ -172,6 +221,9 @@ def main() -> None:
     parser.add_argument("--components", type=int, default=30)
     parser.add_argument("--ict", metavar="DIR", help="also ICT-FaceKit identities (prior: 40 of seed 0, held-out "
                                                      "--faces of seed 1), e.g. ../shared/data/ict-facekit")
+    parser.add_argument("--real-scan", metavar="SCAN",
+                        help="also a photograph of a real textured face: this scan rendered from the front, e.g. "
+                             "../shared/data/scans/fran_cut.vtk")
     parser.add_argument("--no-shading", action="store_true",
                         help="the landmark fit alone (photo_job(shading=False))")
     parser.add_argument("--detector-errors", type=int, metavar="N",
@@ -192,6 +244,8 @@ def main() -> None:
         held_out = import_ict_database(args.ict, args.faces, seed=1)
         measure(prior, held_out, args.components, "ICT-FaceKit identities: prior of 40 ICT identities (seed 0)",
                 not args.no_shading)
+    if args.real_scan:
+        real_scan(args.real_scan, database, args.components)
 
 
 if __name__ == "__main__":
