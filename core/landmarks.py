@@ -148,7 +148,7 @@ CAVITY_WIDTH = 0.8  # of the eye span: a wider region is not the mouth (it ran o
 # corners, or joins a dropout beside a corner, and MediaPipe's contour is the better one (ICT: 4.47 -> 5.67 mm with
 # the cavity's rim taken on every open mouth)
 CAVITY_MISREAD = 0.5
-CAVITY_OPENING_PIXELS = 4  # the cavity's morphological opening (pixels of the frontal view, about 1.5 mm)
+CAVITY_OPENING_MM = 2.0  # the cavity's morphological opening, in mm at the lips (pixels from the view's scale)
 # MediaPipe's points that lie in or on an open mouth (the inner lips, the lower lip, their midpoints): the cavity is
 # the region of see-through or deep pixels one of them falls in. Not the upper outer lip: it borders the nostrils.
 _CAVITY_SEEDS = _LIP_INNER_UPPER + _LIP_INNER_LOWER + _LIP_OUTER_LOWER
@@ -187,6 +187,24 @@ class View:
         depth = self.depth[rows, columns]
         directions = self.rays(pixels)
         return self.position + directions * (depth / (directions @ self.forward))[:, None]
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Pixel positions (k, 2) of points (k, 3) in front of the camera (the inverse of :meth:`rays`)."""
+        height, width = self.image.shape[:2]
+        forward = self.forward
+        up = self.up - (self.up @ forward) * forward
+        up = up / np.linalg.norm(up)
+        right = np.cross(forward, up)
+        half = np.tan(np.radians(self.view_angle_deg) / 2.0)
+        relative = np.asarray(points, dtype=np.float64) - self.position
+        depth = relative @ forward
+        x = (relative @ right) / depth / (half * width / height)
+        y = (relative @ up) / depth / half
+        return np.column_stack([(x + 1.0) * width / 2.0 - 0.5, (1.0 - y) * height / 2.0 - 0.5])
+
+    def pixel_size(self, depth: float) -> float:
+        """The width (scan units) one pixel covers at `depth` along the view direction."""
+        return 2.0 * depth * np.tan(np.radians(self.view_angle_deg) / 2.0) / self.image.shape[0]
 
     def rays(self, pixels: np.ndarray) -> np.ndarray:
         """Unit ray directions (k, 3) through pixel positions (k, 2) (x right, y down, in pixels)."""
@@ -627,6 +645,8 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                 yield Progress(0.3 + 0.6 * k / len(yaws_deg), f"detecting landmarks (view {k + 1}/{len(yaws_deg)})")
                 view = renderer.render(*_face_camera(frame, face_centre, height, yaw))
                 pixels = _detect_anywhere(view.image, landmarker)
+                if pixels is None and k == 0:  # a face where the first view found it, though over many holes
+                    pixels = _face_where_expected(view, landmarker, points)
                 if pixels is None and k == 0:  # the close-up lost the face: keep the view it was found in
                     view, pixels = first[1], first[1].pixels
                 if pixels is None:
@@ -654,7 +674,8 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
         unit = unit_from_face(eye_span)
         scale = UNIT_SCALES[unit]
         gaps, closed, openings, in_openings = {}, [], {}, None
-        cavity = mouth_cavity(views[0], points, found, surface, frame, CAVITY_DEPTH_MM / scale)
+        cavity = mouth_cavity(views[0], points, found, surface, frame, CAVITY_DEPTH_MM / scale,
+                              CAVITY_OPENING_MM / scale)
         if cavity is not None:
             openings["mouth"], in_openings = cavity
         for name, (upper, lower) in _GAP_POINTS.items():
@@ -674,6 +695,22 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
     yield Progress(1.0, "landmarks detected")
     return Detection(points, found, view_of, tuple(views), frame, unit, eye_span, tuple(closed), gaps, openings,
                      in_openings)
+
+
+def _face_where_expected(view: View, landmarker: FaceLandmarker, points: np.ndarray) -> np.ndarray | None:
+    """MediaPipe's points (478, 2) of the face in `view` that lies where `points` (478, 3: the face as first found,
+    NaN where not placed) project: their median distance under a tenth of the face's width. For the close-up of a
+    face :func:`_plausible` turns down because many of its points fall on holes (brows, eyes and mouth of a raw
+    scan: seed 217's close-up had 69% of them on the scan) although it is the face already found; None otherwise."""
+    faces = landmarker.detect(view.image)
+    placed = np.isfinite(points).all(axis=1)
+    if not faces or placed.sum() < 100:
+        return None
+    expected = view.project(points[placed])
+    pixels = _largest(faces)[:, :2]
+    if np.median(np.linalg.norm(pixels[placed] - expected, axis=1)) > 0.1 * np.ptp(expected[:, 0]):
+        return None
+    return pixels
 
 
 def _mirrored_points(image: np.ndarray, pixels: np.ndarray, landmarker: FaceLandmarker) -> np.ndarray | None:
@@ -883,16 +920,19 @@ def _surface_spans(view: View, upper, lower, surface: "_Surface", orientation: f
 
 
 def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_Surface", frame: np.ndarray,
-                 depth: float) -> tuple[np.ndarray, np.ndarray] | None:
+                 depth: float, opening: float) -> tuple[np.ndarray, np.ndarray] | None:
     """The open mouth's inner lip contour from the scan's geometry seen in the frontal `view`, and which of
     MediaPipe's points the view puts inside the cavity ((478,) bool); None: no cavity.
 
     MediaPipe reads a dark cavity as closed lips at its upper rim; the depth buffer says where the mouth is open.
     The cavity is the connected region of pixels that see no surface or one more than `depth` (scan units) behind
-    the lips (the depth of the lip points found on the surface, interpolated between them) which holds one of
-    MediaPipe's inner- or lower-lip points (:data:`_CAVITY_SEEDS`, and the midpoints of :data:`_CAVITY_SEED_PAIRS`),
-    lies inside the face (it does not reach the view's edge), is narrower than :data:`CAVITY_WIDTH` eye spans and
-    holds most of MediaPipe's outer lower lip (:data:`CAVITY_MISREAD`: the lips were read over the cavity; otherwise
+    the lips (the depth of the lip points found on the surface, interpolated between them; of the points found
+    within :data:`CAVITY_WIDTH` eye spans of the mouth when fewer than 8 lip points are: lips read over a hole)
+    which holds one of MediaPipe's inner- or lower-lip points (:data:`_CAVITY_SEEDS`, and the midpoints of
+    :data:`_CAVITY_SEED_PAIRS`) and lies inside the face (it does not reach the view's edge). A morphological
+    opening of `opening` (scan units; in pixels at the lips' depth in this view, so a close-up and a whole view cut
+    the same channels) cuts off dropouts joined to it by thin channels; its largest piece must be narrower than
+    :data:`CAVITY_WIDTH` eye spans and hold most of MediaPipe's outer lower lip (:data:`CAVITY_MISREAD`: the lips were read over the cavity; otherwise
     MediaPipe's contour stands). Its rim (the pixels just outside it, on the lips) cast onto the surface is the
     contour, ordered around its centre in the face's plane.
     """
@@ -902,6 +942,10 @@ def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_S
     if view.pixels is None or view.depth is None:
         return None
     lips = [i for i in set(_LIP_OUTER_UPPER + _LIP_OUTER_LOWER + _LIP_INNER_UPPER + _LIP_INNER_LOWER) if found[i]]
+    if len(lips) < 8:  # the lips over a hole: the depth around the mouth from the points found near it
+        centre = (view.pixels[61] + view.pixels[291]) / 2.0
+        reach = CAVITY_WIDTH * np.linalg.norm(view.pixels[263] - view.pixels[33])
+        lips = list(np.flatnonzero(found & (np.linalg.norm(view.pixels - centre, axis=1) < reach)))
     if len(lips) < 8:
         return None
     height, width = view.depth.shape
@@ -920,7 +964,9 @@ def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_S
         return None
     label = max(candidates, key=lambda k: int(np.sum(hit == k)))
     # cut thin channels off it (a dropout by the lips joined to the cavity): an opening, then its largest piece
-    pieces, count = ndimage.label(ndimage.binary_opening(labels == label, iterations=CAVITY_OPENING_PIXELS))
+    lips_distance = float(np.median((points[lips] - view.position) @ view.forward))
+    iterations = max(1, int(round(opening / view.pixel_size(lips_distance))))
+    pieces, count = ndimage.label(ndimage.binary_opening(labels == label, iterations=iterations))
     if count == 0:
         return None
     cavity = pieces == 1 + int(np.argmax(np.bincount(pieces.ravel())[1:]))
