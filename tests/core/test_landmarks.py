@@ -177,8 +177,11 @@ def test_a_wide_open_mouth_is_read_from_its_cavity(template):
     """MediaPipe reads the dark cavity of a wide-open mouth as closed lips at its upper rim (on this simulated scan,
     benchmarks/fitting.py's recipe, seed 112: the mouth was called closed, gap 0.9 mm, its inner-lip line 28 mm on
     average from the truth's). The frontal view's depth shows the cavity (core.landmarks.mouth_cavity): the mouth is
-    open, its inner-lip line the cavity's rim (measured: truth to rim 1.0 mm mean, 2.7 mm max), its height the gap
-    (36 mm, the truth's 31 mm), and the lower lip MediaPipe put over the cavity is left to the warp."""
+    open, its inner-lip line the cavity's rim (measured: truth to rim 0.9 mm mean, 4.2 mm max), its height the gap
+    (41 mm, the truth's 35 mm), and the lower lip MediaPipe put over the cavity is left to the warp. It is read in
+    the close-up, where most lip points lie over the scan's hole (the depth around the mouth then comes from the
+    points found near it) and the cavity's opening is 2 mm at this scale too (core.landmarks.CAVITY_OPENING_MM: its
+    4 pixels of before, 1.4 mm here, left the cavity joined to a dropout and a mouth corner 32 mm off)."""
     from scipy.spatial import cKDTree
 
     from core.assist import propose_from_detection_job
