@@ -72,6 +72,8 @@ TURN_LIKENESS = 0.75
 VIEW_SIZE = 640  # pixels, square, of every rendered view
 VIEW_ANGLE_DEG = 20.0
 FACE_FILL = 0.8  # the face's height (forehead to chin) as a fraction of the view's height
+# (tried 0.4: the zero-click benchmark's 20 scans 4.26 -> 3.76 mm, key landmarks 2.92 -> 2.40 mm proposed, but the 6
+# ICT-FaceKit faces 3.49 -> 4.79 mm, and 4.59 mm at 0.6, with their key landmarks about as good: kept at 0.8)
 SKIN_RGB = (0.80, 0.66, 0.58)
 BACKGROUND_RGB = (0.0, 0.0, 0.0)
 
