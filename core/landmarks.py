@@ -57,6 +57,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.errors import AnnotationError
+from core.io.units import UNIT_SCALES
 from core.mesh import Mesh
 from core.progress import Progress
 from core.resources import resources_dir
@@ -143,7 +144,6 @@ _GAP_POINTS = {"mouth": ((82, 13, 312), (87, 14, 317)), "eye_left": ((386, 385, 
 # the unit from the face: an adult's outer eye-corner distance (exocanthion to exocanthion) is about 85-100 mm
 EYE_SPAN_MM = (80.0, 110.0)
 _TYPICAL_EYE_SPAN_MM = 92.0
-UNIT_SCALES = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
 SPAN_DEPTH_MM = 3.0  # closed lips / lids: the surface between them lies no deeper than this behind them
 # an open mouth's cavity, in the frontal view: pixels inside the lips that see no surface (a scanner's hole) or one
 # at least this much deeper than the lips (the teeth, the tongue, the mouth's back wall, the inside of the head)
