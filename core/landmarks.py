@@ -12,25 +12,20 @@ runs it to the end):
    the scan's principal axes, each with four rolls, until MediaPipe finds a face. The detected eye corners, nose
    tip, chin and forehead, cast onto the surface, give the face's own frame (x to the subject's left, y up, z out
    of the face), whatever the scan's pose.
-2. **Detect.** The face is rendered again from the front of that frame, zoomed on it, and from :data:`VIEW_YAWS_DEG`
-   (about +/-30 degrees of yaw). A close-up whose face :func:`_plausible` turns down (too many of its points over the
-   holes of a raw scan's brows, eyes and mouth) is kept when that face lies where the face was first found
-   (:func:`_face_where_expected`); else the first view stands in for it. On the 20-scan benchmark (seeds 201-220)
-   this took seed 217's proposed key landmarks from 7.1 to 1.9 mm (its fit 6.25 -> 3.11 mm), but seeds 205, 208 and
-   220 fitted 1.6, 0.65 and 0.5 mm worse: 4.28 -> 4.26 mm over the 20, the key landmarks 3.16 -> 2.92 mm proposed and
-   5.05 -> 4.72 mm detected, ICT-FaceKit's 6 faces unchanged (3.49 mm). MediaPipe's 478 points in each view are cast
-   back onto the surface along their pixels' rays (exact ray/triangle intersection, the first crossing). A crossing
-   on a back-facing triangle is rejected: a ray through a see-through eye or mouth opening hits the inside of the
-   head. In the frontal view MediaPipe also runs on the image mirrored left to right; its points, mapped back
-   (:func:`unmirrored`) and cast, are averaged with the direct ones on the surface where both reached it: MediaPipe's
-   own left-right lean cancels (the proposal's midline 1.2-1.7 mm to the subject's left before, 0.4 mm after,
-   benchmarks/detection_confidence.py). On the 20 held-out simulated scans of the zero-click benchmark (seeds
-   201-220) a first version, which also kept points only the mirrored run placed and averaged the views' 2D points,
-   took the key landmarks' error from 5.57 to 4.91 mm as detected and 4.24 to 3.82 mm proposed; in the side views,
-   where a mirrored image is a face turned the other way, averaging it in changed nothing on 19 of those scans and
-   moved an inner eye corner of test seed 101 3 mm off. Each point is taken from the view that sees its surface most
-   frontally. A point no view puts on the surface (over an opening) is placed on its ray at the depth of its found
-   neighbours and snapped to the surface.
+2. **Detect.** The face is rendered again from the front of that frame, zoomed on it, and from
+   :data:`VIEW_YAWS_DEG` (about +/-30 degrees of yaw). MediaPipe's 478 points in each view are cast back onto the
+   surface along their pixels' rays (exact ray/triangle intersection, the first crossing). A crossing on a
+   back-facing triangle is rejected: a ray through a see-through eye or mouth opening hits the inside of the head.
+   In the frontal view MediaPipe also runs on the image mirrored left to right; its points, mapped back
+   (:func:`unmirrored`) and cast, are averaged with the direct ones on the surface where both reached it:
+   MediaPipe's own left-right lean cancels (the proposal's midline 1.2-1.7 mm to the subject's left before, 0.4 mm
+   after, benchmarks/detection_confidence.py). On the 20 held-out simulated scans of the zero-click benchmark
+   (seeds 201-220) a first version, which also kept points only the mirrored run placed and averaged the views' 2D
+   points, took the key landmarks' error from 5.57 to 4.91 mm as detected and 4.24 to 3.82 mm proposed; in the side
+   views, where a mirrored image is a face turned the other way, averaging it in changed nothing on 19 of those
+   scans and moved an inner eye corner of test seed 101 3 mm off. Each point is taken from the
+   view that sees its surface most frontally. A point no view puts on the surface
+   (over an opening) is placed on its ray at the depth of its found neighbours and snapped to the surface.
 3. **Read the face.** :data:`LANDMARK_POINTS` and :data:`LINE_POINTS` (the one table mapping MediaPipe's indices to
    the template's 14 landmarks and 11 feature lines) give the landmarks and the feature-line curves; the outer
    eye-corner distance gives the unit (:func:`unit_from_face`); the inner-lip and eyelid gaps say whether the mouth
@@ -73,8 +68,9 @@ TURN_LIKENESS = 0.75
 VIEW_SIZE = 640  # pixels, square, of every rendered view
 VIEW_ANGLE_DEG = 20.0
 FACE_FILL = 0.8  # the face's height (forehead to chin) as a fraction of the view's height
-# (tried 0.4: the zero-click benchmark's 20 scans 4.26 -> 3.76 mm, key landmarks 2.92 -> 2.40 mm proposed, but the 6
-# ICT-FaceKit faces 3.49 -> 4.79 mm, and 4.59 mm at 0.6, with their key landmarks about as good: kept at 0.8)
+# (tried 0.4: the zero-click benchmark's 20 scans 4.28 -> 3.76 mm with the close-up kept where the face was found,
+# but the 6 ICT-FaceKit faces 3.49 -> 4.79 mm, 4.59 at 0.6: three of their eye contours were then 38-42 mm off, one
+# at 0.8, with points of the contour up to 100 mm from the eye; kept at 0.8)
 SKIN_RGB = (0.80, 0.66, 0.58)
 BACKGROUND_RGB = (0.0, 0.0, 0.0)
 
@@ -155,11 +151,7 @@ CAVITY_WIDTH = 0.8  # of the eye span: a wider region is not the mouth (it ran o
 # corners, or joins a dropout beside a corner, and MediaPipe's contour is the better one (ICT: 4.47 -> 5.67 mm with
 # the cavity's rim taken on every open mouth)
 CAVITY_MISREAD = 0.5
-# the cavity's morphological opening, in mm at the lips (its pixels from the view's scale): the 4 pixels it was, 3.2
-# mm in the whole view, are 1.4 mm in a close-up, which left test seed 112's cavity joined to a dropout above a
-# corner (that corner 32 mm off). Measured on the cavities of seeds 112, 211, 220, 328, 337 (truth to rim, mean /
-# max mm): 1.5 mm 0.6-0.9 / 2.1-2.8 but seed 112's corner lost; 2.0 mm 0.6-0.9 / 2.2-4.2; 3.0 mm 0.7-1.1 / 2.8-5.4
-CAVITY_OPENING_MM = 2.0
+CAVITY_OPENING_PIXELS = 4  # the cavity's morphological opening (pixels of the frontal view, about 1.5 mm)
 # MediaPipe's points that lie in or on an open mouth (the inner lips, the lower lip, their midpoints): the cavity is
 # the region of see-through or deep pixels one of them falls in. Not the upper outer lip: it borders the nostrils.
 _CAVITY_SEEDS = _LIP_INNER_UPPER + _LIP_INNER_LOWER + _LIP_OUTER_LOWER
@@ -198,24 +190,6 @@ class View:
         depth = self.depth[rows, columns]
         directions = self.rays(pixels)
         return self.position + directions * (depth / (directions @ self.forward))[:, None]
-
-    def project(self, points: np.ndarray) -> np.ndarray:
-        """Pixel positions (k, 2) of points (k, 3) in front of the camera (the inverse of :meth:`rays`)."""
-        height, width = self.image.shape[:2]
-        forward = self.forward
-        up = self.up - (self.up @ forward) * forward
-        up = up / np.linalg.norm(up)
-        right = np.cross(forward, up)
-        half = np.tan(np.radians(self.view_angle_deg) / 2.0)
-        relative = np.asarray(points, dtype=np.float64) - self.position
-        depth = relative @ forward
-        x = (relative @ right) / depth / (half * width / height)
-        y = (relative @ up) / depth / half
-        return np.column_stack([(x + 1.0) * width / 2.0 - 0.5, (1.0 - y) * height / 2.0 - 0.5])
-
-    def pixel_size(self, depth: float) -> float:
-        """The width (scan units) one pixel covers at `depth` along the view direction."""
-        return 2.0 * depth * np.tan(np.radians(self.view_angle_deg) / 2.0) / self.image.shape[0]
 
     def rays(self, pixels: np.ndarray) -> np.ndarray:
         """Unit ray directions (k, 3) through pixel positions (k, 2) (x right, y down, in pixels)."""
@@ -656,8 +630,6 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                 yield Progress(0.3 + 0.6 * k / len(yaws_deg), f"detecting landmarks (view {k + 1}/{len(yaws_deg)})")
                 view = renderer.render(*_face_camera(frame, face_centre, height, yaw))
                 pixels = _detect_anywhere(view.image, landmarker)
-                if pixels is None and k == 0:  # a face where the first view found it, though over many holes
-                    pixels = _face_where_expected(view, landmarker, points)
                 if pixels is None and k == 0:  # the close-up lost the face: keep the view it was found in
                     view, pixels = first[1], first[1].pixels
                 if pixels is None:
@@ -685,8 +657,7 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
         unit = unit_from_face(eye_span)
         scale = UNIT_SCALES[unit]
         gaps, closed, openings, in_openings = {}, [], {}, None
-        cavity = mouth_cavity(views[0], points, found, surface, frame, CAVITY_DEPTH_MM / scale,
-                              CAVITY_OPENING_MM / scale)
+        cavity = mouth_cavity(views[0], points, found, surface, frame, CAVITY_DEPTH_MM / scale)
         if cavity is not None:
             openings["mouth"], in_openings = cavity
         for name, (upper, lower) in _GAP_POINTS.items():
@@ -706,22 +677,6 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
     yield Progress(1.0, "landmarks detected")
     return Detection(points, found, view_of, tuple(views), frame, unit, eye_span, tuple(closed), gaps, openings,
                      in_openings)
-
-
-def _face_where_expected(view: View, landmarker: FaceLandmarker, points: np.ndarray) -> np.ndarray | None:
-    """MediaPipe's points (478, 2) of the face in `view` that lies where `points` (478, 3: the face as first found,
-    NaN where not placed) project: their median distance under a tenth of the face's width. For the close-up of a
-    face :func:`_plausible` turns down because many of its points fall on holes (brows, eyes and mouth of a raw
-    scan: seed 217's close-up had 69% of them on the scan) although it is the face already found; None otherwise."""
-    faces = landmarker.detect(view.image)
-    placed = np.isfinite(points).all(axis=1)
-    if not faces or placed.sum() < 100:
-        return None
-    expected = view.project(points[placed])
-    pixels = _largest(faces)[:, :2]
-    if np.median(np.linalg.norm(pixels[placed] - expected, axis=1)) > 0.1 * np.ptp(expected[:, 0]):
-        return None
-    return pixels
 
 
 def _mirrored_points(image: np.ndarray, pixels: np.ndarray, landmarker: FaceLandmarker) -> np.ndarray | None:
@@ -931,19 +886,16 @@ def _surface_spans(view: View, upper, lower, surface: "_Surface", orientation: f
 
 
 def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_Surface", frame: np.ndarray,
-                 depth: float, opening: float) -> tuple[np.ndarray, np.ndarray] | None:
+                 depth: float) -> tuple[np.ndarray, np.ndarray] | None:
     """The open mouth's inner lip contour from the scan's geometry seen in the frontal `view`, and which of
     MediaPipe's points the view puts inside the cavity ((478,) bool); None: no cavity.
 
     MediaPipe reads a dark cavity as closed lips at its upper rim; the depth buffer says where the mouth is open.
     The cavity is the connected region of pixels that see no surface or one more than `depth` (scan units) behind
-    the lips (the depth of the lip points found on the surface, interpolated between them; of the points found
-    within :data:`CAVITY_WIDTH` eye spans of the mouth when fewer than 8 lip points are: lips read over a hole)
-    which holds one of MediaPipe's inner- or lower-lip points (:data:`_CAVITY_SEEDS`, and the midpoints of
-    :data:`_CAVITY_SEED_PAIRS`) and lies inside the face (it does not reach the view's edge). A morphological
-    opening of `opening` (scan units; in pixels at the lips' depth in this view, so a close-up and a whole view cut
-    the same channels) cuts off dropouts joined to it by thin channels; its largest piece must be narrower than
-    :data:`CAVITY_WIDTH` eye spans and hold most of MediaPipe's outer lower lip (:data:`CAVITY_MISREAD`: the lips were read over the cavity; otherwise
+    the lips (the depth of the lip points found on the surface, interpolated between them) which holds one of
+    MediaPipe's inner- or lower-lip points (:data:`_CAVITY_SEEDS`, and the midpoints of :data:`_CAVITY_SEED_PAIRS`),
+    lies inside the face (it does not reach the view's edge), is narrower than :data:`CAVITY_WIDTH` eye spans and
+    holds most of MediaPipe's outer lower lip (:data:`CAVITY_MISREAD`: the lips were read over the cavity; otherwise
     MediaPipe's contour stands). Its rim (the pixels just outside it, on the lips) cast onto the surface is the
     contour, ordered around its centre in the face's plane.
     """
@@ -953,10 +905,6 @@ def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_S
     if view.pixels is None or view.depth is None:
         return None
     lips = [i for i in set(_LIP_OUTER_UPPER + _LIP_OUTER_LOWER + _LIP_INNER_UPPER + _LIP_INNER_LOWER) if found[i]]
-    if len(lips) < 8:  # the lips over a hole: the depth around the mouth from the points found near it
-        centre = (view.pixels[61] + view.pixels[291]) / 2.0
-        reach = CAVITY_WIDTH * np.linalg.norm(view.pixels[263] - view.pixels[33])
-        lips = list(np.flatnonzero(found & (np.linalg.norm(view.pixels - centre, axis=1) < reach)))
     if len(lips) < 8:
         return None
     height, width = view.depth.shape
@@ -975,9 +923,7 @@ def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_S
         return None
     label = max(candidates, key=lambda k: int(np.sum(hit == k)))
     # cut thin channels off it (a dropout by the lips joined to the cavity): an opening, then its largest piece
-    lips_distance = float(np.median((points[lips] - view.position) @ view.forward))
-    iterations = max(1, int(round(opening / view.pixel_size(lips_distance))))
-    pieces, count = ndimage.label(ndimage.binary_opening(labels == label, iterations=iterations))
+    pieces, count = ndimage.label(ndimage.binary_opening(labels == label, iterations=CAVITY_OPENING_PIXELS))
     if count == 0:
         return None
     cavity = pieces == 1 + int(np.argmax(np.bincount(pieces.ravel())[1:]))

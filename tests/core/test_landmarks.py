@@ -128,38 +128,6 @@ def test_a_detector_biased_to_one_side_is_averaged_with_its_mirrored_run(monkeyp
     np.testing.assert_allclose(0.5 * (direct + mirrored), truth, atol=1e-9)
 
 
-def test_a_view_projects_its_rays_back_to_their_pixels():
-    view = core.landmarks.View(np.zeros((300, 400, 3), np.uint8), np.array([10.0, 20.0, 500.0]),
-                               np.array([0.0, 5.0, 0.0]), np.array([0.1, 1.0, 0.0]), 20.0)
-    pixels = np.random.default_rng(1).uniform([0, 0], [400, 300], size=(50, 2))
-    points = view.position + 321.0 * view.rays(pixels)
-    np.testing.assert_allclose(view.project(points), pixels, atol=1e-9)
-    rays = view.rays(np.array([[100.0, 150.0], [101.0, 150.0]]))
-    across = view.position + rays * (321.0 / (rays @ view.forward))[:, None]  # two pixels' points 321 deep
-    assert view.pixel_size(321.0) == pytest.approx(np.linalg.norm(across[1] - across[0]), rel=1e-9)
-
-
-def test_a_close_up_face_over_holes_is_taken_where_the_face_was_found():
-    """The close-up's face is accepted when MediaPipe's points lie where the face first found projects (a tenth of
-    its width), not when they lie elsewhere."""
-    view = core.landmarks.View(np.zeros((640, 640, 3), np.uint8), np.array([0.0, 0.0, 600.0]), np.zeros(3),
-                               np.array([0.0, 1.0, 0.0]), 20.0)
-    rng = np.random.default_rng(2)
-    found = np.column_stack([rng.uniform(-60, 60, (N_POINTS, 2)), rng.uniform(-5, 5, N_POINTS)])
-    expected = view.project(found)
-
-    class StandIn:
-        def __init__(self, shift):
-            self.shift = shift
-
-        def detect(self, image):
-            return [np.column_stack([expected + self.shift, np.zeros(N_POINTS)])]
-
-    near = core.landmarks._face_where_expected(view, StandIn(np.array([8.0, -5.0])), found)
-    np.testing.assert_allclose(near, expected + np.array([8.0, -5.0]))
-    assert core.landmarks._face_where_expected(view, StandIn(np.array([120.0, 0.0])), found) is None
-
-
 def test_a_face_first_seen_upside_down_is_not_the_made_up_face_mediapipe_finds_on_it(template):
     """Seen upside down (the first camera's up guessed the wrong way), MediaPipe "finds" an upright face over the
     mouth and nose: on this simulated scan (a subject of benchmarks/fitting.py's recipe, seed 303) every key
@@ -177,11 +145,8 @@ def test_a_wide_open_mouth_is_read_from_its_cavity(template):
     """MediaPipe reads the dark cavity of a wide-open mouth as closed lips at its upper rim (on this simulated scan,
     benchmarks/fitting.py's recipe, seed 112: the mouth was called closed, gap 0.9 mm, its inner-lip line 28 mm on
     average from the truth's). The frontal view's depth shows the cavity (core.landmarks.mouth_cavity): the mouth is
-    open, its inner-lip line the cavity's rim (measured: truth to rim 0.9 mm mean, 4.2 mm max), its height the gap
-    (41 mm, the truth's 35 mm), and the lower lip MediaPipe put over the cavity is left to the warp. It is read in
-    the close-up, where most lip points lie over the scan's hole (the depth around the mouth then comes from the
-    points found near it) and the cavity's opening is 2 mm at this scale too (core.landmarks.CAVITY_OPENING_MM: its
-    4 pixels of before, 1.4 mm here, left the cavity joined to a dropout and a mouth corner 32 mm off)."""
+    open, its inner-lip line the cavity's rim (measured: truth to rim 1.0 mm mean, 2.7 mm max), its height the gap
+    (36 mm, the truth's 31 mm), and the lower lip MediaPipe put over the cavity is left to the warp."""
     from scipy.spatial import cKDTree
 
     from core.assist import propose_from_detection_job
@@ -189,10 +154,6 @@ def test_a_wide_open_mouth_is_read_from_its_cavity(template):
 
     scan = recipe_scan(template, 112, "wide_open")
     detection = detect_landmarks(scan.mesh)
-    # read in the close-up (its eye span 230 px; the whole view's, where the face was first found, 98 px), though
-    # most of its lip points lie over the scan's hole there
-    frontal = detection.views[0].pixels
-    assert np.linalg.norm(frontal[263] - frontal[33]) > 150
     assert "mouth" not in detection.closed and "mouth" in detection.openings
     truth = scan.truth_vertices[template.feature_lines["mouth"].vertex_array()]
     rim = detection.lines()["mouth"]
