@@ -61,6 +61,7 @@ MODEL_FILE = "face_landmarker.task"
 N_POINTS = 478
 VIEW_YAWS_DEG = (0.0, -30.0, 30.0)
 SIDE_VIEW_MARGIN = 0.15  # a side view's point replaces the frontal one when it sees it this much more frontally
+STRAY_HIT = 0.1  # of the face's size: a point cast this far from its 2D neighbours' points hit another surface
 SIDE_VIEW_AGREEMENT = 0.03  # ... and only when that view's detection agrees with the frontal one
 # the first view turned half round replaces it only when its face is this much more like a face (_face_likeness):
 # measured upside down / upright 0.11 / 0.045 (seed 303), while two upright faces' turned views came within 10%
@@ -539,7 +540,11 @@ def _cast(view: View, pixels: np.ndarray, surface: _Surface, orientation: float)
 
 def _behind_neighbours(view: View, pixels: np.ndarray, positions: np.ndarray) -> np.ndarray:
     """(k,) bool: points whose ray passed the face's outline and hit something far behind it (the neck under the
-    chin, a shoulder beside the cheek): deeper than their 2D neighbours by more than a fifth of the face's size."""
+    chin, a shoulder beside the cheek): deeper than their 2D neighbours by more than a fifth of the face's size; or
+    that lie more than :data:`STRAY_HIT` of it from their neighbours' points (a side view's ray through an eye
+    opening onto another surface: on an ICT-FaceKit face an upper-lid point 97 mm from the eye, its eye contour
+    then 38 mm off; rejecting those took the 6 ICT faces' zero-click fits from 3.49 to 3.08 mm, the 20 simulated
+    scans unchanged at 4.28 mm)."""
     if len(pixels) < 8:
         return np.zeros(len(pixels), dtype=bool)
     from scipy.spatial import cKDTree
@@ -548,7 +553,9 @@ def _behind_neighbours(view: View, pixels: np.ndarray, positions: np.ndarray) ->
     _, neighbours = cKDTree(pixels).query(pixels, k=8)
     reference = np.median(depths[neighbours[:, 1:]], axis=1)
     size = float(np.linalg.norm(np.ptp(positions, axis=0)))
-    return depths - reference > 0.2 * size
+    # or through an eye or mouth opening, seen from the side, onto a surface far from the lids and lips around it
+    around = np.median(positions[neighbours[:, 1:]], axis=1)
+    return (depths - reference > 0.2 * size) | (np.linalg.norm(positions - around, axis=1) > STRAY_HIT * size)
 
 
 def _orientation(view: View, pixels: np.ndarray, surface: _Surface) -> float:

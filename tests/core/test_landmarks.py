@@ -275,3 +275,20 @@ def test_nothing_is_printed_at_interpreter_exit(scan_mm, tmp_path):
                           cwd=Path(__file__).resolve().parents[2])
     assert done.returncode == 0 and done.stdout.strip() == "done"
     assert done.stderr.strip() == "", done.stderr[-2000:]
+
+
+def test_a_ray_through_an_opening_onto_a_far_surface_is_not_a_hit():
+    """A point cast through an eye opening seen from the side can land on a surface far from the lids around it at
+    about their depth (an ICT-FaceKit face: an upper-lid point 97 mm from the eye): it is not taken as placed, as a
+    ray past the outline onto the neck far behind is not."""
+    from core.landmarks import View, _behind_neighbours
+
+    view = View(np.zeros((8, 8, 3), np.uint8), np.zeros(3), np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]), 20.0)
+    columns, rows = np.meshgrid(np.arange(20.0), np.arange(20.0))
+    pixels = np.column_stack([columns.ravel(), rows.ravel()]) * 10.0
+    positions = np.column_stack([columns.ravel() * 5.0, rows.ravel() * 5.0, np.full(400, 300.0)])  # 5 mm apart
+    stray, behind = 210, 150
+    positions[stray, 0] += 60.0  # across, at the same depth
+    positions[behind, 2] += 80.0  # far behind
+    flagged = _behind_neighbours(view, pixels, positions)
+    assert flagged[stray] and flagged[behind] and flagged.sum() == 2
