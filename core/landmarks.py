@@ -61,17 +61,17 @@ MODEL_FILE = "face_landmarker.task"
 N_POINTS = 478
 VIEW_YAWS_DEG = (0.0, -30.0, 30.0)
 SIDE_VIEW_MARGIN = 0.15  # a side view's point replaces the frontal one when it sees it this much more frontally
-STRAY_HIT = 0.1  # of the face's size: a point cast this far from its 2D neighbours' points hit another surface
 SIDE_VIEW_AGREEMENT = 0.03  # ... and only when that view's detection agrees with the frontal one
+STRAY_HIT = 0.1  # of the face's size: a point cast this far from its 2D neighbours' points hit another surface
 # the first view turned half round replaces it only when its face is this much more like a face (_face_likeness):
 # measured upside down / upright 0.11 / 0.045 (seed 303), while two upright faces' turned views came within 10%
 TURN_LIKENESS = 0.75
 VIEW_SIZE = 640  # pixels, square, of every rendered view
 VIEW_ANGLE_DEG = 20.0
 FACE_FILL = 0.8  # the face's height (forehead to chin) as a fraction of the view's height
-# (tried 0.4: the zero-click benchmark's 20 scans 4.28 -> 3.76 mm with the close-up kept where the face was found,
-# but the 6 ICT-FaceKit faces 3.49 -> 4.79 mm, 4.59 at 0.6: three of their eye contours were then 38-42 mm off, one
-# at 0.8, with points of the contour up to 100 mm from the eye; kept at 0.8)
+# (tried 0.4 and 0.6 on the zero-click benchmark, its 20 scans against 4.28 mm here and the 6 ICT-FaceKit faces
+# against 3.08: 0.4 gave 3.69 / 3.54 mm, ICT face 3's upper-lid point 158 cast 99 mm from the eye, which STRAY_HIT
+# misses at that scale; 0.6 gave 4.61 / 3.57. Kept at 0.8)
 SKIN_RGB = (0.80, 0.66, 0.58)
 BACKGROUND_RGB = (0.0, 0.0, 0.0)
 

@@ -840,7 +840,7 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
             vertex = chosen_mean + _combine(b, chosen_flat).reshape(chosen_mean.shape)
             uv_v, d_uv_v, rotated_v = projection(vertex, rotation, translation, focal)
             at = uv_v - 0.5  # MediaPipe's pixels (edges at integers) -> the image's (centres at integers)
-            sampled = _bilinear_float(rgb, at)
+            sampled = _bilinear(rgb, at)
             design = _sh_basis(normal_camera, SHADING_LIGHT_TERMS)
             weighted = design * (frontal * light_weight)
             gram = np.einsum("mt,ms->ts", weighted, weighted) + 1e-9 * np.eye(weighted.shape[1])
@@ -857,7 +857,7 @@ def refine_with_shading(image: np.ndarray, model, template, corr: Correspondence
             j_focal[:, 6] = 1.0 / FOCAL_LOG_SIGMA
             # the photograph at the moving projections
             j_pixel = jacobian_points(uv_v, d_uv_v, rotated_v, chosen_basis, rotation)  # (m, 2, 7 + k)
-            grad = np.stack([_bilinear_float(gradient_x, at), _bilinear_float(gradient_y, at)], axis=2)  # (m, 3, 2)
+            grad = np.stack([_bilinear(gradient_x, at), _bilinear(gradient_y, at)], axis=2)  # (m, 3, 2)
             j_image = np.einsum("mca,map->mcp", grad, j_pixel)
             # the shading model through the camera-frame normal (lighting held at its optimum)
             d_light = np.einsum("tc,mtj->mcj", light, _sh_gradient(normal_camera, SHADING_LIGHT_TERMS))
@@ -962,9 +962,10 @@ def _sh_basis(normals: np.ndarray, terms: int) -> np.ndarray:
     return np.stack(columns, axis=1)
 
 
-def _bilinear_float(rgb: np.ndarray, pixels: np.ndarray) -> np.ndarray:
-    """(n, c) values of a float (h, w, c) image at (n, 2) sub-pixel positions (pixel centres at integers), clamped
-    to the image."""
+def _bilinear(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """(n, c) float values of an (h, w, c) image at (n, 2) sub-pixel positions (x right, y down; pixel centres at
+    integers), clamped to the image."""
+    rgb = np.asarray(image, dtype=np.float64)
     height, width = rgb.shape[:2]
     x = np.clip(pixels[:, 0], 0.0, width - 1.0)
     y = np.clip(pixels[:, 1], 0.0, height - 1.0)
@@ -994,7 +995,7 @@ def vertex_colours(image: np.ndarray, vertices: np.ndarray, faces: np.ndarray, c
     pixels = camera.project(vertices)
     visible, cosine = visible_vertices(vertices, faces, camera, (width, height), face_points)
     weight = np.where(visible, np.clip((cosine - 0.3) / 0.4, 0.0, 1.0), 0.0)
-    sampled = _bilinear(image, np.clip(pixels, 0, [width - 1, height - 1]))
+    sampled = _bilinear(image[..., :3], pixels)
     if symmetry is None:
         symmetry = np.arange(len(vertices))
     mirror_weight = weight[symmetry]
@@ -1043,18 +1044,6 @@ def visible_vertices(vertices: np.ndarray, faces: np.ndarray, camera: Camera, im
         edges = ConvexHull(np.asarray(face_points, dtype=np.float64)[:, :2]).equations  # (e, 3): normal, offset
         visible &= (np.einsum("ej,nj->ne", edges[:, :2], pixels) + edges[:, 2] <= 1e-9).all(axis=1)
     return visible, cosine
-
-
-def _bilinear(image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
-    """(n, 3) float colours at (n, 2) sub-pixel positions (x right, y down; pixel centres at integers)."""
-    height, width = image.shape[:2]
-    x, y = pixels[:, 0], pixels[:, 1]
-    x0 = np.clip(np.floor(x).astype(np.int64), 0, width - 2)
-    y0 = np.clip(np.floor(y).astype(np.int64), 0, height - 2)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    rgb = image[..., :3].astype(np.float64)
-    return ((1 - fx) * (1 - fy) * rgb[y0, x0] + fx * (1 - fy) * rgb[y0, x0 + 1]
-            + (1 - fx) * fy * rgb[y0 + 1, x0] + fx * fy * rgb[y0 + 1, x0 + 1])
 
 
 # -- the job -------------------------------------------------------------------------------------------------------

@@ -22,8 +22,8 @@ log = logging.getLogger("omote.gui")
 
 HEARTBEAT_MS = 10  # the start-up probe's heartbeat (see _install_startup_probe)
 STALL_REPORT_MS = 20  # gaps between heartbeats longer than this are stalls of the UI thread
-STALL_SETTLE_MS = 500
-STALL_TRACE_MS = 60  # OMOTE_STALL_TRACES: a stall this long has its stacks written  # after the model: the views' redraw still counts
+STALL_SETTLE_MS = 500  # after the model: the views' redraw still counts
+STALL_TRACE_MS = 60  # OMOTE_STALL_TRACES: a stall this long has its stacks written
 
 
 def parse_size(text: str | None) -> tuple[int, int] | None:

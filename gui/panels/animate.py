@@ -102,7 +102,6 @@ class AnimationView(LazyPlotter, QWidget):
         return self.plotter.screenshot(None, return_img=True)
 
 
-
 @register_panel
 class AnimatePanel(Panel):
     key = "animate"

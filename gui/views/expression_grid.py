@@ -119,8 +119,8 @@ class ExpressionGrid(LazyPlotter, QWidget):
         # No multisampling: on software OpenGL 4x MSAA costs about 3x the frame time; FXAA smooths edges for less.
         plotter = QtInteractor(self, shape=(3, 3), border=True, border_color="lightgray", multi_samples=0)
         plotter.ren_win.SetMultiSamples(0)
-        if self._fxaa:
-            enable_fxaa(plotter, all_renderers=True)
+        if self._fxaa:  # (set_interacting turns it off during a drag: only where it is on)
+            self._fxaa = enable_fxaa(plotter, all_renderers=True)
         plotter.set_background("white")
         for row in range(3):
             for col in range(3):
@@ -435,7 +435,6 @@ class ExpressionGrid(LazyPlotter, QWidget):
         self.set_interacting(False)
         self.plotter.render()
         return self.plotter.screenshot(path, return_img=True, scale=scale)
-
 
     def closeEvent(self, event) -> None:  # noqa: N802 (Qt)
         self.close_plotter()

@@ -83,7 +83,7 @@ def smooth_texture(image: np.ndarray) -> "pv.Texture":
     return texture
 
 
-def enable_fxaa(plotter, all_renderers: bool = False) -> None:
+def enable_fxaa(plotter, all_renderers: bool = False) -> bool:
     """FXAA on the plotter's renderer (or all of them), as ``plotter.enable_anti_aliasing("fxaa")`` does, but with
     pyvista's check for an EGL / OSMesa build of VTK (SSAA there) made once per process: it makes and destroys a
     render window each time (~0.1 s per renderer; ~0.9 s for the 3x3 expression grid, at start-up).
@@ -91,16 +91,19 @@ def enable_fxaa(plotter, all_renderers: bool = False) -> None:
     None on software OpenGL (:func:`software_gl`): there FXAA's pass costs more than the frame it smooths
     (measured under Xvfb with llvmpipe, one face at 500 x 800 pixels: a frame 40 -> 104 ms, and its first frame,
     the FXAA shader's compilation, 176 -> 368 ms of the UI thread), so a view turned with the mouse would run at
-    half the rate; the edges are left as they are drawn."""
+    half the rate; the edges are left as they are drawn.
+
+    Returns whether the renderers use FXAA now (not on software OpenGL, nor SSAA's EGL / OSMesa builds)."""
     plotter.render_window.SetMultiSamples(0)
     if software_gl():
-        return
+        return False
     for renderer in (plotter.renderers if all_renderers else [plotter.renderer]):
         if _uses_egl():
             renderer.enable_anti_aliasing("ssaa")
         else:
             renderer.SetUseFXAA(True)
             renderer.Modified()
+    return not _uses_egl()
 
 
 class _Placeholder(QOpenGLWidget):
@@ -150,6 +153,7 @@ class LazyPlotter:
     the view's layout (:meth:`_add_placeholder`). ``close_plotter`` closes it for good."""
 
     _plotter = None
+    _made = None  # a QtInteractor made by make_plotter, not yet in the layout
     _placeholder = None
     _closed = False
 
@@ -159,8 +163,6 @@ class LazyPlotter:
 
     def _make_plotter(self):
         raise NotImplementedError
-
-    _made = None  # a QtInteractor made by make_plotter, not yet in the layout
 
     def make_plotter(self) -> None:
         """Make the QtInteractor now, hidden; the first use of :attr:`plotter` shows it. Start-up makes it and

@@ -169,3 +169,21 @@ def test_a_mesh_in_another_topology_is_refused(qtbot, panel, tmp_path, monkeypat
     qtbot.waitUntil(lambda: bool(reported), timeout=10000)
     assert "topology" in reported[0]
     assert panel.document.input_mesh is None
+
+
+def test_the_grid_turns_fxaa_back_on_after_a_drag_only_where_it_uses_fxaa(qtbot):
+    """A drag turns the grid's FXAA off and its end back on; where enable_fxaa left it off (software OpenGL: its
+    pass cost more than the frame) the end of a drag must not switch it on."""
+    from gui.views.expression_grid import ExpressionGrid
+    from gui.views.mesh_view import software_gl
+
+    grid = ExpressionGrid()
+    qtbot.addWidget(grid)
+    grid.resize(600, 600)
+    grid.show()
+    renderers = grid.plotter.renderers
+    grid.set_interacting(True)
+    assert not any(renderer.GetUseFXAA() for renderer in renderers)
+    grid.set_interacting(False)
+    assert all(bool(renderer.GetUseFXAA()) != software_gl() for renderer in renderers)
+    grid.close_plotter()
