@@ -68,10 +68,9 @@ STRAY_HIT = 0.1  # of the face's size: a point cast this far from its 2D neighbo
 TURN_LIKENESS = 0.75
 VIEW_SIZE = 640  # pixels, square, of every rendered view
 VIEW_ANGLE_DEG = 20.0
-FACE_FILL = 0.8  # the face's height (forehead to chin) as a fraction of the view's height
-# (tried 0.4 and 0.6 on the zero-click benchmark, its 20 scans against 4.28 mm here and the 6 ICT-FaceKit faces
-# against 3.08: 0.4 gave 3.69 / 3.54 mm, ICT face 3's upper-lid point 158 cast 99 mm from the eye, which STRAY_HIT
-# misses at that scale; 0.6 gave 4.61 / 3.57. Kept at 0.8)
+FACE_FILL = 0.4  # the face's height (forehead to chin) as a fraction of the view's height
+# (0.8 before: MediaPipe places the key landmarks better on a face that fills less of the view; the README's
+# zero-click figures give what each measured. 0.6 measured worse than both)
 SKIN_RGB = (0.80, 0.66, 0.58)
 BACKGROUND_RGB = (0.0, 0.0, 0.0)
 
@@ -152,7 +151,11 @@ CAVITY_WIDTH = 0.8  # of the eye span: a wider region is not the mouth (it ran o
 # corners, or joins a dropout beside a corner, and MediaPipe's contour is the better one (ICT: 4.47 -> 5.67 mm with
 # the cavity's rim taken on every open mouth)
 CAVITY_MISREAD = 0.5
-CAVITY_OPENING_PIXELS = 4  # the cavity's morphological opening (pixels of the frontal view, about 1.5 mm)
+# the cavity's morphological opening, in mm at the lips (its pixels from the view's scale): 4 pixels were 1.4 mm in
+# a close-up filling 0.8 of the view and 2.8 mm in one filling 0.4. Measured on the cavities of seeds 112, 211, 220,
+# 328 and 337 (truth to rim, mean / max mm): 1.5 mm 0.6-0.9 / 2.1-2.8, but seed 112's cavity stayed joined to a
+# dropout above a corner (that corner 32 mm off); 2.0 mm 0.6-0.9 / 2.2-4.2; 3.0 mm 0.7-1.1 / 2.8-5.4
+CAVITY_OPENING_MM = 2.0
 # MediaPipe's points that lie in or on an open mouth (the inner lips, the lower lip, their midpoints): the cavity is
 # the region of see-through or deep pixels one of them falls in. Not the upper outer lip: it borders the nostrils.
 _CAVITY_SEEDS = _LIP_INNER_UPPER + _LIP_INNER_LOWER + _LIP_OUTER_LOWER
@@ -191,6 +194,10 @@ class View:
         depth = self.depth[rows, columns]
         directions = self.rays(pixels)
         return self.position + directions * (depth / (directions @ self.forward))[:, None]
+
+    def pixel_size(self, depth: float) -> float:
+        """The width (scan units) one pixel covers at `depth` along the view direction."""
+        return 2.0 * depth * np.tan(np.radians(self.view_angle_deg) / 2.0) / self.image.shape[0]
 
     def rays(self, pixels: np.ndarray) -> np.ndarray:
         """Unit ray directions (k, 3) through pixel positions (k, 2) (x right, y down, in pixels)."""
@@ -541,10 +548,11 @@ def _cast(view: View, pixels: np.ndarray, surface: _Surface, orientation: float)
 def _behind_neighbours(view: View, pixels: np.ndarray, positions: np.ndarray) -> np.ndarray:
     """(k,) bool: points whose ray passed the face's outline and hit something far behind it (the neck under the
     chin, a shoulder beside the cheek): deeper than their 2D neighbours by more than a fifth of the face's size; or
-    that lie more than :data:`STRAY_HIT` of it from their neighbours' points (a side view's ray through an eye
-    opening onto another surface: on an ICT-FaceKit face an upper-lid point 97 mm from the eye, its eye contour
-    then 38 mm off; rejecting those took the 6 ICT faces' zero-click fits from 3.49 to 3.08 mm, the 20 simulated
-    scans unchanged at 4.28 mm)."""
+    that lie more than :data:`STRAY_HIT` of the points' extent (between their 5th and 95th percentiles, which strays do
+    not stretch) from their neighbours' points (a side view's ray through an eye opening onto another surface: on an
+    ICT-FaceKit face an upper-lid point 97 mm from the eye, its eye contour then 38 mm off; rejecting those took the
+    6 ICT faces' zero-click fits from 3.49 to 3.08 mm, the 20 simulated scans unchanged at 4.28 mm; the full extent,
+    at FACE_FILL 0.4, let that point through: strays in the whole view stretched it to ~300 mm)."""
     if len(pixels) < 8:
         return np.zeros(len(pixels), dtype=bool)
     from scipy.spatial import cKDTree
@@ -555,7 +563,8 @@ def _behind_neighbours(view: View, pixels: np.ndarray, positions: np.ndarray) ->
     size = float(np.linalg.norm(np.ptp(positions, axis=0)))
     # or through an eye or mouth opening, seen from the side, onto a surface far from the lids and lips around it
     around = np.median(positions[neighbours[:, 1:]], axis=1)
-    return (depths - reference > 0.2 * size) | (np.linalg.norm(positions - around, axis=1) > STRAY_HIT * size)
+    extent = float(np.linalg.norm(np.subtract(*np.percentile(positions, [95, 5], axis=0))))  # strays aside
+    return (depths - reference > 0.2 * size) | (np.linalg.norm(positions - around, axis=1) > STRAY_HIT * extent)
 
 
 def _orientation(view: View, pixels: np.ndarray, surface: _Surface) -> float:
@@ -664,7 +673,8 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
         unit = unit_from_face(eye_span)
         scale = UNIT_SCALES[unit]
         gaps, closed, openings, in_openings = {}, [], {}, None
-        cavity = mouth_cavity(views[0], points, found, surface, frame, CAVITY_DEPTH_MM / scale)
+        cavity = mouth_cavity(views[0], points, found, surface, frame, CAVITY_DEPTH_MM / scale,
+                              CAVITY_OPENING_MM / scale)
         if cavity is not None:
             openings["mouth"], in_openings = cavity
         for name, (upper, lower) in _GAP_POINTS.items():
@@ -893,16 +903,19 @@ def _surface_spans(view: View, upper, lower, surface: "_Surface", orientation: f
 
 
 def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_Surface", frame: np.ndarray,
-                 depth: float) -> tuple[np.ndarray, np.ndarray] | None:
+                 depth: float, opening: float) -> tuple[np.ndarray, np.ndarray] | None:
     """The open mouth's inner lip contour from the scan's geometry seen in the frontal `view`, and which of
     MediaPipe's points the view puts inside the cavity ((478,) bool); None: no cavity.
 
     MediaPipe reads a dark cavity as closed lips at its upper rim; the depth buffer says where the mouth is open.
     The cavity is the connected region of pixels that see no surface or one more than `depth` (scan units) behind
-    the lips (the depth of the lip points found on the surface, interpolated between them) which holds one of
-    MediaPipe's inner- or lower-lip points (:data:`_CAVITY_SEEDS`, and the midpoints of :data:`_CAVITY_SEED_PAIRS`),
-    lies inside the face (it does not reach the view's edge), is narrower than :data:`CAVITY_WIDTH` eye spans and
-    holds most of MediaPipe's outer lower lip (:data:`CAVITY_MISREAD`: the lips were read over the cavity; otherwise
+    the lips (the depth of the lip points found on the surface, interpolated between them; of the points found
+    within :data:`CAVITY_WIDTH` eye spans of the mouth when fewer than 8 lip points are: lips read over a hole)
+    which holds one of MediaPipe's inner- or lower-lip points (:data:`_CAVITY_SEEDS`, and the midpoints of
+    :data:`_CAVITY_SEED_PAIRS`) and lies inside the face (it does not reach the view's edge). A morphological
+    opening of `opening` (scan units; in pixels at the lips' depth in this view, so a close-up and a whole view cut
+    the same channels) cuts off dropouts joined to it by thin channels; its largest piece must be narrower than
+    :data:`CAVITY_WIDTH` eye spans and hold most of MediaPipe's outer lower lip (:data:`CAVITY_MISREAD`: the lips were read over the cavity; otherwise
     MediaPipe's contour stands). Its rim (the pixels just outside it, on the lips) cast onto the surface is the
     contour, ordered around its centre in the face's plane.
     """
@@ -912,6 +925,10 @@ def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_S
     if view.pixels is None or view.depth is None:
         return None
     lips = [i for i in set(_LIP_OUTER_UPPER + _LIP_OUTER_LOWER + _LIP_INNER_UPPER + _LIP_INNER_LOWER) if found[i]]
+    if len(lips) < 8:  # the lips over a hole: the depth around the mouth from the points found near it
+        centre = (view.pixels[61] + view.pixels[291]) / 2.0
+        reach = CAVITY_WIDTH * np.linalg.norm(view.pixels[263] - view.pixels[33])
+        lips = list(np.flatnonzero(found & (np.linalg.norm(view.pixels - centre, axis=1) < reach)))
     if len(lips) < 8:
         return None
     height, width = view.depth.shape
@@ -930,7 +947,9 @@ def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_S
         return None
     label = max(candidates, key=lambda k: int(np.sum(hit == k)))
     # cut thin channels off it (a dropout by the lips joined to the cavity): an opening, then its largest piece
-    pieces, count = ndimage.label(ndimage.binary_opening(labels == label, iterations=CAVITY_OPENING_PIXELS))
+    lips_distance = float(np.median((points[lips] - view.position) @ view.forward))
+    iterations = max(1, int(round(opening / view.pixel_size(lips_distance))))
+    pieces, count = ndimage.label(ndimage.binary_opening(labels == label, iterations=iterations))
     if count == 0:
         return None
     cavity = pieces == 1 + int(np.argmax(np.bincount(pieces.ravel())[1:]))
