@@ -8,9 +8,10 @@ only uses its shape and the landmarks on it, not which point is which vertex).
 
 Errors: correspondence (fitted vertex to its true position, face region, mm) with its component along the true
 surface normal and the tangential rest, split by distance (on the template) to the nearest annotated line or
-landmark vertex; surface distance (scan to fit, from the fit's report); time per fit. trimesh's nricp_amberg runs
-on the same template and scan, in the same frame (the scan mapped into the template's frame by Omote's landmark
-alignment), with the same 14 landmarks, its closest points on the scan's triangles (use_faces=True, needs rtree).
+landmark vertex; surface distance (scan to fit), flipped triangles in the face region and the QA verdict (from the
+fit's report); time per fit. trimesh's nricp_amberg runs on the same template and scan, in the same frame (the scan
+mapped into the template's frame by Omote's landmark alignment), with the same 14 landmarks, its closest points on
+the scan's triangles (use_faces=True, needs rtree).
 
 ``--ict N`` also fits N simulated scans of faces sampled from ICT-FaceKit (core.synth.ict -> a database ->
 template ``ict`` -> core.synth.scan), read from ../shared/data/ict-facekit or OMOTE_ICT_DIR (never copied); each
@@ -129,7 +130,7 @@ def run_trimesh(template, scan, result, landmarks):
 
 def header():
     print(f"{'seed':>4} {'posture':12} {'unit':4} {'scan_v':>7} {'mean':>5} {'p95':>5} {'norm':>5} {'tang':>5} "
-          f"{'near':>5} {'far':>5} {'surf':>5} {'time':>5} {'prior':>5} | trimesh {'mean':>5} {'p95':>5} {'time':>6}")
+          f"{'near':>5} {'far':>5} {'surf':>5} {'flip':>4} {'qa':5} {'time':>5} {'prior':>5} | trimesh {'mean':>5} {'p95':>5} {'time':>6}")
 
 
 def prior_column(report):
@@ -166,12 +167,15 @@ def fit_scans(template, scans, trimesh_count, model=None, annotator="perfect"):
         elapsed = time.perf_counter() - start
         transform = result.scan_to_template
         truth_mm = scan.truth_vertices @ transform[:3, :3].T + transform[:3, 3]
+        qa = result.report["qa"]
         row = dict(seed=seed, posture=posture, surf=result.report["surface_distance_mean_mm"], time=elapsed,
+                   flipped=qa["flipped_triangles"], verdict=qa["verdict"],
                    errors=np.linalg.norm((result.vertices - truth_mm)[template.region("face")], axis=1),
                    **score(template, result.vertices, truth_mm, near), **extra)
         line = (f"{seed:4d} {posture:12} {scan.unit:4} {scan.mesh.n_vertices:7d} {row['mean']:5.2f} {row['p95']:5.2f}"
                 f" {row['normal']:5.2f} {row['tangential']:5.2f} {row['near']:5.2f} {row['far']:5.2f}"
-                f" {row['surf']:5.3f} {elapsed:5.2f} {prior_column(result.report)}")
+                f" {row['surf']:5.3f} {row['flipped']:4d} {row['verdict']:5} {elapsed:5.2f}"
+                f" {prior_column(result.report)}")
         if extra:
             line += (f" | landmarks {extra['landmark_mean']:5.2f} mm (detected {extra['raw_landmark_mean']:5.2f}), "
                      f"detect+annotate {extra['detect_time']:5.2f} s")
@@ -209,6 +213,11 @@ def summarise(rows):
           f"surface distance mean {np.mean([r['surf'] for r in rows]):.3f} mm (target <= 0.3); time per fit "
           f"{np.mean([r['time'] for r in rows]):.2f} s (median {np.median([r['time'] for r in rows]):.2f}, "
           f"max {np.max([r['time'] for r in rows]):.2f})")
+    flipped = np.array([r["flipped"] for r in rows])
+    verdicts = [r["verdict"] for r in rows]
+    print(f"flipped triangles in the face region: none in {int((flipped == 0).sum())} of {len(rows)} fits (target: "
+          f"all), at most {flipped.max()}; QA verdicts: "
+          + ", ".join(f"{verdicts.count(v)} {v}" for v in ("pass", "check", "fail") if v in verdicts))
     if any("landmark_mean" in r for r in rows):
         print(f"key landmarks (eye corners, mouth corners, nose tip): mean error of the proposal's "
               f"{np.mean([r['landmark_mean'] for r in rows]):.2f} mm (target <= 2), of MediaPipe's points as detected "

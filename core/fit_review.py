@@ -20,7 +20,7 @@ import numpy as np
 
 from core.database import POSTURES
 from core.fit_quality import EXCLUSION_REASONS, MEASURED, scan_distances
-from core.fitting import FitOptions, FitResult
+from core.fitting import PRIOR_RESIDUAL_SHARE, FitOptions, FitResult
 from core.mesh import Mesh, vertex_normals
 from core.progress import Progress
 
@@ -102,7 +102,8 @@ class FitReview:
         residual = report.get("shape_prior_residual_mm")
         if report.get("shape_prior") is None or residual is None:
             return f"Shape prior {label} not used by the fit."
-        return f"Shape prior: {label}; its model fit lies {residual:.2f} mm (RMS) from the annotation."
+        return (f"Shape prior: {label}; its model fit lies {residual:.2f} mm (RMS over the closest "
+                f"{PRIOR_RESIDUAL_SHARE:.0%}) from the annotation.")
 
 
 def scan_residuals(scan: Mesh, result: FitResult, limit_mm: float = RESIDUAL_LIMIT_MM) -> tuple[np.ndarray, dict]:

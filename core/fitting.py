@@ -101,6 +101,9 @@ from core.progress import Job, Progress, run, scaled
 from core.template import CLOSED_FEATURE_LINES, PRIMARY_LANDMARKS, Template, checked_confidence, checked_openings
 
 PRIOR_LANDMARK_WEIGHT = 25.0  # a landmark's weight in the shape-model fit, in units of one surface sample
+# the share of the annotation (by confidence) the prior's residual is measured over: its best-fitting part, so a
+# lip MediaPipe read over an open mouth does not set aside a prior the rest of the face agrees with
+PRIOR_RESIDUAL_SHARE = 0.8
 
 
 class FittingError(OmoteError):
@@ -154,7 +157,13 @@ class FitOptions:
     # say nothing)
     prior_weight: float = 1.0
     prior_components: int = 30
-    prior_max_residual_mm: float = 3.0
+    # the prior is set aside when its model fit lies farther than this from the annotation, measured over the best
+    # fitting PRIOR_RESIDUAL_SHARE of it (:func:`trimmed_rms`). Measured, that RMS: 1.0-2.2 mm on 19 of 20 held-out
+    # simulated raw scans' zero-click annotations (seeds 501-520; 3.9 on the 20th), 3.2-3.3 mm on the real scan
+    # fran_cut's (the prior folds that face); the full RMS was 1.6-3.6 mm (7.7) / 4.9-5.7 mm, and a 3 mm threshold on
+    # it set the prior aside on two of the 19 (3.5 and 3.6 mm), which fitted 3.71 / 4.56 mm without it, 2.61 / 2.96
+    # with it
+    prior_max_residual_mm: float = 2.7
     prior_max_flipped: int = 100  # a fit with the prior folding more triangles than this (QA fail) is redone without it
     prior_line_weight: float = 2.0
     prior_stiffness: tuple[float, ...] = (50.0, 20.0, 5.0, 2.0, 0.8)
@@ -688,6 +697,14 @@ def _line_targets(template: Template, current: np.ndarray, lines: dict, landmark
     return np.concatenate(ids), np.concatenate(targets)
 
 
+def trimmed_rms(values: np.ndarray, weights: np.ndarray, share: float) -> float:
+    """The weighted RMS of the smallest `values` that together hold `share` of the `weights` (at least one)."""
+    order = np.argsort(values)
+    cumulative = np.cumsum(weights[order]) / np.sum(weights)
+    kept = order[: max(1, int(np.searchsorted(cumulative, share, side="right")))]
+    return float(np.sqrt(np.sum(weights[kept] * values[kept] ** 2) / np.sum(weights[kept])))
+
+
 def _line_sample_confidence(template: Template, lines: dict, confidence: dict | None) -> np.ndarray:
     """(c,) each sample of :func:`_line_targets` (same order): its line's confidence (FitOptions.confidence)."""
     confidence = confidence or {}
@@ -839,12 +856,13 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
         # weighted by each name's confidence: a gap to a point the annotation is unsure of counts less
         trust = np.concatenate([_line_sample_confidence(template, work_lines, options.confidence),
                                 landmark_confidence]) ** 2
-        prior_residual = float(np.sqrt(np.sum(trust * gaps ** 2) / np.sum(trust)))
+        prior_residual = trimmed_rms(gaps, trust, PRIOR_RESIDUAL_SHARE)
         if prior_residual <= options.prior_max_residual_mm:
             current = shape_fit.vertices
         else:  # the model cannot reach this face's annotation (a statue, a doll, a face unlike its training set)
-            prior_note = (f"not used: the model fit lies {prior_residual:.1f} mm (RMS) from the annotated landmarks "
-                          f"and lines, more than {options.prior_max_residual_mm:g} mm")
+            prior_note = (f"not used: the model fit lies {prior_residual:.1f} mm (RMS over the closest "
+                          f"{PRIOR_RESIDUAL_SHARE:.0%}) from the annotated landmarks and lines, more than "
+                          f"{options.prior_max_residual_mm:g} mm")
             yield Progress(0.05, f"shape prior {prior_note}", preview(current))
             prior = None
         timings["model"] = time.perf_counter() - clock

@@ -14,10 +14,11 @@ a standard normal (``randomize_identity``: ``np.random.normal(size=K)``), expres
 What this importer does:
 
 * keeps the face region (vertices 0..9408, polygons 0..9229), splits quads into triangles, converts cm to mm;
-* builds the ``ict`` template (:func:`build_ict_template`): eye and mouth lines are the boundary loops of the eye
-  and mouth openings; brows, nose, lips and jaw follow the published 68 Multi-PIE/iBUG landmarks, joined by
-  shortest paths on the mesh graph; the midline runs down the sagittal plane from the top of the face region to
-  the upper lip's edge at the mouth opening (the opening cuts the sagittal line, so a single chain of adjacent
+* builds the ``ict`` template (:func:`build_ict_template`): eye and mouth lines are the edges of the eye and mouth
+  openings as seen from the front (:func:`visible_rim`: the first ring of vertices around each opening's boundary
+  loop whose surface faces the front; ICT's lids and lips roll into the openings); brows, nose, lips and jaw
+  follow the published 68 Multi-PIE/iBUG landmarks, joined by shortest paths on the mesh graph; the midline runs down the sagittal plane from the top of the face region to
+  the upper lip's edge on the mouth line (the opening cuts the sagittal line, so a single chain of adjacent
   vertices cannot continue to the chin: the lower part is left out);
 * samples identities ``alpha ~ N(0, 1)`` over the identity modes present, and composes the nine postures from
   the expression shapes present with :data:`POSTURE_RECIPES` and a per-subject style (:func:`style_amplitudes`);
@@ -297,6 +298,36 @@ def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
     return loops
 
 
+def visible_rim(graph, normals: np.ndarray, loop: np.ndarray, max_rings: int = 20) -> np.ndarray:
+    """The ring of vertices around an opening's boundary `loop` where the surface first faces the front (the
+    median of its normals' z, out of the face, is >= 0): the lid's or lip's edge as it is seen, and as a person or a
+    landmark detector annotates it on a scan. ICT's eyelids and lips roll into the openings: at the boundary loops
+    the normals point back into the head (median z -0.68 at the eyes, -0.82 at the mouth); the rings where they
+    turn to the front are the 2nd (eyes) and the 8th (mouth), 2 and 5 mm out from the boundary. The ring comes
+    ordered along its own edges; `loop` itself when its surface already faces the front."""
+    hops = dijkstra(graph, indices=loop, min_only=True, unweighted=True)
+    for k in range(max_rings):
+        ring = np.flatnonzero(hops == k)
+        if len(ring) >= 3 and np.median(normals[ring, 2]) >= 0.0:
+            break
+    else:
+        raise OmoteError(f"no ring of vertices around an opening of {len(loop)} boundary vertices faces the front")
+    if k == 0:
+        return np.asarray(loop, dtype=np.int64)
+    within = graph[ring][:, ring].tocsr()
+    if np.any(np.diff(within.indptr) != 2):
+        raise OmoteError(f"the ring {k} vertices around an opening is not a simple loop")
+    order, previous = [0], -1
+    while len(order) < len(ring):  # walk the loop: each vertex has two neighbours on the ring
+        current = order[-1]
+        step = next(int(j) for j in within.indices[within.indptr[current]:within.indptr[current + 1]] if j != previous)
+        if step == order[0]:
+            raise OmoteError(f"the ring {k} vertices around an opening is more than one loop")
+        previous = current
+        order.append(step)
+    return ring[order]
+
+
 def mirror_map(vertices: np.ndarray, midline_tolerance: float = 1e-3) -> tuple[np.ndarray, float, float]:
     """An involutive vertex map across the sagittal plane x = 0.
 
@@ -390,6 +421,10 @@ def build_ict_template(model: IctModel) -> tuple[Template, dict]:
     mouth = openings[mouth_index]
     eyes = [loop for i, loop in enumerate(openings) if i != mouth_index]
     eye_left, eye_right = sorted(eyes, key=lambda loop: -vertices[loop, 0].mean())
+    normals = Mesh(vertices, faces).vertex_normals()
+    # the lines are the openings' edges as seen, not their boundaries rolled into the head
+    mouth_rim, eye_left_rim, eye_right_rim = (visible_rim(graph, normals, loop) for loop in (mouth, eye_left,
+                                                                                              eye_right))
 
     def lm(i: int) -> int:
         return landmarks68[i]
@@ -407,7 +442,7 @@ def build_ict_template(model: IctModel) -> tuple[Template, dict]:
     symmetry, mirror_mean, mirror_max = mirror_map(vertices)
     on_plane = np.flatnonzero(np.abs(vertices[:, 0]) <= 1e-3)
     top = int(np.intersect1d(outline, on_plane)[np.argmax(vertices[np.intersect1d(outline, on_plane), 1])])
-    mouth_plane = np.intersect1d(mouth, on_plane)
+    mouth_plane = np.intersect1d(mouth_rim, on_plane)
     upper_stomion = int(mouth_plane[np.argmax(vertices[mouth_plane, 1])])
     # the midline is walked on the sagittal vertices only (they form a chain in the symmetric ICT mesh)
     plane_mask = np.zeros(len(vertices))
@@ -421,20 +456,19 @@ def build_ict_template(model: IctModel) -> tuple[Template, dict]:
     lines = {
         "brow_left": shortest_chain(graph, [lm(i) for i in _BROW_LEFT]),
         "brow_right": shortest_chain(graph, [lm(i) for i in _BROW_RIGHT]),
-        "eye_left": loop_from(eye_left, lm(42)),
-        "eye_right": loop_from(eye_right, lm(39)),
+        "eye_left": loop_from(eye_left_rim, lm(42)),
+        "eye_right": loop_from(eye_right_rim, lm(39)),
         "nose_bridge": shortest_chain(graph, [lm(i) for i in _NOSE_BRIDGE]),
         "nose_base": shortest_chain(graph, [lm(i) for i in _NOSE_BASE]),
         "upper_lip": shortest_chain(graph, [lm(i) for i in _UPPER_LIP]),
         "lower_lip": shortest_chain(graph, [lm(i) for i in _LOWER_LIP]),
-        "mouth": loop_from(mouth, lm(48)),
+        "mouth": loop_from(mouth_rim, lm(48)),
         "jaw": shortest_chain(graph, [lm(i) for i in _JAW]),
         "midline": midline,
     }
     feature_lines = {
         name: FeatureLine(tuple(chain), closed=name in ("eye_left", "eye_right", "mouth")) for name, chain in lines.items()
     }
-    normals = Mesh(vertices, faces).vertex_normals()
     landmarks = {name: lm(i) for name, i in _LANDMARK_POINTS.items()}
     landmarks["alar_left"] = _alar_vertex(vertices, normals, lm(35), lm(30), +1.0)
     landmarks["alar_right"] = int(symmetry[landmarks["alar_left"]])
@@ -461,7 +495,8 @@ def build_ict_template(model: IctModel) -> tuple[Template, dict]:
         symmetry=symmetry,
         description=(
             "ICT-FaceKit light, face region (vertices 0-9408), generic neutral in mm; eye and mouth lines are the "
-            "boundary loops of the openings, the other lines follow the Multi-PIE 68 landmarks (shortest paths "
+            "openings' edges seen from the front (the first ring around each boundary loop that faces the front), "
+            "the other lines follow the Multi-PIE 68 landmarks (shortest paths "
             "between them); the midline stops at the mouth opening; alar points and glabella from geometry; "
             "rigid = vertices the expressions hardly move (see core.synth.ict.rigid_region). Derived from ICT data (MIT licence): never shipped."
         ),

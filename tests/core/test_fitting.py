@@ -392,6 +392,20 @@ def test_a_prior_that_cannot_reach_the_face_is_set_aside(template, small_prior):
     assert guarded.report["qa"]["flipped_triangles"] <= result.report["qa"]["flipped_triangles"] + 5
 
 
+def test_the_priors_residual_leaves_out_the_worst_fifth_of_the_annotation():
+    """A misread part (a fifth of the samples 10 mm off) does not count; a face the model misses everywhere does."""
+    from core.fitting import PRIOR_RESIDUAL_SHARE, trimmed_rms
+
+    gaps = np.concatenate([np.full(80, 1.0), np.full(20, 10.0)])
+    assert trimmed_rms(gaps, np.ones(100), PRIOR_RESIDUAL_SHARE) == pytest.approx(1.0)
+    assert trimmed_rms(gaps + 3.0, np.ones(100), PRIOR_RESIDUAL_SHARE) == pytest.approx(4.0)
+    # by weight, not count: the ten far samples weigh half of the annotation
+    weights = np.concatenate([np.ones(90), np.full(10, 9.0)])
+    gaps = np.concatenate([np.full(90, 1.0), np.full(10, 10.0)])
+    assert trimmed_rms(gaps, weights, 0.8) > 5.0
+    assert trimmed_rms(np.array([7.0]), np.ones(1), 0.8) == pytest.approx(7.0)
+
+
 def test_reusing_solver_matches_a_direct_solve_and_reuses_its_factorisation():
     """The ICP's second solve at one stiffness: conjugate gradients preconditioned by the first factorisation give
     the direct solution; a matrix too far from the factorised one is factorised anew."""

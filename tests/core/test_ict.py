@@ -54,9 +54,23 @@ def test_template_lines_are_chains_and_openings_are_loops(database):
         assert len(set(line.vertices)) == len(line.vertices), name
     loops = ict.boundary_loops(template.faces)
     assert sorted(len(loop) for loop in loops) == [42, 42, 74, 204]  # two eyes, the mouth, the outline
+    # each opening's line is its edge as seen from the front: the first ring around its boundary loop whose surface
+    # faces the front (ICT's lids and lips roll into the openings: their boundaries' normals point into the head)
+    from scipy.sparse.csgraph import dijkstra
+
+    normals = template.mesh.vertex_normals()
+    graph = ict.mesh_graph(template.vertices, template.faces)
     for name in ("eye_left", "eye_right", "mouth"):
+        line = template.feature_lines[name].vertex_array()
         assert template.feature_lines[name].closed
-        assert any(set(loop.tolist()) == set(template.feature_lines[name].vertices) for loop in loops), name
+        boundary = min(sorted(loops, key=len)[:3], key=lambda loop: np.linalg.norm(template.vertices[loop].mean(axis=0)
+                                                                  - template.vertices[line].mean(axis=0)))
+        assert len(line) == len(boundary), name
+        hops = dijkstra(graph, indices=boundary, min_only=True, unweighted=True)
+        assert len(np.unique(hops[line])) == 1 and hops[line][0] >= 2, name  # one ring, 2 (eyes) or 8 (mouth) out
+        assert np.median(normals[boundary, 2]) < -0.5 < 0.0 <= np.median(normals[line, 2]), name
+        inner = np.flatnonzero(hops == hops[line][0] - 1)
+        assert np.median(normals[inner, 2]) < 0.0, name  # the ring inside it still faces back
     v = template.vertices
     assert v[list(template.feature_lines["eye_left"].vertices), 0].min() > 10.0  # subject's left is +x
     assert v[list(template.feature_lines["eye_right"].vertices), 0].max() < -10.0

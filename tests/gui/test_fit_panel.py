@@ -16,6 +16,7 @@ from PySide6.QtCore import Qt
 
 from core.annotation import annotation_from_positions
 from core.database import FaceDatabase
+from core.fitting import FitOptions
 from core.synth.generate import default_database_path, generate_database
 from core.synth.scan import ScanOptions, synthesize_scan
 from core.template import load_template
@@ -309,10 +310,10 @@ def test_fit_with_the_open_database_then_set_aside_then_the_demo_prior(qtbot, ma
     prior = panel.review.prior
     assert prior is not None and prior.model.n_samples == 36
     assert report["shape_prior"] == prior.source and prior.source.startswith("database (in memory): 4 subjects")
-    assert report["shape_prior_residual_mm"] < 3.0 and "shape_prior_note" not in report
+    assert report["shape_prior_residual_mm"] < FitOptions().prior_max_residual_mm and "shape_prior_note" not in report
     summary = panel.summary_label.text()
     assert "Shape prior: the open database (in memory) (36 shapes, 35 components)" in summary
-    assert f"{report['shape_prior_residual_mm']:.2f} mm (RMS)" in summary
+    assert f"{report['shape_prior_residual_mm']:.2f} mm (RMS over the closest 80%)" in summary
     assert np.percentile(panel.review.measured, 95) < 0.2
     assert built_on_ui_thread == [False]
     fit_id = panel.set_verdict("accepted", "with the open database's prior")
@@ -331,7 +332,7 @@ def test_fit_with_the_open_database_then_set_aside_then_the_demo_prior(qtbot, ma
     assert panel.prior_choice() == "database"
     report = _fit(qtbot, panel)
     assert panel.review.prior is prior and built_on_ui_thread == [False]  # kept while the database is open
-    assert report["shape_prior"] is None and report["shape_prior_residual_mm"] > 3.0
+    assert report["shape_prior"] is None and report["shape_prior_residual_mm"] > FitOptions().prior_max_residual_mm
     note = report["shape_prior_note"]
     assert note.startswith("not used: the model fit lies")
     summary = panel.summary_label.text()
