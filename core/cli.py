@@ -647,6 +647,7 @@ def _fit(args) -> int:
     options = FitOptions(unit=None if args.unit == "auto" else args.unit, closed_openings=closed,
                          confidence=confidence, **required)
     from core.assist import shape_prior_from_option
+    from core.fit_review import set_aside_summary
     from core.fitting import FittingError
 
     model, used = _run_job(shape_prior_from_option(args.model, template, FittingError))
@@ -661,7 +662,7 @@ def _fit(args) -> int:
           + (f" ({'; '.join(qa['reasons'])})" if qa["reasons"] else "")
           + f"; surface distance mean {result.report['surface_distance_mean_mm']:.3f} mm, p95 "
           f"{result.report['surface_distance_p95_mm']:.3f} mm; scan unit {result.unit}{note}; "
-          f"{sum(result.timings.values()):.1f} s; shape prior: {used}")
+          f"{sum(result.timings.values()):.1f} s; shape prior: {used}" + set_aside_summary(result.report, ". "))
     return 0
 
 

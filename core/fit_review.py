@@ -85,7 +85,7 @@ class FitReview:
                 f"vertices on the scan; " + (f"closed: {', '.join(n.replace('_', ' ') for n in closed)}; "
                                              if closed else "")
                 + f"unit {self.result.unit}, size ×{self.result.relative_size:.3f}; {self.seconds:.1f} s. "
-                + self.prior_summary())
+                + self.prior_summary() + set_aside_summary(report, " "))
 
     def prior_summary(self) -> str:
         """One sentence for the summary label: the prior the fit used, or why it used none (the fit's note)."""
@@ -104,6 +104,15 @@ class FitReview:
             return f"Shape prior {label} not used by the fit."
         return (f"Shape prior: {label}; its model fit lies {residual:.2f} mm (RMS over the closest "
                 f"{PRIOR_RESIDUAL_SHARE:.0%}) from the annotation.")
+
+
+def set_aside_summary(report: dict, prefix: str = "") -> str:
+    """`prefix` and a sentence naming the annotated lines the fit set aside and why (``lines_set_aside``: a detected
+    face outline that folded the face), or "" when it set none aside."""
+    aside = report.get("lines_set_aside") or {}
+    if not aside:
+        return ""
+    return prefix + " ".join(f"Line {name.replace('_', ' ')} set aside: {why}." for name, why in aside.items())
 
 
 def scan_residuals(scan: Mesh, result: FitResult, limit_mm: float = RESIDUAL_LIMIT_MM) -> tuple[np.ndarray, dict]:

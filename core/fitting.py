@@ -43,7 +43,9 @@ Stages of :func:`fit_job` (each timed in :attr:`FitResult.timings`):
    none.
 6. ``report`` -- :func:`fit_report`: the QA of :mod:`core.fit_quality` (distances both ways over the skin the fit
    covers, the scan points left out and why, folded / collapsed / stretched triangles, the openings' gaps, the
-   verdict ``pass`` / ``check`` / ``fail`` with its reasons), per-line and per-landmark errors.
+   verdict ``pass`` / ``check`` / ``fail`` with its reasons), per-line and per-landmark errors. A fit whose
+   unreviewed, detected face outline (:data:`core.template.OUTLINE_LINE`) folds the face around it is redone
+   without that line (``FitOptions.outline_max_folds``; ``report["lines_set_aside"]`` says so).
 
 Closed openings (``FitOptions.closed_openings``, from ``Annotation.closed_openings``: a scan with closed lips or
 eyelids). The template has holes at the eyes and the mouth; for each opening marked closed its two rims are split
@@ -98,7 +100,8 @@ from core.io.units import UNIT_SCALES
 from core.mesh import Mesh, vertex_normals
 from core.meshstats import points_off_surface
 from core.progress import Job, Progress, run, scaled
-from core.template import CLOSED_FEATURE_LINES, PRIMARY_LANDMARKS, Template, checked_confidence, checked_openings
+from core.template import (CLOSED_FEATURE_LINES, OUTLINE_LINE, PRIMARY_LANDMARKS, Template, checked_confidence,
+                           checked_openings)
 
 PRIOR_LANDMARK_WEIGHT = 25.0  # a landmark's weight in the shape-model fit, in units of one surface sample
 # the share of the annotation (by confidence) the prior's residual is measured over: its best-fitting part, so a
@@ -165,6 +168,13 @@ class FitOptions:
     # with it
     prior_max_residual_mm: float = 2.7
     prior_max_flipped: int = 100  # a fit with the prior folding more triangles than this (QA fail) is redone without it
+    # a fit folding more triangles than this, most of them nearer the face outline (OUTLINE_LINE) than any other
+    # line, is redone without that line when it is an unreviewed detection's (confidence < 1), and the redo kept
+    # when it folds fewer: a detected outline follows the scan's edge, which cuts across a lost chin (held-out seed
+    # 218, mouth 'o': 90 folded triangles under the chin and the outline's vertices 27 mm off, 5.35 mm mean; without
+    # the line 0 and 3.02 mm). Never on fewer folds: the outline helps the other 19 of those 20 zero-click fits (2.25
+    # -> 3.20 mm on seed 207 without it)
+    outline_max_folds: int = 10
     prior_line_weight: float = 2.0
     prior_stiffness: tuple[float, ...] = (50.0, 20.0, 5.0, 2.0, 0.8)
     closed_openings: tuple[str, ...] = ()
@@ -1036,22 +1046,52 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     if prior is not None and flipped > options.prior_max_flipped:
         # the prior reached the annotation but folds the face (a masked CG head's mouth corners): without it
         yield Progress(0.95, "the shape prior folds the face: fitting without it", preview(current))
-        redo = fit_job(scan, template, landmarks, lines, options, None)
-        try:
-            while True:
-                step = next(redo)
-                yield Progress(0.95 + 0.05 * step.fraction, f"without the prior: {step.message}", step.preview)
-        except StopIteration as done:
-            without = done.value
+        without = yield from _redo(fit_job(scan, template, landmarks, lines, options, None), "without the prior")
         without.report["shape_prior_note"] = (
             f"not used: with it the fit folded {flipped} triangles of the face (more than "
             f"{options.prior_max_flipped}); this fit is without it")
         without.report["shape_prior_residual_mm"] = prior_residual
         return without
+    if (OUTLINE_LINE in lines and (options.confidence or {}).get(OUTLINE_LINE, 1.0) < 1.0
+            and flipped > options.outline_max_folds
+            and nearest_line_share(template, report["qa"]["flipped_ids"], OUTLINE_LINE) > 0.5):
+        yield Progress(0.95, "the detected face outline folds the face: fitting without it", preview(current))
+        rest = {name: curve for name, curve in lines.items() if name != OUTLINE_LINE}
+        without = yield from _redo(fit_job(scan, template, landmarks, rest, options, model),
+                                   "without the face outline")
+        if without.report["qa"]["flipped_triangles"] < flipped:
+            without.report["lines_set_aside"] = {OUTLINE_LINE: (
+                f"the detected line folded {flipped} triangles of the face around it; without it "
+                f"{without.report['qa']['flipped_triangles']}")}
+            return without
     _refuse_a_degenerate_fit(current, template, relative_size)
     yield Progress(1.0, "fitted", preview(current))
     return FitResult(template, current, scan_to_template, unit, relative_size, on_scan, uv,
                      scan.texture if uv is not None else None, report, timings)
+
+
+def _redo(job, label: str):
+    """Run `job` (a fit_job redoing this fit) to its end, its progress in the last 5% under `label`; returns its
+    FitResult."""
+    try:
+        while True:
+            step = next(job)
+            yield Progress(0.95 + 0.05 * step.fraction, f"{label}: {step.message}", step.preview)
+    except StopIteration as done:
+        return done.value
+
+
+def nearest_line_share(template: Template, face_ids, name: str) -> float:
+    """The share of the template triangles `face_ids` whose centre lies nearer feature line `name` than any other
+    line (0 when there are none)."""
+    face_ids = np.asarray(face_ids, dtype=np.int64)
+    if not len(face_ids):
+        return 0.0
+    centres = template.vertices[template.faces[face_ids]].mean(axis=1)
+    names = list(template.feature_lines)
+    distances = np.stack([cKDTree(template.vertices[template.feature_lines[n].vertex_array()]).query(centres)[0]
+                          for n in names])
+    return float(np.mean(np.argmin(distances, axis=0) == names.index(name)))
 
 
 def _faces_touching(template: Template, vertices: np.ndarray) -> np.ndarray:

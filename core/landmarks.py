@@ -564,7 +564,15 @@ def _behind_neighbours(view: View, pixels: np.ndarray, positions: np.ndarray) ->
     # or through an eye or mouth opening, seen from the side, onto a surface far from the lids and lips around it
     around = np.median(positions[neighbours[:, 1:]], axis=1)
     extent = float(np.linalg.norm(np.subtract(*np.percentile(positions, [95, 5], axis=0))))  # strays aside
-    return (depths - reference > 0.2 * size) | (np.linalg.norm(positions - around, axis=1) > STRAY_HIT * extent)
+    deeper = depths - reference
+    offset = positions - around
+    across = offset - np.outer(offset @ view.forward, view.forward)  # the part of it across the view
+    far = STRAY_HIT * extent
+    # a point in front of its neighbours along its ray is the surface standing out, not a ray through an opening:
+    # the nose tip, 2.1 cm from its 2D neighbours' points on the nose's sides (1.96 of it nearer the camera) on a
+    # held-out wide-open mouth (seed 220), was rejected and filled in 20 mm behind the tip
+    return ((deeper > 0.2 * size) | (np.linalg.norm(across, axis=1) > far)
+            | ((deeper > 0.0) & (np.linalg.norm(offset, axis=1) > far)))
 
 
 def _orientation(view: View, pixels: np.ndarray, surface: _Surface) -> float:

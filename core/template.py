@@ -29,6 +29,7 @@ FEATURE_LINE_NAMES = (
     "upper_lip", "lower_lip", "mouth", "jaw", "midline",
 )
 CLOSED_FEATURE_LINES = ("eye_left", "eye_right", "mouth")
+OUTLINE_LINE = "jaw"  # the face outline: a detector reads it from the face's silhouette, i.e. where the scan ends
 
 
 def checked_openings(names, error: type[Exception]) -> tuple[str, ...]:

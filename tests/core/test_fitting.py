@@ -453,6 +453,32 @@ def test_a_line_annotated_wrongly_with_low_confidence_pulls_the_fit_less(templat
     assert doubted_report["annotation_confidence"] == {"brow_left": 0.2, "brow_right": 0.2}
 
 
+def test_a_detected_face_outline_that_folds_the_chin_is_set_aside(template):
+    """A detected face outline follows the scan's edge, which can cut across a lost chin (held-out seed 218: 90
+    folded triangles under the chin): an unreviewed outline whose fit folds the face around it is set aside and the
+    fit redone without it, said in the report; the same line placed by a person is kept, folds and all."""
+    from core.fit_review import set_aside_summary
+
+    scan = subject_scan(template, 12, "mm", target=40_000)
+    landmarks, lines = annotation(scan, template)
+    jaw = lines["jaw"].copy()
+    start, stop = int(0.3 * len(jaw)), int(0.7 * len(jaw))  # the chin's part: a chord 25 mm up and 10 mm out
+    lift = np.array([0.0, 25.0, 10.0]) @ scan.pose[:3, :3].T
+    jaw[start:stop] = np.linspace(jaw[start], jaw[stop], stop - start) + lift
+    lines["jaw"] = jaw
+    detected = fit(scan.mesh, template, landmarks, lines, FitOptions(confidence={"jaw": 0.48}))
+    placed = fit(scan.mesh, template, landmarks, lines)
+    assert placed.report["qa"]["flipped_triangles"] > 50 and "lines_set_aside" not in placed.report  # measured 196
+    assert detected.report["qa"]["flipped_triangles"] == 0  # measured 0
+    assert "jaw" not in detected.report["line_errors_mm"]
+    assert "folded" in detected.report["lines_set_aside"]["jaw"]
+    assert set_aside_summary(detected.report).startswith("Line jaw set aside: the detected line folded")
+    chin = template.landmarks["chin"]
+    truth = scan.truth_vertices[chin]
+    assert (np.linalg.norm(detected.vertices_in_scan_frame()[chin] - truth)
+            < np.linalg.norm(placed.vertices_in_scan_frame()[chin] - truth))
+
+
 @pytest.mark.parametrize("confidence", [{"jaw": 0.0}, {"jaw": 1.5}, {"jaw": "high"}, {"jaw": float("nan")}, ["jaw"]])
 def test_a_confidence_outside_zero_to_one_is_refused(confidence):
     with pytest.raises(FittingError, match="confidence"):

@@ -292,3 +292,19 @@ def test_a_ray_through_an_opening_onto_a_far_surface_is_not_a_hit():
     positions[behind, 2] += 80.0  # far behind
     flagged = _behind_neighbours(view, pixels, positions)
     assert flagged[stray] and flagged[behind] and flagged.sum() == 2
+
+
+def test_a_point_standing_out_towards_the_camera_is_a_hit():
+    """The nose tip stands out of its 2D neighbours' points towards the camera by more than a stray's distance (2 cm
+    on a held-out wide-open mouth): that is the surface, not a ray through an opening."""
+    from core.landmarks import View, _behind_neighbours
+
+    view = View(np.zeros((8, 8, 3), np.uint8), np.zeros(3), np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0]), 20.0)
+    columns, rows = np.meshgrid(np.arange(20.0), np.arange(20.0))
+    pixels = np.column_stack([columns.ravel(), rows.ravel()]) * 10.0
+    positions = np.column_stack([columns.ravel() * 5.0, rows.ravel() * 5.0, np.full(400, 300.0)])
+    tip, sunk = 210, 230
+    positions[tip] += [3.0, 0.0, -25.0]  # 25 mm nearer the camera than its neighbours, 3 mm across
+    positions[sunk] += [3.0, 0.0, 25.0]  # the same distance behind them: through an opening
+    flagged = _behind_neighbours(view, pixels, positions)
+    assert not flagged[tip] and flagged[sunk] and flagged.sum() == 1
