@@ -430,19 +430,19 @@ DETECTED_CONSTRAINTS = PRIMARY_LANDMARKS + ("eye_inner_left", "eye_inner_right",
                                             "lower_lip_mid")
 DETECTED_LINES = ("eye_left", "eye_right", "mouth", "upper_lip", "lower_lip")
 DETECTED_CONFIDENCE = {
-    "eye_outer_left": 0.86, "eye_outer_right": 0.86, "glabella": 0.8, "lower_lip_mid": 0.55,
-    "mouth_corner_left": 0.66, "mouth_corner_right": 0.66, "subnasale": 0.64, "upper_lip_mid": 0.6,
-    "brow_left": 0.52, "brow_right": 0.52, "jaw": 0.48, "lower_lip": 0.64, "midline": 0.84, "mouth": 0.96,
-    "upper_lip": 0.62,
+    "lower_lip_mid": 0.45, "mouth_corner_left": 0.64, "mouth_corner_right": 0.64, "subnasale": 0.64,
+    "upper_lip_mid": 0.76, "brow_left": 0.6, "brow_right": 0.6, "jaw": 0.5, "lower_lip": 0.61, "mouth": 0.9,
+    "upper_lip": 0.56,
 }
 """How far the fit trusts each name of an unreviewed detection's proposal (:attr:`Annotation.confidence`; names
 absent: 1). ``min(1, 2 mm / median error)`` of :func:`propose_from_detection_job`'s output against the truth, on 20
 simulated raw scans of held-out subjects over the nine postures (seeds 301-320, none used by the tests or the
 zero-click figures), a left / right pair sharing one value: ``python benchmarks/detection_confidence.py``. Median
-errors (the detection with its mirrored frontal run and the mouth cavity): the lips' midpoints, corners and lines
-2.9-3.6 mm, the jaw line 4.2, the brows 3.7-4.0, subnasale 3.2, glabella 2.5; the eye corners, alar, chin, nose tip
-and the eye, nose-base and nose-bridge lines 0.4-2.6 mm. A name a person places or edits is
-trusted fully. (The mean offset per name is measured too, but not corrected for: moved back by it, the zero-click
+errors (the detection with its mirrored frontal run, the mouth cavity, the eye holes reaching past MediaPipe's
+corners and no grazing side-view points): the lips' midpoints, corners and lines 2.2-4.4 mm, the jaw line 4.0, the
+brows 3.3-3.5, subnasale 3.1; glabella, the eye corners, alar, chin, nose tip and the eye, midline, nose-base and
+nose-bridge lines 0.4-2.0 mm (eye corners 0.7-1.2 and glabella 1.8 were 2.3 and 2.5 before). A name a person places
+or edits is trusted fully. (The mean offset per name is measured too, but not corrected for: moved back by it, the zero-click
 fits of simulated scans improved, 5.9 -> 5.1 mm, but the real scan fran_cut's fit got worse, 0.12 -> 0.31 mm from
 its skin with 7 flipped triangles, and so did ICT-FaceKit faces' key landmarks, by 0.5 mm: it is the simulated
 scans' offset, not MediaPipe's.)"""
@@ -492,6 +492,7 @@ def propose_from_detection_job(scan: Mesh, template: Template, detection, given:
                                                                  or name in annotation.lines)})
 
 
+CORNER_REACH = 0.3  # of the detected contour's width: how far past its corners along x a matching rim may run
 OPENING_CORNERS = {"eye_left": ("eye_inner_left", "eye_outer_left"), "eye_right": ("eye_outer_right", "eye_inner_right"),
                    "mouth": ("mouth_corner_right", "mouth_corner_left")}
 """Each opening's corner landmarks, at its extremes along the face's x (to the subject's left): (lower x, higher x)."""
@@ -505,9 +506,12 @@ def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str
     are exactly its hole rims). A boundary loop of the scan matches an opening when its centre lies within half the
     detected contour's width of the contour's centre, its width along the face's x is 0.6-1.6 times the contour's,
     the detected contour lies on average within a fifth of that width of it and no part of the loop lies farther
-    than that from the contour (a rim that runs off into a scan's dropout is another hole). The matched loop (ordered
-    around its centre in the face's plane) replaces the detected contour, its extremes along x the corners: the
-    scan's edge is where the opening is, a detector's points are an estimate of it. An opening no boundary loop
+    than that from the contour or from its continuation past its corners along x, :data:`CORNER_REACH` of its width
+    (a rim that runs off into a scan's dropout is another hole; one that runs on past MediaPipe's eye corners, which
+    lie short of the lids' on shaded renders, is the eye: 20 held-out simulated scans' eye corners 1.70 -> 1.52 mm,
+    6 ICT faces' 2.85 -> 2.79). The matched loop (ordered around its centre in the face's plane) replaces the
+    detected contour, its extremes along x the corners: the scan's edge is where the opening is, a detector's points
+    are an estimate of it. An opening no boundary loop
     matches but whose rim the detection saw in the scan's depth (:attr:`core.landmarks.Detection.openings`: an open
     mouth whose cavity is surface, or whose hole runs into the scan's outer edge) is that rim. Closed openings are
     left alone.
@@ -532,13 +536,16 @@ def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str
             continue
         width = float(np.ptp(contour @ x_axis))
         centre = contour.mean(axis=0)
+        corners = contour[[np.argmin(contour @ x_axis), np.argmax(contour @ x_axis)]]
         best, best_gap = None, np.inf
         for points in loops:
             loop_width = float(np.ptp(points @ x_axis))
             if np.linalg.norm(points.mean(axis=0) - centre) > 0.5 * width or not 0.6 < loop_width / width < 1.6:
                 continue
             gap = float(cKDTree(points).query(contour)[0].mean())
-            dense = np.concatenate([np.linspace(a, b, 8) for a, b in zip(contour, np.roll(contour, -1, axis=0))])
+            dense = np.concatenate([np.linspace(a, b, 8) for a, b in zip(contour, np.roll(contour, -1, axis=0))]
+                                   + [np.linspace(end, end + side * CORNER_REACH * width * x_axis, 16)
+                                      for end, side in zip(corners, (-1.0, 1.0))])
             stray = float(np.percentile(cKDTree(dense).query(points)[0], 98))  # no part of the loop far off it
             if gap < 0.2 * width and stray < 0.2 * width and gap < best_gap:
                 near = cKDTree(dense).query(points)[0] < 0.1 * width  # the rim itself, not a stray vertex by it

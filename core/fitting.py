@@ -173,7 +173,8 @@ class FitOptions:
     # when it folds fewer: a detected outline follows the scan's edge, which cuts across a lost chin (held-out seed
     # 218, mouth 'o': 90 folded triangles under the chin and the outline's vertices 27 mm off, 5.35 mm mean; without
     # the line 0 and 3.02 mm). Never on fewer folds: the outline helps the other 19 of those 20 zero-click fits (2.25
-    # -> 3.20 mm on seed 207 without it)
+    # -> 3.20 mm on seed 207 without it). Checked before prior_max_flipped: such folds are the line's doing (seed 218
+    # folded over 100 with the prior, which was then set aside instead of the line: 6.40 mm)
     outline_max_folds: int = 10
     prior_line_weight: float = 2.0
     prior_stiffness: tuple[float, ...] = (50.0, 20.0, 5.0, 2.0, 0.8)
@@ -1043,15 +1044,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
         report["shape_prior_note"] = prior_note
     report["timings_s"] = dict(timings)
     flipped = report.get("qa", {}).get("flipped_triangles", 0)
-    if prior is not None and flipped > options.prior_max_flipped:
-        # the prior reached the annotation but folds the face (a masked CG head's mouth corners): without it
-        yield Progress(0.95, "the shape prior folds the face: fitting without it", preview(current))
-        without = yield from _redo(fit_job(scan, template, landmarks, lines, options, None), "without the prior")
-        without.report["shape_prior_note"] = (
-            f"not used: with it the fit folded {flipped} triangles of the face (more than "
-            f"{options.prior_max_flipped}); this fit is without it")
-        without.report["shape_prior_residual_mm"] = prior_residual
-        return without
+    # folds beside the detected face outline are that line's doing, whatever the prior: that first
     if (OUTLINE_LINE in lines and (options.confidence or {}).get(OUTLINE_LINE, 1.0) < 1.0
             and flipped > options.outline_max_folds
             and nearest_line_share(template, report["qa"]["flipped_ids"], OUTLINE_LINE) > 0.5):
@@ -1064,6 +1057,15 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
                 f"the detected line folded {flipped} triangles of the face around it; without it "
                 f"{without.report['qa']['flipped_triangles']}")}
             return without
+    if prior is not None and flipped > options.prior_max_flipped:
+        # the prior reached the annotation but folds the face (a masked CG head's mouth corners): without it
+        yield Progress(0.95, "the shape prior folds the face: fitting without it", preview(current))
+        without = yield from _redo(fit_job(scan, template, landmarks, lines, options, None), "without the prior")
+        without.report["shape_prior_note"] = (
+            f"not used: with it the fit folded {flipped} triangles of the face (more than "
+            f"{options.prior_max_flipped}); this fit is without it")
+        without.report["shape_prior_residual_mm"] = prior_residual
+        return without
     _refuse_a_degenerate_fit(current, template, relative_size)
     yield Progress(1.0, "fitted", preview(current))
     return FitResult(template, current, scan_to_template, unit, relative_size, on_scan, uv,

@@ -24,7 +24,8 @@ runs it to the end):
    points, took the key landmarks' error from 5.57 to 4.91 mm as detected and 4.24 to 3.82 mm proposed; in the side
    views, where a mirrored image is a face turned the other way, averaging it in changed nothing on 19 of those
    scans and moved an inner eye corner of test seed 101 3 mm off. Each point is taken from the
-   view that sees its surface most frontally. A point no view puts on the surface
+   view that sees its surface most frontally (a side view's only at a cosine of at least
+   :data:`SIDE_VIEW_MIN_FACING`: a grazing hit is far from where the pixel meant). A point no view puts on the surface
    (over an opening) is placed on its ray at the depth of its found neighbours and snapped to the surface.
 3. **Read the face.** :data:`LANDMARK_POINTS` and :data:`LINE_POINTS` (the one table mapping MediaPipe's indices to
    the template's 14 landmarks and 11 feature lines) give the landmarks and the feature-line curves; the outer
@@ -62,6 +63,11 @@ N_POINTS = 478
 VIEW_YAWS_DEG = (0.0, -30.0, 30.0)
 SIDE_VIEW_MARGIN = 0.15  # a side view's point replaces the frontal one when it sees it this much more frontally
 SIDE_VIEW_AGREEMENT = 0.03  # ... and only when that view's detection agrees with the frontal one
+# ... and only when it sees the point's surface at least this frontally (the cosine): a grazing hit lands far from
+# where a pixel's error would put it (held-out seed 406: a mouth corner the frontal view saw into the mouth, taken
+# from a side view at cosine 0.03, 30 pixels off on the cheek; placed from its neighbours instead, 1 pixel from
+# MediaPipe's)
+SIDE_VIEW_MIN_FACING = 0.25
 STRAY_HIT = 0.1  # of the face's size: a point cast this far from its 2D neighbours' points hit another surface
 # the first view turned half round replaces it only when its face is this much more like a face (_face_likeness):
 # measured upside down / upright 0.11 / 0.045 (seed 303), while two upright faces' turned views came within 10%
@@ -668,7 +674,7 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                 views.append(view)
                 if k > 0 and not _agrees(positions, facing, best, best_facing, points):
                     continue  # a side view whose detection slid off the face the frontal view saw
-                better = facing > best_facing + (SIDE_VIEW_MARGIN if k > 0 else 0.0)
+                better = _replaces(facing, best_facing, side=k > 0)
                 best[better] = positions[better]
                 best_facing[better] = facing[better]
                 view_of[better] = k
@@ -702,6 +708,15 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
     yield Progress(1.0, "landmarks detected")
     return Detection(points, found, view_of, tuple(views), frame, unit, eye_span, tuple(closed), gaps, openings,
                      in_openings)
+
+
+def _replaces(facing: np.ndarray, best_facing: np.ndarray, side: bool) -> np.ndarray:
+    """(k,) bool: the points a view's cast (`facing`: the cosine at each hit, -inf none) takes over from the best so
+    far: the frontal view's wherever it placed them; a side view's where it sees them by :data:`SIDE_VIEW_MARGIN`
+    more frontally and at least at :data:`SIDE_VIEW_MIN_FACING`."""
+    if not side:
+        return facing > best_facing
+    return (facing > best_facing + SIDE_VIEW_MARGIN) & (facing >= SIDE_VIEW_MIN_FACING)
 
 
 def _mirrored_points(image: np.ndarray, pixels: np.ndarray, landmarker: FaceLandmarker) -> np.ndarray | None:

@@ -461,3 +461,42 @@ def test_an_open_lines_end_just_off_the_scan_is_placed_one_far_beyond_its_edge_i
     ends = [point.position[0] for point in points]
     assert (len(points) == count) == placed, (len(points), count, ends)  # far beyond: the targets off it skipped
     assert max(ends) > right - 1.0  # either way the line reaches the scan's edge
+
+
+def _plane_with_holes(inside) -> "Mesh":
+    """A 1 mm grid over [-40, 40] x [-20, 20] (z = 0) without the triangles whose centre `inside` (k, 2) -> bool."""
+    from core.mesh import Mesh
+
+    xs, ys = np.meshgrid(np.arange(-40.0, 40.5, 1.0), np.arange(-20.0, 20.5, 1.0))
+    nx = xs.shape[1]
+    vertices = np.column_stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)])
+    quads = [(j * nx + i, j * nx + i + 1, (j + 1) * nx + i + 1, (j + 1) * nx + i)
+             for j in range(xs.shape[0] - 1) for i in range(nx - 1)]
+    faces = np.array([f for a, b, c, d in quads for f in ((a, b, c), (a, c, d))])
+    centres = vertices[faces].mean(axis=1)[:, :2]
+    return Mesh(vertices, faces[~inside(centres)])
+
+
+@pytest.mark.parametrize("dropout", [False, True])
+def test_an_eye_hole_reaching_past_the_detected_corners_is_the_eye_one_run_into_a_dropout_is_not(dropout):
+    """MediaPipe's eye contour ends short of the lids' corners on shaded renders: a hole whose rim runs on past its
+    corners along the eye is the eye, its extremes the corners; a hole joined to a dropout below a corner is not."""
+    from types import SimpleNamespace
+
+    from core.assist import scan_openings
+
+    def inside(c):  # an eye 30 mm wide, 10 mm high; the dropout a disc under its inner corner
+        eye = (c[:, 0] / 15.0) ** 2 + (c[:, 1] / 5.0) ** 2 < 1.0
+        return eye | (dropout & (np.hypot(c[:, 0] + 11.0, c[:, 1] + 7.0) < 4.5))
+
+    scan = _plane_with_holes(inside)
+    t = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
+    contour = np.column_stack([11.0 * np.cos(t), 4.2 * np.sin(t), np.zeros(16)])  # 22 mm: 4 mm short of each corner
+    detection = SimpleNamespace(frame=np.eye(3), closed=(), openings={}, lines=lambda: {"eye_left": contour})
+    found = scan_openings(scan, detection)
+    if dropout:
+        assert "eye_left" not in found
+    else:
+        loop, corners = found["eye_left"]
+        assert abs(corners["eye_inner_left"][0] + 15.0) < 1.0 and abs(corners["eye_outer_left"][0] - 15.0) < 1.0
+        assert np.ptp(loop[:, 0]) > 28.0

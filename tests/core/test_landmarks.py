@@ -308,3 +308,15 @@ def test_a_point_standing_out_towards_the_camera_is_a_hit():
     positions[sunk] += [3.0, 0.0, 25.0]  # the same distance behind them: through an opening
     flagged = _behind_neighbours(view, pixels, positions)
     assert not flagged[tip] and flagged[sunk] and flagged.sum() == 1
+
+
+def test_a_side_view_takes_a_point_only_where_it_sees_it_well():
+    """A side view replaces the frontal view's point where it sees the surface more frontally by the margin, and
+    never at a grazing angle, not even where the frontal view placed nothing (held-out seed 406: a mouth corner taken
+    at cosine 0.03 landed 30 pixels off, on the cheek; left to its neighbours, it lies by MediaPipe's pixel)."""
+    from core.landmarks import SIDE_VIEW_MARGIN, SIDE_VIEW_MIN_FACING, _replaces
+
+    best = np.array([-np.inf, -np.inf, 0.5, 0.5, 0.2])
+    side = np.array([0.03, 0.85, 0.5 + SIDE_VIEW_MARGIN / 2, 0.9, SIDE_VIEW_MIN_FACING - 0.01])
+    assert _replaces(side, best, side=True).tolist() == [False, True, False, True, False]
+    assert _replaces(side, best, side=False).all()  # the frontal view: wherever it sees better, grazing or not
