@@ -469,6 +469,8 @@ def propose_from_detection_job(scan: Mesh, template: Template, detection, given:
         curves[name] = loop
         detected.update(corners)
         misplaced -= set(corners)
+        if name == "mouth":
+            curves.update(lips_to_corners(curves, corners))
     detected["nose_tip"] = nose_tip_on_scan(scan, detection)
     landmarks = {n: p for n, p in detected.items()
                  if n in DETECTED_CONSTRAINTS and n in template.landmarks and n not in misplaced}
@@ -492,10 +494,22 @@ def propose_from_detection_job(scan: Mesh, template: Template, detection, given:
                                                                  or name in annotation.lines)})
 
 
+# the outer lip lines, each from the right mouth corner to the left one (MediaPipe's contours and the template's
+# chains alike): where the mouth's corners come from the scan's opening, so do the lines' ends (seed 220, a wide-open
+# mouth: the corners from the cavity's rim and the lines ending at MediaPipe's corners folded 8 triangles there)
+LIP_LINES = ("upper_lip", "lower_lip")
 CORNER_REACH = 0.3  # of the detected contour's width: how far past its corners along x a matching rim may run
 OPENING_CORNERS = {"eye_left": ("eye_inner_left", "eye_outer_left"), "eye_right": ("eye_outer_right", "eye_inner_right"),
                    "mouth": ("mouth_corner_right", "mouth_corner_left")}
 """Each opening's corner landmarks, at its extremes along the face's x (to the subject's left): (lower x, higher x)."""
+
+
+def lips_to_corners(curves: dict, corners: dict) -> dict:
+    """The outer lip lines of `curves` (:data:`LIP_LINES`, right corner to left) with their ends moved to the mouth's
+    `corners` (``mouth_corner_right`` / ``_left``): the template's lip chains and its mouth loop share the corner
+    vertices, so an annotation whose corners and lip ends differ pulls one vertex two ways."""
+    return {lip: np.concatenate([corners["mouth_corner_right"][None], curves[lip][1:-1],
+                                 corners["mouth_corner_left"][None]]) for lip in LIP_LINES if lip in curves}
 
 
 def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str, np.ndarray]]]:

@@ -500,3 +500,19 @@ def test_an_eye_hole_reaching_past_the_detected_corners_is_the_eye_one_run_into_
         loop, corners = found["eye_left"]
         assert abs(corners["eye_inner_left"][0] + 15.0) < 1.0 and abs(corners["eye_outer_left"][0] - 15.0) < 1.0
         assert np.ptp(loop[:, 0]) > 28.0
+
+
+def test_the_lip_lines_end_at_the_mouth_corners_taken_from_the_scan():
+    """Where the mouth's corners come from the scan's opening, the outer lip lines (MediaPipe's contours, right corner
+    to left) end there too: the template's lip chains and mouth loop share the corner vertices (a wide-open mouth,
+    seed 220: 8 folded triangles at the corners when they differed)."""
+    from core.assist import lips_to_corners
+
+    lip = np.column_stack([np.linspace(-25.0, 25.0, 11), np.zeros(11), np.zeros(11)])
+    corners = {"mouth_corner_right": np.array([-28.0, -2.0, -3.0]), "mouth_corner_left": np.array([27.0, -1.0, -3.0])}
+    moved = lips_to_corners({"upper_lip": lip, "lower_lip": lip + [0.0, -10.0, 0.0], "jaw": lip}, corners)
+    assert set(moved) == {"upper_lip", "lower_lip"}
+    for curve in moved.values():
+        assert np.array_equal(curve[0], corners["mouth_corner_right"])
+        assert np.array_equal(curve[-1], corners["mouth_corner_left"]) and len(curve) == 11
+    assert np.array_equal(moved["lower_lip"][1:-1], lip[1:-1] + [0.0, -10.0, 0.0])
