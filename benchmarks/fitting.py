@@ -130,7 +130,8 @@ def run_trimesh(template, scan, result, landmarks):
 
 def header():
     print(f"{'seed':>4} {'posture':12} {'unit':4} {'scan_v':>7} {'mean':>5} {'p95':>5} {'norm':>5} {'tang':>5} "
-          f"{'near':>5} {'far':>5} {'surf':>5} {'flip':>4} {'qa':5} {'time':>5} {'prior':>5} | trimesh {'mean':>5} {'p95':>5} {'time':>6}")
+          f"{'near':>5} {'far':>5} {'surf':>5} {'flip':>4} {'qa':5} {'time':>5} {'prior':>5} | "
+          f"trimesh {'mean':>5} {'p95':>5} {'time':>6}")
 
 
 def prior_column(report):

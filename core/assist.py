@@ -442,8 +442,8 @@ errors (the detection with its mirrored frontal run, the mouth cavity, the eye h
 corners and no grazing side-view points): the lips' midpoints, corners and lines 2.2-4.4 mm, the jaw line 4.0, the
 brows 3.3-3.5, subnasale 3.1; glabella, the eye corners, alar, chin, nose tip and the eye, midline, nose-base and
 nose-bridge lines 0.4-2.0 mm (eye corners 0.7-1.2 and glabella 1.8 were 2.3 and 2.5 before). A name a person places
-or edits is trusted fully. (The mean offset per name is measured too, but not corrected for: moved back by it, the zero-click
-fits of simulated scans improved, 5.9 -> 5.1 mm, but the real scan fran_cut's fit got worse, 0.12 -> 0.31 mm from
+or edits is trusted fully. (The mean offset per name is measured too, but not corrected for: moved back by it, the
+zero-click fits of simulated scans improved, 5.9 -> 5.1 mm, but the real scan fran_cut's fit got worse, 0.12 -> 0.31 mm from
 its skin with 7 flipped triangles, and so did ICT-FaceKit faces' key landmarks, by 0.5 mm: it is the simulated
 scans' offset, not MediaPipe's.)"""
 

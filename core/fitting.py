@@ -844,7 +844,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     s0, r0, t0 = similarity_transform(template_points, np.stack([work_landmarks[n] for n in names]))
     current = apply_similarity(template.vertices, s0, r0, t0)
     timings["align"] = time.perf_counter() - clock
-    prior = yield from resolve_model_job(model, template)
+    prior = resolved = yield from resolve_model_job(model, template)  # `resolved`: for a redo, not built twice
     prior_residual, prior_note = None, None
     if prior is not None:
         clock = time.perf_counter()
@@ -1050,7 +1050,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
             and nearest_line_share(template, report["qa"]["flipped_ids"], OUTLINE_LINE) > 0.5):
         yield Progress(0.95, "the detected face outline folds the face: fitting without it", preview(current))
         rest = {name: curve for name, curve in lines.items() if name != OUTLINE_LINE}
-        without = yield from _redo(fit_job(scan, template, landmarks, rest, options, model),
+        without = yield from _redo(fit_job(scan, template, landmarks, rest, options, resolved),
                                    "without the face outline")
         if without.report["qa"]["flipped_triangles"] < flipped:
             without.report["lines_set_aside"] = {OUTLINE_LINE: (

@@ -939,8 +939,8 @@ def mouth_cavity(view: View, points: np.ndarray, found: np.ndarray, surface: "_S
     opening of `opening` (scan units; in pixels at the lips' depth in this view, so a close-up and a whole view cut
     the same channels) cuts off dropouts joined to it by thin channels; its largest piece must be narrower than
     :data:`CAVITY_WIDTH` eye spans and hold most of MediaPipe's outer lower lip (:data:`CAVITY_MISREAD`: the lips
-    were read over the cavity; otherwise MediaPipe's contour stands). Its rim (the pixels just outside it, on the lips) cast onto the surface is the
-    contour, ordered around its centre in the face's plane.
+    were read over the cavity; otherwise MediaPipe's contour stands). Its rim (the pixels just outside it, on the
+    lips) cast onto the surface is the contour, ordered around its centre in the face's plane.
     """
     from scipy import ndimage
     from scipy.interpolate import LinearNDInterpolator

@@ -17,9 +17,10 @@ What this importer does:
 * builds the ``ict`` template (:func:`build_ict_template`): eye and mouth lines are the edges of the eye and mouth
   openings as seen from the front (:func:`visible_rim`: the first ring of vertices around each opening's boundary
   loop whose surface faces the front; ICT's lids and lips roll into the openings); brows, nose, lips and jaw
-  follow the published 68 Multi-PIE/iBUG landmarks, joined by shortest paths on the mesh graph; the midline runs down the sagittal plane from the top of the face region to
-  the upper lip's edge on the mouth line (the opening cuts the sagittal line, so a single chain of adjacent
-  vertices cannot continue to the chin: the lower part is left out);
+  follow the published 68 Multi-PIE/iBUG landmarks, joined by shortest paths on the mesh graph; the midline runs
+  down the sagittal plane from the top of the face region to the upper lip's edge on the mouth line (the opening
+  cuts the sagittal line, so a single chain of adjacent vertices cannot continue to the chin: the lower part is left
+  out);
 * samples identities ``alpha ~ N(0, 1)`` over the identity modes present, and composes the nine postures from
   the expression shapes present with :data:`POSTURE_RECIPES` and a per-subject style (:func:`style_amplitudes`);
 * uses whatever identity and expression files are present; the missing ones are listed in the warnings and in
