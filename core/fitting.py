@@ -177,7 +177,11 @@ class FitOptions:
     # folded over 100 with the prior, which was then set aside instead of the line: 6.40 mm)
     outline_max_folds: int = 10
     prior_line_weight: float = 2.0
-    prior_stiffness: tuple[float, ...] = (50.0, 20.0, 5.0, 2.0, 0.8)
+    # the ICP's stiffness schedule from the prior's fit: it ends stiffer than the prior-less one, so a vertex pulled far
+    # from the model's fit (a mouth corner taken from a wide-open mouth's cavity rim) carries its neighbours along
+    # (seed 220: 6 folded triangles at the corners ending at 0.8, none at 1.5; with the perfect annotation 20 scans
+    # 0.78 / 2.49 mm either way)
+    prior_stiffness: tuple[float, ...] = (50.0, 20.0, 5.0, 2.0, 1.5)
     closed_openings: tuple[str, ...] = ()
     closed_weight: float = 30.0
     confidence: dict[str, float] | None = None  # None or {}: every name trusted fully
@@ -883,8 +887,13 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     # curves, both resampled by arc length) drive a smooth deformation of the template's node graph. The lines are
     # not put into the thin-plate warp itself: an ambient-space warp cannot separate the lips (nearly coincident on
     # the closed-mouth template) to follow an open mouth, the graph (split by the openings) can.
+    # With the prior's fit accepted, the template already stands on the landmarks (weighed by their confidence) and
+    # the scan: a thin-plate warp through the landmarks would carry a misplaced detected landmark's error into
+    # every vertex around it (zero-click fits of seeds 201-220 3.16 -> 2.80 mm without it, held-out 401-420 3.16 ->
+    # 2.85, six ICT faces 2.57 -> 2.36; the perfect annotation 0.81 -> 0.78), so the warp is the prior-less start's.
     clock = time.perf_counter()
-    if len(names) >= 4 and np.linalg.matrix_rank(template_points - template_points.mean(axis=0), tol=1e-3) == 3:
+    if (prior is None and len(names) >= 4
+            and np.linalg.matrix_rank(template_points - template_points.mean(axis=0), tol=1e-3) == 3):
         current = ThinPlateWarp(current[landmark_ids],
                                 np.stack([work_landmarks[n] for n in names]), options.warp_smoothing)(current)
     line_ids, line_targets = _line_targets(template, current, work_lines, work_landmarks)

@@ -125,7 +125,7 @@ def test_noisy_raw_scans_meet_the_issue_targets_with_a_held_out_prior(template, 
         errors.append(errors_mm(result, scan, template))
     pooled = np.concatenate(errors)
     print(f"pooled over 9 scans: mean {pooled.mean():.2f}, p95 {np.percentile(pooled, 95):.2f} mm")
-    assert pooled.mean() <= 1.0 and np.percentile(pooled, 95) <= 2.5  # measured 0.79, 2.41
+    assert pooled.mean() <= 1.0 and np.percentile(pooled, 95) <= 2.5  # measured 0.74, 2.48
 
 
 def test_shape_prior_cuts_the_tangential_error_of_a_held_out_subject(template, small_prior):
@@ -390,6 +390,26 @@ def test_a_prior_that_cannot_reach_the_face_is_set_aside(template, small_prior):
     guarded = fit(scan, template, landmarks, lines, FitOptions(prior_max_residual_mm=1e9), model=small_prior)
     assert guarded.report["shape_prior"] is None and "folded" in guarded.report["shape_prior_note"]
     assert guarded.report["qa"]["flipped_triangles"] <= result.report["qa"]["flipped_triangles"] + 5
+
+
+def test_with_the_prior_a_misplaced_unsure_landmark_does_not_drag_the_face_around_it(template, small_prior):
+    """An unreviewed detection's mouth corner 6 mm off (confidence 0.5, as DETECTED_CONFIDENCE weighs one): the
+    prior's fit already stands on the landmarks by their confidence, so no thin-plate warp through them carries the
+    error into the cheek and lips around that corner (with one, as before: the face within 30 mm of it 1.11 mm off)."""
+    scan = subject_scan(template, 1, "m")
+    landmarks, lines = annotation(scan, template)
+    name = "mouth_corner_left"
+    offset_mm = scan.rotation @ np.array([6.0, 0.0, 0.0])  # sideways, out towards the cheek
+    landmarks[name] = landmarks[name] + offset_mm * UNIT_SCALE[scan.unit]
+    options = FitOptions(confidence={name: 0.5})
+    result = fit(scan.mesh, template, landmarks, lines, options, model=small_prior)
+    assert result.report["shape_prior"]
+    error = np.linalg.norm(result.vertices_in_scan_frame() - scan.truth_vertices, axis=1) / UNIT_SCALE[scan.unit]
+    corner = template.vertices[template.landmarks[name]]
+    around = np.linalg.norm(template.vertices - corner, axis=1) < 30.0
+    around[np.setdiff1d(np.arange(template.n_vertices), template.region("face"))] = False
+    print(f"within 30 mm of the corner: {error[around].mean():.2f} mm, face {error[template.region('face')].mean():.2f}")
+    assert error[around].mean() <= 0.85  # measured 0.59 mm (1.11 with the warp)
 
 
 def test_the_priors_residual_leaves_out_the_worst_fifth_of_the_annotation():
