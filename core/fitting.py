@@ -182,6 +182,14 @@ class FitOptions:
     # (seed 220: 6 folded triangles at the corners ending at 0.8, none at 1.5; with the perfect annotation 20 scans
     # 0.78 / 2.49 mm either way)
     prior_stiffness: tuple[float, ...] = (50.0, 20.0, 5.0, 2.0, 1.5)
+    # with the prior's fit accepted, a landmark or line sample of confidence below 1 (an unreviewed detection's) is
+    # weighed down further by that fit's gap to it, times cauchy_weight(gap, unsure_gap_mm) (0: not): the model
+    # reaching a point is evidence the detection read it right. Zero-click fits, mean / pooled p95 mm: seeds 201-220
+    # 2.80 / 8.16 without, 2.71 / 7.93 at 2 mm, 2.66 / 7.81 at 1 mm; held-out 401-420 2.85 / 8.23, 2.68 / 7.62,
+    # 2.62 / 7.43 (and no fold left, 409 had 1); six ICT faces 2.36 / 6.69, 2.29 / 6.80, 2.34 / 7.39 (ICT face 3,
+    # posture u: 3.19, 3.46, 4.09 mm, where the ICT prior misses lips the detection read right): 2 mm, the safer one
+    # on faces not from Omote's generator. The perfect annotation (all confidence 1) is unchanged by construction.
+    unsure_gap_mm: float = 2.0
     closed_openings: tuple[str, ...] = ()
     closed_weight: float = 30.0
     confidence: dict[str, float] | None = None  # None or {}: every name trusted fully
@@ -712,6 +720,13 @@ def _line_targets(template: Template, current: np.ndarray, lines: dict, landmark
     return np.concatenate(ids), np.concatenate(targets)
 
 
+def cauchy_weight(gaps: np.ndarray, scale: float) -> np.ndarray:
+    """``scale / sqrt(scale^2 + gap^2)`` per gap: 1 at no gap, 1/sqrt(2) at `scale`, ~scale/gap far out (a
+    constraint's weight factor; its square, the Cauchy M-estimator's weight, multiplies the squared residual)."""
+    gaps = np.asarray(gaps, dtype=np.float64)
+    return scale / np.sqrt(scale ** 2 + gaps ** 2)
+
+
 def trimmed_rms(values: np.ndarray, weights: np.ndarray, share: float) -> float:
     """The weighted RMS of the smallest `values` that together hold `share` of the `weights` (at least one)."""
     order = np.argsort(values)
@@ -926,6 +941,18 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     identity = np.zeros((4 * k, 3))
     identity[0::4, 0] = identity[1::4, 1] = identity[2::4, 2] = 1.0
     line_confidence = _line_sample_confidence(template, work_lines, options.confidence)
+    gap_weights = {}
+    if prior is not None and options.unsure_gap_mm > 0:
+        # an unreviewed detection's point that the accepted model's fit does not reach is more likely misread than
+        # the face unusual there: weighed down by that gap (names a person placed keep their full weight)
+        landmark_factor = cauchy_weight(np.linalg.norm(
+            current[landmark_ids] - np.stack([work_landmarks[n] for n in names]), axis=1), options.unsure_gap_mm)
+        unsure = landmark_confidence < 1.0
+        gap_weights = {name: round(float(factor), 3) for name, factor in
+                       zip(np.array(names)[unsure], landmark_factor[unsure])}
+        landmark_confidence = np.where(unsure, landmark_confidence * landmark_factor, landmark_confidence)
+        line_confidence = np.where(line_confidence < 1.0, line_confidence * cauchy_weight(
+            np.linalg.norm(current[line_ids] - line_targets, axis=1), options.unsure_gap_mm), line_confidence)
     landmark_w2 = sparse.diags((options.landmark_weight * landmark_confidence) ** 2)
     sample_w2 = sparse.diags((options.line_weight * line_confidence) ** 2)
     constraint_normal = landmark_rows.T @ landmark_w2 @ landmark_rows + sample_rows.T @ sample_w2 @ sample_rows
@@ -1049,6 +1076,8 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     report["shape_prior_residual_mm"] = prior_residual
     report["closed_openings"] = list(closed)
     report["annotation_confidence"] = dict(options.confidence)  # the names weighed as less than placed by hand
+    if gap_weights:  # and how much further each unsure landmark was weighed down by the model's gap to it
+        report["unsure_gap_weights"] = gap_weights
     if prior_note:
         report["shape_prior_note"] = prior_note
     report["timings_s"] = dict(timings)

@@ -409,7 +409,42 @@ def test_with_the_prior_a_misplaced_unsure_landmark_does_not_drag_the_face_aroun
     around = np.linalg.norm(template.vertices - corner, axis=1) < 30.0
     around[np.setdiff1d(np.arange(template.n_vertices), template.region("face"))] = False
     print(f"within 30 mm of the corner: {error[around].mean():.2f} mm, face {error[template.region('face')].mean():.2f}")
-    assert error[around].mean() <= 0.85  # measured 0.59 mm (1.11 with the warp)
+    assert error[around].mean() <= 0.85  # measured 0.55 mm (1.11 with the warp)
+
+
+def test_an_unsure_point_the_priors_fit_does_not_reach_is_weighed_down_and_a_placed_one_is_not(template,
+                                                                                                small_prior):
+    """FitOptions.unsure_gap_mm: a detected jaw line 6 mm low (confidence 0.5, as DETECTED_CONFIDENCE weighs one) lies
+    far from the accepted model's fit, so its samples weigh a fraction of their confidence and the face along the jaw
+    stays nearer the truth; the same line placed by a person (confidence 1) keeps its full weight. A misplaced
+    unsure landmark's weight is reported."""
+    from scipy.spatial import cKDTree
+
+    scan = subject_scan(template, 1, "m")
+    landmarks, lines = annotation(scan, template)
+    lines["jaw"] = lines["jaw"] + scan.rotation @ np.array([0.0, -6.0, 0.0]) * UNIT_SCALE[scan.unit]
+    near_jaw = cKDTree(template.vertices[template.feature_lines["jaw"].vertex_array()]).query(template.vertices)[0]
+    around = np.intersect1d(np.flatnonzero(near_jaw < 20.0), template.region("face"))
+
+    def jaw_error(options):
+        result = fit(scan.mesh, template, landmarks, lines, options, model=small_prior)
+        assert result.report["shape_prior"]
+        error = np.linalg.norm(result.vertices_in_scan_frame() - scan.truth_vertices, axis=1) / UNIT_SCALE[scan.unit]
+        return error[around].mean()
+
+    weighed = jaw_error(FitOptions(confidence={"jaw": 0.5}))
+    unweighed = jaw_error(FitOptions(confidence={"jaw": 0.5}, unsure_gap_mm=0.0))
+    by_hand = jaw_error(FitOptions())
+    print(f"within 20 mm of the jaw: weighed down {weighed:.2f}, by confidence only {unweighed:.2f}, "
+          f"placed by hand {by_hand:.2f} mm")
+    assert weighed < unweighed - 0.3 and unweighed < by_hand  # measured 4.06, 4.60, 5.22 (3.60 at 1 mm)
+    landmarks, lines = annotation(scan, template)
+    landmarks["mouth_corner_left"] = landmarks["mouth_corner_left"] + scan.rotation @ np.array([6.0, 0.0, 0.0]) \
+        * UNIT_SCALE[scan.unit]
+    report = fit(scan.mesh, template, landmarks, lines, FitOptions(confidence={"mouth_corner_left": 0.64}),
+                 model=small_prior).report
+    assert list(report["unsure_gap_weights"]) == ["mouth_corner_left"]
+    assert 0.0 < report["unsure_gap_weights"]["mouth_corner_left"] < 0.5
 
 
 def test_the_priors_residual_leaves_out_the_worst_fifth_of_the_annotation():
