@@ -948,8 +948,8 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
         landmark_factor = cauchy_weight(np.linalg.norm(
             current[landmark_ids] - np.stack([work_landmarks[n] for n in names]), axis=1), options.unsure_gap_mm)
         unsure = landmark_confidence < 1.0
-        gap_weights = {str(name): round(float(factor), 3) for name, factor in
-                       zip(np.array(names)[unsure], landmark_factor[unsure])}
+        gap_weights = {name: round(float(factor), 3)
+                       for name, factor, weighed in zip(names, landmark_factor, unsure) if weighed}
         landmark_confidence = np.where(unsure, landmark_confidence * landmark_factor, landmark_confidence)
         line_confidence = np.where(line_confidence < 1.0, line_confidence * cauchy_weight(
             np.linalg.norm(current[line_ids] - line_targets, axis=1), options.unsure_gap_mm), line_confidence)
