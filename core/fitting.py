@@ -843,6 +843,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
         return vertices @ to_scan[:3, :3].T + to_scan[:3, 3]
 
     work_landmarks = {name: to_work(p) for name, p in landmarks.items()}
+    landmark_points = np.stack([work_landmarks[n] for n in names])  # (len(names), 3), in `names`' order
     work_lines = {name: to_work(p) for name, p in lines.items()}
     annotated = np.concatenate([np.stack(list(work_landmarks.values()))] + list(work_lines.values()))
     scan_vertices = to_work(scan.vertices)
@@ -860,7 +861,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     yield Progress(0.02, "indexing the scan")
     index = SurfaceIndex(Mesh(scan_vertices, scan_faces))
     # the template at the subject's size over the landmarks' centre
-    s0, r0, t0 = similarity_transform(template_points, np.stack([work_landmarks[n] for n in names]))
+    s0, r0, t0 = similarity_transform(template_points, landmark_points)
     current = apply_similarity(template.vertices, s0, r0, t0)
     timings["align"] = time.perf_counter() - clock
     prior = resolved = yield from resolve_model_job(model, template)  # `resolved`: for a redo, not built twice
@@ -882,7 +883,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
         ids, targets = _line_targets(template, shape_fit.vertices, work_lines, work_landmarks)
         gaps = np.concatenate([np.linalg.norm(shape_fit.vertices[ids] - targets, axis=1),
                                np.linalg.norm(shape_fit.vertices[landmark_ids]
-                                              - np.stack([work_landmarks[n] for n in names]), axis=1)])
+                                              - landmark_points, axis=1)])
         # weighted by each name's confidence: a gap to a point the annotation is unsure of counts less
         trust = np.concatenate([_line_sample_confidence(template, work_lines, options.confidence),
                                 landmark_confidence]) ** 2
@@ -910,7 +911,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     if (prior is None and len(names) >= 4
             and np.linalg.matrix_rank(template_points - template_points.mean(axis=0), tol=1e-3) == 3):
         current = ThinPlateWarp(current[landmark_ids],
-                                np.stack([work_landmarks[n] for n in names]), options.warp_smoothing)(current)
+                                landmark_points, options.warp_smoothing)(current)
     line_ids, line_targets = _line_targets(template, current, work_lines, work_landmarks)
     closed = tuple(name for name in options.closed_openings if name in template_openings(template))
     line_targets = _closed_line_targets(template, closed, line_ids, line_targets)
@@ -934,7 +935,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     g_matrix = sparse.diags([1.0, 1.0, 1.0, options.gamma])
     stiffness = sparse.kron(incidence, g_matrix).tocsr()
     stiffness_normal = (stiffness.T @ stiffness).tocsc()
-    landmark_targets = (np.stack([work_landmarks[name] for name in names]) - centre) / extent
+    landmark_targets = (landmark_points - centre) / extent
     landmark_rows = d_matrix[landmark_ids]
     sample_targets = (line_targets - centre) / extent
     sample_rows = d_matrix[line_ids]
@@ -946,7 +947,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
         # an unreviewed detection's point that the accepted model's fit does not reach is more likely misread than
         # the face unusual there: weighed down by that gap (names a person placed keep their full weight)
         landmark_factor = cauchy_weight(np.linalg.norm(
-            current[landmark_ids] - np.stack([work_landmarks[n] for n in names]), axis=1), options.unsure_gap_mm)
+            current[landmark_ids] - landmark_points, axis=1), options.unsure_gap_mm)
         unsure = landmark_confidence < 1.0
         gap_weights = {name: round(float(factor), 3)
                        for name, factor, weighed in zip(names, landmark_factor, unsure) if weighed}
@@ -1010,7 +1011,7 @@ def fit_job(scan: Mesh, template: Template, landmarks: dict, lines: dict | None 
     constrained = np.concatenate([landmark_ids, line_ids])
     constraint_weights = np.r_[(options.landmark_weight * landmark_confidence) ** 2,
                                (options.line_weight * line_confidence) ** 2]
-    constraint_positions = np.concatenate([np.stack([work_landmarks[name] for name in names]), line_targets])
+    constraint_positions = np.concatenate([landmark_points, line_targets])
     select = sparse.csr_matrix((np.ones(len(constrained)), (np.arange(len(constrained)), constrained)),
                                shape=(len(constrained), n))
     constraint_normal = select.T @ sparse.diags(constraint_weights) @ select
