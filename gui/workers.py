@@ -98,11 +98,15 @@ def collect_garbage_on_the_ui_thread() -> UiThreadGarbageCollector | None:
 
 
 def active_jobs() -> tuple["Job", ...]:
-    """The jobs that have started and not yet finished (tests wait for this to be empty). A job whose QObject was
-    deleted with its parent (a closed panel) after its worker ended never receives its queued outcome: it is
-    forgotten here instead of counting as running for ever."""
+    """The jobs that have started and not yet finished (tests wait for this to be empty before they delete a
+    panel). A job is finished when its outcome has reached the UI thread *and* its worker thread has let go of it:
+    the worker posts the outcome from inside ``Signal.emit`` and is still in there, on the Job's C++ object, when
+    the UI thread may already have run the outcome's slots; a panel deleted then (its Jobs with it) crashed the
+    worker (a segfault in ``_emit_done``, seen once in CI). A job whose QObject was deleted with its parent (a
+    closed panel) after its worker ended never receives its queued outcome: it is forgotten here instead of
+    counting as running for ever."""
     for job in tuple(_ACTIVE):
-        if job._done_event.is_set() and not shiboken6.isValid(job):
+        if job._done_event.is_set() and (job.outcome is not None or not shiboken6.isValid(job)):
             _ACTIVE.discard(job)
     return tuple(_ACTIVE)
 
@@ -149,6 +153,7 @@ class Job(QObject):
         return self._cancel.is_set()
 
     def start(self) -> "Job":
+        active_jobs()  # forget the finished ones
         _ACTIVE.add(self)
         self._held_timer.start()
         thread_pool().start(_Runner(self))
@@ -235,7 +240,8 @@ class Job(QObject):
     def _on_done(self, outcome: str, value) -> None:
         self._held_timer.stop()
         self.outcome = outcome
-        _ACTIVE.discard(self)
+        if self._done_event.is_set():  # else active_jobs() forgets it once the worker has let go
+            _ACTIVE.discard(self)
         try:
             if outcome == "result":
                 self.result = value

@@ -58,3 +58,29 @@ def test_a_job_deleted_with_its_parent_before_its_outcome_arrives_is_not_active_
     shiboken6.delete(parent)  # deletes the Job's C++ object with it; its queued outcome is dropped
     qtbot.wait(50)
     assert job not in active_jobs()
+
+
+def test_a_job_stays_active_until_its_worker_has_let_go_of_it(qtbot, monkeypatch):
+    """The outcome reaches the UI thread while the worker is still inside the emit that posted it; until the worker
+    returns, the job counts as active (a test or panel that deletes the job's parent once nothing is active must not
+    pull its C++ object from under the worker)."""
+    import threading
+
+    from gui import workers
+
+    worker_may_return = threading.Event()
+    emit_done = workers.Job._emit_done
+
+    def emit_then_linger(job, outcome, value):
+        emit_done(job, outcome, value)
+        worker_may_return.wait(10)
+
+    monkeypatch.setattr(workers.Job, "_emit_done", emit_then_linger)
+    results = []
+    job = run_job(None, lambda: 7, on_result=results.append, show_progress=False)
+    qtbot.waitUntil(lambda: results == [7], timeout=10_000)
+    assert job.outcome == "result" and not job.running
+    assert job in active_jobs()  # the worker has not let go yet
+    worker_may_return.set()
+    assert job.wait(10)
+    qtbot.waitUntil(lambda: job not in active_jobs(), timeout=5_000)
