@@ -33,6 +33,12 @@ runs it to the end):
    and the eyes are closed (:data:`CLOSED_GAP_MM`). MediaPipe reads the dark cavity of a wide-open mouth as closed
    lips along its upper rim: where the frontal view's depth shows the cavity under its lower lip
    (:func:`mouth_cavity`), the cavity's rim is the mouth's inner-lip contour and its height the mouth's gap.
+4. **The mouth's corners** of an untextured scan are where the lips' fissure ends in its relief
+   (:func:`core.commissure.commissures`, a close-up of the mouth's depth): on shaded renders MediaPipe's are 3-5 mm
+   off, the fissure's ends 1.1-1.2 mm (:attr:`Detection.corners`; where the relief gives none, MediaPipe's stand).
+   On a textured render MediaPipe sees the lips and the dark line between them and its corners stand: on the real
+   scan in ../shared they lie at the end of that line, and the relief's walk ran on 3-4 mm along a crease that turns
+   down into the cheek.
 
 MediaPipe's model bundle is shipped in ``resources/models/face_landmarker.task`` (Apache-2.0, see the NOTICE
 there): nothing is downloaded. MediaPipe's native logging goes to file descriptor 2; it is silenced while the
@@ -52,6 +58,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core.commissure import commissures
 from core.errors import AnnotationError
 from core.io.units import UNIT_SCALES
 from core.mesh import Mesh
@@ -100,6 +107,7 @@ LANDMARK_POINTS: dict[str, tuple[int, ...]] = {
     "glabella": (9,),
 }
 """Template landmark -> the MediaPipe point(s) whose mean is it."""
+_RELIEF_CORNERS = {61: "mouth_corner_right", 291: "mouth_corner_left"}  # MediaPipe's points Detection.corners replace
 
 _EYE_RIGHT_UPPER = (33, 246, 161, 160, 159, 158, 157, 173, 133)
 _EYE_RIGHT_LOWER = (33, 7, 163, 144, 145, 153, 154, 155, 133)
@@ -201,6 +209,21 @@ class View:
         directions = self.rays(pixels)
         return self.position + directions * (depth / (directions @ self.forward))[:, None]
 
+    def pixels_of(self, points: np.ndarray) -> np.ndarray:
+        """Where points (k, 3) are drawn in this view: pixel positions (k, 2) (x right, y down; :meth:`rays`'
+        inverse)."""
+        height, width = self.image.shape[:2]
+        forward = self.forward
+        up = self.up - (self.up @ forward) * forward
+        up = up / np.linalg.norm(up)
+        right = np.cross(forward, up)
+        relative = np.asarray(points, dtype=np.float64) - self.position
+        along = relative @ forward
+        half = np.tan(np.radians(self.view_angle_deg) / 2.0)
+        x = (relative @ right) / along / (half * width / height)
+        y = (relative @ up) / along / half
+        return np.column_stack([(x + 1.0) * width / 2.0 - 0.5, (1.0 - y) * height / 2.0 - 0.5])
+
     def pixel_size(self, depth: float) -> float:
         """The width (scan units) one pixel covers at `depth` along the view direction."""
         return 2.0 * depth * np.tan(np.radians(self.view_angle_deg) / 2.0) / self.image.shape[0]
@@ -235,6 +258,9 @@ class Detection:
         inner lip contour), an ordered loop (k, 3) on the surface; it is the opening's contour, not MediaPipe's.
     in_openings : (478,) bool, MediaPipe's points that the frontal view puts inside one of those openings (lips read
         over the dark cavity); None: no opening seen.
+    corners : the mouth's corners (``mouth_corner_right`` / ``_left``) where an untextured scan's relief shows them
+        (:func:`core.commissure.commissures`: the ends of the lips' fissure); they replace MediaPipe's points 61 /
+        291 in the landmarks and in every line through them (the outer lips' ends, the inner lip loop's corners).
     """
 
     points: np.ndarray
@@ -248,10 +274,14 @@ class Detection:
     gaps_mm: dict = field(default_factory=dict)
     openings: dict = field(default_factory=dict)
     in_openings: np.ndarray | None = None
+    corners: dict = field(default_factory=dict)
 
     def point(self, spec) -> np.ndarray:
-        """One table entry: an index, or a tuple of indices (their mean)."""
+        """One table entry: an index, or a tuple of indices (their mean); a MediaPipe point that :attr:`corners`
+        replaces is that corner."""
         ids = np.atleast_1d(np.asarray(spec, dtype=np.int64))
+        if len(ids) == 1 and _RELIEF_CORNERS.get(int(ids[0])) in self.corners:
+            return self.corners[_RELIEF_CORNERS[int(ids[0])]]
         return self.points[ids].mean(axis=0)
 
     def misplaced(self) -> set[str]:
@@ -260,7 +290,7 @@ class Detection:
         if self.in_openings is None:
             return set()
         inside = lambda specs: any(self.in_openings[np.atleast_1d(s)].any() for s in specs)  # noqa: E731
-        return ({name for name, ids in LANDMARK_POINTS.items() if inside([ids])}
+        return ({name for name, ids in LANDMARK_POINTS.items() if inside([ids]) and name not in self.corners}
                 | {name for name, specs in LINE_POINTS.items() if name not in self.openings and inside(specs)})
 
     def landmarks(self) -> dict[str, np.ndarray]:
@@ -703,11 +733,15 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                 closed.append(name)
                 if openings.pop(name, None) is not None:
                     in_openings = None
+        corners = {}
+        if not renderer.textured:  # on a textured render MediaPipe reads the corners from the lips themselves
+            yield Progress(0.96, "finding the mouth's corners in the scan's relief")
+            corners = commissures(renderer, points, frame, surface, scale) or {}
     finally:
         renderer.close()
     yield Progress(1.0, "landmarks detected")
     return Detection(points, found, view_of, tuple(views), frame, unit, eye_span, tuple(closed), gaps, openings,
-                     in_openings)
+                     in_openings, corners)
 
 
 def _replaces(facing: np.ndarray, best_facing: np.ndarray, side: bool) -> np.ndarray:

@@ -215,6 +215,9 @@ def test_detects_the_real_scan_closed_mouth_and_eyes():
     assert detection.unit == "m" and 85 < detection.eye_span * 1000 < 105
     assert detection.found.mean() > 0.9
     assert "mouth" in detection.closed and {"eye_left", "eye_right"} <= set(detection.closed)
+    # textured: MediaPipe's mouth corners stand (they lie at the end of the dark line between the lips; the relief's
+    # walk, core.commissure, ran 3-4 mm on down a crease into the cheek)
+    assert detection.corners == {}
     landmarks = detection.landmarks()
     centre = (landmarks["eye_outer_left"] + landmarks["eye_outer_right"] + landmarks["mouth_corner_left"]
               + landmarks["mouth_corner_right"]) / 4

@@ -1,0 +1,177 @@
+"""The mouth's corners (the commissures) from the scan's relief: where the lips' fissure ends.
+
+MediaPipe places the mouth corners from the image alone; on shaded renders of untextured scans it puts them 3-5 mm
+off on average (up to 17 mm on a smile: benchmarks/fitting.py's key landmarks), in front of the corners on spread
+lips and outward or behind them on rounded ones. The scan's relief knows better: between the lips runs a fissure, a
+valley in the surface (or the mouth's opening, a hole), and the commissure is where it ends. (On a textured render
+MediaPipe sees the lips and the line between them, and core.landmarks keeps its corners.)
+
+:func:`commissures` renders the mouth from the front of the detected face (a narrow view angle, nearly
+orthographic, about :data:`VIEW_WIDTHS` mouth widths across) and reads the depth buffer as a height field in mm.
+A column's *fissure* pixels are the ones that see no surface (the opening) or lie in a valley: more than
+:data:`VALLEY_MM` below the highest point within :data:`VALLEY_REACH_MM` above them and below them. From the
+fissure at the mouth's middle (the run of fissure pixels nearest MediaPipe's inner lips) the walk follows it
+column by column to each side, from run to touching run, and stops where
+
+- no fissure pixel touches the last run (the fissure has faded into the cheek: the corner);
+- a valley turns steeply (more than :data:`MAX_SLOPE` pixels per column over :data:`SLOPE_COLUMNS` columns: it
+  ran into a fold, not along the lips);
+- an opening grows again (more than :data:`GROW` times its narrowest height so far plus two pixels: a scan's
+  dropout joined to the mouth; an opening narrows towards its corners).
+
+The corners are the ends of the walk, cast onto the surface. Nothing is returned when the walk does not start or
+when the mouth it measures is not :data:`WIDTH_RATIO` times MediaPipe's: then MediaPipe's corners stand.
+
+Measured against the truth (mean of both corners; the scans and detections of benchmarks/fitting.py's zero-click
+mode): 20 simulated raw scans, seeds 201-220, 4.61 mm (MediaPipe's, or the ends of a matched scan opening) ->
+1.11 mm; held-out seeds 401-420 4.06 -> 1.19 mm; six ICT-FaceKit faces 2.83 -> 2.93 mm (their corner landmarks
+sit at the end of the opening, where the walk goes on along the closed fissure; one dropout joined to the mouth is
+refused and keeps MediaPipe's). Variants measured and not kept: a stop where an opening's fissure goes on more than
+1-2 mm past its end (ICT 3.9-4.1 mm, seeds 201-220 2.0-2.2 mm), a turn limit of 1-1.5 pixels per column (ICT
+3.05-3.18 mm, simulated worse), a dropout test on one column's growth rather than the narrowest height (ICT 3.69
+mm).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+VIEW_ANGLE_DEG = 10.0
+VIEW_WIDTHS = 1.8  # the view's width in mouth widths (MediaPipe's corner to corner)
+VALLEY_MM = 0.5
+VALLEY_REACH_MM = 3.0
+MAX_SLOPE = 2.0
+SLOPE_COLUMNS = 3
+GROW = 3.0
+START_COLUMNS = 12  # how far from the mouth's middle (pixels) the walk may start
+WIDTH_RATIO = (0.6, 1.6)
+_CORNERS = (61, 291)  # MediaPipe's mouth corners: the subject's right, left
+_INNER_MIDDLE = (13, 14)  # MediaPipe's inner lips at the middle: upper, lower
+
+
+def mouth_view(renderer, points: np.ndarray, frame: np.ndarray):
+    """A close-up of the mouth seen from the front of the face (core.landmarks.View), and MediaPipe's mouth width
+    (scan units); `points` MediaPipe's (478, 3) on the scan, `frame` the face's (core.landmarks.Detection)."""
+    right, left = points[list(_CORNERS)]
+    centre = (right + left) / 2.0
+    width = float(np.linalg.norm(left - right))
+    distance = VIEW_WIDTHS * width / 2.0 / np.tan(np.radians(VIEW_ANGLE_DEG) / 2.0)
+    _, y, z = frame
+    view = renderer.render(centre + distance * z, centre, y, VIEW_ANGLE_DEG)
+    return view, width
+
+
+def fissure_mask(height_mm: np.ndarray, pixel_mm: float) -> np.ndarray:
+    """(h, w) bool: pixels on the lips' fissure: no surface (NaN) or a valley (see the module docstring)."""
+    from scipy import ndimage
+
+    reach = max(2, int(round(VALLEY_REACH_MM / pixel_mm)))
+    filled = np.where(np.isnan(height_mm), -1e9, height_mm)
+    # the highest point within `reach` rows above (rows r-reach..r-1) and below (r+1..r+reach) each pixel
+    above = ndimage.maximum_filter1d(filled, reach, axis=0, origin=(reach - 1) // 2, mode="nearest")
+    above = np.vstack([np.full((1, filled.shape[1]), -1e9), above[:-1]])
+    below = ndimage.maximum_filter1d(filled, reach, axis=0, origin=-(reach // 2), mode="nearest")
+    below = np.vstack([below[1:], np.full((1, filled.shape[1]), -1e9)])
+    valley = (above - filled > VALLEY_MM) & (below - filled > VALLEY_MM)
+    return np.isnan(height_mm) | valley
+
+
+def _runs(column: np.ndarray) -> list[tuple[int, int]]:
+    """The (first, last) rows of each run of True in a column."""
+    padded = np.concatenate([[False], column, [False]])
+    changes = np.flatnonzero(padded[1:] != padded[:-1])
+    return [(int(a), int(b) - 1) for a, b in zip(changes[::2], changes[1::2])]
+
+
+def _gap(run: tuple[int, int], row: float) -> float:
+    return max(0.0, run[0] - row, row - run[1])
+
+
+def start_run(mask: np.ndarray, holes: np.ndarray, column: int, row: float, tolerance: float):
+    """(column, run) where the walk starts: an opening's run within :data:`START_COLUMNS` of `column` and
+    `tolerance` rows of `row`, else the run of `column` nearest `row` (within `tolerance`); None: no fissure there."""
+    width = mask.shape[1]
+    for offset in sorted(range(-START_COLUMNS, START_COLUMNS + 1), key=abs):
+        c = column + offset
+        if 0 <= c < width:
+            for run in _runs(mask[:, c]):
+                if _gap(run, row) <= tolerance and holes[run[0]:run[1] + 1, c].any():
+                    return c, run
+    if not 0 <= column < width:
+        return None
+    runs = [run for run in _runs(mask[:, column]) if _gap(run, row) <= tolerance]
+    return (column, min(runs, key=lambda run: _gap(run, row))) if runs else None
+
+
+def walk(mask: np.ndarray, holes: np.ndarray, height: np.ndarray, start: tuple[int, tuple[int, int]],
+         step: int) -> tuple[int, float]:
+    """Follow the fissure from `start` (column, run) to one side (`step` +1 or -1, see the module docstring);
+    returns the last column reached and the fissure's row there (an opening's middle, a valley's lowest pixel)."""
+    column, run = start
+    hole = bool(holes[run[0]:run[1] + 1, column].any())
+    centres = [(run[0] + run[1]) / 2.0]
+    narrowest = run[1] - run[0] + 1 if hole else np.inf
+    while 0 <= column + step < mask.shape[1]:
+        nxt = column + step
+        touching = [r for r in _runs(mask[:, nxt]) if r[0] <= run[1] + 1 and r[1] >= run[0] - 1]
+        if not touching:
+            break
+        candidate = min(touching, key=lambda r: abs((r[0] + r[1]) / 2.0 - centres[-1]))
+        candidate_hole = bool(holes[candidate[0]:candidate[1] + 1, nxt].any())
+        size = candidate[1] - candidate[0] + 1
+        if candidate_hole and hole and size > GROW * narrowest + 2:
+            break  # an opening grown again: a dropout joined to the mouth
+        centre = (candidate[0] + candidate[1]) / 2.0
+        if not candidate_hole and len(centres) >= SLOPE_COLUMNS and (
+                abs(centre - centres[-SLOPE_COLUMNS]) > MAX_SLOPE * SLOPE_COLUMNS):
+            break  # a valley turning steeply: a fold, not the lips
+        column, run, hole = nxt, candidate, candidate_hole
+        centres.append(centre)
+        if hole:
+            narrowest = min(narrowest, size)
+    if hole:
+        return column, (run[0] + run[1]) / 2.0
+    rows = np.arange(run[0], run[1] + 1)
+    return column, float(rows[np.nanargmin(np.where(np.isnan(height[rows, column]), np.inf,
+                                                      height[rows, column]))])
+
+
+def commissures(renderer, points: np.ndarray, frame: np.ndarray, surface, mm_per_unit: float
+                ) -> dict[str, np.ndarray] | None:
+    """The mouth's corners (``mouth_corner_right``, ``mouth_corner_left``) on the scan's surface from its relief
+    (see the module docstring); None: MediaPipe's corners stand. `renderer` a core.landmarks.ScanRenderer of the
+    scan, `points` and `frame` as for :func:`mouth_view`, `surface` a core.landmarks._Surface of the scan,
+    `mm_per_unit` the scan's unit in mm."""
+    view, width = mouth_view(renderer, points, frame)
+    if view.depth is None or np.isnan(view.depth).all():
+        return None
+    height = -view.depth * mm_per_unit
+    pixel_size = view.pixel_size(float(np.nanmedian(view.depth)))
+    pixel_mm = pixel_size * mm_per_unit
+    mask = fissure_mask(height, pixel_mm)
+    holes = np.isnan(height)
+    middle = view.pixels_of(points[list(_INNER_MIDDLE)]).mean(axis=0)
+    if not np.isfinite(middle).all():
+        return None
+    width_px = width / pixel_size
+    start = start_run(mask, holes, int(round(middle[0])), float(middle[1]), 0.15 * width_px)
+    if start is None:
+        return None
+    ends = {}
+    for name, step in (("mouth_corner_right", -1), ("mouth_corner_left", 1)):
+        column, row = walk(mask, holes, height, start, step)
+        # the corner's pixel on the surface: the end itself, or the next one outward where the end sees an opening
+        for reach in range(0, 4):
+            c = column + step * reach
+            if 0 <= c < mask.shape[1] and not holes[int(round(row)), c]:
+                break
+        else:
+            return None
+        ends[name] = view.surface_points(np.array([[c, row]], dtype=np.float64))[0]
+    if not np.isfinite(np.stack(list(ends.values()))).all():
+        return None
+    ratio = np.linalg.norm(ends["mouth_corner_left"] - ends["mouth_corner_right"]) / width
+    if not WIDTH_RATIO[0] < ratio < WIDTH_RATIO[1]:
+        return None
+    projected = surface.surface.project(np.stack([ends["mouth_corner_right"], ends["mouth_corner_left"]]))[0]
+    return {"mouth_corner_right": projected[0], "mouth_corner_left": projected[1]}
