@@ -20,7 +20,9 @@ column by column to each side, from run to touching run, and stops where
   dropout joined to the mouth; an opening narrows towards its corners).
 
 The corners are the ends of the walk, cast onto the surface. Nothing is returned when the walk does not start or
-when the mouth it measures is not :data:`WIDTH_RATIO` times MediaPipe's: then MediaPipe's corners stand.
+when either side's walk, from the middle of MediaPipe's corners, is not :data:`REACH_RATIO` times MediaPipe's half
+width (a bridge of surface across an opening stops it short: on a coarse 12k-vertex scan one side stopped at the
+middle and the other ran 20 mm on down a crease): then MediaPipe's corners stand.
 
 Measured against the truth (mean of both corners; the scans and detections of benchmarks/fitting.py's zero-click
 mode): 20 simulated raw scans, seeds 201-220, 4.61 mm (MediaPipe's, or the ends of a matched scan opening) ->
@@ -44,7 +46,7 @@ MAX_SLOPE = 2.0
 SLOPE_COLUMNS = 3
 GROW = 3.0
 START_COLUMNS = 12  # how far from the mouth's middle (pixels) the walk may start
-WIDTH_RATIO = (0.6, 1.6)
+REACH_RATIO = (0.6, 1.6)  # each side's walk from the mouth's middle, in MediaPipe's half widths
 _CORNERS = (61, 291)  # MediaPipe's mouth corners: the subject's right, left
 _INNER_MIDDLE = (13, 14)  # MediaPipe's inner lips at the middle: upper, lower
 
@@ -157,9 +159,12 @@ def commissures(renderer, points: np.ndarray, frame: np.ndarray, surface, mm_per
     start = start_run(mask, holes, int(round(middle[0])), float(middle[1]), 0.15 * width_px)
     if start is None:
         return None
+    centre = view.pixels_of(points[list(_CORNERS)].mean(axis=0)[None])[0, 0]
     ends = {}
     for name, step in (("mouth_corner_right", -1), ("mouth_corner_left", 1)):
         column, row = walk(mask, holes, height, start, step)
+        if not REACH_RATIO[0] < step * (column - centre) / (width_px / 2.0) < REACH_RATIO[1]:
+            return None  # one side's walk stopped short (a bridge across the opening) or ran on past the mouth
         # the corner's pixel on the surface: the end itself, or the next one outward where the end sees an opening
         for reach in range(0, 4):
             c = column + step * reach
@@ -168,10 +173,5 @@ def commissures(renderer, points: np.ndarray, frame: np.ndarray, surface, mm_per
         else:
             return None
         ends[name] = view.surface_points(np.array([[c, row]], dtype=np.float64))[0]
-    if not np.isfinite(np.stack(list(ends.values()))).all():
-        return None
-    ratio = np.linalg.norm(ends["mouth_corner_left"] - ends["mouth_corner_right"]) / width
-    if not WIDTH_RATIO[0] < ratio < WIDTH_RATIO[1]:
-        return None
     projected = surface.surface.project(np.stack([ends["mouth_corner_right"], ends["mouth_corner_left"]]))[0]
     return {"mouth_corner_right": projected[0], "mouth_corner_left": projected[1]}
