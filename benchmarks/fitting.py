@@ -130,8 +130,19 @@ def run_trimesh(template, scan, result, landmarks):
 
 def header():
     print(f"{'seed':>4} {'posture':12} {'unit':4} {'scan_v':>7} {'mean':>5} {'p95':>5} {'norm':>5} {'tang':>5} "
-          f"{'near':>5} {'far':>5} {'surf':>5} {'flip':>4} {'qa':5} {'time':>5} {'prior':>5} | "
+          f"{'near':>5} {'far':>5} {'surf':>5} {'flip':>4} {'new':>4} {'qa':5} {'time':>5} {'prior':>5} | "
           f"trimesh {'mean':>5} {'p95':>5} {'time':>6}")
+
+
+def truth_flips(template, vertices):
+    """(m,) bool over the template's triangles: flipped in the face region by the QA's test (core.fit_quality) in
+    `vertices`. The truth of a posed face can have some (ICT's lips roll over); a fit's flip that the truth does not
+    have (the ``new`` column) is a fold of the fit."""
+    from core.fit_quality import face_triangles, flipped_faces
+
+    inside = np.zeros(len(template.faces), dtype=bool)
+    inside[face_triangles(template)] = True
+    return flipped_faces(template, vertices) & inside
 
 
 def prior_column(report):
@@ -171,11 +182,14 @@ def fit_scans(template, scans, trimesh_count, model=None, annotator="perfect"):
         qa = result.report["qa"]
         row = dict(seed=seed, posture=posture, surf=result.report["surface_distance_mean_mm"], time=elapsed,
                    flipped=qa["flipped_triangles"], verdict=qa["verdict"],
+                   truth_flipped=int(truth_flips(template, truth_mm).sum()),
+                   new_flipped=int((truth_flips(template, result.vertices)
+                                    & ~truth_flips(template, truth_mm)).sum()),
                    errors=np.linalg.norm((result.vertices - truth_mm)[template.region("face")], axis=1),
                    **score(template, result.vertices, truth_mm, near), **extra)
         line = (f"{seed:4d} {posture:12} {scan.unit:4} {scan.mesh.n_vertices:7d} {row['mean']:5.2f} {row['p95']:5.2f}"
                 f" {row['normal']:5.2f} {row['tangential']:5.2f} {row['near']:5.2f} {row['far']:5.2f}"
-                f" {row['surf']:5.3f} {row['flipped']:4d} {row['verdict']:5} {elapsed:5.2f}"
+                f" {row['surf']:5.3f} {row['flipped']:4d} {row['new_flipped']:4d} {row['verdict']:5} {elapsed:5.2f}"
                 f" {prior_column(result.report)}")
         if extra:
             line += (f" | landmarks {extra['landmark_mean']:5.2f} mm (detected {extra['raw_landmark_mean']:5.2f}), "
@@ -216,8 +230,11 @@ def summarise(rows):
           f"max {np.max([r['time'] for r in rows]):.2f})")
     flipped = np.array([r["flipped"] for r in rows])
     verdicts = [r["verdict"] for r in rows]
+    new = np.array([r["new_flipped"] for r in rows])
     print(f"flipped triangles in the face region: none in {int((flipped == 0).sum())} of {len(rows)} fits (target: "
-          f"all), at most {flipped.max()}; QA verdicts: "
+          f"all), at most {flipped.max()}, {flipped.sum()} in all (the truth has {sum(r['truth_flipped'] for r in rows)}"
+          f" by the same test; ones the truth does not have: none in {int((new == 0).sum())} fits, at most "
+          f"{new.max()}, {new.sum()} in all); QA verdicts: "
           + ", ".join(f"{verdicts.count(v)} {v}" for v in ("pass", "check", "fail") if v in verdicts))
     if any("landmark_mean" in r for r in rows):
         print(f"key landmarks (eye corners, mouth corners, nose tip): mean error of the proposal's "
