@@ -700,7 +700,7 @@ def _annotate_command(args) -> int:
                "shape_prior": used, "detected": detection is not None}
     if detection is not None:
         summary.update(unit_from_face=detection.unit, unit_from_size=guess_unit(scan).unit,
-                       closed_openings=list(detection.closed))
+                       closed_openings=list(detection.closed), mouth_corners_from=detection.mouth_corners_from)
         if unit_note:
             summary["unit_note"] = unit_note
     print(json.dumps(summary))

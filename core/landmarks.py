@@ -304,6 +304,11 @@ class Detection:
         lines.update(self.openings)
         return lines
 
+    @property
+    def mouth_corners_from(self) -> str:
+        """Where the landmarks' mouth corners come from: ``"scan relief"`` (:attr:`corners`) or ``"MediaPipe"``."""
+        return "scan relief" if self.corners else "MediaPipe"
+
     def to_json(self) -> dict:
         return {
             "landmarks": {name: [float(x) for x in p] for name, p in self.landmarks().items()},
@@ -314,6 +319,7 @@ class Detection:
             "face_frame": self.frame.tolist(),
             "mediapipe_points": [[float(x) for x in p] if np.isfinite(p).all() else None for p in self.points],
             "mediapipe_points_on_surface": [bool(x) for x in self.found],
+            "mouth_corners_from": self.mouth_corners_from,
             "source": "MediaPipe Face Landmarker on rendered views (omote landmarks)",
         }
 

@@ -217,7 +217,7 @@ def test_detects_the_real_scan_closed_mouth_and_eyes():
     assert "mouth" in detection.closed and {"eye_left", "eye_right"} <= set(detection.closed)
     # textured: MediaPipe's mouth corners stand (they lie at the end of the dark line between the lips; the relief's
     # walk, core.commissure, ran 3-4 mm on down a crease into the cheek)
-    assert detection.corners == {}
+    assert detection.corners == {} and detection.to_json()["mouth_corners_from"] == "MediaPipe"
     landmarks = detection.landmarks()
     centre = (landmarks["eye_outer_left"] + landmarks["eye_outer_right"] + landmarks["mouth_corner_left"]
               + landmarks["mouth_corner_right"]) / 4
@@ -239,11 +239,13 @@ def test_cli_landmarks_and_zero_click_annotate(template, scan_mm, tmp_path, capf
     spec = json.loads((tmp_path / "l.json").read_text())
     assert set(spec["landmarks"]) == set(template.landmarks) and len(spec["mediapipe_points"]) == N_POINTS
     assert spec["unit"] == "mm" and sorted(p.name for p in (tmp_path / "views").iterdir())[0] == "view0.png"
+    assert spec["mouth_corners_from"] == "scan relief"  # untextured: the fissure's ends (core.commissure)
     assert main(["annotate", str(scan_file), "--out", str(tmp_path / "a.json")]) == 0
     out, err = capfd.readouterr()
     assert "INFO" not in err and "W0000" not in err  # MediaPipe's native log stays quiet
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["ready_to_fit"] and summary["detected"] and summary["shape_prior"] == "none"
+    assert summary["mouth_corners_from"] == "scan relief"
     annotation = load_annotation(tmp_path / "a.json", template)
     assert annotation.ready_to_fit(template)
     # the detected landmarks feed `annotate --landmarks` (the given points are kept as hard constraints)
