@@ -465,7 +465,8 @@ class AnnotatePanel(AnnotateScene, AnnotationFiles, Panel):
             closed = ", ".join(detection.closed) or "none"
             self.push(result, "detect landmarks and propose every line")
             message = (f"detected {int(detection.found.sum())} of {len(detection.found)} face points; closed: "
-                       f"{closed}; unit from the face: {detection.unit}")
+                       f"{closed}; unit from the face: {detection.unit}; mouth corners from "
+                       f"{detection.mouth_corners_from}")
             self.document.status_message.emit(message)
             self._draw_detection()
 

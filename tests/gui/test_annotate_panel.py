@@ -205,9 +205,13 @@ def test_detect_annotates_with_zero_clicks_in_one_undo_step(qtbot, main_window, 
     scan, template = simulated
     panel = _panel(qtbot, main_window, scan)
     count = main_window.document.undo_stack.count()
+    messages = []
+    main_window.document.status_message.connect(messages.append)
     panel.detect_button.click()
     qtbot.waitUntil(lambda: main_window.document.undo_stack.count() == count + 1, timeout=180_000)
     assert panel.annotation.ready_to_fit(template)
+    qtbot.waitUntil(lambda: any("mouth corners from" in m for m in messages), timeout=5_000)
+    assert f"mouth corners from {panel.detection.mouth_corners_from}" in next(m for m in messages if "corners" in m)
     found = panel.annotation.landmarks["nose_tip"].position
     assert np.linalg.norm(found - scan.landmarks["nose_tip"]) < 6.0  # measured ~2 mm on simulated scans
     assert panel.detection is not None and panel.detection.found.mean() > 0.8
