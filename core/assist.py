@@ -442,7 +442,7 @@ errors (the detection with its mirrored frontal run, the mouth cavity, the eye h
 corners and no grazing side-view points): the lips' midpoints, corners and lines 2.2-4.4 mm, the jaw line 4.0, the
 brows 3.3-3.5, subnasale 3.1; glabella, the eye corners, alar, chin, nose tip and the eye, midline, nose-base and
 nose-bridge lines 0.4-2.0 mm (eye corners 0.7-1.2 and glabella 1.8 were 2.3 and 2.5 before). Not re-measured
-since the mouth's corners come from the scan's relief (:attr:`core.landmarks.Detection.corners`): the script now
+since the mouth's corners come from the scan's relief (:attr:`core.landmarks.Detection.relief`): the script now
 gives the corners 0.6-0.7 mm (confidence 1), the inner lip line 1.5 mm (1), the outer lips' 2.9-3.2 (0.63-0.68);
 with that table the zero-click fits of seeds 201-220 were unchanged (2.59 mm) and six ICT faces' worse (2.19 ->
 2.26 mm, flips 65 -> 79): on ICT the relief's corners are no better than MediaPipe's. A name a person places
@@ -530,7 +530,7 @@ def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str
     6 ICT faces' 2.85 -> 2.79). The matched loop (ordered around its centre in the face's plane) replaces the
     detected contour, its extremes along x the corners: the scan's edge is where the opening is, a detector's points
     are an estimate of it; where the detection found the mouth's corners in the scan's relief
-    (:attr:`core.landmarks.Detection.corners`, the ends of the lips' fissure, which runs on closed past the
+    (:attr:`core.landmarks.Detection.relief`, the ends of the lips' fissure, which runs on closed past the
     opening), the mouth's rim ends there instead. An opening no boundary loop
     matches but whose rim the detection saw in the scan's depth (:attr:`core.landmarks.Detection.openings`: an open
     mouth whose cavity is surface, or whose hole runs into the scan's outer edge) is that rim. Closed openings are
@@ -577,9 +577,9 @@ def scan_openings(scan: Mesh, detection) -> dict[str, tuple[np.ndarray, dict[str
         ordered = around_centre(best, detection.frame)
         low, high = OPENING_CORNERS[name]
         ends = (int(np.argmin(ordered @ x_axis)), int(np.argmax(ordered @ x_axis)))
-        if low in detection.corners and high in detection.corners:  # the fissure's ends: the rim runs on to them
+        if low in detection.relief and high in detection.relief:  # the fissure's ends: the rim runs on to them
             ordered = ordered.copy()
-            ordered[list(ends)] = detection.corners[low], detection.corners[high]
+            ordered[list(ends)] = detection.relief[low], detection.relief[high]
         found[name] = (ordered, {low: ordered[ends[0]], high: ordered[ends[1]]})
     return found
 

@@ -1,4 +1,5 @@
-"""The mouth's corners (the commissures) from the scan's relief: where the lips' fissure ends.
+"""The mouth's corners (the commissures) from the scan's relief, where the lips' fissure ends; and the upper lip's
+midpoint, its edge above its most protruding point (:func:`upper_lip_midpoint`).
 
 MediaPipe places the mouth corners from the image alone; on shaded renders of untextured scans it puts them 3-5 mm
 off on average (up to 17 mm on a smile: benchmarks/fitting.py's key landmarks), in front of the corners on spread
@@ -45,6 +46,8 @@ VALLEY_REACH_MM = 3.0
 MAX_SLOPE = 2.0
 SLOPE_COLUMNS = 3
 GROW = 3.0
+UPPER_LIP_SEARCH_MM = 6.0
+UPPER_LIP_DROP_MM = 0.5
 START_COLUMNS = 12  # how far from the mouth's middle (pixels) the walk may start
 REACH_RATIO = (0.6, 1.6)  # each side's walk from the mouth's middle, in MediaPipe's half widths
 _CORNERS = (61, 291)  # MediaPipe's mouth corners: the subject's right, left
@@ -138,17 +141,61 @@ def walk(mask: np.ndarray, holes: np.ndarray, height: np.ndarray, start: tuple[i
                                                       height[rows, column]))])
 
 
-def commissures(renderer, points: np.ndarray, frame: np.ndarray, surface, mm_per_unit: float
-                ) -> dict[str, np.ndarray] | None:
-    """The mouth's corners (``mouth_corner_right``, ``mouth_corner_left``) on the scan's surface from its relief
-    (see the module docstring); None: MediaPipe's corners stand. `renderer` a core.landmarks.ScanRenderer of the
-    scan, `points` and `frame` as for :func:`mouth_view`, `surface` a core.landmarks._Surface of the scan,
-    `mm_per_unit` the scan's unit in mm."""
+def mouth_relief(renderer, points: np.ndarray, frame: np.ndarray, surface, mm_per_unit: float
+                 ) -> dict[str, np.ndarray]:
+    """The landmarks the mouth's relief places, on the scan's surface: the corners (``mouth_corner_right``,
+    ``mouth_corner_left``, :func:`commissures`) and ``upper_lip_mid`` (:func:`upper_lip_midpoint`), each where it
+    was found (an empty dict: MediaPipe's stand). `renderer` a core.landmarks.ScanRenderer of the scan, `points`
+    and `frame` as for :func:`mouth_view`, `surface` a core.landmarks._Surface of the scan, `mm_per_unit` the
+    scan's unit in mm."""
     view, width = mouth_view(renderer, points, frame)
     if view.depth is None or np.isnan(view.depth).all():
-        return None
+        return {}
     height = -view.depth * mm_per_unit
     pixel_size = view.pixel_size(float(np.nanmedian(view.depth)))
+    found = dict(commissures(view, height, points, width, pixel_size, mm_per_unit) or {})
+    middle = upper_lip_midpoint(view, height, points, pixel_size * mm_per_unit)
+    if middle is not None:
+        found["upper_lip_mid"] = middle
+    if not found:
+        return {}
+    names = list(found)
+    projected = surface.surface.project(np.stack([found[name] for name in names]))[0]
+    return dict(zip(names, projected))
+
+
+def upper_lip_midpoint(view, height: np.ndarray, points: np.ndarray, pixel_mm: float) -> np.ndarray | None:
+    """The upper lip's midpoint (labrale superius) in the mouth's close-up `view` (its `height` field in mm): on
+    the midline (the column between MediaPipe's corners), the upper lip's most protruding row within
+    :data:`UPPER_LIP_SEARCH_MM` of MediaPipe's point 0 and above its inner lip (point 13), then up to where the
+    surface has fallen :data:`UPPER_LIP_DROP_MM` below it (the lip's edge, where it turns up to the philtrum).
+    None when the midline there sees no surface. (MediaPipe's point on shaded renders: 3.4 / 3.9 / 3.1 mm from the
+    truth on seeds 201-220 / 401-420 / six ICT faces; this 2.0 / 2.1 / 1.5; a drop of 0.25 mm gave 2.4 / 2.5 / 1.2,
+    1 mm 1.6 / 1.8 / 1.9.)"""
+    column = int(round(view.pixels_of(points[list(_CORNERS)].mean(axis=0)[None])[0, 0]))
+    if not 0 <= column < height.shape[1]:
+        return None
+    profile = height[:, column]
+    top_row = view.pixels_of(points[[0]])[0, 1]
+    inner_row = view.pixels_of(points[[13]])[0, 1]
+    reach = UPPER_LIP_SEARCH_MM / pixel_mm
+    low = int(max(0, np.floor(top_row - reach)))
+    high = int(min(len(profile), np.ceil(min(inner_row, top_row + reach))))
+    if high <= low or not np.isfinite(profile[low:high]).any():
+        return None
+    peak = low + int(np.nanargmax(profile[low:high]))
+    row = peak
+    while row > low and np.isfinite(profile[row - 1]) and profile[peak] - profile[row - 1] <= UPPER_LIP_DROP_MM:
+        row -= 1
+    point = view.surface_points(np.array([[column, row]], dtype=np.float64))[0]
+    return point if np.isfinite(point).all() else None
+
+
+def commissures(view, height: np.ndarray, points: np.ndarray, width: float, pixel_size: float,
+                mm_per_unit: float) -> dict[str, np.ndarray] | None:
+    """The mouth's corners (``mouth_corner_right``, ``mouth_corner_left``) from the relief of the mouth's close-up
+    `view` (its `height` field in mm, MediaPipe's mouth `width` and the `pixel_size` in scan units; see the module
+    docstring); None: MediaPipe's corners stand."""
     pixel_mm = pixel_size * mm_per_unit
     mask = fissure_mask(height, pixel_mm)
     holes = np.isnan(height)
@@ -173,5 +220,4 @@ def commissures(renderer, points: np.ndarray, frame: np.ndarray, surface, mm_per
         else:
             return None
         ends[name] = view.surface_points(np.array([[c, row]], dtype=np.float64))[0]
-    projected = surface.surface.project(np.stack([ends["mouth_corner_right"], ends["mouth_corner_left"]]))[0]
-    return {"mouth_corner_right": projected[0], "mouth_corner_left": projected[1]}
+    return ends if np.isfinite(np.stack(list(ends.values()))).all() else None

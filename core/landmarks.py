@@ -35,7 +35,8 @@ runs it to the end):
    (:func:`mouth_cavity`), the cavity's rim is the mouth's inner-lip contour and its height the mouth's gap.
 4. **The mouth's corners** of an untextured scan are where the lips' fissure ends in its relief
    (:func:`core.commissure.commissures`, a close-up of the mouth's depth): on shaded renders MediaPipe's are 3-5 mm
-   off, the fissure's ends 1.1-1.2 mm (:attr:`Detection.corners`; where the relief gives none, MediaPipe's stand).
+   off, the fissure's ends 1.1-1.2 mm (:attr:`Detection.relief`; where the relief gives none, MediaPipe's stand).
+   So is the upper lip's midpoint: its edge above the lip's most protruding point on the midline.
    On a textured render MediaPipe sees the lips and the dark line between them and its corners stand: on the real
    scan in ../shared they lie at the end of that line, and the relief's walk ran on 3-4 mm along a crease that turns
    down into the cheek.
@@ -58,7 +59,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.commissure import commissures
+from core.commissure import mouth_relief
 from core.errors import AnnotationError
 from core.io.units import UNIT_SCALES
 from core.mesh import Mesh
@@ -107,7 +108,7 @@ LANDMARK_POINTS: dict[str, tuple[int, ...]] = {
     "glabella": (9,),
 }
 """Template landmark -> the MediaPipe point(s) whose mean is it."""
-_RELIEF_CORNERS = {61: "mouth_corner_right", 291: "mouth_corner_left"}  # MediaPipe's points Detection.corners replace
+_RELIEF_POINTS = {61: "mouth_corner_right", 291: "mouth_corner_left", 0: "upper_lip_mid"}  # Detection.relief's
 
 _EYE_RIGHT_UPPER = (33, 246, 161, 160, 159, 158, 157, 173, 133)
 _EYE_RIGHT_LOWER = (33, 7, 163, 144, 145, 153, 154, 155, 133)
@@ -258,9 +259,10 @@ class Detection:
         inner lip contour), an ordered loop (k, 3) on the surface; it is the opening's contour, not MediaPipe's.
     in_openings : (478,) bool, MediaPipe's points that the frontal view puts inside one of those openings (lips read
         over the dark cavity); None: no opening seen.
-    corners : the mouth's corners (``mouth_corner_right`` / ``_left``) where an untextured scan's relief shows them
-        (:func:`core.commissure.commissures`: the ends of the lips' fissure); they replace MediaPipe's points 61 /
-        291 in the landmarks and in every line through them (the outer lips' ends, the inner lip loop's corners).
+    relief : the landmarks an untextured scan's relief places (:func:`core.commissure.mouth_relief`): the mouth's
+        corners (``mouth_corner_right`` / ``_left``, the ends of the lips' fissure) and ``upper_lip_mid`` (the
+        upper lip's edge on the midline); they replace MediaPipe's points 61 / 291 / 0 in the landmarks and in every
+        line through them (the outer lips, the inner lip loop's corners, the midline's end).
     """
 
     points: np.ndarray
@@ -274,14 +276,14 @@ class Detection:
     gaps_mm: dict = field(default_factory=dict)
     openings: dict = field(default_factory=dict)
     in_openings: np.ndarray | None = None
-    corners: dict = field(default_factory=dict)
+    relief: dict = field(default_factory=dict)
 
     def point(self, spec) -> np.ndarray:
-        """One table entry: an index, or a tuple of indices (their mean); a MediaPipe point that :attr:`corners`
-        replaces is that corner."""
+        """One table entry: an index, or a tuple of indices (their mean); a MediaPipe point that :attr:`relief`
+        replaces is the relief's point."""
         ids = np.atleast_1d(np.asarray(spec, dtype=np.int64))
-        if len(ids) == 1 and _RELIEF_CORNERS.get(int(ids[0])) in self.corners:
-            return self.corners[_RELIEF_CORNERS[int(ids[0])]]
+        if len(ids) == 1 and _RELIEF_POINTS.get(int(ids[0])) in self.relief:
+            return self.relief[_RELIEF_POINTS[int(ids[0])]]
         return self.points[ids].mean(axis=0)
 
     def misplaced(self) -> set[str]:
@@ -290,7 +292,7 @@ class Detection:
         if self.in_openings is None:
             return set()
         inside = lambda specs: any(self.in_openings[np.atleast_1d(s)].any() for s in specs)  # noqa: E731
-        return ({name for name, ids in LANDMARK_POINTS.items() if inside([ids]) and name not in self.corners}
+        return ({name for name, ids in LANDMARK_POINTS.items() if inside([ids]) and name not in self.relief}
                 | {name for name, specs in LINE_POINTS.items() if name not in self.openings and inside(specs)})
 
     def landmarks(self) -> dict[str, np.ndarray]:
@@ -306,8 +308,8 @@ class Detection:
 
     @property
     def mouth_corners_from(self) -> str:
-        """Where the landmarks' mouth corners come from: ``"scan relief"`` (:attr:`corners`) or ``"MediaPipe"``."""
-        return "scan relief" if self.corners else "MediaPipe"
+        """Where the landmarks' mouth corners come from: ``"scan relief"`` (:attr:`relief`) or ``"MediaPipe"``."""
+        return "scan relief" if "mouth_corner_left" in self.relief else "MediaPipe"
 
     def to_json(self) -> dict:
         return {
@@ -739,15 +741,15 @@ def detect_landmarks_job(mesh: Mesh, yaws_deg=VIEW_YAWS_DEG) -> Generator[Progre
                 closed.append(name)
                 if openings.pop(name, None) is not None:
                     in_openings = None
-        corners = {}
-        if not renderer.textured:  # on a textured render MediaPipe reads the corners from the lips themselves
-            yield Progress(0.96, "finding the mouth's corners in the scan's relief")
-            corners = commissures(renderer, points, frame, surface, scale) or {}
+        relief = {}
+        if not renderer.textured:  # on a textured render MediaPipe reads the lips themselves
+            yield Progress(0.96, "finding the mouth's corners and the upper lip in the scan's relief")
+            relief = mouth_relief(renderer, points, frame, surface, scale)
     finally:
         renderer.close()
     yield Progress(1.0, "landmarks detected")
     return Detection(points, found, view_of, tuple(views), frame, unit, eye_span, tuple(closed), gaps, openings,
-                     in_openings, corners)
+                     in_openings, relief)
 
 
 def _replaces(facing: np.ndarray, best_facing: np.ndarray, side: bool) -> np.ndarray:

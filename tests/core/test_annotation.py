@@ -492,7 +492,7 @@ def test_an_eye_hole_reaching_past_the_detected_corners_is_the_eye_one_run_into_
     scan = _plane_with_holes(inside)
     t = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
     contour = np.column_stack([11.0 * np.cos(t), 4.2 * np.sin(t), np.zeros(16)])  # 22 mm: 4 mm short of each corner
-    detection = SimpleNamespace(frame=np.eye(3), closed=(), openings={}, corners={},
+    detection = SimpleNamespace(frame=np.eye(3), closed=(), openings={}, relief={},
                                 lines=lambda: {"eye_left": contour})
     found = scan_openings(scan, detection)
     if dropout:

@@ -89,7 +89,7 @@ def test_the_corners_of_a_smile_come_from_the_relief(seed, posture, limit_mm):
     template = load_template()
     scan = recipe_scan(template, seed, posture)
     detection = detect_landmarks(scan.mesh)
-    assert set(detection.corners) == {"mouth_corner_right", "mouth_corner_left"}
+    assert {"mouth_corner_right", "mouth_corner_left"} <= set(detection.relief)
     landmarks, lines = detection.landmarks(), detection.lines()
     for name, index in (("mouth_corner_right", 61), ("mouth_corner_left", 291)):
         error = np.linalg.norm(landmarks[name] - scan.landmarks[name])
@@ -97,3 +97,34 @@ def test_the_corners_of_a_smile_come_from_the_relief(seed, posture, limit_mm):
     assert np.array_equal(lines["upper_lip"][0], landmarks["mouth_corner_right"])
     assert np.array_equal(lines["lower_lip"][-1], landmarks["mouth_corner_left"])
     assert np.array_equal(lines["mouth"][0], landmarks["mouth_corner_right"])
+
+
+def test_the_upper_lips_midpoint_is_its_edge_above_its_most_protruding_point():
+    """A mouth's close-up seen straight on (a height field in mm, 0.1 mm pixels): the upper lip a bump 5 mm high
+    at row 100 (a Gaussian 10 rows wide), the nose far higher above row 40. MediaPipe's point 0 at row 103 (low, as
+    on shaded renders) and its inner lip at row 130: the midpoint is the first row above the bump's top where the
+    lip has fallen no more than 0.5 mm (row 96), not the nose, which lies beyond the 6 mm searched."""
+    from core.commissure import upper_lip_midpoint
+    from core.landmarks import View
+
+    size, distance = 200, 1000.0
+    half_width_mm = 0.1 * size / 2.0  # 0.1 mm pixels at the lips
+    angle = 2.0 * np.degrees(np.arctan(half_width_mm / distance))
+    rows = np.arange(size, dtype=float)
+    profile = 5.0 * np.exp(-((rows - 100.0) ** 2) / (2.0 * 10.0 ** 2))
+    profile[rows < 40] = 20.0  # the nose
+    height = np.repeat(profile[:, None], size, axis=1)
+    view = View(np.zeros((size, size, 3), np.uint8), np.array([0.0, 0.0, distance]), np.zeros(3),
+                np.array([0.0, 1.0, 0.0]), angle, None, distance - height)
+    pixel_mm = view.pixel_size(distance)
+
+    def at(column, row):  # a point on the plane z = 0 drawn at (column, row)
+        return view.position + view.rays(np.array([[column, row]], float))[0] * distance
+
+    points = np.zeros((478, 3))
+    points[61], points[291], points[0], points[13] = at(60, 110), at(140, 110), at(100, 103), at(100, 130)
+    found = upper_lip_midpoint(view, height, points, pixel_mm)
+    assert found is not None
+    column, row = view.pixels_of(found[None])[0]
+    assert abs(column - 100) < 0.6 and abs(row - 96) < 0.6, (column, row)
+    assert abs(found[2] - profile[96]) < 0.05  # on the surface

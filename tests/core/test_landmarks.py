@@ -217,7 +217,7 @@ def test_detects_the_real_scan_closed_mouth_and_eyes():
     assert "mouth" in detection.closed and {"eye_left", "eye_right"} <= set(detection.closed)
     # textured: MediaPipe's mouth corners stand (they lie at the end of the dark line between the lips; the relief's
     # walk, core.commissure, ran 3-4 mm on down a crease into the cheek)
-    assert detection.corners == {} and detection.to_json()["mouth_corners_from"] == "MediaPipe"
+    assert detection.relief == {} and detection.to_json()["mouth_corners_from"] == "MediaPipe"
     landmarks = detection.landmarks()
     centre = (landmarks["eye_outer_left"] + landmarks["eye_outer_right"] + landmarks["mouth_corner_left"]
               + landmarks["mouth_corner_right"]) / 4
