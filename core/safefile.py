@@ -217,7 +217,17 @@ def _writer_alive(name: str) -> bool:
         return False
     except PermissionError:
         return True
-    return True
+    return not _zombie(pid)
+
+
+def _zombie(pid: int) -> bool:
+    """Whether process `pid` has ended and waits only to be reaped (Linux: its state in /proc; elsewhere False). A
+    killed writer's process is a zombie until its parent (or init) reaps it; os.kill(pid, 0) still finds it."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return fields.rpartition(")")[2].split()[:1] in (["Z"], ["X"])
 
 
 def remove_stale_staging(folder: str | Path) -> list[Path]:

@@ -94,3 +94,27 @@ def test_staging_of_a_killed_writer_is_removed_and_a_live_writers_is_kept(tmp_pa
     keep.mkdir()
     assert remove_stale_staging(tmp_path) == [left]
     assert mine.exists() and keep.exists() and not left.exists()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="zombies are read from /proc")
+def test_staging_of_a_killed_writer_not_yet_reaped_is_removed(tmp_path):
+    """A writer killed with its parent is a zombie until init reaps it (os.kill(pid, 0) still finds it): its
+    staging is stale all the same (a batch run again right after a killed one left an item's staging folder)."""
+    import signal
+    import time
+    from pathlib import Path
+
+    writer = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        left = tmp_path / f".item{STAGING_MARK}{writer.pid}-1"
+        left.mkdir()
+        assert remove_stale_staging(tmp_path) == []  # its writer is alive
+        os.kill(writer.pid, signal.SIGKILL)
+        deadline = time.monotonic() + 10
+        while Path(f"/proc/{writer.pid}/stat").read_text().rpartition(")")[2].split()[0] != "Z":
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        assert remove_stale_staging(tmp_path) == [left] and not left.exists()  # killed, not yet reaped
+    finally:
+        writer.kill()
+        writer.wait()
