@@ -180,11 +180,11 @@ def fit_scans(template, scans, trimesh_count, model=None, annotator="perfect"):
         transform = result.scan_to_template
         truth_mm = scan.truth_vertices @ transform[:3, :3].T + transform[:3, 3]
         qa = result.report["qa"]
+        truth_flipped = truth_flips(template, truth_mm)
         row = dict(seed=seed, posture=posture, surf=result.report["surface_distance_mean_mm"], time=elapsed,
                    flipped=qa["flipped_triangles"], verdict=qa["verdict"],
-                   truth_flipped=int(truth_flips(template, truth_mm).sum()),
-                   new_flipped=int((truth_flips(template, result.vertices)
-                                    & ~truth_flips(template, truth_mm)).sum()),
+                   truth_flipped=int(truth_flipped.sum()),
+                   new_flipped=int((truth_flips(template, result.vertices) & ~truth_flipped).sum()),
                    errors=np.linalg.norm((result.vertices - truth_mm)[template.region("face")], axis=1),
                    **score(template, result.vertices, truth_mm, near), **extra)
         line = (f"{seed:4d} {posture:12} {scan.unit:4} {scan.mesh.n_vertices:7d} {row['mean']:5.2f} {row['p95']:5.2f}"

@@ -7,8 +7,9 @@ lips and outward or behind them on rounded ones. The scan's relief knows better:
 valley in the surface (or the mouth's opening, a hole), and the commissure is where it ends. (On a textured render
 MediaPipe sees the lips and the line between them, and core.landmarks keeps its corners.)
 
-:func:`commissures` renders the mouth from the front of the detected face (a narrow view angle, nearly
-orthographic, about :data:`VIEW_WIDTHS` mouth widths across) and reads the depth buffer as a height field in mm.
+:func:`mouth_relief` renders the mouth from the front of the detected face (a narrow view angle, nearly
+orthographic, about :data:`VIEW_WIDTHS` mouth widths across) and reads the depth buffer as a height field in mm;
+:func:`commissures` finds the corners in it.
 A column's *fissure* pixels are the ones that see no surface (the opening) or lie in a valley: more than
 :data:`VALLEY_MM` below the highest point within :data:`VALLEY_REACH_MM` above them and below them. From the
 fissure at the mouth's middle (the run of fissure pixels nearest MediaPipe's inner lips) the walk follows it
@@ -136,9 +137,8 @@ def walk(mask: np.ndarray, holes: np.ndarray, height: np.ndarray, start: tuple[i
             narrowest = min(narrowest, size)
     if hole:
         return column, (run[0] + run[1]) / 2.0
-    rows = np.arange(run[0], run[1] + 1)
-    return column, float(rows[np.nanargmin(np.where(np.isnan(height[rows, column]), np.inf,
-                                                      height[rows, column]))])
+    depths = height[run[0]:run[1] + 1, column]
+    return column, float(run[0] + np.argmin(np.where(np.isnan(depths), np.inf, depths)))
 
 
 def mouth_relief(renderer, points: np.ndarray, frame: np.ndarray, surface, mm_per_unit: float
@@ -153,8 +153,9 @@ def mouth_relief(renderer, points: np.ndarray, frame: np.ndarray, surface, mm_pe
         return {}
     height = -view.depth * mm_per_unit
     pixel_size = view.pixel_size(float(np.nanmedian(view.depth)))
-    found = dict(commissures(view, height, points, width, pixel_size, mm_per_unit) or {})
-    middle = upper_lip_midpoint(view, height, points, pixel_size * mm_per_unit)
+    midline = float(view.pixels_of(points[list(_CORNERS)].mean(axis=0)[None])[0, 0])  # between MediaPipe's corners
+    found = dict(commissures(view, height, points, midline, width, pixel_size, mm_per_unit) or {})
+    middle = upper_lip_midpoint(view, height, points, midline, pixel_size * mm_per_unit)
     if middle is not None:
         found["upper_lip_mid"] = middle
     if not found:
@@ -164,15 +165,16 @@ def mouth_relief(renderer, points: np.ndarray, frame: np.ndarray, surface, mm_pe
     return dict(zip(names, projected))
 
 
-def upper_lip_midpoint(view, height: np.ndarray, points: np.ndarray, pixel_mm: float) -> np.ndarray | None:
+def upper_lip_midpoint(view, height: np.ndarray, points: np.ndarray, midline: float,
+                       pixel_mm: float) -> np.ndarray | None:
     """The upper lip's midpoint (labrale superius) in the mouth's close-up `view` (its `height` field in mm): on
-    the midline (the column between MediaPipe's corners), the upper lip's most protruding row within
+    the `midline` (the column between MediaPipe's corners), the upper lip's most protruding row within
     :data:`UPPER_LIP_SEARCH_MM` of MediaPipe's point 0 and above its inner lip (point 13), then up to where the
     surface has fallen :data:`UPPER_LIP_DROP_MM` below it (the lip's edge, where it turns up to the philtrum).
     None when the midline there sees no surface. (MediaPipe's point on shaded renders: 3.4 / 3.9 / 3.1 mm from the
     truth on seeds 201-220 / 401-420 / six ICT faces; this 2.0 / 2.1 / 1.5; a drop of 0.25 mm gave 2.4 / 2.5 / 1.2,
     1 mm 1.6 / 1.8 / 1.9.)"""
-    column = int(round(view.pixels_of(points[list(_CORNERS)].mean(axis=0)[None])[0, 0]))
+    column = int(round(midline))
     if not 0 <= column < height.shape[1]:
         return None
     profile = height[:, column]
@@ -191,11 +193,11 @@ def upper_lip_midpoint(view, height: np.ndarray, points: np.ndarray, pixel_mm: f
     return point if np.isfinite(point).all() else None
 
 
-def commissures(view, height: np.ndarray, points: np.ndarray, width: float, pixel_size: float,
+def commissures(view, height: np.ndarray, points: np.ndarray, midline: float, width: float, pixel_size: float,
                 mm_per_unit: float) -> dict[str, np.ndarray] | None:
     """The mouth's corners (``mouth_corner_right``, ``mouth_corner_left``) from the relief of the mouth's close-up
-    `view` (its `height` field in mm, MediaPipe's mouth `width` and the `pixel_size` in scan units; see the module
-    docstring); None: MediaPipe's corners stand."""
+    `view` (its `height` field in mm, the `midline` column between MediaPipe's corners, MediaPipe's mouth `width`
+    and the `pixel_size` in scan units; see the module docstring); None: MediaPipe's corners stand."""
     pixel_mm = pixel_size * mm_per_unit
     mask = fissure_mask(height, pixel_mm)
     holes = np.isnan(height)
@@ -206,11 +208,10 @@ def commissures(view, height: np.ndarray, points: np.ndarray, width: float, pixe
     start = start_run(mask, holes, int(round(middle[0])), float(middle[1]), 0.15 * width_px)
     if start is None:
         return None
-    centre = view.pixels_of(points[list(_CORNERS)].mean(axis=0)[None])[0, 0]
     ends = {}
     for name, step in (("mouth_corner_right", -1), ("mouth_corner_left", 1)):
         column, row = walk(mask, holes, height, start, step)
-        if not REACH_RATIO[0] < step * (column - centre) / (width_px / 2.0) < REACH_RATIO[1]:
+        if not REACH_RATIO[0] < step * (column - midline) / (width_px / 2.0) < REACH_RATIO[1]:
             return None  # one side's walk stopped short (a bridge across the opening) or ran on past the mouth
         # the corner's pixel on the surface: the end itself, or the next one outward where the end sees an opening
         for reach in range(0, 4):

@@ -34,7 +34,7 @@ runs it to the end):
    lips along its upper rim: where the frontal view's depth shows the cavity under its lower lip
    (:func:`mouth_cavity`), the cavity's rim is the mouth's inner-lip contour and its height the mouth's gap.
 4. **The mouth's corners** of an untextured scan are where the lips' fissure ends in its relief
-   (:func:`core.commissure.commissures`, a close-up of the mouth's depth): on shaded renders MediaPipe's are 3-5 mm
+   (:func:`core.commissure.mouth_relief`, a close-up of the mouth's depth): on shaded renders MediaPipe's are 3-5 mm
    off, the fissure's ends 1.1-1.2 mm (:attr:`Detection.relief`; where the relief gives none, MediaPipe's stand).
    So is the upper lip's midpoint: its edge above the lip's most protruding point on the midline.
    On a textured render MediaPipe sees the lips and the dark line between them and its corners stand: on the real
@@ -108,7 +108,9 @@ LANDMARK_POINTS: dict[str, tuple[int, ...]] = {
     "glabella": (9,),
 }
 """Template landmark -> the MediaPipe point(s) whose mean is it."""
-_RELIEF_POINTS = {61: "mouth_corner_right", 291: "mouth_corner_left", 0: "upper_lip_mid"}  # Detection.relief's
+_RELIEF_POINTS = {LANDMARK_POINTS[name][0]: name for name in ("mouth_corner_right", "mouth_corner_left",
+                                                                 "upper_lip_mid")}
+"""MediaPipe's points that :attr:`Detection.relief`'s landmarks replace."""
 
 _EYE_RIGHT_UPPER = (33, 246, 161, 160, 159, 158, 157, 173, 133)
 _EYE_RIGHT_LOWER = (33, 7, 163, 144, 145, 153, 154, 155, 133)
@@ -214,13 +216,9 @@ class View:
         """Where points (k, 3) are drawn in this view: pixel positions (k, 2) (x right, y down; :meth:`rays`'
         inverse)."""
         height, width = self.image.shape[:2]
-        forward = self.forward
-        up = self.up - (self.up @ forward) * forward
-        up = up / np.linalg.norm(up)
-        right = np.cross(forward, up)
+        forward, up, right, half = self._camera_axes()
         relative = np.asarray(points, dtype=np.float64) - self.position
         along = relative @ forward
-        half = np.tan(np.radians(self.view_angle_deg) / 2.0)
         x = (relative @ right) / along / (half * width / height)
         y = (relative @ up) / along / half
         return np.column_stack([(x + 1.0) * width / 2.0 - 0.5, (1.0 - y) * height / 2.0 - 0.5])
@@ -229,15 +227,17 @@ class View:
         """The width (scan units) one pixel covers at `depth` along the view direction."""
         return 2.0 * depth * np.tan(np.radians(self.view_angle_deg) / 2.0) / self.image.shape[0]
 
+    def _camera_axes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """(forward, up, right) unit vectors of the camera and the tangent of half its view angle."""
+        forward = self.forward
+        up = self.up - (self.up @ forward) * forward
+        up = up / np.linalg.norm(up)
+        return forward, up, np.cross(forward, up), float(np.tan(np.radians(self.view_angle_deg) / 2.0))
+
     def rays(self, pixels: np.ndarray) -> np.ndarray:
         """Unit ray directions (k, 3) through pixel positions (k, 2) (x right, y down, in pixels)."""
         height, width = self.image.shape[:2]
-        forward = self.focal_point - self.position
-        forward = forward / np.linalg.norm(forward)
-        up = self.up - (self.up @ forward) * forward
-        up = up / np.linalg.norm(up)
-        right = np.cross(forward, up)
-        half = np.tan(np.radians(self.view_angle_deg) / 2.0)
+        forward, up, right, half = self._camera_axes()
         x = (2.0 * (pixels[:, 0] + 0.5) / width - 1.0) * half * width / height
         y = (1.0 - 2.0 * (pixels[:, 1] + 0.5) / height) * half
         directions = forward + x[:, None] * right + y[:, None] * up

@@ -123,7 +123,8 @@ def test_the_upper_lips_midpoint_is_its_edge_above_its_most_protruding_point():
 
     points = np.zeros((478, 3))
     points[61], points[291], points[0], points[13] = at(60, 110), at(140, 110), at(100, 103), at(100, 130)
-    found = upper_lip_midpoint(view, height, points, pixel_mm)
+    midline = view.pixels_of(points[[61, 291]].mean(axis=0)[None])[0, 0]  # column 100
+    found = upper_lip_midpoint(view, height, points, midline, pixel_mm)
     assert found is not None
     column, row = view.pixels_of(found[None])[0]
     assert abs(column - 100) < 0.6 and abs(row - 96) < 0.6, (column, row)
