@@ -37,15 +37,18 @@ Where a stall comes from: ``OMOTE_STALL_TRACES=FILE`` with ``OMOTE_STARTUP_PROBE
 writes every thread's Python stack each 70 ms of a stall (faulthandler's watchdog, which needs no GIL, so a UI
 thread inside Qt or VTK is seen too), each stall closed by an ``omote-stall-end <ms> <time>`` line.
 
-Measured on a quiet machine (2 cores, Xvfb, Mesa llvmpipe; `--only startup --startup-runs 5`): the longest stall
-median 227 ms, p95 289 ms (target 100 ms: NOT met; 320 ms the session before, 1084 ms at first); first paint 1.26 s,
-model 6.5 s. What is left, from the traces: the window's repaints, each composited through OpenGL in software
-(the 3D views are QOpenGLWidgets): the first one after the first paint (~150-180 ms), the first tabbed dock
-(~200-250 ms), the database's table with the window repainted (~130 ms: the handler itself is 15 ms), the
-scatter's first paint once the model is built (~150-190 ms), and the Database view's first face (~120-140 ms,
-its shaders compiled by llvmpipe). Removed this session: the switch of the whole window to OpenGL composition when
-the first plotter appeared (its stand-in is now an OpenGL surface), FXAA on software OpenGL, and the plotter's
-creation and first frame in one turn. Click to face: median 98 ms (107 ms with FXAA).
+Measured on a quiet machine (2 cores, Xvfb, Mesa llvmpipe), this commit against the one before it, interleaved, two
+rounds of `--only startup --startup-runs 5`: the longest stall median 75 / 83 ms (p95 76 / 85, max 77 / 94)
+against 120 / 115 ms (p95 122 / 123, max 156 / 132); the model built at 4.6 s against 4.2-4.4 s; first paint 0.7 s
+in both. `--only first-use --first-use-runs 3`: longest stall median 88 ms, max 93; usable after 12.7-13.1 s.
+What did it, found with a QApplication.notify timer and perf: (1) the demo database opens once the panels are built
+(side by side on two cores, each panel's turn on the UI thread waited for the GIL that the database job held in
+slices); (2) the PC scatter's and the variance plot's axes have fixed sizes (an axis sized to its tick labels
+resized the plot at the first paint of new data and repainted the whole window two or three times back to back);
+(3) the progress bars paint their new value with the next repaint (QProgressBar.setValue repainted at once: a
+whole-window composite through OpenGL, ~20 ms in software, per progress report). What is left: each repaint of the
+window is composited through OpenGL in software (~15-25 ms; the 3D views are QOpenGLWidgets), the Database view's
+first face (~40 ms), the panels' construction (10-35 ms each). Click to face: median 51 ms.
 """
 
 from __future__ import annotations
@@ -199,6 +202,27 @@ def interaction_latency(n_points: int, repeats: int) -> None:
     window.close()
 
 
+def _read_probe(out: str, started: float) -> tuple[dict[str, float], list[str], float | None]:
+    """What a probed `omote demo` printed (gui.startup._install_startup_probe): each event's time in ms from
+    `started`, its longest stalls as text, and the longest stall in ms (None when it printed no stall report)."""
+    seen, worst, longest = {}, [], None
+    for line in out.splitlines():
+        parts = line.split()
+        if len(parts) == 3 and parts[0] == "omote-startup":
+            seen[parts[1]] = (float(parts[2]) - started) * 1000
+        elif len(parts) == 4 and parts[0] == "omote-stall":
+            worst.append(f"{float(parts[1]):.0f} ms at {float(parts[2]) - started:.2f} s (after {parts[3]})")
+        elif len(parts) == 2 and parts[0] == "omote-stall-max":
+            longest = float(parts[1])
+    return seen, worst, longest
+
+
+def _stall_summary(longest: float | None, worst: list[str]) -> str:
+    """A run's longest stall for its line, then its five longest stalls on lines of their own."""
+    return ((f"  longest UI stall {longest:.0f} ms" if longest is not None else "  (no stall report)")
+            + "".join(f"\n      stall {line}" for line in worst[:5]))
+
+
 def startup(runs: int) -> None:
     from core.synth.generate import ensure_default_database
 
@@ -214,21 +238,12 @@ def startup(runs: int) -> None:
         started = time.time()
         process = subprocess.Popen(command, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                    text=True)
-        seen = {}
         try:
             out, err = process.communicate(timeout=600)
         except subprocess.TimeoutExpired:
             process.kill()
             out, err = process.communicate()
-        worst, longest = [], None
-        for line in out.splitlines():
-            parts = line.split()
-            if len(parts) == 3 and parts[0] == "omote-startup":
-                seen[parts[1]] = (float(parts[2]) - started) * 1000
-            elif len(parts) == 4 and parts[0] == "omote-stall":
-                worst.append(f"{float(parts[1]):.0f} ms at {float(parts[2]) - started:.2f} s (after {parts[3]})")
-            elif len(parts) == 2 and parts[0] == "omote-stall-max":
-                longest = float(parts[1])
+        seen, worst, longest = _read_probe(out, started)
         if not set(events) <= set(seen):
             print(f"startup run {run} failed (exit {process.returncode}; saw {sorted(seen)}):", err[-2000:])
             return
@@ -238,9 +253,7 @@ def startup(runs: int) -> None:
             if longest is not None:
                 stalls.append(longest)
         print(f"  run {run}{' (warm-up)' if run == 0 else ''}: " + "  ".join(f"{e} {seen[e] / 1000:.2f} s" for e in events)
-              + (f"  longest UI stall {longest:.0f} ms" if longest is not None else "  (no stall report)"))
-        for line in worst[:5]:
-            print(f"      stall {line}")
+              + _stall_summary(longest, worst))
     _stats("first_paint", times["first_paint"], 3000)
     _stats("panels", times["panels"])
     _stats("model", times["model"])
@@ -257,24 +270,25 @@ def first_use(runs: int, root: Path) -> None:
                             text=True).stdout.strip()
     print(f"first use of the demo from an empty cache: {root} ({commit[:70]})")
     print(_load())
+    stalls: list[float] = []
     for run in range(runs):
         cache = tempfile.mkdtemp(prefix="omote-bench-cache-")
         env = dict(os.environ, OMOTE_STARTUP_PROBE="exit", XDG_CONFIG_HOME=config, OMOTE_CACHE_DIR=cache,
                    PYTHONPATH=str(root))
         started = time.time()
         process = subprocess.run(command, cwd=root, env=env, capture_output=True, text=True, timeout=900)
-        seen = {}
-        for line in process.stdout.splitlines():
-            parts = line.split()
-            if len(parts) == 3 and parts[0] == "omote-startup":
-                seen[parts[1]] = float(parts[2]) - started
+        seen, worst, longest = _read_probe(process.stdout, started)
         if "model" not in seen:
             print(f"  run {run} failed (exit {process.returncode}; saw {sorted(seen)}):", process.stderr[-2000:])
             return
-        shown = {event: (f"{seen[event]:.1f} s" if event in seen else "never") for event in
+        shown = {event: (f"{seen[event] / 1000:.1f} s" if event in seen else "never") for event in
                  ("first_paint", "preparing", "model")}
         print(f"  run {run}: first paint {shown['first_paint']}, preparation shown {shown['preparing']}, "
-              f"usable (database generated, model built) {shown['model']}")
+              f"usable (database generated, model built) {shown['model']}" + _stall_summary(longest, worst))
+        if longest is not None:
+            stalls.append(longest)
+    if stalls:
+        _stats("longest UI-thread stall", stalls, 100)
     print(_load())
 
 

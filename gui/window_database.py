@@ -57,7 +57,11 @@ class DatabaseActions:
         # What the job imports is imported first, by the preload worker alone: a worker importing matplotlib
         # (core.synth) while another thread imports it too (pyvista, for the panels built after the first paint) can
         # meet a half-initialised module and fail ("cannot import name ... from partially initialized module").
-        self.after_preload(lambda: self._start_database_job(demo_database_job, done, "opening the demo database"))
+        # And it waits for the panels, built on the UI thread one per turn: on two cores, side by side with this
+        # job's Python and numpy, each turn waited for the GIL and the UI thread stalled for ~100 ms at a time
+        # (the database is on screen ~0.3 s later, the window responsive all along).
+        self.after_preload(lambda: self.after_panels(
+            lambda: self._start_database_job(demo_database_job, done, "opening the demo database")))
 
     def _start_database_job(self, job_factory, done, description: str) -> None:
         """Run a database-opening job; the Document's ``database_loading`` follows its progress (the Database

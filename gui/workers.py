@@ -331,6 +331,19 @@ def report_error(parent, title: str, error: BaseException, traceback_text: str =
         box.show()
 
 
+class ProgressBar(QProgressBar):
+    """A QProgressBar whose new value is painted with the window's next repaint. QProgressBar.setValue repaints at
+    once, and a window with an OpenGL view in it is composited whole through OpenGL on every repaint: ~20 ms of the
+    UI thread under software OpenGL for each progress report, several of them back to back at start-up."""
+
+    def setValue(self, value: int) -> None:  # noqa: N802 - Qt API
+        self.setUpdatesEnabled(False)  # (repaint() does nothing then; enabling updates again calls update())
+        try:
+            super().setValue(value)
+        finally:
+            self.setUpdatesEnabled(True)
+
+
 class JobProgress(QWidget):
     """The status bar's job area: a progress bar and message for the latest running job, and Cancel.
 
@@ -344,7 +357,7 @@ class JobProgress(QWidget):
         layout = QHBoxLayout(self)
         layout.setContentsMargins(0, 0, 0, 0)
         self.label = QLabel()
-        self.bar = QProgressBar()
+        self.bar = ProgressBar()
         self.bar.setRange(0, 1000)
         self.bar.setMaximumWidth(220)
         self.bar.setTextVisible(False)

@@ -22,7 +22,6 @@ from PySide6.QtWidgets import (
     QHeaderView,
     QLabel,
     QLineEdit,
-    QProgressBar,
     QRadioButton,
     QSpinBox,
     QSplitter,
@@ -37,7 +36,8 @@ from gui.document import ModelParams
 from gui.panels import Panel, register_panel
 from gui.views.mesh_view import MeshView
 from gui.panels.database_figure import DatabaseFigure, posture_caption
-from gui.views.pc_scatter import PCScatter
+from gui.views.pc_scatter import PCScatter, fix_axis_sizes
+from gui.workers import ProgressBar
 
 COLUMNS = ("Subject", "Sex", "Group", "Age", "Postures")
 FACE_DELAY_MS = 16  # a clicked point's face is rendered this long after the click's own response
@@ -80,7 +80,7 @@ class DatabasePanel(DatabaseFigure, Panel):
         self.summary.setObjectName("database_summary")
         layout.addWidget(self.summary)
         # a database being opened or prepared (the demo's first use): its progress here, where the user looks
-        self.loading_bar = QProgressBar()
+        self.loading_bar = ProgressBar()
         self.loading_bar.setObjectName("database_loading_bar")
         self.loading_bar.setRange(0, 1000)
         self.loading_bar.setTextVisible(False)
@@ -143,6 +143,7 @@ class DatabasePanel(DatabaseFigure, Panel):
         plot.setLabel("bottom", "component")
         plot.setLabel("left", "%")
         plot.showGrid(y=True, alpha=0.2)
+        fix_axis_sizes(plot, 46, 40)  # ("100" and "%"; the components' numbers and "component")
         self.variance_bars = pg.BarGraphItem(x=[], height=[], width=0.8, brush="#56B4E9")
         self.cumulative_curve = pg.PlotDataItem(pen=pg.mkPen("#E69F00", width=2), symbol="o", symbolSize=3,
                                                 symbolBrush="#E69F00", symbolPen=None)

@@ -92,6 +92,18 @@ class _SelectingViewBox(pg.ViewBox):
         return np.array([[p.x(), p.y()] for p in self._path])
 
 
+AXIS_WIDTH = 84  # px: the left axis's tick labels (down to "-110000") and its title
+AXIS_HEIGHT = 44  # px: the bottom axis's tick labels and its title
+
+
+def fix_axis_sizes(plot: pg.PlotItem, left_width: int, bottom_height: int) -> None:
+    """Give a plot's left and bottom axes fixed sizes. An axis sized to its tick labels resizes the plot at the
+    first paint after new data, and that paint changes the view again: two or three repaints of the whole window
+    for one change of data (each ~20 ms under software OpenGL, back to back)."""
+    plot.getAxis("left").setWidth(left_width)
+    plot.getAxis("bottom").setHeight(bottom_height)
+
+
 class PCScatter(QWidget):
     """Scatter plot of shapes in two principal components, with legend, arrows and highlights."""
 
@@ -110,6 +122,7 @@ class PCScatter(QWidget):
         self.plot = self.plot_widget.getPlotItem()
         self.plot.showGrid(x=True, y=True, alpha=0.15)
         self.plot.setMenuEnabled(False)
+        fix_axis_sizes(self.plot, AXIS_WIDTH, AXIS_HEIGHT)
         self.scatter = pg.ScatterPlotItem(size=7, pen=pg.mkPen(None), hoverable=True,
                                           hoverPen=pg.mkPen("#ffffff", width=2), hoverSize=11)
         self.scatter.setZValue(10)

@@ -251,3 +251,33 @@ def test_the_face_view_frames_the_whole_face(qtbot, loaded_window):
     low, high, size = on_screen(panel.mesh_view, panel.mesh_view.points)  # the face drawn
     assert (low >= 0).all() and (high <= size).all(), "the face is cut off"
     assert ((high - low) / size).max() > 0.6  # and fills the view
+
+
+def test_the_scatters_axes_keep_their_size_and_hold_their_tick_labels(qtbot):
+    """The scatter's axes have fixed sizes (an axis sized to its tick labels resized the plot at the first paint of
+    new data, and that paint changed the view again: a cascade of whole-window repaints at start-up), wide enough
+    for PC scores of tens of thousands beside the axis title."""
+    from PySide6.QtGui import QFontMetrics
+
+    from gui.views.pc_scatter import AXIS_WIDTH, PCScatter
+
+    scatter = PCScatter()
+    qtbot.addWidget(scatter)
+    scatter.resize(700, 600)
+    scatter.show()
+    qtbot.waitExposed(scatter)
+    left = scatter.plot.getAxis("left")
+    metrics = QFontMetrics(left.style["tickFont"] or left.font())
+    for scale in (1.0, 45_000.0):
+        positions = np.random.default_rng(0).normal(size=(50, 2)) * scale
+        scatter.set_points(positions, [str(k) for k in range(50)], ["neutral"] * 50,
+                           axis_labels=("PC 1 (mm), 60.0% of the variance", "PC 2 (mm), 15.0% of the variance"))
+        scatter.auto_range()
+        qtbot.wait(100)
+        assert left.width() == AXIS_WIDTH
+        low, high = scatter.view_box.viewRange()[1]
+        labels = [text for spacing, values in left.tickValues(low, high, left.height())
+                  for text in left.tickStrings(values, left.autoSIPrefixScale, spacing)]
+        needed = max(metrics.horizontalAdvance(text) for text in labels) + left.style["tickTextOffset"][0] \
+            + max(left.style["tickLength"], 0) + left.label.boundingRect().height()
+        assert needed < AXIS_WIDTH, (labels, needed)

@@ -46,6 +46,27 @@ def demo_window(qtbot, monkeypatch, database_folder):
     qtbot.waitUntil(lambda: not active_jobs(), timeout=60_000)
 
 
+def test_the_demo_database_opens_once_every_panel_is_built(qtbot, monkeypatch, database_folder):
+    """Opening the demo database (a worker: Python and numpy, holding the GIL in slices) waits for the panels (built
+    on the UI thread, one per turn): side by side on two cores, each panel's turn waited for the GIL and the UI
+    thread stalled for ~100 ms at a time."""
+    from gui.panels import registered_panels
+    from gui.workers import active_jobs
+
+    window = _painted_demo_window(qtbot, monkeypatch, database_folder)
+    started_with = []
+    start = window._start_database_job
+    monkeypatch.setattr(window, "_start_database_job",
+                        lambda *args: (started_with.append(sorted(window.panels)), start(*args))[-1])
+    window.open_demo()
+    window.build_remaining_panels()
+    qtbot.waitUntil(lambda: window.document.model is not None and not window.is_busy(), timeout=60_000)
+    assert started_with == [sorted(cls.key for cls in registered_panels())]
+    window._closing = True
+    window.close()
+    qtbot.waitUntil(lambda: not active_jobs(), timeout=60_000)
+
+
 def test_start_up_makes_only_the_shown_views_plotter(qtbot, demo_window):
     """The Estimate grid (nine viewports) and the Animate view are hidden tabs at start-up: their QtInteractors are
     made when first used, and then show what they did."""

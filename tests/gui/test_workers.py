@@ -84,3 +84,38 @@ def test_a_job_stays_active_until_its_worker_has_let_go_of_it(qtbot, monkeypatch
     worker_may_return.set()
     assert job.wait(10)
     qtbot.waitUntil(lambda: job not in active_jobs(), timeout=5_000)
+
+
+def test_a_progress_bars_new_value_is_painted_with_the_next_repaint_not_at_once(qtbot):
+    """QProgressBar.setValue repaints at once (a whole-window composite through OpenGL when the window holds a 3D
+    view); gui.workers.ProgressBar's new value waits for the next repaint, and is painted then."""
+    from PySide6.QtCore import QEvent, QObject
+    from PySide6.QtWidgets import QProgressBar
+
+    from gui.workers import ProgressBar
+
+    class Paints(QObject):
+        count = 0
+
+        def eventFilter(self, watched, event):  # noqa: N802 - Qt API
+            if event.type() == QEvent.Type.Paint:
+                self.count += 1
+            return False
+
+    painted_at_once = {}
+    for cls in (QProgressBar, ProgressBar):
+        bar = cls()
+        qtbot.addWidget(bar)
+        bar.setRange(0, 1000)
+        bar.resize(300, 24)
+        bar.show()
+        qtbot.waitExposed(bar)
+        qtbot.wait(50)
+        paints = Paints()
+        bar.installEventFilter(paints)
+        bar.setValue(600)
+        painted_at_once[cls.__name__] = paints.count
+        assert bar.value() == 600
+        qtbot.waitUntil(lambda paints=paints: paints.count > 0, timeout=2000)  # painted with the next repaint
+        bar.removeEventFilter(paints)
+    assert painted_at_once == {"QProgressBar": 1, "ProgressBar": 0}
