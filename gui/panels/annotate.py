@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import pyvista as pv
 from PySide6.QtCore import QObject, Qt, Signal
-from PySide6.QtGui import QBrush, QColor, QKeySequence, QShortcut
+from PySide6.QtGui import QKeySequence, QShortcut
 from PySide6.QtWidgets import (
     QFileDialog, QGridLayout, QLabel, QPushButton, QSplitter, QTreeWidget, QTreeWidgetItem, QVBoxLayout,
     QWidget,
@@ -54,7 +54,7 @@ from core.template import PRIMARY_LANDMARKS
 from gui.commands import SetAnnotation
 from gui.panels import Panel, register_panel
 from gui.panels.annotate_files import AnnotationFiles
-from gui.panels.annotate_scene import LANDMARK_COLOUR, LINE_COLOURS, AnnotateScene
+from gui.panels.annotate_scene import LANDMARK_COLOUR, LINE_COLOURS, AnnotateScene, checklist_label, colour_swatch
 from gui.templates import default_template
 from gui.views.mesh_view import MeshView
 from gui.views.scan_display import display_of
@@ -145,14 +145,19 @@ class AnnotatePanel(AnnotateScene, AnnotationFiles, Panel):
         self.checklist.setObjectName("annotation_checklist")
         self.checklist.setHeaderLabels(["item", "status", "points"])
         self.checklist.setRootIsDecorated(False)
-        self.checklist.setColumnWidth(0, 150)
+        self.checklist.setColumnWidth(0, 170)
+        self.checklist.setColumnWidth(1, 150)  # ("complete, detected" in full)
         self._items: dict[str, QTreeWidgetItem] = {}
         for name in self._names:
-            is_line = name in self.template.feature_lines
-            item = QTreeWidgetItem([("" if is_line else "• ") + name.replace("_", " "), "", ""])
+            item = QTreeWidgetItem([checklist_label(name, name in self.template.feature_lines), "", ""])
             item.setData(0, Qt.ItemDataRole.UserRole, name)
-            if is_line:  # landmarks keep the default text colour (they are white in the 3D view)
-                item.setForeground(0, QBrush(QColor(self._colours[name])))
+            if name in self.template.feature_lines:  # its colour in the 3D view, as a swatch (text stays dark)
+                item.setIcon(0, colour_swatch(self._colours[name]))
+            if name in PRIMARY_LANDMARKS:
+                font = item.font(0)
+                font.setBold(True)
+                item.setFont(0, font)
+                item.setToolTip(0, "one of the five landmarks that “Propose from 5 landmarks” needs")
             self._items[name] = item
             self.checklist.addTopLevelItem(item)
         self.checklist.currentItemChanged.connect(
@@ -167,7 +172,8 @@ class AnnotatePanel(AnnotateScene, AnnotationFiles, Panel):
         self.detect_button.setToolTip("Find the face automatically (MediaPipe on rendered views) and propose every "
                                       "line and landmark; landmarks you placed are kept")
         self.propose_button = QPushButton("Propose from 5 landmarks")
-        self.propose_button.setToolTip("Place " + ", ".join(PRIMARY_LANDMARKS) + "; Omote proposes the rest")
+        self.propose_button.setToolTip("Place the five landmarks marked ★ (" + ", ".join(PRIMARY_LANDMARKS)
+                                       + "); Omote proposes the rest")
         self.mirror_button = QPushButton("Mirror to other side (M)")
         self.delete_button = QPushButton("Delete point (Del)")
         self.clear_button = QPushButton("Clear item")

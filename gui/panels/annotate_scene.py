@@ -8,17 +8,39 @@ from __future__ import annotations
 import numpy as np
 import pyvista as pv
 from PySide6.QtCore import QEvent, Qt
-from PySide6.QtGui import QBrush, QColor
+from PySide6.QtGui import QBrush, QColor, QIcon, QPainter, QPixmap
 
 from core.alignment import closest_points_on_triangles
 from core.annotation import SurfacePoint, cached_surface, curve, surface_of
+from core.template import PRIMARY_LANDMARKS
 
 CLICK_PIXELS = 4
 GRAB_PIXELS = 10
-STATUS_COLOURS = {"missing": "#8a8a8a", "partial": "#f0a030", "complete": "#52c06a"}
+# the checklist's status text, dark enough to read on the list's white (contrast >= 4.5:1, WCAG AA)
+STATUS_COLOURS = {"missing": "#666666", "partial": "#a14f00", "complete": "#1d7a35"}
 LINE_COLOURS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#46f0f0", "#f032e6", "#bcf60c",
                 "#fabebe", "#008080", "#ffe119", "#e6beff")
 LANDMARK_COLOUR = "#ffffff"
+PRIMARY_MARK = "★ "  # the checklist's mark of the five landmarks Propose needs (core.template.PRIMARY_LANDMARKS)
+
+
+def checklist_label(name: str, is_line: bool) -> str:
+    """An item's text in the Annotate checklist: lines by name, landmarks after a bullet, the five that Propose needs
+    after a star."""
+    mark = "" if is_line else (PRIMARY_MARK if name in PRIMARY_LANDMARKS else "• ")
+    return mark + name.replace("_", " ")
+
+
+def colour_swatch(colour: str, size: int = 12) -> QIcon:
+    """A filled square of `colour` with a dark outline: a line's colour in the 3D view, beside its name in the
+    checklist (the colour as the text's own was unreadable on white for the pale ones)."""
+    pixmap = QPixmap(size, size)
+    pixmap.fill(QColor(colour))
+    painter = QPainter(pixmap)
+    painter.setPen(QColor("#333333"))
+    painter.drawRect(0, 0, size - 1, size - 1)
+    painter.end()
+    return QIcon(pixmap)
 
 
 class AnnotateScene:

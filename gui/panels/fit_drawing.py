@@ -63,10 +63,12 @@ class FitDrawing:
             self._update_visibility(render=False)
         else:
             self._fit_poly.points = vertices  # in place: same topology
+        self.plotter.remove_actor("fit_outline", render=False)  # (made again from these points when it is shown)
 
     def _remove_fit_actor(self) -> None:
         if not self.mesh_view.closed:
             self.plotter.remove_actor("folds", render=False)
+            self.plotter.remove_actor("fit_outline", render=False)
             self.plotter.remove_actor("fit", render=True)
         self._fit_poly = None
 
@@ -83,9 +85,14 @@ class FitDrawing:
             actors["scan"].SetVisibility(self.show_scan_check.isChecked())
         if "folds" in actors:
             actors["folds"].SetVisibility(self.show_fit_check.isChecked())
-        if "fit" in actors:
-            actors["fit"].SetVisibility(self.show_fit_check.isChecked())
+        over_heat_map, show_fit = self._scalar_bar, self.show_fit_check.isChecked()
+        if "fit" in actors:  # over the heat map the fit's outline stands for it (fit_scene.draw_fit_outline)
+            actors["fit"].SetVisibility(show_fit and not over_heat_map)
             actors["fit"].GetProperty().SetOpacity(self.opacity_slider.value() / 100)
+        if over_heat_map and show_fit and self._fit_poly is not None and "fit_outline" not in actors:
+            fit_scene.draw_fit_outline(self.plotter, self._fit_poly)
+        if "fit_outline" in actors:
+            actors["fit_outline"].SetVisibility(show_fit and over_heat_map)
         if render:
             self.plotter.render()
 

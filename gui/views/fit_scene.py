@@ -2,6 +2,7 @@
 
     draw_scan(plotter, poly, residual, limit)   the scan, plain or as the residual heat map with its colour bar
     draw_fit(plotter, poly, opacity)            the fit over it, drawn in front of a coincident scan
+    draw_fit_outline(plotter, poly)             the fit's border and holes: what stands for it over the heat map
     draw_folds(plotter, vertices, faces)        the fit's flipped triangles in red
     remove_scalar_bar(plotter)                  the heat map's colour bar, if any
     show_qa(label, qa)                          the QA verdict and reasons (core.fit_quality.verdict) as a banner
@@ -69,6 +70,15 @@ def draw_fit(plotter, poly, opacity: float = 0.6, name: str = "fit"):
     mapper.SetResolveCoincidentTopologyToPolygonOffset()
     mapper.SetRelativeCoincidentTopologyPolygonOffsetParameters(-1.0, -4.0)
     return actor
+
+
+def draw_fit_outline(plotter, poly, name: str = "fit_outline"):
+    """(Re)add the fit's outline: the edges of its border and of its eye and mouth holes. Over the residual heat
+    map it stands for the fit, which shows where the fit is without hiding the map (the fit's surface in front of it,
+    even at 60%, tinted every colour of the map blue; its wireframe, 13k vertices, screened it)."""
+    outline = poly.extract_feature_edges(boundary_edges=True, feature_edges=False, manifold_edges=False,
+                                         non_manifold_edges=False)
+    return plotter.add_mesh(outline, color=FIT_COLOUR, line_width=2.5, name=name, reset_camera=False, render=False)
 
 
 def draw_folds(plotter, vertices: np.ndarray, faces: np.ndarray | None, name: str = "folds"):

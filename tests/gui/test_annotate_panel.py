@@ -282,3 +282,46 @@ def test_the_scan_view_looks_at_a_turned_face_from_the_front_side_and_back(qtbot
     assert np.degrees(np.arccos(direction() @ facing)) < 20
     panel.scan_view.camera_buttons["reset"].click()
     assert 10 < np.degrees(np.arccos(direction() @ facing)) < 40  # the first view: a little from the side
+
+
+def _contrast(foreground, background) -> float:
+    """WCAG's contrast ratio of two QColors."""
+    def luminance(colour):
+        channels = []
+        for c in (colour.redF(), colour.greenF(), colour.blueF()):
+            channels.append(c / 12.92 if c <= 0.03928 else ((c + 0.055) / 1.055) ** 2.4)
+        return 0.2126 * channels[0] + 0.7152 * channels[1] + 0.0722 * channels[2]
+
+    light, dark = sorted((luminance(foreground), luminance(background)), reverse=True)
+    return (light + 0.05) / (dark + 0.05)
+
+
+def test_the_checklist_reads_on_white_and_marks_the_five_landmarks_propose_needs(qtbot, main_window, simulated):
+    """Every text in the checklist has a contrast of at least 4.5:1 against the list's background (pale line colours
+    as text were unreadable); each line carries its 3D colour as a swatch; the five landmarks that Propose needs are
+    starred and bold, and only they."""
+    from PySide6.QtGui import QColor, QPalette
+
+    from core.template import PRIMARY_LANDMARKS
+    from gui.panels.annotate_scene import PRIMARY_MARK, STATUS_COLOURS
+
+    scan, template = simulated
+    panel = _panel(qtbot, main_window, scan)
+    checklist = panel.checklist
+    background = checklist.palette().color(QPalette.ColorRole.Base)
+    default_text = checklist.palette().color(QPalette.ColorRole.Text)
+    starred = []
+    for name, item in panel._items.items():
+        for column in (0, 1):
+            brush = item.foreground(column)
+            colour = brush.color() if brush.style() != Qt.BrushStyle.NoBrush else default_text
+            assert _contrast(colour, background) >= 4.5, (name, column, colour.name())
+        if name in template.feature_lines:
+            image = item.icon(0).pixmap(12, 12).toImage()
+            assert image.pixelColor(6, 6).name() == panel._colours[name]
+        if item.text(0).startswith(PRIMARY_MARK):
+            assert item.font(0).bold()
+            starred.append(name)
+    assert sorted(starred) == sorted(PRIMARY_LANDMARKS)
+    for status in ("missing", "partial", "complete"):  # the colours the status column takes
+        assert _contrast(QColor(STATUS_COLOURS[status]), background) >= 4.5, status

@@ -122,8 +122,17 @@ def test_fit_preview_cancel_result_approve_reopen_estimate_database(qtbot, main_
     assert "scan to fit (mm)" in panel.plotter.scalar_bars
     shown = np.asarray(panel._scan_poly.point_data["residual_mm"])
     np.testing.assert_array_equal(np.isnan(shown), np.isnan(review.residual_mm))
+    # over the heat map the fit's outline (its border and holes) stands for it: its surface in front tinted the map
+    actors = panel.plotter.actors
+    assert not actors["fit"].GetVisibility() and actors["fit_outline"].GetVisibility()
+    outline = actors["fit_outline"].GetMapper().GetInput()
+    assert 0 < outline.GetNumberOfPoints() < 0.2 * template.n_vertices
+    panel.show_fit_check.setChecked(False)
+    assert not actors["fit_outline"].GetVisibility()
+    panel.show_fit_check.setChecked(True)
     panel.colour_combo.setCurrentIndex(panel.colour_combo.findData("plain"))
     assert "scan to fit (mm)" not in panel.plotter.scalar_bars
+    assert actors["fit"].GetVisibility() and not actors["fit_outline"].GetVisibility()
 
     # approve with a note: stored with its parameters and report
     fit_id = panel.set_verdict("accepted", "clean simulated scan, lines on the truth")
