@@ -118,6 +118,7 @@ class ScanPanel(ScanCleanup, Panel):
         self._updating = False
         self._shown_mesh = None
         self._shown_faces = 0
+        self._applied_status: tuple = (None, "")  # (the ScanState an "applied ..." status describes, its text)
         self._build_view()
         self._build_controls()
         document.scan_changed.connect(self._on_scan_changed)
@@ -387,6 +388,10 @@ class ScanPanel(ScanCleanup, Panel):
 
     def _on_scan_changed(self, _scan_id: str) -> None:
         state = self.document.scan_state
+        # the status line describes the scan it was written for: an undo leaves no "applied 8 steps" under the scan
+        # before them, and a redo brings the text back with its scan
+        applied_state, applied_text = self._applied_status
+        self.run_status.setText(applied_text if state is not None and state is applied_state else "")
         if self.preview_mesh is not None and (state is None or self._preview_key[0] != id(state.mesh)):
             self.preview_mesh, self._preview_key = None, None
             self.changes_view.set_changes(None)

@@ -393,6 +393,7 @@ class ScanCleanup:
         self.document.undo_stack.push(SetScanState(self.document, new, text))
         self.run_status.setText(f"applied {self._describe_steps(steps)}: {state.mesh.n_faces:,} → {mesh.n_faces:,} "
                                 "faces (Edit > Undo to go back)")
+        self._applied_status = (new, self.run_status.text())
 
     @staticmethod
     def _describe_steps(steps) -> str:

@@ -138,12 +138,16 @@ def test_preview_leaves_the_document_and_apply_undo_redo_restore_the_scan(qtbot,
     assert after_counts[0] < before_counts[0] and doc.undo_stack.count() == depth + 1
     assert doc.scan_state.steps == (panel.steps[panel.step_list.currentRow()].to_json(),)
     assert int(panel.stats_text("current", "pieces")) < int(panel.stats_text("imported", "pieces"))
+    applied = panel.run_status.text()
+    assert applied.startswith("applied ")
     doc.undo_stack.undo()
     assert (doc.scan.n_vertices, doc.scan.n_faces) == before_counts and doc.scan is before
     assert panel.shown_mesh is before  # the view follows
+    assert panel.run_status.text() == ""  # and the status: nothing is applied to the scan shown now
     doc.undo_stack.redo()
     assert (doc.scan.n_vertices, doc.scan.n_faces) == after_counts and doc.scan is after
     assert panel.shown_mesh is after
+    assert panel.run_status.text() == applied
 
 
 def test_apply_without_preview_runs_in_a_worker(qtbot, main_window, simulated):
