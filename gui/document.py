@@ -26,6 +26,8 @@ Signals (past-tense snake_case):
     fits_changed()              fits or their QA verdicts in the workspace changed (gui.commands.SetFitVerdict)
     annotated_scan_changed(str) another scan is being annotated (``annotated_scan``, its annotation restored)
     annotation_changed(str)     the annotation changed; carries the changed line / landmark ("" for many)
+    fit_changed()               the current fit (``fit``, a CurrentFit of ``annotated_scan``, or None) changed: a new
+                                fit, the one shown stored (its fit_id), or dropped because another scan is annotated
     view_requested(str)         a panel asks for a panel's view to be shown (the main window shows it)
     database_requested(str)     a panel asks for a database folder to be (re)opened (the main window opens it)
     workspace_requested()       a panel needs a workspace (the main window asks where to save one; connected
@@ -35,7 +37,8 @@ Signals (past-tense snake_case):
 
 Workflow state shared by the panels lives here, never in a panel: the Scan panel's current scan (``scan_state``),
 the scan being annotated with its annotation (``annotated_scan``, ``annotation``: the Annotate panel edits it
-through gui.commands.SetAnnotation, the Fit panel fits it), the workspace (``workspace``, or for untitled work the
+through gui.commands.SetAnnotation, the Fit panel fits it), the last fit of that scan (``fit``: a fit, its verdict
+and its subject belong to the scan they were made on, so another annotated scan drops it), the workspace (``workspace``, or for untitled work the
 recovery workspace the main window provides: ``workspace_or_recovery()``) and the model's build error.
 """
 
@@ -138,6 +141,19 @@ class ScanState:
     steps: tuple = ()
 
 
+@dataclass(frozen=True, eq=False)
+class CurrentFit:
+    """The last fit of the annotated scan (the Fit panel shows it): a result, not an edit (not on the undo stack).
+
+    review : core.fit_review.FitReview (the fit, its residuals and QA, and ``review.scan``, the scan it was made on).
+    scan_name : that scan's name.  fit_id : its id in the workspace once stored (approving stores it), else None.
+    """
+
+    review: object
+    scan_name: str
+    fit_id: int | None = None
+
+
 @dataclass
 class _Derived:
     """Results computed from the edited state (never on the undo stack)."""
@@ -168,6 +184,7 @@ class Document(QObject):
     scan_changed = Signal(str)
     workspace_changed = Signal()
     fits_changed = Signal()
+    fit_changed = Signal()
     database_loading_changed = Signal()
     annotated_scan_changed = Signal(str)
     annotation_changed = Signal(str)
@@ -204,6 +221,7 @@ class Document(QObject):
         self.annotated_scan = None
         self.annotated_scan_path: str | None = None
         self.annotation = None
+        self.fit: CurrentFit | None = None  # the last fit of annotated_scan (see set_fit)
         # A callable returning the recovery workspace for untitled work (the main window's); see
         # workspace_or_recovery
         self.recovery_workspace_factory = None
@@ -226,6 +244,8 @@ class Document(QObject):
             return
         self._workspace = workspace
         self.workspace_changed.emit()
+        if self.fit is not None and self.fit.fit_id is not None:  # its id is another workspace's: not stored here
+            self.set_fit(replace(self.fit, fit_id=None))
 
     def workspace_or_recovery(self):
         """Where work is written: the open workspace, else the recovery workspace for untitled work (made by
@@ -409,8 +429,23 @@ class Document(QObject):
         self.annotated_scan = mesh
         self.annotated_scan_path = None if path is None else str(path)
         self.annotation = annotation
+        dropped = self.fit is not None and self.fit.review.scan is not mesh
+        if dropped:  # a fit belongs to the scan it was made on: never shown, approved or stored under another
+            self.fit = None
         self.annotated_scan_changed.emit(self.annotated_scan_path or "")
         self.annotation_changed.emit("")
+        if dropped:
+            self.fit_changed.emit()
+
+    def set_fit(self, fit: CurrentFit | None) -> None:
+        """The last fit of the annotated scan (None: none). Raises ValueError for a fit of another scan (a fit that
+        finished after the input changed is not this scan's)."""
+        if fit is self.fit:
+            return
+        if fit is not None and fit.review.scan is not self.annotated_scan:
+            raise ValueError(f"the fit of {fit.scan_name} was made on another scan than the one annotated now")
+        self.fit = fit
+        self.fit_changed.emit()
 
     def set_annotation(self, annotation, changed: str = "") -> None:
         """The annotation of ``annotated_scan`` after an edit (gui.commands.SetAnnotation calls this)."""

@@ -81,6 +81,7 @@ from core.fitting import FitOptions, fit_job
 from core.io.units import UNIT_SCALES
 from core.mesh import Mesh
 from core.progress import Progress, scaled
+from gui.document import CurrentFit
 from gui.panels import Panel, register_panel
 from gui.panels.fit_drawing import NO_FIT, FitDrawing
 from gui.panels.fit_input import FitInput
@@ -143,8 +144,7 @@ class FitPanel(FitInput, FitDrawing, FitStore, Panel):
     def __init__(self, document, main_window=None) -> None:
         super().__init__(document, main_window)
         self.template = default_template()
-        self.review: FitReview | None = None
-        self.fit_id: int | None = None  # the workspace fit of `review`, once stored
+        self._shown_fit = None  # the Document's CurrentFit the view shows (see _on_fit_changed)
         self.preview_count = 0
         self._job = None
         self._db_job = None
@@ -153,7 +153,6 @@ class FitPanel(FitInput, FitDrawing, FitStore, Panel):
         self._fit_poly: pv.PolyData | None = None
         self._scalar_bar = False
         self.last_error: str | None = None
-        self._scan_name = "scan"
         self._input_scan = None
         self._framed = False  # the camera looks at the face of the shown scan (set after its first fit)
         self.histogram_counts = np.zeros(0, dtype=int)
@@ -169,10 +168,25 @@ class FitPanel(FitInput, FitDrawing, FitStore, Panel):
         document.workspace_changed.connect(self.refresh_fits)
         document.fits_changed.connect(self.refresh_fits)
         document.fits_changed.connect(self._show_verdict)
+        document.fit_changed.connect(self._on_fit_changed)
         document.database_changed.connect(self._update_prior_choices)
         self._update_prior_choices()
         self._on_input_changed()
         self._update_buttons()
+
+    @property
+    def review(self) -> FitReview | None:
+        """The review of the shown fit: the Document's current fit (gui.document.CurrentFit), or None."""
+        return None if self.document.fit is None else self.document.fit.review
+
+    @property
+    def fit_id(self) -> int | None:
+        """The workspace fit id of the shown fit once stored, else None."""
+        return None if self.document.fit is None else self.document.fit.fit_id
+
+    @property
+    def _scan_name(self) -> str:
+        return "scan" if self.document.fit is None else self.document.fit.scan_name
 
     # -- construction ------------------------------------------------------------------------------------------
 
@@ -341,9 +355,8 @@ class FitPanel(FitInput, FitDrawing, FitStore, Panel):
             self.last_error = str(error)
             report_error(self, "fitting", error)
             return
-        self.review, self.fit_id = None, None
-        self._scan_name = name
-        self._input_scan = scan  # the fit belongs to this scan (see _drop_a_fit_of_another_scan)
+        self.document.set_fit(None)
+        self._input_scan = scan
         self.preview_count = 0
         self.last_error = None
         self._remove_fit_actor()  # first: the camera is framed on what is shown
@@ -356,14 +369,16 @@ class FitPanel(FitInput, FitDrawing, FitStore, Panel):
         template = self.template
 
         def done(review: FitReview) -> None:
-            self.review = review
             request = review.prior_request
             if request.choice == "database" and not request.demo_folder and review.prior is not None \
                     and request.database is getattr(self.document, "database", None):
                 self._database_prior = (request.database, review.prior)  # the next fit need not build it again
             self._show_preview.cancel()  # a preview still to come is older than the result
-            if not self._drop_a_fit_of_another_scan():  # the input changed while it ran: not this scan's fit
-                self._show_review()
+            if review.scan is not self.document.annotated_scan:  # the input changed while it ran: not its fit
+                self._remove_fit_actor()
+                self._say_fit_closed(name)
+                return
+            self.document.set_fit(CurrentFit(review, name))  # (shown by _on_fit_changed)
 
         def failed(error) -> None:
             self.last_error = str(error)

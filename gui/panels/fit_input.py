@@ -107,7 +107,6 @@ class FitInput:
     def _on_input_changed(self, *_args) -> None:
         current = self.current_input()
         self._input_scan = None if current is None else current[0]
-        self._drop_a_fit_of_another_scan()
         if current is not None:
             scan, _, name = current
             subject, posture = guess_subject_posture(name)
@@ -123,21 +122,29 @@ class FitInput:
                 self._show_scan(scan)  # the scan to fit, its face from the front, before the first fit
         self._update_input_label()
 
-    def _drop_a_fit_of_another_scan(self) -> bool:
-        """A fit, its verdict and its subject belong to the scan they were made on: when the input is another scan
-        (a new import), the shown fit is dropped, so it can never be approved or stored under that scan."""
-        review = self.review
-        if review is None or review.scan is self._input_scan:
-            return False
-        self.review, self.fit_id = None, None
-        self._remove_fit_actor()
-        self._clear_histogram()
-        self.qa_label.setVisible(False)
-        self.verdict_label.setText("")
-        self.summary_label.setText(f"The fit of {self._scan_name} was closed: the input is another scan now "
-                                   "(fit it to review its own fit).")
+    def _on_fit_changed(self) -> None:
+        """Show the Document's current fit: a new one drawn, a stored one's verdict, a dropped one cleared (the
+        Document drops the fit of a scan no longer annotated: a fit, its verdict and its subject belong to the scan
+        they were made on, so it can never be approved or stored under another)."""
+        fit, shown = self.document.fit, self._shown_fit
+        self._shown_fit = fit
+        if fit is None:
+            if shown is not None:
+                self._remove_fit_actor()
+                self._clear_histogram()
+                self.qa_label.setVisible(False)
+                self.verdict_label.setText("")
+                if shown.review.scan is not self.document.annotated_scan:
+                    self._say_fit_closed(shown.scan_name)
+        elif shown is None or fit.review is not shown.review:
+            self._show_review()
+        else:  # the same fit, stored
+            self._show_verdict()
         self._update_buttons()
-        return True
+
+    def _say_fit_closed(self, scan_name: str) -> None:
+        self.summary_label.setText(f"The fit of {scan_name} was closed: the input is another scan now "
+                                   "(fit it to review its own fit).")
 
     def _update_input_label(self) -> None:
         current = self.current_input()

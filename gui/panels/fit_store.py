@@ -5,7 +5,7 @@ subject's approved fits to a database (core.fit_review.add_subject_job in a work
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 from PySide6.QtWidgets import (
@@ -50,9 +50,10 @@ class FitStore:
             measured = review.measured
             metrics = {**review.result.report, "residual_points": int(len(measured)),
                        "residual_max_mm": float(measured.max()) if len(measured) else None}
-            self.fit_id = workspace.add_fit(record.id, review.result.mesh("template"), self.template.name,
-                                            self.parameters(), metrics)
-        return self.fit_id
+            fit_id = workspace.add_fit(record.id, review.result.mesh("template"), self.template.name,
+                                       self.parameters(), metrics)
+        self.document.set_fit(replace(self.document.fit, fit_id=fit_id))
+        return fit_id
 
     def set_verdict(self, verdict: str, note: str | None = None) -> int | None:
         """Approve ("accepted") or reject ("rejected") the shown fit with the note; stored in the workspace."""

@@ -393,3 +393,34 @@ def test_the_histogram_before_the_first_fit_is_an_empty_mm_axis(qtbot, main_wind
     assert y_low <= 0.0 and y_high >= panel.histogram_counts.max()  # the counts, autoscaled
     panel._clear_histogram()  # a fit dropped or replaced: empty again
     assert panel.histogram_message.isVisible() and panel.histogram.getViewBox().viewRange()[1][0] >= 0.0
+
+
+def test_a_scan_imported_in_the_scan_panel_closes_the_fit_of_the_scan_before(qtbot, main_window, simulated,
+                                                                               tmp_path):
+    """The user's path: fit scan A, then import scan B in the Scan panel (the Annotate panel opens it once it is
+    prepared). The Document drops A's fit as B becomes the annotated scan: nothing of A's is left to approve under B,
+    and no fit of A can be set on the Document while B is annotated."""
+    from core.io import write_mesh
+    from gui.document import CurrentFit
+
+    scan, template = simulated
+    window = main_window
+    panel = _annotated(qtbot, window, scan, template, name="F101_neutral.ply")
+    with qtbot.waitSignal(panel.fit_finished, timeout=120_000) as blocker:
+        panel.run_fit()
+    assert blocker.args == ["result"], panel.last_error
+    review = panel.review
+    assert window.document.fit.review is review and panel.approve_button.isEnabled()
+    other = synthesize_scan(template.vertices, template, seed=5, clean=True, options=ScanOptions(target_vertices=20_000))
+    path = tmp_path / "M202_open_smile.ply"
+    write_mesh(path, other.mesh)
+    drops = []
+    window.document.fit_changed.connect(lambda: drops.append(window.document.fit))
+    window.panels["scan"].import_scans([path])
+    qtbot.waitUntil(lambda: window.document.annotated_scan is not scan.mesh
+                    and window.document.annotated_scan is not None, timeout=60_000)
+    assert window.document.fit is None and drops == [None]
+    assert panel.review is None and not panel.approve_button.isEnabled() and not panel.reject_button.isEnabled()
+    assert "fit" not in panel.plotter.actors and "The fit of F101_neutral.ply was closed" in panel.summary_label.text()
+    with pytest.raises(ValueError, match="another scan"):
+        window.document.set_fit(CurrentFit(review, "F101_neutral.ply"))
