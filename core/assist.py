@@ -32,6 +32,7 @@ FaceDatabase in its topology). ``model=None`` is the behaviour without a prior.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Generator
 from dataclasses import dataclass
 from pathlib import Path
@@ -190,30 +191,48 @@ def default_shape_prior_job(template: Template) -> Generator[Progress, None, Sha
     return prior
 
 
-def resolve_shape_prior_job(model, template: Template, error: type[Exception] = AnnotationError
-                            ) -> Generator[Progress, None, ShapePrior | None]:
-    """The shape prior a caller asked for (generator; returns a ShapePrior or None).
+def resolve_shape_prior_job(model, template: Template, error: type[Exception] = AnnotationError,
+                            name: str | None = None) -> Generator[Progress, None, tuple[ShapePrior | None, str]]:
+    """The shape prior a caller asked for, checked against `template`, and what reports call it (generator;
+    returns (ShapePrior or None, used)). Every way of asking for a prior -- ``--model`` of the command line and the
+    batch, the Fit panel's choice, ``model=`` of fit_job and propose_annotation -- is resolved here.
 
     model : None (no prior), "auto" (the demo database's cached prior, for the default template and only when the
-        demo database is already in the user cache; otherwise None), a ShapePrior, a :class:`core.pca.ShapeModel`
-        (its mean is the only start) or a FaceDatabase in the template's topology (its prior is built from all its
-        subjects: hold a measured subject out of it).
+        demo database is already in the user cache; otherwise None), a database folder (a Path: loaded, its prior
+        built and named ``database <folder>``), a FaceDatabase in the template's topology (its prior is built from
+        all its subjects: hold a measured subject out of it), a ShapePrior, or a :class:`core.pca.ShapeModel` (its
+        mean is the only start).
     error : the OmoteError subclass raised for a bad `model` (annotation and fitting each raise their own).
+    name : how a database is named in reports: a folder as the user wrote it (default: the Path), or an open
+        database's name (its prior's source becomes ``database <name>: <its summary>``).
+    used : the prior's source, or why there is none ("none", "none (no cached demo database for this template)").
     """
     from core.database import FaceDatabase
 
     kinds = "'auto', None, a ShapePrior, ShapeModel or FaceDatabase"
     if model is None:
-        return None
+        return None, "none"
     if isinstance(model, str):
         if model != "auto":
             raise error(f"model must be {kinds}; got {model!r}")
-        return (yield from default_shape_prior_job(template))
+        prior = yield from default_shape_prior_job(template)
+        return prior, (prior.source if prior is not None else "none (no cached demo database for this template)")
+    if isinstance(model, os.PathLike):
+        folder = str(model) if name is None else name
+        database = FaceDatabase.load(model)
+        if database.n_vertices != template.n_vertices:
+            raise error(f"{folder}: {database.n_vertices} vertices, but template {template.name!r} has "
+                        f"{template.n_vertices}; the database is not in the template's topology")
+        prior = yield from shape_prior_job(database, source=f"database {folder}")
+        return prior, prior.source
     if isinstance(model, FaceDatabase):
         if model.n_vertices != template.n_vertices:
             raise error(f"the database has {model.n_vertices} vertices but template {template.name!r} has "
                         f"{template.n_vertices}: it is not in the template's topology")
-        return (yield from shape_prior_job(model))
+        prior = yield from shape_prior_job(model)
+        if name is not None:
+            prior = ShapePrior(prior.model, prior.starts, f"database {name}: {prior.source}")
+        return prior, prior.source
     if isinstance(model, ShapeModel):
         model = ShapePrior(model, np.zeros((0, model.n_components)), "a shape model")
     if not isinstance(model, ShapePrior):
@@ -221,24 +240,14 @@ def resolve_shape_prior_job(model, template: Template, error: type[Exception] = 
     if model.model.n_vertices != template.n_vertices:
         raise error(f"the shape model has {model.model.n_vertices} vertices but template {template.name!r} "
                     f"has {template.n_vertices}: it is not in the template's topology")
-    return model
+    return model, model.source or "a shape model"
 
 
 def shape_prior_from_option(option: str, template: Template, error: type[Exception] = AnnotationError):
-    """A command line's ``--model none|auto|DB`` as a shape prior (generator; returns (prior or None, description))."""
-    if option == "none":
-        return None, "none"
-    if option == "auto":
-        prior = yield from default_shape_prior_job(template)
-        return prior, (prior.source if prior is not None else "none (no cached demo database for this template)")
-    from core.database import FaceDatabase
-
-    database = FaceDatabase.load(option)
-    if database.n_vertices != template.n_vertices:
-        raise error(f"{option}: {database.n_vertices} vertices, but template {template.name!r} has "
-                    f"{template.n_vertices}; the database is not in the template's topology")
-    prior = yield from shape_prior_job(database, source=f"database {option}")
-    return prior, f"database {option}"
+    """A command line's ``--model none|auto|DB`` resolved by :func:`resolve_shape_prior_job` (generator; returns
+    (prior or None, used)); a database folder is named as written."""
+    model = None if option == "none" else "auto" if option == "auto" else Path(option)
+    return (yield from resolve_shape_prior_job(model, template, error, name=option))
 
 
 def _sample_vertices(template: Template, count: int, seed: int = 0) -> np.ndarray:
@@ -328,7 +337,7 @@ def propose_annotation(scan: Mesh, template: Template, landmarks: dict[str, np.n
 
     scan_normals = surface.face_normals @ rotation  # rotated into the template frame
     surface = _FacePart(surface, [given[n].face for n in names])
-    prior = yield from resolve_shape_prior_job(model, template)
+    prior, _ = yield from resolve_shape_prior_job(model, template)
     start_vertices = template.vertices
     gates, smoothings = GATES_MM, SMOOTHING
     if prior is not None:

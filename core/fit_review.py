@@ -156,20 +156,23 @@ class PriorRequest:
 
 
 def resolve_prior_job(request: PriorRequest, template):
-    """Worker job: the ShapePrior `request` means, or None (building one from a database takes seconds)."""
+    """Worker job: the ShapePrior `request` means, or None, resolved by :func:`core.assist.resolve_shape_prior_job`
+    ("demo" and the open demo database: its "auto"; building one from a database takes seconds)."""
     from core.assist import resolve_shape_prior_job
     from core.fitting import FittingError
 
     if request.choice == "none":
         return None
     if request.choice == "demo" or request.demo_folder:
-        return (yield from resolve_shape_prior_job("auto", template, FittingError))
-    if request.choice != "database" or request.database is None:
+        model = "auto"
+    elif request.choice != "database" or request.database is None:
         raise FittingError(f"unknown shape prior choice {request.choice!r}")
-    if request.prior is not None:
+    elif request.prior is not None:
         return request.prior
-    prior = yield from resolve_shape_prior_job(request.database, template, FittingError)
-    return type(prior)(prior.model, prior.starts, f"database {request.database_name}: {prior.source}")
+    else:
+        model = request.database
+    prior, _ = yield from resolve_shape_prior_job(model, template, FittingError, name=request.database_name)
+    return prior
 
 
 def demo_database_folder() -> Path:

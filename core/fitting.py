@@ -784,7 +784,8 @@ def resolve_model_job(model, template: Template):
     """The shape prior a fit uses (see :func:`core.assist.resolve_shape_prior_job`), raising FittingError."""
     from core.assist import resolve_shape_prior_job
 
-    return (yield from resolve_shape_prior_job(model, template, FittingError))
+    prior, _ = yield from resolve_shape_prior_job(model, template, FittingError)
+    return prior
 
 
 # -- the fit ---------------------------------------------------------------------------------------------------------

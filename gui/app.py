@@ -73,11 +73,7 @@ def preload() -> None:
 
     check_gl_backend()  # (here, not on the UI thread under a shown window: see check_gl_backend)
     for key in WORKFLOW:  # the panels' modules too (50-100 ms each on the UI thread as it built them)
-        try:
-            importlib.import_module(f"gui.panels.{key}")
-        except ModuleNotFoundError as error:
-            if error.name != f"gui.panels.{key}":
-                raise
+        importlib.import_module(f"gui.panels.{key}")
 
 
 def use_vtk_surface_format() -> None:

@@ -23,13 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.database import POSTURES
 from core.errors import OmoteError
 from core.synth import face
-
-try:
-    from core.database import POSTURES
-except ImportError:  # pragma: no cover - the database module defines the canonical tuple
-    POSTURES = ("neutral", "i", "o", "u", "wide_open", "clenched", "protrusion", "open_smile", "closed_smile")
 
 MIN_LIP_GAP = 0.3
 

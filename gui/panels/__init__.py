@@ -11,8 +11,7 @@ Each panel is two things:
 
 Docks and tabs are in the workflow's order, :data:`WORKFLOW`. A panel registers itself with the
 :func:`register_panel` decorator in its own module ``gui/panels/<key>.py``; :func:`registered_panels` imports the
-modules of :data:`WORKFLOW` that exist, so a panel whose module is not written yet is simply not shown (and nothing
-in the menus points at it)::
+modules of :data:`WORKFLOW` (every one exists: a missing one is an error)::
 
     @register_panel
     class EstimatePanel(Panel):
@@ -80,16 +79,12 @@ def register_panel(cls: type) -> type:
 
 
 def panel_class(key: str) -> type | None:
-    """The panel class of one workflow key (importing only gui.panels.<key>), or None when it is not written yet."""
+    """The panel class of one workflow key (importing only gui.panels.<key>), or None when its module registers
+    none."""
     if key not in WORKFLOW:
         raise ValueError(f"panel key {key!r} is not one of {WORKFLOW}")
     if key not in _REGISTRY:
-        name = f"{__name__}.{key}"
-        try:
-            importlib.import_module(name)
-        except ModuleNotFoundError as error:
-            if error.name != name:  # the module exists but something it imports does not: a real error
-                raise
+        importlib.import_module(f"{__name__}.{key}")
     return _REGISTRY.get(key)
 
 

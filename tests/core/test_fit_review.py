@@ -101,3 +101,40 @@ def test_add_subject_job_appends_the_fits_to_a_new_database(tmp_path):
     assert saved == folder and reports[-1].fraction == 1.0
     loaded = FaceDatabase.load(folder)
     assert loaded.subject_ids == ("F900",) and set(loaded.postures_of("F900")) == {"neutral", "i"}
+
+
+def test_the_command_line_and_the_fit_panel_resolve_the_same_prior(tmp_path, monkeypatch):
+    """``--model none|auto|DB`` (omote fit, annotate, batch) and the Fit panel's none / demo / open database go
+    through core.assist.resolve_shape_prior_job: the same prior (model arrays, starts) for the same choice, and for
+    the demo prior the same name in the report."""
+    from core.assist import shape_prior_from_option
+    from core.database import FaceDatabase
+    from core.fitting import resolve_model_job
+    from core.synth import generate
+
+    template = grid_template()
+    folder = random_database(n_subjects=4, template=template).save(tmp_path / "db")
+    assert run(shape_prior_from_option("none", template)) == (None, "none")
+    assert run(resolve_prior_job(PriorRequest("none"), template)) is None
+
+    command_line, used = run(shape_prior_from_option(str(folder), template))
+    request = PriorRequest("database", database=FaceDatabase.load(folder), database_name=folder.name)
+    panel = run(resolve_prior_job(request, template))
+    for prior in (panel, run(resolve_model_job(FaceDatabase.load(folder), template))):
+        np.testing.assert_array_equal(prior.model.mean, command_line.model.mean)
+        np.testing.assert_array_equal(prior.model.components, command_line.model.components)
+        np.testing.assert_array_equal(prior.starts, command_line.starts)
+    assert used == command_line.source == f"database {folder}"
+    assert panel.source.startswith(f"database {folder.name}: 4 subjects x 3 postures")
+
+    monkeypatch.setenv("OMOTE_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(generate, "DEFAULT_SUBJECTS", 2)
+    default = load_template("default")
+    assert run(shape_prior_from_option("auto", default)) == (None, "none (no cached demo database for this template)")
+    assert run(resolve_prior_job(PriorRequest("demo"), default)) is None
+    generate.ensure_default_database()
+    command_line, used = run(shape_prior_from_option("auto", default))
+    for prior in (run(resolve_prior_job(PriorRequest("demo"), default)), run(resolve_model_job("auto", default))):
+        np.testing.assert_array_equal(prior.model.mean, command_line.model.mean)
+        np.testing.assert_array_equal(prior.model.components, command_line.model.components)
+        assert prior.source == used == command_line.source and used.startswith("demo database ")

@@ -92,6 +92,51 @@ def test_start_up_makes_only_the_shown_views_plotter(qtbot, demo_window):
     assert np.allclose(animate.view_widget.mesh.points, demo_window.document.estimate.shapes["neutral"], atol=1e-3)
 
 
+def _assert_an_iris_at(plotter, point) -> None:
+    """The plotter's first viewport shows an iris at the 3D point `point`: dark and brown, not the background
+    seen through the eye's opening."""
+    pixel = _pixel_at(plotter, point)
+    background = np.array(plotter.background_color.int_rgb)
+    assert pixel.max() < 140 and np.abs(pixel - background).max() > 15, (pixel, background)
+
+
+def _pixel_at(plotter, point) -> np.ndarray:
+    """The colour the plotter's first viewport shows at a 3D point."""
+    renderer = plotter.renderers[0]
+    renderer.SetWorldPoint(*point, 1.0)
+    renderer.WorldToDisplay()
+    x, y, _ = renderer.GetDisplayPoint()
+    image = plotter.screenshot()
+    return image[image.shape[0] - 1 - round(y), round(x)].astype(int)
+
+
+def test_the_demo_opens_on_the_papers_figure_with_eyes_in_every_face(qtbot, demo_window):
+    """`omote demo`'s opening state: the first subject selected with an arrow from its neutral to each posture in
+    the PC scatter, and its face with eyeballs in the eye openings (not see-through: the background is light); the
+    Animate view's face has them too."""
+    from gui.startup import show_demo_view
+
+    database = demo_window.document.database
+    show_demo_view(demo_window, None)
+    first = database.subject_ids[0]
+    assert demo_window.document.selected_subjects == (first,)
+    scatter = demo_window.panels["database"].scatter
+    assert len(scatter.arrow_heads) == len(database.postures_of(first)) - 1
+    template = database.template
+    eye = list(template.feature_lines["eye_left"].vertices)
+    database_panel = demo_window.panels["database"]
+    qtbot.waitUntil(lambda: database_panel.shown_face == (first, "neutral"), timeout=10_000)
+    _assert_an_iris_at(database_panel.mesh_view.plotter, database.shape(first, "neutral")[eye].mean(0))
+    estimate, animate = demo_window.panels["estimate"], demo_window.panels["animate"]
+    demo_window.show_panel("estimate")
+    estimate.choose_subject(database.subject_ids[1])
+    qtbot.waitUntil(lambda: animate.model is not None and not estimate.is_busy(), timeout=30_000)
+    demo_window.show_panel("animate")
+    qtbot.waitUntil(lambda: animate.view_widget.plotter.interactor.isVisible(), timeout=5000)
+    qtbot.wait(100)
+    _assert_an_iris_at(animate.view_widget.plotter, np.asarray(animate.view_widget.mesh.points)[eye].mean(0))
+
+
 def test_the_databases_first_face_is_a_turn_of_its_own_with_one_render(qtbot, main_window, database_folder):
     """Filling the table, making the 3D view's QtInteractor and drawing the face are three event-loop turns, and
     the face's first frame is one render (add_mesh rendered once more before the camera was set)."""
