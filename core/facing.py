@@ -13,6 +13,10 @@ from core.mesh import Mesh
 from core.meshstats import face_components
 
 
+SNAP_COS = 0.97  # a scan whose estimated facing is within ~14 degrees of +z is taken to face +z exactly (at 0.7,
+# 45 degrees, a scan turned 25-40 degrees was seen that far off its front)
+
+
 def view_axes(mesh, n_pieces: int = 1) -> tuple | None:
     """(toward the viewer, up) unit vectors for looking at a scan: the depth axis of core.io.rough_face_pose with
     the file's +y made perpendicular to it as up (scanners mostly write y up; the pose's own up can be 90 degrees
@@ -26,7 +30,7 @@ def view_axes(mesh, n_pieces: int = 1) -> tuple | None:
     except (OmoteError, ValueError, np.linalg.LinAlgError):
         return None
     toward = rotation.T @ np.array([0.0, 0.0, 1.0])
-    if toward[2] > 0.7:  # facing +z already
+    if toward[2] > SNAP_COS:  # facing +z already
         return np.array([0.0, 0.0, 1.0]), np.array([0.0, 1.0, 0.0])
     up = np.array([0.0, 1.0, 0.0]) - toward[1] * toward
     if np.linalg.norm(up) < 0.3:  # looking along y: keep the pose's up

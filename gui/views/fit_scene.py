@@ -115,12 +115,18 @@ def show_qa(label, qa: dict | None) -> None:
 
 
 def face_front(template, vertices: np.ndarray, template_to_scan: np.ndarray) -> tuple:
-    """(centre, toward, up, size) of the fitted face for MeshView.set_front: the template's +z and +y turned into
-    the scan's frame by `template_to_scan` (4, 4), and the box of its face region; `vertices` (N, 3) the fit in the
-    scan's frame. A raw scan's neck, shoulders and hair cap stay at the edges of the view."""
+    """(centre, toward, up, (width, height)) of the fitted face for MeshView.set_front: the template's +z and +y
+    turned into the scan's frame by `template_to_scan` (4, 4), and the extent of its face region across and along
+    that up (a box in the scan's axes was the face's 3D diagonal in a turned scan: the face framed at half size);
+    `vertices` (N, 3) the fit in the scan's frame. A raw scan's neck, shoulders and hair cap stay at the edges of
+    the view."""
     rotation = np.asarray(template_to_scan, dtype=np.float64)[:3, :3]
     front = rotation @ np.array([0.0, 0.0, 1.0])
     up = rotation @ np.array([0.0, 1.0, 0.0])
-    face = np.asarray(vertices)[template.region("face")]
-    low, high = face.min(axis=0), face.max(axis=0)
-    return (low + high) / 2, front / np.linalg.norm(front), up / np.linalg.norm(up), float(np.linalg.norm(high - low))
+    front, up = front / np.linalg.norm(front), up / np.linalg.norm(up)
+    right = np.cross(up, front)
+    face = np.asarray(vertices, dtype=np.float64)[template.region("face")]
+    across, along, depth = face @ right, face @ up, face @ front
+    middle = ((across.min() + across.max()) / 2, (along.min() + along.max()) / 2, (depth.min() + depth.max()) / 2)
+    centre = middle[0] * right + middle[1] * up + middle[2] * front
+    return centre, front, up, (float(np.ptp(across)), float(np.ptp(along)))

@@ -33,8 +33,9 @@ def scan_transform(seed: int) -> np.ndarray:
     return transform
 
 
-def make_batch_folder(out: Path, items=ITEMS, bump_mm: float = 2.0) -> Path:
-    """Write a batch folder at `out` holding `items` (subject, posture, state, verdict, QA reasons)."""
+def make_batch_folder(out: Path, items=ITEMS, bump_mm: float = 2.0, to_scan=scan_transform) -> Path:
+    """Write a batch folder at `out` holding `items` (subject, posture, state, verdict, QA reasons); item k's scan
+    is in the pose `to_scan(k)` ((4, 4), template frame -> scan frame)."""
     template = load_template("default")
     out.mkdir(parents=True, exist_ok=True)
     read_status(out)  # creates batch.sqlite with omote batch's items table
@@ -44,19 +45,19 @@ def make_batch_folder(out: Path, items=ITEMS, bump_mm: float = 2.0) -> Path:
             error = None
             if state == "done":
                 folder.mkdir(parents=True, exist_ok=True)
-                to_scan = scan_transform(seed)
+                scan_pose = to_scan(seed)
                 vertices = np.array(template.vertices, dtype=np.float64)
                 nose = np.argmax(vertices[:, 2])
                 near = np.linalg.norm(vertices - vertices[nose], axis=1) < 8.0
                 scan_vertices = vertices.copy()
                 scan_vertices[near, 2] += bump_mm
-                scan_vertices = scan_vertices @ to_scan[:3, :3].T + to_scan[:3, 3]
+                scan_vertices = scan_vertices @ scan_pose[:3, :3].T + scan_pose[:3, 3]
                 write_mesh(folder / "cleaned.ply", Mesh(scan_vertices, template.faces))
                 write_mesh(folder / "fit.ply", Mesh(vertices, template.faces))
                 qa = {"verdict": verdict, "reasons": list(reasons), "flipped_triangles": seed,
                       "degenerate_triangles": 0, "thresholds": {"surface_distance_p95_mm": 1.0}}
                 report = {"subject": subject, "posture": posture, "qa": qa, "surface_distance_mean_mm": 0.1 * seed,
-                          "scan_to_template": np.linalg.inv(to_scan).tolist()}
+                          "scan_to_template": np.linalg.inv(scan_pose).tolist()}
                 (folder / "report.json").write_text(json.dumps(report), encoding="utf-8")
             else:
                 error = f"{subject}.ply: not a PLY file"

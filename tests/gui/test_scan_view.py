@@ -1,6 +1,7 @@
-"""The shared scan view (gui.views.scan_view.ScanView) of the Scan, Annotate and Fit panels: a raw scan in a random
-pose is seen from its face's front in each, and the face fills a good part of the view (not the whole scan with its
-neck, shoulders and hair cap); undo then redo of the import brings the face-oriented view back."""
+"""Every panel's 3D view of a scan frames its face from the front: the shared scan view (gui.views.scan_view.ScanView)
+of the Scan, Annotate and Fit panels, and the Review panel's view of a batch item. A raw scan in a random pose is
+seen from its face's front in each, and the face fills a good part of the view (not the whole scan with its neck,
+shoulders and hair cap); undo then redo of the import brings the face-oriented view back."""
 
 from __future__ import annotations
 
@@ -11,23 +12,31 @@ from core.io import write_mesh
 from core.mesh import Mesh
 from tests.gui.conftest import on_screen
 
-POSE_DEGREES = (-30.0, 65.0, 20.0)  # about x, y, z: turned far from looking down z, y still roughly up
 SHIFT_MM = np.array([40.0, -20.0, 300.0])
+
+
+def random_pose(seed: int) -> np.ndarray:
+    """(3, 3) a random pose as a scanner writes one (seeded): the face turned any way about the vertical (yaw up to
+    180 degrees), tilted up to 40 degrees and rolled up to 30 (y, the scanner's up, stays within 50 degrees of the
+    face's up: view_axes takes y as up)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    return Rotation.from_euler("yxz", [rng.uniform(-180, 180), rng.uniform(-40, 40), rng.uniform(-30, 30)],
+                               degrees=True).as_matrix()
 
 
 @pytest.fixture(scope="module")
 def turned(tmp_path_factory):
     """A simulated raw scan (two camera pieces, neck and shoulders, hair cap, islands) in mm, turned and moved; the
     truth face (the template's face region) in the same pose."""
-    from scipy.spatial.transform import Rotation
-
     from core.synth.scan import ScanOptions, synthesize_scan
     from core.template import load_template
 
     template = load_template("default")
     scan = synthesize_scan(template.vertices, template, seed=2, options=ScanOptions(
         target_vertices=30_000, max_rotation_deg=0.0, max_translation_mm=0.0))
-    rotation = Rotation.from_euler("xyz", POSE_DEGREES, degrees=True).as_matrix()
+    rotation = random_pose(7)
     mesh = Mesh(np.asarray(scan.mesh.vertices) @ rotation.T + SHIFT_MM, scan.mesh.faces)
     face = (np.asarray(scan.truth_vertices) @ rotation.T + SHIFT_MM)[template.region("face")]
     path = tmp_path_factory.mktemp("scans") / "turned_scan.ply"
@@ -89,4 +98,30 @@ def test_undo_then_redo_of_an_import_restores_the_face_oriented_view(qtbot, main
     qtbot.waitUntil(lambda: doc.scan is not None, timeout=10_000)
     np.testing.assert_allclose(_direction(view), first, atol=1e-6)
     _assert_framed_from_the_front(view, face, facing, "Scan after undo and redo")
+    qtbot.waitUntil(lambda: not main_window.is_busy(), timeout=60_000)
+
+
+def test_the_review_panel_looks_at_the_face_of_a_batch_item_in_a_random_pose(qtbot, main_window, tmp_path,
+                                                                            monkeypatch):
+    """A batch item whose scan lies in a random pose: the Review panel's scan-and-fit view sees its face from the
+    front, whole and filling the view."""
+    from PySide6.QtWidgets import QFileDialog
+
+    from core.template import load_template
+    from tests.core.batch_folders import make_batch_folder
+
+    def pose(seed: int) -> np.ndarray:
+        transform = np.eye(4)
+        transform[:3, :3], transform[:3, 3] = random_pose(20 + seed), SHIFT_MM
+        return transform
+
+    batch = make_batch_folder(tmp_path / "batch", to_scan=pose)
+    template = load_template("default")
+    face = template.vertices[template.region("face")] @ pose(0)[:3, :3].T + SHIFT_MM  # item s0's face in its scan
+    panel = main_window.panels["review"]
+    main_window.show_panel("review")
+    monkeypatch.setattr(QFileDialog, "getExistingDirectory", staticmethod(lambda *a, **k: str(batch)))
+    with qtbot.waitSignal(panel.item_shown, timeout=60_000):
+        panel.open_button.click()
+    _assert_framed_from_the_front(panel.mesh_view, face, pose(0)[:3, :3] @ np.array([0.0, 0.0, 1.0]), "Review")
     qtbot.waitUntil(lambda: not main_window.is_busy(), timeout=60_000)
