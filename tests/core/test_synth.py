@@ -216,12 +216,19 @@ def test_job_yields_progress():
 def test_default_database_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("OMOTE_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(generate, "DEFAULT_SUBJECTS", 2)
-    path = generate.ensure_default_database()
+    reports = []
+    path = generate.ensure_default_database(reports.append)
     assert path == generate.default_database_path() == tmp_path / "databases" / "default-v1"
+    # the first use is a job with progress (the app shows it), from checking the cache to the database written
+    fractions = [report.fraction for report in reports]
+    assert len(reports) >= 3 and fractions == sorted(fractions) and fractions[0] == 0.0
+    assert all(report.message for report in reports)
     database = FaceDatabase.load(path)
     assert len(database.subject_ids) == 2
     stamp = (path / "database.json").stat().st_mtime_ns
-    assert generate.ensure_default_database() == path
+    reports.clear()
+    assert generate.ensure_default_database(reports.append) == path
+    assert len(reports) == 1  # cached: checked, not generated
     assert (path / "database.json").stat().st_mtime_ns == stamp
     assert not [p for p in path.parent.iterdir() if p.name.startswith(".")]  # no staging left
 

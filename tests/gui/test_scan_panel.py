@@ -13,6 +13,7 @@ from PySide6.QtWidgets import QCheckBox, QComboBox, QDoubleSpinBox, QSpinBox
 from core.cleanup import CropBox, RemoveSmallPieces, RepairNonManifold, default_pipeline
 from core.io import read_mesh, write_mesh
 from core.mesh import Mesh
+from tests.gui.conftest import on_screen
 
 FRAN = Path(__file__).resolve().parents[3] / "shared" / "data" / "scans" / "fran_cut.vtk"
 
@@ -263,3 +264,13 @@ def test_the_real_scan_shows_its_texture(qtbot, main_window):
     assert actor.texture is not None
     size = np.ptp(doc.scan.vertices, axis=0)
     assert 100.0 < size.max() < 400.0  # a head in mm
+    # the Annotate panel shows it textured too (it showed the scan grey), and its guide shows the whole template
+    annotate = main_window.panels["annotate"]
+    main_window.show_panel("annotate")
+    qtbot.waitUntil(lambda: annotate._scene_scan is doc.scan, timeout=60_000)
+    assert annotate.scan_view.plotter.actors["scan"].texture is not None
+    for name in ("brow_left", "jaw", "upper_lip"):  # each line the guide can highlight, inside the guide's view
+        annotate.state.set_current(name)
+        low, high, frame = on_screen(annotate.guide_view, annotate.template.vertices[
+            annotate.template.feature_lines[name].vertex_array()])
+        assert (low >= 0).all() and (high <= frame).all(), name
