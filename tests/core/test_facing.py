@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
+import pytest
 
 from core.facing import view_axes
 from core.mesh import Mesh
@@ -18,7 +21,7 @@ def test_a_face_looking_along_z_is_seen_along_z():
     template = load_template("default")
     toward, up = view_axes(Mesh(template.vertices, template.faces))
     np.testing.assert_allclose(toward, [0, 0, 1])
-    np.testing.assert_allclose(up, [0, 1, 0])
+    np.testing.assert_allclose(up, [0, 1, 0], atol=1e-9)  # (its mirror symmetry's plane is x = 0)
 
 
 def test_a_turned_face_is_seen_from_its_front():
@@ -29,7 +32,7 @@ def test_a_turned_face_is_seen_from_its_front():
     toward, up = view_axes(Mesh(vertices, template.faces))
     expected = rotation @ [0.0, 0.0, 1.0]
     assert np.degrees(np.arccos(np.clip(toward @ expected, -1, 1))) < 20
-    assert abs(toward @ up) < 1e-9 and up[1] > 0.9  # up stays the file's +y, perpendicular to the view
+    assert abs(toward @ up) < 1e-9 and up[1] > 0.9  # up is the face's (the file's +y), perpendicular to the view
     np.testing.assert_array_equal(vertices, before)
 
 
@@ -65,3 +68,43 @@ def test_the_face_of_a_raw_scan_in_a_random_pose_is_framed_not_its_neck_and_hair
     assert 0.8 * height < view.size < 1.3 * height  # the face, not the 380 mm of scan with neck and hair
     assert np.ptp(mesh.vertices @ view.up) > 1.8 * height
     np.testing.assert_array_equal(mesh.vertices, before)
+
+
+FRAN = Path(__file__).resolve().parents[3] / "shared" / "data" / "scans" / "fran_cut.vtk"
+
+
+def _angle(a, b) -> float:
+    return float(np.degrees(np.arccos(np.clip(np.dot(a, b) / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
+
+
+def test_the_up_of_a_raw_scan_is_the_faces_own_in_any_pose_a_scanner_writes():
+    """view_axes' up is the face's (its mirror symmetry): a simulated raw scan rolled and tilted within 55 degrees
+    of the file's +y (the file's y across the view was up to 55 degrees off), and written z up (y says nothing: the
+    wider half is up), turned about its vertical any way."""
+    from scipy.spatial.transform import Rotation
+
+    from core.facing import _largest_pieces
+    from core.synth.scan import ScanOptions, synthesize_scan
+
+    template = load_template("default")
+    scan = synthesize_scan(template.vertices, template, seed=4, options=ScanOptions(
+        target_vertices=30_000, max_rotation_deg=0.0, max_translation_mm=0.0))
+    rng = np.random.default_rng(3)
+    poses = [Rotation.from_euler("yxz", [rng.uniform(-180, 180), rng.uniform(-35, 35), rng.uniform(-40, 40)],
+                                 degrees=True).as_matrix() for _ in range(6)]
+    z_up = Rotation.from_euler("x", 90, degrees=True).as_matrix()  # the face's +y becomes the file's +z
+    poses += [Rotation.from_euler("z", rng.uniform(-180, 180), degrees=True).as_matrix() @ z_up for _ in range(4)]
+    for k, rotation in enumerate(poses):
+        mesh = Mesh(np.asarray(scan.mesh.vertices) @ rotation.T, scan.mesh.faces)
+        toward, up = view_axes(_largest_pieces(mesh), 2)
+        assert _angle(toward, rotation @ [0.0, 0.0, 1.0]) < 10, k
+        assert _angle(up, rotation @ [0.0, 1.0, 0.0]) < 8, (k, _angle(up, rotation @ [0.0, 1.0, 0.0]))
+
+
+@pytest.mark.skipif(not FRAN.is_file(), reason=f"real scan {FRAN} is not present")
+def test_the_up_of_the_real_scan_is_its_own():
+    from core.io import read_mesh
+
+    mesh = read_mesh(FRAN)
+    toward, up = view_axes(Mesh(np.asarray(mesh.vertices) * 1000.0, mesh.faces))
+    assert _angle(up, [0.0, 1.0, 0.0]) < 10 and abs(toward @ up) < 1e-9

@@ -41,7 +41,7 @@ def turned(tmp_path_factory):
     face = (np.asarray(scan.truth_vertices) @ rotation.T + SHIFT_MM)[template.region("face")]
     path = tmp_path_factory.mktemp("scans") / "turned_scan.ply"
     write_mesh(path, mesh)
-    return path, face, rotation @ np.array([0.0, 0.0, 1.0])
+    return path, face, rotation @ np.array([0.0, 0.0, 1.0]), rotation @ np.array([0.0, 1.0, 0.0])
 
 
 def _import(qtbot, window, path):
@@ -58,9 +58,13 @@ def _direction(view) -> np.ndarray:
     return d / np.linalg.norm(d)
 
 
-def _assert_framed_from_the_front(view, face, facing, what: str) -> None:
+def _assert_framed_from_the_front(view, face, facing, what: str, up=None) -> None:
     angle = np.degrees(np.arccos(np.clip(_direction(view) @ facing, -1.0, 1.0)))
     assert angle < 30, f"{what}: the camera is {angle:.0f} degrees off the face's front"
+    if up is not None:  # upright: the camera's up is the face's (the first view looks a little from the side)
+        view_up = np.asarray(view.plotter.renderer.GetActiveCamera().GetViewUp())
+        tilt = np.degrees(np.arccos(np.clip(view_up @ up / np.linalg.norm(view_up), -1.0, 1.0)))
+        assert tilt < 20, f"{what}: the face is shown {tilt:.0f} degrees off upright"
     low, high, size = on_screen(view, face)
     assert (low >= -0.02 * size).all() and (high <= 1.02 * size).all(), f"{what}: the face is cut off"
     filled = (high - low) / size
@@ -68,25 +72,25 @@ def _assert_framed_from_the_front(view, face, facing, what: str) -> None:
 
 
 def test_scan_annotate_and_fit_look_at_the_face_of_a_turned_raw_scan_from_the_front(qtbot, main_window, turned):
-    path, face, facing = turned
+    path, face, facing, up = turned
     doc = main_window.document
     scan_panel = _import(qtbot, main_window, path)
-    _assert_framed_from_the_front(scan_panel.mesh_view, face, facing, "Scan")
+    _assert_framed_from_the_front(scan_panel.mesh_view, face, facing, "Scan", up)
 
     annotate = main_window.panels["annotate"]
     main_window.show_panel("annotate")
     qtbot.waitUntil(lambda: annotate._scene_scan is doc.scan, timeout=60_000)
-    _assert_framed_from_the_front(annotate.scan_view, face, facing, "Annotate")
+    _assert_framed_from_the_front(annotate.scan_view, face, facing, "Annotate", up)
 
     fit = main_window.panels["fit"]
     main_window.show_panel("fit")
     qtbot.waitUntil(lambda: fit._scan_shown is doc.scan, timeout=30_000)
-    _assert_framed_from_the_front(fit.mesh_view, face, facing, "Fit")
+    _assert_framed_from_the_front(fit.mesh_view, face, facing, "Fit", up)
     qtbot.waitUntil(lambda: not main_window.is_busy(), timeout=60_000)
 
 
 def test_undo_then_redo_of_an_import_restores_the_face_oriented_view(qtbot, main_window, turned):
-    path, face, facing = turned
+    path, face, facing, up = turned
     doc = main_window.document
     view = _import(qtbot, main_window, path).mesh_view
     first = _direction(view)
@@ -97,7 +101,7 @@ def test_undo_then_redo_of_an_import_restores_the_face_oriented_view(qtbot, main
     doc.undo_stack.redo()
     qtbot.waitUntil(lambda: doc.scan is not None, timeout=10_000)
     np.testing.assert_allclose(_direction(view), first, atol=1e-6)
-    _assert_framed_from_the_front(view, face, facing, "Scan after undo and redo")
+    _assert_framed_from_the_front(view, face, facing, "Scan after undo and redo", up)
     qtbot.waitUntil(lambda: not main_window.is_busy(), timeout=60_000)
 
 
@@ -123,5 +127,6 @@ def test_the_review_panel_looks_at_the_face_of_a_batch_item_in_a_random_pose(qtb
     monkeypatch.setattr(QFileDialog, "getExistingDirectory", staticmethod(lambda *a, **k: str(batch)))
     with qtbot.waitSignal(panel.item_shown, timeout=60_000):
         panel.open_button.click()
-    _assert_framed_from_the_front(panel.mesh_view, face, pose(0)[:3, :3] @ np.array([0.0, 0.0, 1.0]), "Review")
+    _assert_framed_from_the_front(panel.mesh_view, face, pose(0)[:3, :3] @ np.array([0.0, 0.0, 1.0]), "Review",
+                                  pose(0)[:3, :3] @ np.array([0.0, 1.0, 0.0]))
     qtbot.waitUntil(lambda: not main_window.is_busy(), timeout=60_000)
