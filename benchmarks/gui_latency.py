@@ -37,18 +37,22 @@ Where a stall comes from: ``OMOTE_STALL_TRACES=FILE`` with ``OMOTE_STARTUP_PROBE
 writes every thread's Python stack each 70 ms of a stall (faulthandler's watchdog, which needs no GIL, so a UI
 thread inside Qt or VTK is seen too), each stall closed by an ``omote-stall-end <ms> <time>`` line.
 
-Measured on a quiet machine (2 cores, Xvfb, Mesa llvmpipe), this commit against the one before it, interleaved, two
-rounds of `--only startup --startup-runs 5`: the longest stall median 75 / 83 ms (p95 76 / 85, max 77 / 94)
-against 120 / 115 ms (p95 122 / 123, max 156 / 132); the model built at 4.6 s against 4.2-4.4 s; first paint 0.7 s
-in both. `--only first-use --first-use-runs 3`: longest stall median 88 ms, max 93; usable after 12.7-13.1 s.
-What did it, found with a QApplication.notify timer and perf: (1) the demo database opens once the panels are built
-(side by side on two cores, each panel's turn on the UI thread waited for the GIL that the database job held in
-slices); (2) the PC scatter's and the variance plot's axes have fixed sizes (an axis sized to its tick labels
-resized the plot at the first paint of new data and repainted the whole window two or three times back to back);
-(3) the progress bars paint their new value with the next repaint (QProgressBar.setValue repainted at once: a
-whole-window composite through OpenGL, ~20 ms in software, per progress report). What is left: each repaint of the
-window is composited through OpenGL in software (~15-25 ms; the 3D views are QOpenGLWidgets), the Database view's
-first face (~40 ms), the panels' construction (10-35 ms each). Click to face: median 51 ms.
+Measured on a quiet machine (2 cores, Xvfb, Mesa llvmpipe), two rounds of `--only startup --startup-runs 5`
+interleaved with an older checkout: the longest stall median 75 / 78 ms (max 78 / 85), where the session's start
+gave 120 / 115 ms (max 156 / 132); the model built at 4.2-4.3 s (4.2-4.4 s before); first paint 0.7 s.
+`--only first-use --first-use-runs 5`: the longest stall median 74 ms, max 90 (before the gc.freeze below, 3 of 13
+runs were over 100: 110-127 ms); usable after 12.3-12.8 s.
+What did it, found with a QApplication.notify timer, perf and the stall traces: (1) the demo database opens once the
+panels are built (side by side on two cores, each panel's turn on the UI thread waited for the GIL that the
+database job held in slices); (2) the PC scatter's and the variance plot's axes have fixed sizes (an axis sized to
+its tick labels resized the plot at the first paint of new data and repainted the whole window two or three times
+back to back); (3) the progress bars paint their new value with the next repaint (QProgressBar.setValue repainted
+at once: a whole-window composite through OpenGL, ~20 ms in software, per progress report); (4) start-up's
+long-lived objects are frozen out of the garbage collector (gc.freeze): a full collection on the UI thread took
+~100 ms. Tried, no help: the workers at a lower CPU priority (nice 10), a shorter GIL switch interval (1 ms: worse).
+What is left: each repaint of the window is composited through OpenGL in software (~15-25 ms; the 3D views are
+QOpenGLWidgets), the Database view's first face (~40 ms), the panels' construction (10-35 ms each). Click to face:
+median 51 ms.
 """
 
 from __future__ import annotations

@@ -47,7 +47,7 @@ from gui.window_database import DatabaseActions
 from gui.window_menus import MenuActions
 from gui.window_screenshot import ScreenshotActions
 from gui.window_workspace import APP_NAME, WorkspaceActions
-from gui.workers import JobProgress, run_job, set_default_progress, shutdown
+from gui.workers import JobProgress, UiThreadGarbageCollector, run_job, set_default_progress, shutdown
 
 log = logging.getLogger("omote.gui")
 
@@ -300,6 +300,7 @@ class MainWindow(MenuActions, DatabaseActions, WorkspaceActions, ScreenshotActio
         self._fill_view_menu()
         self._update_import_action()
         self._restore_layout()
+        UiThreadGarbageCollector.freeze_long_lived()  # (the panels live as long as the window)
         self.panels_built.emit()
         waiting, self._after_panels = self._after_panels, []
         for work in waiting:
@@ -318,6 +319,7 @@ class MainWindow(MenuActions, DatabaseActions, WorkspaceActions, ScreenshotActio
 
         def done(*_args) -> None:
             self._preload = "done"
+            UiThreadGarbageCollector.freeze_long_lived()  # (the 3D and plot stack, imported for good)
             waiting, self._after_preload = self._after_preload, []
             for queued in waiting:
                 queued()

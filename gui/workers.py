@@ -75,6 +75,13 @@ class UiThreadGarbageCollector(QObject):
         self.timer.timeout.connect(self.check)
         self.timer.start()
 
+    @staticmethod
+    def freeze_long_lived() -> None:
+        """Take every object alive now out of the collections (gc.freeze): the modules, classes and widgets of
+        start-up live as long as the app. A full collection then traverses only what came after; with them it took
+        ~100 ms on the UI thread (the 3D and plot stack's millions of objects)."""
+        gc.freeze()
+
     def check(self) -> None:
         counts = gc.get_count()
         if counts[0] <= self.thresholds[0]:

@@ -67,6 +67,14 @@ def test_the_demo_database_opens_once_every_panel_is_built(qtbot, monkeypatch, d
     qtbot.waitUntil(lambda: not active_jobs(), timeout=60_000)
 
 
+def test_start_up_takes_its_long_lived_objects_out_of_the_ui_threads_collections(qtbot, demo_window):
+    """The modules, classes and widgets of start-up are frozen (gc.freeze) once loaded and built: a full collection
+    on the UI thread traverses only what came after them (with them it was a ~100 ms stall of the first use)."""
+    import gc
+
+    assert gc.get_freeze_count() > 5 * len(gc.get_objects())
+
+
 def test_start_up_makes_only_the_shown_views_plotter(qtbot, demo_window):
     """The Estimate grid (nine viewports) and the Animate view are hidden tabs at start-up: their QtInteractors are
     made when first used, and then show what they did."""
