@@ -106,6 +106,10 @@ def enable_fxaa(plotter, all_renderers: bool = False) -> bool:
     return not _uses_egl()
 
 
+FRONT_MARGIN = 0.55  # the face's extent over the view's, halved: 10% to spare from the front and the side
+RESET_MARGIN = 0.62  # ... and from the first view, 20 degrees to the side
+
+
 class _Placeholder(QOpenGLWidget):
     """An OpenGL surface cleared to the plotter's background. It is a QOpenGLWidget as the QtInteractor is, so a
     window that shows one composites through OpenGL from its first paint: the first QOpenGLWidget shown in a window
@@ -285,7 +289,9 @@ class MeshView(LazyPlotter, QWidget):
             width, height = self.width() * (right - left), self.height() * (top - bottom)
             extent = max(face_height, face_width * height / width) if width > 0 and height > 0 \
                 else max(face_width, face_height)
-            distance = 0.55 * extent / np.tan(np.radians(camera.GetViewAngle()) / 2)
+            # (the first view turns 20 degrees to the side: the face's depth then widens it on screen)
+            margin = RESET_MARGIN if direction == "reset" else FRONT_MARGIN
+            distance = margin * extent / np.tan(np.radians(camera.GetViewAngle()) / 2)
         camera.SetFocalPoint(*centre)
         camera.SetPosition(*(centre + distance * toward))
         camera.SetViewUp(*up)

@@ -105,23 +105,26 @@ def test_undo_then_redo_of_an_import_restores_the_face_oriented_view(qtbot, main
     qtbot.waitUntil(lambda: not main_window.is_busy(), timeout=60_000)
 
 
+@pytest.mark.parametrize("posed", ["random", "turned 10 degrees"])
 def test_the_review_panel_looks_at_the_face_of_a_batch_item_in_a_random_pose(qtbot, main_window, tmp_path,
-                                                                            monkeypatch):
-    """A batch item whose scan lies in a random pose: the Review panel's scan-and-fit view sees its face from the
-    front, whole and filling the view."""
+                                                                            monkeypatch, posed):
+    """A batch item whose scan lies in a random pose, or turned a little (its first view, 20 degrees to the side,
+    cut the cheek off): the Review panel's scan-and-fit view sees its face from the front, whole and filling it."""
     from PySide6.QtWidgets import QFileDialog
 
     from core.template import load_template
-    from tests.core.batch_folders import make_batch_folder
+    from tests.core.batch_folders import make_batch_folder, scan_transform
 
     def pose(seed: int) -> np.ndarray:
+        if posed != "random":
+            return scan_transform(seed)
         transform = np.eye(4)
         transform[:3, :3], transform[:3, 3] = random_pose(20 + seed), SHIFT_MM
         return transform
 
     batch = make_batch_folder(tmp_path / "batch", to_scan=pose)
     template = load_template("default")
-    face = template.vertices[template.region("face")] @ pose(0)[:3, :3].T + SHIFT_MM  # item s0's face in its scan
+    face = template.vertices @ pose(0)[:3, :3].T + pose(0)[:3, 3]  # item s0's fit (the whole mask), in its scan
     panel = main_window.panels["review"]
     main_window.show_panel("review")
     monkeypatch.setattr(QFileDialog, "getExistingDirectory", staticmethod(lambda *a, **k: str(batch)))
