@@ -210,6 +210,12 @@ def resolve_shape_prior_job(model, template: Template, error: type[Exception] = 
     from core.database import FaceDatabase
 
     kinds = "'auto', None, a ShapePrior, ShapeModel or FaceDatabase"
+
+    def check_topology(what: str, n_vertices: int) -> None:
+        if n_vertices != template.n_vertices:
+            raise error(f"{what} has {n_vertices} vertices but template {template.name!r} has "
+                        f"{template.n_vertices}: it is not in the template's topology")
+
     if model is None:
         return None, "none"
     if isinstance(model, str):
@@ -220,15 +226,11 @@ def resolve_shape_prior_job(model, template: Template, error: type[Exception] = 
     if isinstance(model, os.PathLike):
         folder = str(model) if name is None else name
         database = FaceDatabase.load(model)
-        if database.n_vertices != template.n_vertices:
-            raise error(f"{folder}: {database.n_vertices} vertices, but template {template.name!r} has "
-                        f"{template.n_vertices}; the database is not in the template's topology")
+        check_topology(folder, database.n_vertices)
         prior = yield from shape_prior_job(database, source=f"database {folder}")
         return prior, prior.source
     if isinstance(model, FaceDatabase):
-        if model.n_vertices != template.n_vertices:
-            raise error(f"the database has {model.n_vertices} vertices but template {template.name!r} has "
-                        f"{template.n_vertices}: it is not in the template's topology")
+        check_topology("the database", model.n_vertices)
         prior = yield from shape_prior_job(model)
         if name is not None:
             prior = ShapePrior(prior.model, prior.starts, f"database {name}: {prior.source}")
@@ -237,9 +239,7 @@ def resolve_shape_prior_job(model, template: Template, error: type[Exception] = 
         model = ShapePrior(model, np.zeros((0, model.n_components)), "a shape model")
     if not isinstance(model, ShapePrior):
         raise error(f"model must be {kinds}; got {type(model)}")
-    if model.model.n_vertices != template.n_vertices:
-        raise error(f"the shape model has {model.model.n_vertices} vertices but template {template.name!r} "
-                    f"has {template.n_vertices}: it is not in the template's topology")
+    check_topology("the shape model", model.model.n_vertices)
     return model, model.source or "a shape model"
 
 

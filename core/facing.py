@@ -9,6 +9,7 @@ import numpy as np
 
 from core.errors import OmoteError
 from core.io import rough_face_pose
+from core.io.pose import upper_half_is_wider
 from core.mesh import Mesh
 from core.meshstats import face_components
 
@@ -91,10 +92,7 @@ def face_up(points: np.ndarray, toward: np.ndarray, seed: int = 0) -> np.ndarray
     if abs(up[1]) > 0.5:  # within 60 degrees of the file's y
         return up if up[1] > 0 else -up
     height, across = front @ up, front @ normal
-    upper, lower = height > np.median(height), height < np.median(height)
-    middle = np.median(across)
-    wider_up = np.quantile(np.abs(across[upper] - middle), 0.9) >= np.quantile(np.abs(across[lower] - middle), 0.9)
-    return up if wider_up else -up
+    return up if upper_half_is_wider(height - np.median(height), across - np.median(across)) else -up
 
 
 

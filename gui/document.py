@@ -38,8 +38,9 @@ Signals (past-tense snake_case):
 Workflow state shared by the panels lives here, never in a panel: the Scan panel's current scan (``scan_state``),
 the scan being annotated with its annotation (``annotated_scan``, ``annotation``: the Annotate panel edits it
 through gui.commands.SetAnnotation, the Fit panel fits it), the last fit of that scan (``fit``: a fit, its verdict
-and its subject belong to the scan they were made on, so another annotated scan drops it), the workspace (``workspace``, or for untitled work the
-recovery workspace the main window provides: ``workspace_or_recovery()``) and the model's build error.
+and its subject belong to the scan they were made on, so another annotated scan drops it), the workspace
+(``workspace``, or for untitled work the recovery workspace the main window provides: ``workspace_or_recovery()``)
+and the model's build error.
 """
 
 from __future__ import annotations

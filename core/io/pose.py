@@ -53,10 +53,7 @@ def rough_face_pose(mesh: Mesh, up_hint: np.ndarray | None = None) -> np.ndarray
         across_depth = offsets - np.outer(offsets @ depth, depth)
         _, _, axes = np.linalg.svd(across_depth, full_matrices=False)
         up, across = axes[0], axes[1]
-        height = offsets @ up
-        width = np.abs(offsets @ across)
-        upper, lower = height > 0, height < 0
-        if upper.any() and lower.any() and np.quantile(width[upper], 0.9) < np.quantile(width[lower], 0.9):
+        if not upper_half_is_wider(offsets @ up, offsets @ across):
             up = -up
     x_axis = np.cross(up, depth)
     up = np.cross(depth, x_axis)
@@ -65,6 +62,15 @@ def rough_face_pose(mesh: Mesh, up_hint: np.ndarray | None = None) -> np.ndarray
     transform[:3, :3] = rotation
     transform[:3, 3] = -rotation @ centre
     return transform
+
+
+def upper_half_is_wider(height: np.ndarray, across: np.ndarray) -> bool:
+    """Whether a face's points above 0 along `height` spread wider across it (|`across`|, 90th percentile) than the
+    points below: a face's forehead and cheekbones are wider than its chin, so its up points that way. True when
+    either half is empty (nothing to tell)."""
+    width = np.abs(across)
+    upper, lower = height > 0, height < 0
+    return not (upper.any() and lower.any()) or np.quantile(width[upper], 0.9) >= np.quantile(width[lower], 0.9)
 
 
 def transform_mesh(mesh: Mesh, transform: np.ndarray) -> Mesh:

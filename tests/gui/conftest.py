@@ -127,17 +127,20 @@ def main_window(qtbot, tmp_path):
         assert interactor._closed, "a plotter was left open"
 
 
+def display_point(renderer, point) -> tuple[float, float]:
+    """Where a VTK renderer draws the 3D `point`: display pixels (x right, y up from the bottom)."""
+    renderer.SetWorldPoint(*point, 1.0)
+    renderer.WorldToDisplay()
+    x, y, _ = renderer.GetDisplayPoint()
+    return x, y
+
+
 def on_screen(view, points) -> tuple:
     """Where `points` ((n, 3) world) are drawn in a MeshView after a render: their (minimum, maximum) corner in display
     pixels, and the viewport's size in pixels."""
     renderer = view.plotter.renderer
     view.plotter.render()
-    pixels = []
-    for point in np.asarray(points, dtype=float):
-        renderer.SetWorldPoint(*point, 1.0)
-        renderer.WorldToDisplay()
-        pixels.append(renderer.GetDisplayPoint()[:2])
-    pixels = np.array(pixels)
+    pixels = np.array([display_point(renderer, point) for point in np.asarray(points, dtype=float)])
     return pixels.min(axis=0), pixels.max(axis=0), np.array(renderer.GetSize(), dtype=float)
 
 

@@ -6,14 +6,13 @@ import pytest
 from core.database import POSTURES
 from core.synth.generic_mesh import default_generic_mesh
 from gui.views.expression_grid import ExpressionGrid
+from tests.gui.conftest import display_point
 
 pytestmark = pytest.mark.gui
 
 
 def _display_point(renderer, point) -> tuple[int, int]:
-    renderer.SetWorldPoint(*point, 1.0)
-    renderer.WorldToDisplay()
-    x, y, _ = renderer.GetDisplayPoint()
+    x, y = display_point(renderer, point)
     return round(x), round(y)
 
 

@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from tests.gui.conftest import use_fake_demo_generator
+from tests.gui.conftest import display_point, use_fake_demo_generator
 
 
 def _painted_demo_window(qtbot, monkeypatch, database_folder):
@@ -110,10 +110,7 @@ def _assert_an_iris_at(plotter, point) -> None:
 
 def _pixel_at(plotter, point) -> np.ndarray:
     """The colour the plotter's first viewport shows at a 3D point."""
-    renderer = plotter.renderers[0]
-    renderer.SetWorldPoint(*point, 1.0)
-    renderer.WorldToDisplay()
-    x, y, _ = renderer.GetDisplayPoint()
+    x, y = display_point(plotter.renderers[0], point)
     image = plotter.screenshot()
     return image[image.shape[0] - 1 - round(y), round(x)].astype(int)
 
